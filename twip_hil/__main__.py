@@ -1,0 +1,3 @@
+from twip_hil.cli import main
+
+main()

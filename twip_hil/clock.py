@@ -1,0 +1,59 @@
+"""Injected time: the loop, the plant and the fakes all read one clock.
+
+A real clock follows ``time.monotonic``; a simulated clock only moves when its owner
+calls ``sleep_until``, which makes closed-loop runs deterministic and faster than real time.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+
+
+class RealClock:
+    """Monotonic wall time. ``sleep_until`` sleeps coarsely, then spins the last stretch."""
+
+    simulated = False
+
+    def __init__(self, spin_s: float = 0.0005) -> None:
+        self._spin_s = spin_s
+
+    def now(self) -> float:
+        return time.monotonic()
+
+    def sleep_until(self, t_s: float) -> None:
+        remaining = t_s - time.monotonic()
+        if remaining > self._spin_s:
+            time.sleep(remaining - self._spin_s)
+        while time.monotonic() < t_s:
+            pass
+
+
+class SimClock:
+    """Simulated time in seconds, advanced only by ``sleep_until``.
+
+    Subscribers (the plant, emulated devices) are called synchronously with the new time,
+    in subscription order, before ``sleep_until`` returns.
+    """
+
+    simulated = True
+
+    def __init__(self, start_s: float = 0.0) -> None:
+        self._now_s = start_s
+        self._subscribers: list[Callable[[float], None]] = []
+        self._lock = threading.Lock()
+
+    def now(self) -> float:
+        return self._now_s
+
+    def subscribe(self, on_advance: Callable[[float], None]) -> None:
+        self._subscribers.append(on_advance)
+
+    def sleep_until(self, t_s: float) -> None:
+        with self._lock:
+            if t_s <= self._now_s:
+                return
+            self._now_s = t_s
+            for on_advance in self._subscribers:
+                on_advance(t_s)
