@@ -1,0 +1,196 @@
+"""Fault injection for the emulated robot: the ``--fault SPEC`` grammar.
+
+A spec names one device and what goes wrong with it::
+
+    SPEC  := ROLE ":" ITEM ("," ITEM)*
+    ROLE  := imu | left | right | drives
+    ITEM  := KEY "=" VALUE  |  EVENT "@" TIME  |  EVENT "=" TIME  |  "fault=" EVENT "@" TIME
+
+Line faults (any role; they act on the serial line, both directions unless said):
+
+    corrupt=P       each byte has random bits flipped with probability P (0..1)
+    drop=P          each byte is lost with probability P (0..1)
+    latency=DUR     bytes to the host arrive DUR later (a pure delay; real-time clock only)
+    stall=T+DUR     from T, for DUR, every byte is lost either way (may be given more than once)
+    disconnect=T    from T on the line is dead: the device neither reads nor writes, the host
+                    sees silence (its port stays open)
+    hangup=T        at T the pty closes, as when a USB adapter is pulled: the host's reads and
+                    writes fail (pyserial raises SerialException) and the port path disappears
+
+Device events:
+
+    overcurrent     (left, right, drives) the drive trips into its over-current fault at T
+    silent          (imu) the IMU stops answering at T
+
+TIME and DUR are a number with an optional unit, ``s`` or ``ms`` (a bare number is seconds),
+counted from the start of the emulated robot. ``drives`` means both drives: their gateway line
+with ``--gateway``, otherwise both drive lines. A key given again overrides the earlier value,
+within one spec or across specs for the same role; stalls accumulate.
+
+Examples: ``imu:corrupt=1e-3``, ``left:fault=overcurrent@5s``, ``right:drop=0.01,latency=2ms``,
+``imu:stall=3s+0.5s``, ``imu:silent@10s``, ``drives:disconnect=20``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass, field, replace
+
+ROLES = ("imu", "left", "right", "drives")
+DRIVE_ROLES = ("left", "right", "drives")
+_EVENTS = {"overcurrent": ("overcurrent_at_s", DRIVE_ROLES), "silent": ("silent_at_s", ("imu",))}
+_LINE_KEYS = ("corrupt", "drop", "latency", "stall", "disconnect", "hangup")
+
+
+@dataclass(frozen=True)
+class LineFaults:
+    """What goes wrong on one serial line. Times are seconds since the robot started."""
+
+    corrupt_p: float = 0.0
+    drop_p: float = 0.0
+    latency_s: float = 0.0
+    stalls: tuple[tuple[float, float], ...] = ()  # (start_s, duration_s)
+    disconnect_at_s: float | None = None
+    hangup_at_s: float | None = None
+
+    def silenced(self, t_s: float) -> bool:
+        """True while nothing passes the line: during a stall or after a disconnect/hang-up."""
+        for at_s in (self.disconnect_at_s, self.hangup_at_s):
+            if at_s is not None and t_s >= at_s:
+                return True
+        return any(start_s <= t_s < start_s + dur_s for start_s, dur_s in self.stalls)
+
+
+@dataclass(frozen=True)
+class DeviceFaults:
+    """Faults inside a device, at times in seconds since the robot started."""
+
+    overcurrent_at_s: float | None = None  # drives: trip into the over-current fault
+    silent_at_s: float | None = None  # IMU: stop answering
+
+
+@dataclass(frozen=True)
+class FaultSpec:
+    role: str
+    line: LineFaults = field(default_factory=LineFaults)
+    device: DeviceFaults = field(default_factory=DeviceFaults)
+
+
+def parse_fault(text: str) -> FaultSpec:
+    """Parse one ``--fault`` spec; raise ValueError naming the bad part."""
+    role, settings = _parse(text)
+    return _apply(FaultSpec(role), settings)
+
+
+def parse_faults(texts: Iterable[str]) -> dict[str, FaultSpec]:
+    """Parse several specs into one per role, applying their settings in the order given."""
+    merged: dict[str, FaultSpec] = {}
+    for text in texts:
+        role, settings = _parse(text)
+        merged[role] = _apply(merged.get(role, FaultSpec(role)), settings)
+    return merged
+
+
+_Setting = tuple[str, str, object]  # ("line" | "device", field name, value)
+
+
+def _parse(text: str) -> tuple[str, list[_Setting]]:
+    role, sep, items = text.partition(":")
+    role = role.strip().lower()
+    if not sep:
+        raise ValueError(f"fault {text!r}: expected ROLE:KEY=VALUE, e.g. imu:corrupt=1e-3")
+    if role not in ROLES:
+        raise ValueError(f"fault {text!r}: unknown role {role!r} (one of {', '.join(ROLES)})")
+    try:
+        return role, [_parse_item(role, item.strip()) for item in items.split(",")]
+    except ValueError as exc:
+        raise ValueError(f"fault {text!r}: {exc}") from None
+
+
+def _apply(spec: FaultSpec, settings: list[_Setting]) -> FaultSpec:
+    for section, name, value in settings:
+        part = getattr(spec, section)
+        if name == "stalls":
+            value = (*part.stalls, value)
+        spec = replace(spec, **{section: replace(part, **{name: value})})
+    return spec
+
+
+def _parse_item(role: str, item: str) -> _Setting:
+    if not item:
+        raise ValueError("empty item (a stray comma?)")
+    key, eq, value = (part.strip() for part in item.partition("="))
+    key = key.lower()
+    if not eq:
+        event, at, when = (part.strip() for part in item.partition("@"))
+        if not at:
+            raise ValueError(f"{item!r}: expected KEY=VALUE or EVENT@TIME")
+        return _event(role, event.lower(), when)
+    if not value:
+        raise ValueError(f"{item!r}: missing value after '='")
+    if key == "fault":
+        event, at, when = (part.strip() for part in value.partition("@"))
+        if not at:
+            raise ValueError(f"{item!r}: expected fault=EVENT@TIME, e.g. fault=overcurrent@5s")
+        return _event(role, event.lower(), when)
+    if key in _EVENTS:
+        return _event(role, key, value)
+    if key in ("corrupt", "drop"):
+        return "line", f"{key}_p", _probability(key, value)
+    if key == "latency":
+        return "line", "latency_s", _duration(key, value)
+    if key == "stall":
+        start, plus, length = value.partition("+")
+        if not plus:
+            raise ValueError(f"stall={value!r}: expected stall=T+DURATION, e.g. stall=3s+0.5s")
+        return "line", "stalls", (_duration(key, start), _duration(key, length))
+    if key in ("disconnect", "hangup"):
+        return "line", f"{key}_at_s", _duration(key, value)
+    known = ", ".join((*_LINE_KEYS, *_EVENTS, "fault"))
+    raise ValueError(f"unknown key {key!r} (one of {known})")
+
+
+def _event(role: str, event: str, when: str) -> _Setting:
+    if event not in _EVENTS:
+        raise ValueError(f"unknown event {event!r} (one of {', '.join(_EVENTS)})")
+    name, roles = _EVENTS[event]
+    if role not in roles:
+        raise ValueError(f"event {event!r} applies to {', '.join(roles)}, not {role!r}")
+    return "device", name, _duration(event, when)
+
+
+def _number(key: str, text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise ValueError(f"{key}: {text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise ValueError(f"{key}: {text!r} is not a finite number")
+    return value
+
+
+def _probability(key: str, text: str) -> float:
+    value = _number(key, text.strip())
+    if not 0.0 <= value <= 1.0:
+        raise ValueError(f"{key}={text}: a probability must lie in 0..1")
+    return value
+
+
+def _duration(key: str, text: str) -> float:
+    """Seconds from ``5``, ``5s`` or ``5000ms``; never negative."""
+    text = text.strip()
+    number, scale = text.lower(), 1.0
+    if number.endswith("ms"):
+        number, scale = number[:-2], 1e-3
+    elif number.endswith("s"):
+        number = number[:-1]
+    try:
+        value = _number(key, number.strip()) * scale
+    except ValueError:
+        raise ValueError(
+            f"{key}: {text!r} is not a time (a number, optionally with s or ms)"
+        ) from None
+    if value < 0.0:
+        raise ValueError(f"{key}: {text!r} is negative")
+    return value
