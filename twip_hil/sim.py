@@ -1,0 +1,300 @@
+"""Pure simulation: the controller against the model, no serial devices, on simulated time.
+
+The controller runs at ``rate_hz`` and its torque is held (zero-order hold) while the plant is
+integrated in RK4 steps of at most 1 ms; the torque is saturated at the motor pair's limit.
+Pushes enter as the paper's disturbance torque tau_p (eqs. 1-2): like the motor torque, so a
+positive push drives the wheels forward and tips the pendulum backward.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from twip_hil.clock import SimClock
+from twip_hil.config import LoopConfig
+from twip_hil.controller import CONTROLLERS, Controller, HInfWeights, make_controller
+from twip_hil.model import State, TwipParams, rk4_step, saturate
+from twip_hil.recorder import Recorder
+
+PLANT_STEP_S = 0.001
+
+FIG4_PUSH_NM = 10.3
+"""The fig4 push: 0.2 s of 10.3 N m tips the robot, balancing at 100 Hz under the 8 N m limit,
+to 47.0-47.5 degrees, the paper's "48 degrees approximately". The response is steep in the
+magnitude: 10.0 N m gives 42 degrees, 10.6 N m 54 degrees, 12 N m topples it."""
+
+
+@dataclass(frozen=True)
+class Push:
+    """A disturbance torque tau_p of ``torque_Nm`` over [start_s, start_s + duration_s)."""
+
+    start_s: float
+    torque_Nm: float
+    duration_s: float
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.start_s) and self.start_s >= 0):
+            raise ValueError(f"push start must be a time >= 0 s, got {self.start_s!r}")
+        if not math.isfinite(self.torque_Nm):
+            raise ValueError(f"push torque must be a finite number, got {self.torque_Nm!r}")
+        if not (math.isfinite(self.duration_s) and self.duration_s > 0):
+            raise ValueError(f"push duration must be positive, got {self.duration_s!r}")
+
+    def torque_at(self, t_s: float) -> float:
+        return self.torque_Nm if self.start_s <= t_s < self.start_s + self.duration_s else 0.0
+
+
+def parse_push(text: str) -> Push:
+    """``T:TORQUE:DURATION`` (seconds, N m, seconds), e.g. ``5:10.3:0.2``."""
+    parts = text.split(":")
+    if len(parts) != 3:
+        raise ValueError(f"--push {text!r}: expected T:TORQUE:DURATION, e.g. 5:10.3:0.2")
+    try:
+        start_s, torque_Nm, duration_s = (float(p) for p in parts)
+    except ValueError:
+        raise ValueError(f"--push {text!r}: T, TORQUE and DURATION must be numbers") from None
+    try:
+        return Push(start_s, torque_Nm, duration_s)
+    except ValueError as exc:
+        raise ValueError(f"--push {text!r}: {exc}") from None
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """One simulated run. Defaults: the paper's first experiment (fig. 3)."""
+
+    theta0_deg: float = 76.0
+    duration_s: float = 10.0
+    rate_hz: float = 100.0
+    phi_dot_ref_rad_s: float = 0.0
+    pushes: tuple[Push, ...] = ()
+    controller: str = "hinf"
+    scenario: str | None = "fig3"
+    tilt_limit_deg: float = LoopConfig.tilt_limit_deg
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
+            raise ValueError(f"rate must be a positive number of Hz, got {self.rate_hz!r}")
+        if not (math.isfinite(self.duration_s) and self.duration_s > 0):
+            raise ValueError(
+                f"duration must be a positive number of seconds, got {self.duration_s!r}"
+            )
+        if round(self.duration_s * self.rate_hz) < 1:
+            raise ValueError("duration is shorter than one control period")
+        if not (math.isfinite(self.theta0_deg) and abs(self.theta0_deg) < self.tilt_limit_deg):
+            raise ValueError(
+                f"theta0 must lie within +-{self.tilt_limit_deg:g} degrees, got {self.theta0_deg!r}"
+            )
+        if not math.isfinite(self.phi_dot_ref_rad_s):
+            raise ValueError(f"phi_dot_ref must be a finite number, got {self.phi_dot_ref_rad_s!r}")
+        if self.controller not in CONTROLLERS:
+            raise ValueError(
+                f"unknown controller {self.controller!r}: choose one of {', '.join(CONTROLLERS)}"
+            )
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+SCENARIOS: dict[str, SimConfig] = {
+    "fig3": SimConfig(theta0_deg=76.0, duration_s=10.0, scenario="fig3"),
+    "fig4": SimConfig(
+        theta0_deg=60.0,
+        duration_s=40.0,
+        pushes=tuple(Push(5.0 * (i + 1), FIG4_PUSH_NM * (-1) ** i, 0.2) for i in range(6)),
+        scenario="fig4",
+    ),
+}
+"""The paper's experiments: fig3 (76 degrees from rest) and fig4 (60 degrees, then six pushes
+alternating in direction every 5 s and 10 s to recover)."""
+
+
+@dataclass
+class Trace:
+    """The run sampled at every control instant; ``fault`` says why it ended early, if it did."""
+
+    t_s: list[float] = field(default_factory=list)
+    phi_rad: list[float] = field(default_factory=list)
+    theta_rad: list[float] = field(default_factory=list)
+    phi_dot_rad_s: list[float] = field(default_factory=list)
+    theta_dot_rad_s: list[float] = field(default_factory=list)
+    tau_asked_Nm: list[float] = field(default_factory=list)
+    tau_Nm: list[float] = field(default_factory=list)
+    tau_push_Nm: list[float] = field(default_factory=list)
+    fault: str | None = None
+
+
+def _push_torque(pushes: tuple[Push, ...], t_s: float) -> float:
+    return sum(p.torque_at(t_s) for p in pushes)
+
+
+def simulate(
+    params: TwipParams,
+    controller: Controller,
+    config: SimConfig,
+    *,
+    recorder: Recorder | None = None,
+    clock: SimClock | None = None,
+) -> Trace:
+    """Run ``config`` from rest at theta0; record every cycle when given a recorder.
+
+    The run ends early, with ``Trace.fault`` set, once |theta| passes the tilt limit (the
+    pendulum is on the ground). ``clock``, if given, is advanced to each control instant.
+    """
+    period_s = 1.0 / config.rate_hz
+    substeps = max(1, math.ceil(period_s / PLANT_STEP_S - 1e-9))
+    dt_s = period_s / substeps
+    cycles = round(config.duration_s * config.rate_hz)
+    tilt_limit_rad = math.radians(config.tilt_limit_deg)
+    pushes = tuple(sorted(config.pushes, key=lambda p: p.start_s))
+    next_push = 0
+    ref = config.phi_dot_ref_rad_s
+    state: State = (0.0, math.radians(config.theta0_deg), 0.0, 0.0)
+    trace = Trace()
+
+    for cycle in range(cycles):
+        t_s = cycle * period_s
+        if clock is not None:
+            clock.sleep_until(t_s)
+        phi, theta, phi_dot, theta_dot = state
+        started_ns = time.perf_counter_ns()
+        tau_asked, terms = controller.evaluate(theta, theta_dot, phi_dot, ref)
+        tau = saturate(params, tau_asked)
+        compute_us = (time.perf_counter_ns() - started_ns) / 1000.0
+        tau_push = _push_torque(pushes, t_s)
+
+        trace.t_s.append(t_s)
+        trace.phi_rad.append(phi)
+        trace.theta_rad.append(theta)
+        trace.phi_dot_rad_s.append(phi_dot)
+        trace.theta_dot_rad_s.append(theta_dot)
+        trace.tau_asked_Nm.append(tau_asked)
+        trace.tau_Nm.append(tau)
+        trace.tau_push_Nm.append(tau_push)
+        if recorder is not None:
+            _record_cycle(
+                recorder,
+                controller.name,
+                cycle,
+                t_s,
+                period_s,
+                compute_us,
+                state,
+                ref,
+                tau_asked,
+                tau,
+                tau_push,
+                terms,
+            )
+
+        for step in range(substeps):
+            t_step = t_s + step * dt_s
+            while next_push < len(pushes) and pushes[next_push].start_s < t_step + dt_s:
+                push = pushes[next_push]
+                if recorder is not None:
+                    recorder.event(
+                        "info",
+                        "push",
+                        f"push of {push.torque_Nm:+g} N m for {push.duration_s:g} s",
+                        t_s=push.start_s,
+                    )
+                next_push += 1
+            state = rk4_step(params, state, tau, _push_torque(pushes, t_step + 0.5 * dt_s), dt_s)
+
+        if not abs(state[1]) < tilt_limit_rad:
+            t_end = (cycle + 1) * period_s
+            trace.fault = (
+                f"tilt beyond {config.tilt_limit_deg:g} degrees at t = {t_end:.2f} s: "
+                "the robot fell"
+            )
+            if recorder is not None:
+                recorder.event("error", "fault", trace.fault, t_s=t_end)
+            break
+    return trace
+
+
+def _record_cycle(
+    recorder: Recorder,
+    controller_name: str,
+    cycle: int,
+    t_s: float,
+    period_s: float,
+    compute_us: float,
+    state: State,
+    phi_dot_ref: float,
+    tau_asked: float,
+    tau: float,
+    tau_push: float,
+    terms: dict[str, float],
+) -> None:
+    phi, theta, phi_dot, theta_dot = state
+    recorder.write(
+        "/control",
+        {
+            "theta_rad": theta,
+            "theta_dot_rad_s": theta_dot,
+            "phi_dot_rad_s": phi_dot,
+            "phi_dot_ref_rad_s": phi_dot_ref,
+            "tau_asked_Nm": tau_asked,
+            "tau_sent_Nm": tau,
+            "controller": controller_name,
+            "terms": terms,
+        },
+        t_s,
+    )
+    recorder.write(
+        "/loop",
+        {
+            "cycle": cycle,
+            "period_us": period_s * 1e6,
+            "compute_us": compute_us,
+            "io_us": 0.0,
+            "overrun": False,
+            "missed": 0,
+        },
+        t_s,
+    )
+    recorder.write(
+        "/plant/truth",
+        {
+            "phi_rad": phi,
+            "theta_rad": theta,
+            "phi_dot_rad_s": phi_dot,
+            "theta_dot_rad_s": theta_dot,
+            "tau_Nm": tau,
+            "tau_push_Nm": tau_push,
+        },
+        t_s,
+    )
+
+
+def run_sim(
+    config: SimConfig,
+    log_path: Path,
+    *,
+    params: TwipParams | None = None,
+    weights: HInfWeights | None = None,
+    command_line: str = "",
+) -> tuple[Trace, Path]:
+    """Simulate ``config`` and record it to an MCAP log; returns the trace and the log's path."""
+    params = params if params is not None else TwipParams()
+    weights = weights if weights is not None else HInfWeights()
+    controller = make_controller(config.controller, params, weights)
+    clock = SimClock()
+    metadata = {
+        "command_line": command_line,
+        "config": json.dumps({"sim": config.to_dict()}),
+        "params": json.dumps(dataclasses.asdict(params)),
+        "weights": json.dumps(dataclasses.asdict(weights)),
+        "controller": config.controller,
+        "rate_hz": repr(float(config.rate_hz)),
+    }
+    with Recorder(log_path, clock, metadata) as recorder, recorder.finish_on_signals():
+        trace = simulate(params, controller, config, recorder=recorder, clock=clock)
+    return trace, recorder.close()
