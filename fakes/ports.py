@@ -1,0 +1,268 @@
+"""One emulated RS-232 line: a pty pair whose master end a fake device owns.
+
+The host opens ``slave_path`` with pyserial exactly as it would open a USB adapter. A pty
+delivers bytes instantly, so bytes to the host are paced at the line rate (10 bits per byte,
+8N1), in chunks of about a millisecond of wire time, each released only once its last byte
+would have left a real UART: the host never sees them faster than the wire allows. Timing bugs
+then show against the fakes, not first on the hardware.
+
+Faults (``fakes.faults.LineFaults``) are applied here, with a seeded RNG, at times measured on
+the injected clock from ``epoch_s`` (the robot's start):
+
+- corruption and drop act per byte on both directions;
+- latency delays bytes to the host without lowering the throughput (real-time clock only: a
+  simulated clock has no real time to wait, like ``wait_s``);
+- during a stall and after a disconnect every byte either way is lost (the device's writes
+  still take their wire time), so the host sees silence on a port that stays open;
+- a hang-up releases the pty: the host's next read raises ``serial.SerialException`` ("device
+  reports readiness to read but returned no data"), writes fail with EIO, and the slave path
+  disappears; the device side sees a silent line.
+
+A full host input buffer (a host that does not read) loses the bytes that do not fit, as a
+UART overrun would; they are counted in ``overflowed``.
+"""
+
+from __future__ import annotations
+
+import collections
+import errno
+import os
+import random
+import select
+import termios
+import threading
+import time
+import tty
+from typing import Protocol
+
+from fakes.faults import LineFaults
+
+BITS_PER_BYTE = 10  # start bit, 8 data bits, stop bit
+_CHUNK_WIRE_S = 0.001  # bytes to the host are released in chunks of about this much wire time
+_SELECT_SLICE_S = 0.05  # a blocked read notices close() and hang-ups at least this often
+_READ_SIZE = 4096
+
+
+class Clock(Protocol):
+    simulated: bool
+
+    def now(self) -> float: ...
+
+
+class Line:
+    """A pty pair with baud pacing and fault injection; the device reads and writes the master.
+
+    ``close()`` must come after the device has stopped using the line.
+    """
+
+    def __init__(
+        self,
+        *,
+        baud: int,
+        clock: Clock,
+        pace: bool = True,
+        faults: LineFaults | None = None,
+        seed: int = 0,
+        epoch_s: float | None = None,
+    ) -> None:
+        if baud <= 0:
+            raise ValueError(f"baud must be positive, got {baud}")
+        self.baud = baud
+        self.faults = faults or LineFaults()
+        self._clock = clock
+        self._pace = pace
+        self._epoch_s = clock.now() if epoch_s is None else epoch_s
+        self._byte_s = BITS_PER_BYTE / baud
+        self._chunk_bytes = max(1, round(_CHUNK_WIRE_S / self._byte_s))
+        self._rx_rng = random.Random(2 * seed)
+        self._tx_rng = random.Random(2 * seed + 1)
+        self.dropped = 0  # bytes lost to drop faults, stalls and disconnects (both directions)
+        self.corrupted = 0  # bytes with flipped bits (both directions)
+        self.overflowed = 0  # bytes to the host lost because its input buffer was full
+
+        master, slave = os.openpty()
+        for fd in (master, slave):
+            tty.setraw(fd)
+        speed = getattr(termios, f"B{baud}", None)
+        if speed is not None:  # what a client sees before it sets its own speed
+            attrs = termios.tcgetattr(slave)
+            attrs[4] = attrs[5] = speed
+            termios.tcsetattr(slave, termios.TCSANOW, attrs)
+        os.set_blocking(master, False)
+        self._master = master
+        self._spare_slave = slave  # held open: a client may close and reopen without EIO
+        self.slave_path = os.ttyname(slave)
+
+        self._lock = threading.Lock()
+        self._tx_ready = threading.Condition(self._lock)
+        self._closed_event = threading.Event()
+        self._closed = False
+        self._hung_up = False
+        self._wire_free_s = 0.0  # monotonic time at which the transmitter is next idle
+        self._pending: collections.deque[tuple[float, bytes]] = collections.deque()
+        self._queued_chunks = 0  # chunks handed to the transmitter so far ...
+        self._sent_chunks = 0  # ... and delivered to the host
+        self._tx_thread: threading.Thread | None = None
+        if pace:
+            self._tx_thread = threading.Thread(target=self._transmit, name="twip-line", daemon=True)
+            self._tx_thread.start()
+
+    def read(self, timeout_s: float) -> bytes:
+        """Bytes from the host (faults applied); b"" if none came within ``timeout_s``."""
+        deadline = time.monotonic() + max(0.0, timeout_s)
+        while True:
+            remaining = deadline - time.monotonic()
+            t_s = self._fault_time()
+            self._hang_up_if_due(t_s)
+            if self._closed:
+                time.sleep(max(0.0, remaining))  # a device still polling must not spin
+                return b""
+            if self._hung_up:
+                self._closed_event.wait(max(0.0, remaining))
+                return b""
+            readable, _, _ = select.select(
+                [self._master], [], [], max(0.0, min(remaining, _SELECT_SLICE_S))
+            )
+            if readable:
+                data = self._read_master()
+                if data and self.faults.silenced(self._fault_time()):
+                    self.dropped += len(data)
+                    data = b""
+                data = self._mangle(data, self._rx_rng)
+                if data:
+                    return data
+            if remaining <= 0.0:
+                return b""
+
+    def write(self, data: bytes) -> None:
+        """Send to the host. Paced, return once the bytes are through the wire: with the host
+        (or, with added latency, still in flight)."""
+        if not data:
+            return
+        t_s = self._fault_time()
+        self._hang_up_if_due(t_s)
+        if self.faults.silenced(t_s):
+            self.dropped += len(data)
+            payload = b""
+        else:
+            payload = bytes(data)
+        if not self._pace:
+            with self._lock:
+                self._deliver(self._mangle(payload, self._tx_rng))
+            return
+        with self._lock:
+            if self._closed or self._hung_up:
+                return
+            start_s = max(time.monotonic(), self._wire_free_s)
+            self._wire_free_s = wire_free_s = start_s + len(data) * self._byte_s
+            latency_s = self.faults.latency_s
+            for first in range(0, len(data), self._chunk_bytes):
+                chunk = self._mangle(payload[first : first + self._chunk_bytes], self._tx_rng)
+                last = min(first + self._chunk_bytes, len(data))
+                self._pending.append((start_s + last * self._byte_s + latency_s, chunk))
+                self._queued_chunks += 1
+            target = self._queued_chunks
+            self._tx_ready.notify_all()
+            if latency_s == 0.0:  # done when the host has the last byte
+                self._tx_ready.wait_for(
+                    lambda: self._sent_chunks >= target or self._closed or self._hung_up
+                )
+                return
+        self._closed_event.wait(max(0.0, wire_free_s - time.monotonic()))  # still in flight
+
+    def wait_s(self, seconds: float) -> None:
+        """Device latency: a real sleep, or nothing on a simulated clock."""
+        if seconds > 0.0 and not self._clock.simulated:
+            self._closed_event.wait(seconds)
+
+    def close(self) -> None:
+        """Release the pty; idempotent."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            self._closed_event.set()
+            self._tx_ready.notify_all()
+        if self._tx_thread is not None and self._tx_thread is not threading.current_thread():
+            self._tx_thread.join()
+        with self._lock:
+            os.close(self._master)
+            if not self._hung_up:
+                os.close(self._spare_slave)
+
+    def __enter__(self) -> Line:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+    def _fault_time(self) -> float:
+        return self._clock.now() - self._epoch_s
+
+    def _hang_up_if_due(self, t_s: float) -> None:
+        at_s = self.faults.hangup_at_s
+        if at_s is None or t_s < at_s or self._hung_up:
+            return
+        with self._lock:
+            if self._closed or self._hung_up:
+                return
+            self._hung_up = True
+            self._pending.clear()
+            self._tx_ready.notify_all()
+            # Point the master's fd number at /dev/null rather than closing it, so a read
+            # blocked in select() elsewhere never meets a reused descriptor.
+            null = os.open(os.devnull, os.O_RDWR)
+            os.dup2(null, self._master)
+            os.close(null)
+            os.close(self._spare_slave)
+
+    def _read_master(self) -> bytes:
+        try:
+            return os.read(self._master, _READ_SIZE)
+        except BlockingIOError:
+            return b""
+        except OSError as exc:  # EIO: no slave open at all (cannot happen with the spare held)
+            if exc.errno != errno.EIO:
+                raise
+            return b""
+
+    def _mangle(self, data: bytes, rng: random.Random) -> bytes:
+        drop_p, corrupt_p = self.faults.drop_p, self.faults.corrupt_p
+        if not data or (drop_p == 0.0 and corrupt_p == 0.0):
+            return data
+        out = bytearray()
+        for byte in data:
+            if drop_p and rng.random() < drop_p:
+                self.dropped += 1
+                continue
+            if corrupt_p and rng.random() < corrupt_p:
+                byte ^= rng.randrange(1, 256)
+                self.corrupted += 1
+            out.append(byte)
+        return bytes(out)
+
+    def _deliver(self, chunk: bytes) -> None:
+        """Hand bytes to the host (lock held); what its full buffer cannot take is lost."""
+        if not chunk or self._closed or self._hung_up:
+            return
+        try:
+            written = os.write(self._master, chunk)
+        except OSError:  # EAGAIN: the host's buffer is full
+            written = 0
+        self.overflowed += len(chunk) - written
+
+    def _transmit(self) -> None:
+        with self._tx_ready:
+            while not self._closed:
+                if not self._pending:
+                    self._tx_ready.wait()
+                    continue
+                due_s, chunk = self._pending[0]
+                delay_s = due_s - time.monotonic()
+                if delay_s > 0.0:
+                    self._tx_ready.wait(delay_s)
+                    continue
+                self._pending.popleft()
+                self._deliver(chunk)
+                self._sent_chunks += 1
+                self._tx_ready.notify_all()

@@ -1,0 +1,239 @@
+import os
+import termios
+import threading
+import time
+
+import pytest
+import serial
+
+from fakes.faults import LineFaults
+from fakes.ports import BITS_PER_BYTE, Line
+from twip_hil.clock import RealClock, SimClock
+
+pytestmark = pytest.mark.timeout(20)
+
+ALL_BYTES = bytes(range(256))
+
+
+@pytest.fixture
+def open_line():
+    """Make lines and pyserial clients; close them all at the end."""
+    made = []
+
+    def make(*, host_baud=None, **kwargs):
+        kwargs.setdefault("clock", RealClock())
+        kwargs.setdefault("baud", 38400)
+        line = Line(**kwargs)
+        host = serial.Serial(line.slave_path, host_baud or line.baud, timeout=1.0)
+        made.append((line, host))
+        return line, host
+
+    yield make
+    for line, host in made:
+        host.close()
+        line.close()
+
+
+def read_exactly(line, n, timeout_s=5.0):
+    data = b""
+    deadline = time.monotonic() + timeout_s
+    while len(data) < n and time.monotonic() < deadline:
+        data += line.read(0.05)
+    return data
+
+
+def test_raw_bytes_pass_both_ways(open_line):
+    line, host = open_line()
+    line.write(ALL_BYTES)
+    assert host.read(256) == ALL_BYTES
+    host.write(ALL_BYTES)
+    assert read_exactly(line, 256) == ALL_BYTES
+
+
+def test_slave_shows_the_nominal_baud_and_stays_raw():
+    with Line(baud=115200, clock=RealClock()) as line:
+        fd = os.open(line.slave_path, os.O_RDWR | os.O_NOCTTY)  # no set-up by the client
+        try:
+            attrs = termios.tcgetattr(fd)
+            assert attrs[4] == attrs[5] == termios.B115200
+            os.write(fd, b"a\nb\r\x03\x11")  # no newline translation, no signals, no flow control
+            assert read_exactly(line, 6) == b"a\nb\r\x03\x11"
+        finally:
+            os.close(fd)
+
+
+def test_read_times_out_with_nothing(open_line):
+    line, _ = open_line()
+    assert line.read(0.02) == b""
+
+
+def test_pacing_never_faster_than_the_wire(open_line):
+    line, host = open_line(baud=38400)
+    n = 384  # 100 ms at 38400 baud
+    wire_s = n * BITS_PER_BYTE / 38400
+    host.timeout = 0.005
+    arrivals = []
+    start = time.monotonic()
+    writer = threading.Thread(target=line.write, args=(b"\x55" * n,))
+    writer.start()
+    received = 0
+    while received < n and time.monotonic() - start < 5.0:
+        received += len(host.read(n - received))
+        arrivals.append((time.monotonic() - start, received))
+    writer.join()
+    done_s = arrivals[-1][0]
+    assert received == n
+    assert done_s >= 0.95 * wire_s
+    for elapsed_s, count in arrivals:  # progressive: never ahead of the line rate
+        assert count <= elapsed_s / (BITS_PER_BYTE / 38400) + line._chunk_bytes
+    assert sum(1 for _, count in arrivals if 0 < count < n) >= 3
+
+
+def test_write_returns_after_the_wire_time(open_line):
+    line, host = open_line(baud=115200)
+    start = time.monotonic()
+    line.write(b"\xaa" * 230)  # 20 ms at 115200
+    assert time.monotonic() - start >= 0.95 * 230 * BITS_PER_BYTE / 115200
+    assert host.read(230) == b"\xaa" * 230
+
+
+def test_latency_delays_bytes_to_the_host(open_line):
+    line, host = open_line(faults=LineFaults(latency_s=0.08))
+    start = time.monotonic()
+    line.write(b"x")
+    assert host.read(1) == b"x"
+    assert time.monotonic() - start >= 0.08
+
+
+def test_client_can_close_and_reopen_without_eio(open_line):
+    line, host = open_line()
+    host.write(b"one")
+    assert read_exactly(line, 3) == b"one"
+    host.close()
+    assert line.read(0.02) == b""  # no client: silence, not EIO
+    line.write(b"lost?")  # goes nowhere useful, must not fail
+    host.open()
+    host.write(b"two")
+    assert read_exactly(line, 3) == b"two"
+    line.write(b"back")
+    assert host.read(4) == b"back"
+
+
+def test_device_writes_without_a_reading_host_overflow_instead_of_blocking():
+    with Line(baud=38400, clock=SimClock(), pace=False) as line:
+        line.write(b"z" * 200_000)
+        assert line.overflowed > 0
+
+
+def corrupted_copy(seed, data, **faults):
+    clock = SimClock()
+    with Line(baud=38400, clock=clock, pace=False, faults=LineFaults(**faults), seed=seed) as line:
+        host = serial.Serial(line.slave_path, 38400, timeout=0.05)
+        try:
+            host.write(data)
+            received = read_exactly(line, len(data), timeout_s=0.5)
+            line.write(data)
+            sent = host.read(len(data) + 1)
+        finally:
+            host.close()
+        return received, sent, line
+
+
+def test_corruption_flips_bits_at_the_set_rate_and_is_seeded():
+    data = bytes(range(256)) * 12  # 3072 bytes each way
+    received, sent, line = corrupted_copy(7, data, corrupt_p=0.1)
+    for got in (received, sent):
+        assert len(got) == len(data)
+        flipped = sum(a != b for a, b in zip(got, data, strict=True))
+        assert 220 < flipped < 400  # binomial(3072, 0.1): mean 307, sd 17
+    assert line.corrupted == sum(a != b for a, b in zip(received + sent, data * 2, strict=True))
+    assert corrupted_copy(7, data, corrupt_p=0.1)[:2] == (received, sent)
+    assert corrupted_copy(8, data, corrupt_p=0.1)[:2] != (received, sent)
+
+
+def test_drop_loses_bytes_at_the_set_rate():
+    data = bytes(range(256)) * 12
+    received, sent, line = corrupted_copy(3, data, drop_p=0.2)
+    for got in (received, sent):
+        assert 2300 < len(got) < 2600  # binomial(3072, 0.8): mean 2458, sd 22
+    assert line.dropped == 2 * len(data) - len(received) - len(sent)
+
+
+def test_stall_loses_everything_for_its_duration_then_recovers():
+    clock = SimClock()
+    faults = LineFaults(stalls=((1.0, 0.5),))
+    with Line(baud=38400, clock=clock, pace=False, faults=faults) as line:
+        host = serial.Serial(line.slave_path, 38400, timeout=0.05)
+        try:
+            host.write(b"before")
+            assert read_exactly(line, 6, 0.5) == b"before"
+            clock.sleep_until(1.2)
+            host.write(b"during")
+            assert line.read(0.05) == b""
+            line.write(b"during")
+            assert host.read(6) == b""
+            clock.sleep_until(1.5)
+            host.write(b"after")
+            assert read_exactly(line, 5, 0.5) == b"after"
+            line.write(b"after")
+            assert host.read(5) == b"after"
+            assert line.dropped == 12
+        finally:
+            host.close()
+
+
+def test_disconnect_silences_the_line_for_good_but_the_port_stays_open():
+    clock = SimClock()
+    with Line(baud=38400, clock=clock, pace=False, faults=LineFaults(disconnect_at_s=2.0)) as line:
+        host = serial.Serial(line.slave_path, 38400, timeout=0.05)
+        try:
+            line.write(b"ok")
+            assert host.read(2) == b"ok"
+            clock.sleep_until(2.0)
+            line.write(b"gone")
+            host.write(b"gone")
+            assert host.read(4) == b""
+            assert line.read(0.05) == b""
+            clock.sleep_until(100.0)
+            assert line.read(0.05) == b""
+            assert host.is_open
+        finally:
+            host.close()
+
+
+def test_hangup_closes_the_pty_under_the_host():
+    clock = SimClock()
+    with Line(baud=38400, clock=clock, pace=False, faults=LineFaults(hangup_at_s=1.0)) as line:
+        host = serial.Serial(line.slave_path, 38400, timeout=0.05)
+        try:
+            clock.sleep_until(1.0)
+            assert line.read(0.01) == b""  # the device's next call applies the hang-up
+            with pytest.raises(serial.SerialException):
+                host.read(1)
+            with pytest.raises(serial.SerialException):
+                host.write(b"x")
+            assert not os.path.exists(line.slave_path)
+            line.write(b"nobody")  # the device side just sees a dead line
+        finally:
+            host.close()
+
+
+def test_close_is_idempotent_and_a_closed_line_is_inert():
+    line = Line(baud=38400, clock=RealClock())
+    path = line.slave_path
+    line.close()
+    line.close()
+    line.write(b"after close")
+    assert line.read(0.01) == b""
+    assert not os.path.exists(path)
+
+
+def test_wait_s_sleeps_only_on_a_real_clock():
+    with Line(baud=38400, clock=SimClock(), pace=False) as sim_line:
+        start = time.monotonic()
+        sim_line.wait_s(5.0)
+        assert time.monotonic() - start < 1.0
+    with Line(baud=38400, clock=RealClock()) as real_line:
+        start = time.monotonic()
+        real_line.wait_s(0.03)
+        assert time.monotonic() - start >= 0.03
