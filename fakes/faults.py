@@ -35,7 +35,8 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
+from typing import TypeVar
 
 ROLES = ("imu", "left", "right", "drives")
 DRIVE_ROLES = ("left", "right", "drives")
@@ -70,6 +71,9 @@ class DeviceFaults:
     silent_at_s: float | None = None  # IMU: stop answering
 
 
+_Faults = TypeVar("_Faults", LineFaults, DeviceFaults)
+
+
 @dataclass(frozen=True)
 class FaultSpec:
     role: str
@@ -90,6 +94,22 @@ def parse_faults(texts: Iterable[str]) -> dict[str, FaultSpec]:
         role, settings = _parse(text)
         merged[role] = _apply(merged.get(role, FaultSpec(role)), settings)
     return merged
+
+
+def overlay(base: _Faults, top: _Faults) -> _Faults:
+    """``top`` over ``base``: its fields that differ from their defaults win; stalls add up.
+
+    How the emulated robot combines ``drives`` with ``left``/``right``, the general below the
+    particular.
+    """
+    changes = {}
+    for f in fields(top):
+        value = getattr(top, f.name)
+        if f.name == "stalls":
+            changes[f.name] = (*base.stalls, *value)
+        elif value != f.default:
+            changes[f.name] = value
+    return replace(base, **changes)
 
 
 _Setting = tuple[str, str, object]  # ("line" | "device", field name, value)

@@ -2,7 +2,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from fakes.faults import DeviceFaults, FaultSpec, LineFaults, parse_fault, parse_faults
+from fakes.faults import DeviceFaults, FaultSpec, LineFaults, overlay, parse_fault, parse_faults
 
 
 @pytest.mark.parametrize(
@@ -118,3 +118,14 @@ def test_garbage_gives_a_value_error_or_a_spec(text):
     except ValueError:
         return
     assert spec.role in ("imu", "left", "right", "drives")
+
+
+def test_overlay_puts_the_particular_over_the_general():
+    general = LineFaults(drop_p=0.1, latency_s=0.002, stalls=((1.0, 1.0),))
+    particular = LineFaults(drop_p=0.3, stalls=((5.0, 0.5),), disconnect_at_s=9.0)
+    assert overlay(general, particular) == LineFaults(
+        drop_p=0.3, latency_s=0.002, stalls=((1.0, 1.0), (5.0, 0.5)), disconnect_at_s=9.0
+    )
+    assert overlay(DeviceFaults(overcurrent_at_s=3.0), DeviceFaults()) == DeviceFaults(
+        overcurrent_at_s=3.0
+    )
