@@ -8,7 +8,7 @@ from mcap.reader import make_reader
 
 from twip_hil.controller import HInfController, LqrController
 from twip_hil.model import TwipParams
-from twip_hil.plot import PlotUnavailable, plot_panels, require_matplotlib
+from twip_hil.plot import PlotUnavailable, check_target, plot_panels
 from twip_hil.sim import FIG4_PUSH_NM, SCENARIOS, Push, SimConfig, parse_push, run_sim, simulate
 
 P = TwipParams()
@@ -95,8 +95,9 @@ def test_wheel_speed_follows_its_reference():
 def test_a_weak_actuator_lets_it_fall_and_the_run_ends():
     weak = dataclasses.replace(P, motor_torque_limit_Nm=1.0)
     trace = simulate(weak, HInfController(weak), SimConfig(theta0_deg=30.0))
-    assert trace.fault is not None and "tilt beyond 100 degrees" in trace.fault
-    assert trace.t_s[-1] < 5.0
+    assert trace.fault == "tilt beyond 100 degrees: the robot fell"
+    assert trace.fault_t_s == pytest.approx(trace.t_s[-1] + 0.01)
+    assert trace.fault_t_s < 5.0
 
 
 def test_zero_order_hold_at_the_control_rate():
@@ -229,12 +230,15 @@ def test_plot_panels_rejects_mismatched_series(tmp_path):
         plot_panels(tmp_path / "x.png", [0, 1], [0, 0], [0, 0], [0, 0], [0])
     with pytest.raises(ValueError, match="empty"):
         plot_panels(tmp_path / "x.png", [], [], [], [], [])
+    with pytest.raises(ValueError, match=r"must end in one of .*\.png"):
+        plot_panels(tmp_path / "x.txt", [0.0], [0.0], [0.0], [0.0], [0.0])
 
 
 def test_plot_without_matplotlib_says_how_to_install(monkeypatch, tmp_path):
     for name in ("matplotlib", "matplotlib.figure", "matplotlib.backends.backend_agg"):
         monkeypatch.setitem(sys.modules, name, None)
     with pytest.raises(PlotUnavailable, match=r"pip install 'twip-hil\[plot\]'"):
-        require_matplotlib()
+        check_target(tmp_path / "x.png")
     with pytest.raises(PlotUnavailable):
         plot_panels(tmp_path / "x.png", [0.0], [0.0], [0.0], [0.0], [0.0])
+

@@ -18,9 +18,17 @@ class PlotUnavailable(RuntimeError):
     """matplotlib is not installed."""
 
 
-def require_matplotlib() -> None:
-    """Raise PlotUnavailable (saying how to install it) unless matplotlib can be imported."""
-    _agg()
+def check_target(path: Path | str) -> None:
+    """Fail before a run, not after it: PlotUnavailable (saying how to install matplotlib)
+    without matplotlib, ValueError for a file type it cannot write."""
+    _, canvas = _agg()
+    suffix = Path(path).suffix.lstrip(".").lower()
+    supported = canvas.get_supported_filetypes()
+    if suffix not in supported:
+        raise ValueError(
+            f"cannot plot to {str(path)!r}: the file name must end in one of "
+            f"{', '.join('.' + s for s in sorted(supported))}"
+        )
 
 
 def _agg() -> tuple[Any, Any]:
@@ -63,6 +71,7 @@ def plot_panels(
         if len(values) != n:
             raise ValueError(f"{name} has {len(values)} samples, t_s has {n}")
 
+    check_target(path)
     Figure, FigureCanvasAgg = _agg()
     fig = Figure(figsize=(11, 6.5), layout="constrained")
     FigureCanvasAgg(fig)

@@ -117,7 +117,8 @@ alternating in direction every 5 s and 10 s to recover)."""
 
 @dataclass
 class Trace:
-    """The run sampled at every control instant; ``fault`` says why it ended early, if it did."""
+    """The run sampled at every control instant; ``fault`` says why (and ``fault_t_s`` when)
+    it ended early, if it did."""
 
     t_s: list[float] = field(default_factory=list)
     phi_rad: list[float] = field(default_factory=list)
@@ -128,6 +129,7 @@ class Trace:
     tau_Nm: list[float] = field(default_factory=list)
     tau_push_Nm: list[float] = field(default_factory=list)
     fault: str | None = None
+    fault_t_s: float | None = None
 
 
 def _push_torque(pushes: tuple[Push, ...], t_s: float) -> float:
@@ -208,13 +210,10 @@ def simulate(
             state = rk4_step(params, state, tau, _push_torque(pushes, t_step + 0.5 * dt_s), dt_s)
 
         if not abs(state[1]) < tilt_limit_rad:
-            t_end = (cycle + 1) * period_s
-            trace.fault = (
-                f"tilt beyond {config.tilt_limit_deg:g} degrees at t = {t_end:.2f} s: "
-                "the robot fell"
-            )
+            trace.fault = f"tilt beyond {config.tilt_limit_deg:g} degrees: the robot fell"
+            trace.fault_t_s = (cycle + 1) * period_s
             if recorder is not None:
-                recorder.event("error", "fault", trace.fault, t_s=t_end)
+                recorder.event("error", "fault", trace.fault, t_s=trace.fault_t_s)
             break
     return trace
 
