@@ -1,0 +1,558 @@
+"""Host-side devices over pyserial: the 3DM-GX1 IMU and the EPOS drives.
+
+The codecs in ``protocols`` do the framing; these classes own a port each and move bytes.
+Reads never block: every port is opened with ``timeout=0`` and waited on with ``select``,
+so one thread can serve the IMU stream and both drives' handshakes at once (``Exchange``).
+Nothing here knows whether the far end is hardware or an emulated device.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import select
+import time
+import warnings
+from collections import deque
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import serial
+
+from protocols import epos, gx1
+
+READ_CHUNK = 4096
+
+
+class DeviceError(Exception):
+    """A device that cannot be used; the message is one line and starts with its role."""
+
+
+class Port(Protocol):
+    """The part of a pyserial port the drivers use (a recorder's tap wraps it the same way)."""
+
+    def read(self, size: int = 1) -> bytes: ...
+    def write(self, data: bytes) -> int | None: ...
+    def fileno(self) -> int: ...
+    def reset_input_buffer(self) -> None: ...
+    def close(self) -> None: ...
+
+
+def open_port(path: str, baud: int, role: str) -> serial.Serial:
+    """Open ``path`` raw 8N1 at ``baud``, exclusively, with non-blocking reads."""
+    try:
+        port = serial.Serial(path, baud, timeout=0, write_timeout=0.5, exclusive=True)
+    except (serial.SerialException, OSError, ValueError) as exc:
+        raise DeviceError(f"{role}: cannot open {path} at {baud} baud: {exc}") from None
+    latency_ms = ftdi_latency_timer_ms(path)
+    if latency_ms is not None and latency_ms > 1:
+        warnings.warn(
+            f"{role}: {path} is a USB-serial adapter with a {latency_ms} ms latency timer; each "
+            "handshake turn may wait that long. Lower it: echo 1 > "
+            f"/sys/bus/usb-serial/devices/{os.path.basename(os.path.realpath(path))}/latency_timer",
+            stacklevel=2,
+        )
+    return port
+
+
+def ftdi_latency_timer_ms(path: str) -> int | None:
+    """The FTDI latency timer of a /dev/ttyUSB* adapter, or None where there is none."""
+    name = os.path.basename(os.path.realpath(path))
+    try:
+        with open(f"/sys/bus/usb-serial/devices/{name}/latency_timer") as f:
+            return int(f.read().strip())
+    except (OSError, ValueError):
+        return None
+
+
+def _wait_readable(fds: list[int], timeout_s: float) -> list[int]:
+    if timeout_s <= 0:
+        timeout_s = 0.0
+    try:
+        readable, _, _ = select.select(fds, [], [], timeout_s)
+    except (OSError, ValueError) as exc:
+        raise DeviceError(f"serial line failed while waiting: {exc}") from None
+    return readable
+
+
+def _read_available(port: Port, role: str) -> bytes:
+    try:
+        return port.read(READ_CHUNK)
+    except (serial.SerialException, OSError) as exc:
+        raise DeviceError(f"{role}: line lost ({exc})") from None
+
+
+def _write(port: Port, data: bytes, role: str) -> None:
+    try:
+        port.write(data)
+    except serial.SerialTimeoutException:
+        raise DeviceError(f"{role}: write timed out (line stalled or unplugged)") from None
+    except (serial.SerialException, OSError) as exc:
+        raise DeviceError(f"{role}: line lost ({exc})") from None
+
+
+# ---------------------------------------------------------------------------------------------
+# 3DM-GX1
+
+
+@dataclass(frozen=True)
+class ImuInfo:
+    firmware: str
+    serial_number: int
+    gains: gx1.GainScales
+
+
+class Gx1Imu:
+    """A 3DM-GX1 streaming (or answering polls for) 0x31: Euler angles, acceleration, rates.
+
+    ``setup`` stops any stream left running, identifies the unit, reads its gain scales from
+    EEPROM and starts the stream. Then ``pump`` takes whatever bytes have arrived and returns
+    the new samples; ``latest`` and ``latest_rx_s`` hold the newest and when it was read.
+    """
+
+    SAMPLE = gx1.Command.EULER_ACCEL_RATE
+
+    def __init__(self, port: Port, clock: Any, *, mode: str = "stream", timeout_s: float = 0.5):
+        self.port = port
+        self.role = "imu"
+        self._clock = clock
+        self._mode = mode
+        self._timeout_s = timeout_s
+        self._parser = gx1.ReplyParser()
+        self.latest: gx1.EulerAccelRate | None = None
+        self.latest_rx_s = float("-inf")
+        self.polls_outstanding = 0
+
+    @property
+    def mode(self) -> str:
+        return self._mode
+
+    @property
+    def bad_checksums(self) -> int:
+        return self._parser.bad_checksums
+
+    @property
+    def skipped_bytes(self) -> int:
+        return self._parser.skipped_bytes
+
+    def fileno(self) -> int:
+        return self.port.fileno()
+
+    def _send(self, data: bytes) -> None:
+        self._parser.sent(data)
+        _write(self.port, data, self.role)
+
+    def _request(self, data: bytes, kind: type, what: str) -> Any:
+        """Send ``data`` and wait (real time, bounded) for a reply of type ``kind``."""
+        self._send(data)
+        deadline = time.monotonic() + self._timeout_s
+        while True:
+            for reply in self._parser.feed(_read_available(self.port, self.role)):
+                if isinstance(reply, kind):
+                    return reply
+            left = deadline - time.monotonic()
+            if left <= 0:
+                self._parser.clear_expected()
+                garbled = self._parser.bad_checksums or self._parser.skipped_bytes
+                hint = "garbled bytes: wrong baud rate?" if garbled else "silent: unplugged?"
+                raise DeviceError(f"imu: no answer to {what} within {self._timeout_s} s ({hint})")
+            _wait_readable([self.port.fileno()], left)
+
+    def _drain(self, quiet_s: float = 0.03, limit_s: float = 0.5) -> None:
+        """Discard bytes until the line has been quiet for ``quiet_s`` (a stream stopping)."""
+        end = time.monotonic() + limit_s
+        while time.monotonic() < end:
+            if not _wait_readable([self.port.fileno()], quiet_s):
+                return
+            _read_available(self.port, self.role)
+
+    def setup(self) -> ImuInfo:
+        self._send(gx1.encode_stop_continuous())
+        self._drain()
+        self._parser = gx1.ReplyParser()
+        firmware = self._request(
+            gx1.encode_command(gx1.Command.FIRMWARE_VERSION),
+            gx1.FirmwareVersion,
+            "the firmware query (0xF0)",
+        )
+        serial_number = self._request(
+            gx1.encode_command(gx1.Command.SERIAL_NUMBER),
+            gx1.SerialNumber,
+            "the serial number query (0xF1)",
+        )
+        scales = {}
+        for name, address in (
+            ("accel", gx1.EepromAddress.ACCEL_GAIN_SCALE),
+            ("gyro", gx1.EepromAddress.GYRO_GAIN_SCALE),
+            ("mag", gx1.EepromAddress.MAG_GAIN_SCALE),
+        ):
+            reply = self._request(
+                gx1.encode_read_eeprom(address),
+                gx1.EepromValue,
+                f"the EEPROM read of address {int(address)}",
+            )
+            scales[name] = reply.value
+        try:
+            gains = gx1.GainScales(**scales)
+        except gx1.Gx1Error as exc:
+            raise DeviceError(f"imu: implausible gain scales in EEPROM ({exc})") from None
+        self._parser.gains = gains
+        if self._mode == "stream":
+            self._request(
+                gx1.encode_continuous(self.SAMPLE),
+                gx1.ContinuousAck,
+                "the continuous-mode command (0x10)",
+            )
+        else:
+            self.poll()
+        self.wait_for_sample()
+        return ImuInfo(firmware.version, serial_number.number, gains)
+
+    def wait_for_sample(self) -> gx1.EulerAccelRate:
+        """Block (real time, bounded) until a sample newer than the current one arrives."""
+        deadline = time.monotonic() + self._timeout_s
+        while True:
+            if self.pump(self._clock.now()):
+                assert self.latest is not None
+                return self.latest
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise DeviceError(f"imu: no 0x31 sample within {self._timeout_s} s")
+            _wait_readable([self.port.fileno()], left)
+
+    def poll(self) -> None:
+        """Ask for one 0x31 sample (poll mode); ``pump`` picks up the reply."""
+        self._send(gx1.encode_command(self.SAMPLE))
+        self.polls_outstanding += 1
+
+    def pump(self, now_s: float) -> list[gx1.EulerAccelRate]:
+        """Read what has arrived; return the new samples (oldest first)."""
+        data = _read_available(self.port, self.role)
+        if not data:
+            return []
+        samples = [r for r in self._parser.feed(data) if type(r) is gx1.EulerAccelRate]
+        if samples:
+            self.latest = samples[-1]
+            self.latest_rx_s = now_s
+            if self._mode == "poll":
+                self.polls_outstanding = max(0, self.polls_outstanding - len(samples))
+        return samples
+
+    def close(self) -> None:
+        """Stop the stream (best effort) so the unit is left in polled mode."""
+        if self._mode == "stream":
+            with contextlib.suppress(DeviceError):
+                _write(self.port, gx1.encode_stop_continuous(), self.role)
+
+
+# ---------------------------------------------------------------------------------------------
+# EPOS
+
+
+class Pending:
+    """One request queued on a line; ``outcome`` is set when it is answered or given up."""
+
+    __slots__ = ("failures", "outcome", "request")
+
+    def __init__(self, request: epos.Request) -> None:
+        self.request = request
+        self.outcome: epos.Outcome | None = None
+        self.failures: list[str] = []
+
+    @property
+    def done(self) -> bool:
+        return self.outcome is not None
+
+
+class EposLine:
+    """One RS-232 line to an EPOS, or to the gateway EPOS that reaches the others by node id.
+
+    Runs the queued transactions one after another. A transaction that fails on the line
+    (negative ack, rejected frame, bad CRC, timeout) is retried ``retries`` times, then its
+    ``outcome`` is the failure. Each failure is reported through ``on_error``.
+    """
+
+    def __init__(self, port: Port, role: str, *, retries: int = 2, on_error: Any = None):
+        self.port = port
+        self.role = role
+        self.retries = retries
+        self.on_error = on_error
+        self.errors = 0
+        self._queue: deque[Pending] = deque()
+        self._current: Pending | None = None
+        self._tx: epos.HostTransaction | None = None
+        self._timeout_s = epos.DEFAULT_TIMEOUT_S
+
+    def fileno(self) -> int:
+        return self.port.fileno()
+
+    @property
+    def busy(self) -> bool:
+        return self._current is not None or bool(self._queue)
+
+    @property
+    def deadline(self) -> float | None:
+        return self._tx.deadline if self._tx is not None else None
+
+    def submit(self, request: epos.Request) -> Pending:
+        pending = Pending(request)
+        self._queue.append(pending)
+        return pending
+
+    def start(self, now: float, timeout_s: float) -> None:
+        """Begin the next queued transaction if the line is free."""
+        self._timeout_s = timeout_s
+        if self._current is None and self._queue:
+            self._current = self._queue.popleft()
+            self._begin(now)
+
+    def _begin(self, now: float) -> None:
+        assert self._current is not None
+        self._tx = epos.HostTransaction(self._current.request, timeout_s=self._timeout_s)
+        _write(self.port, self._tx.start(now), self.role)
+
+    def feed(self, data: bytes, now: float) -> None:
+        """Bytes arrived (or, with ``b""``, time passed): advance the transaction."""
+        tx = self._tx
+        if tx is None:
+            return  # stray bytes between transactions; the next one resynchronises
+        out = tx.receive_data(data, now)
+        if out:
+            _write(self.port, out, self.role)
+        if tx.done:
+            self._settle(tx.outcome, now)
+
+    def _settle(self, outcome: epos.Outcome | None, now: float) -> None:
+        pending = self._current
+        assert pending is not None and outcome is not None
+        if isinstance(outcome, epos.TransactionFailure):
+            self.errors += 1
+            pending.failures.append(str(outcome))
+            if self.on_error is not None:
+                self.on_error(self.role, f"{_describe(pending.request)}: {outcome}")
+            if len(pending.failures) <= self.retries:
+                with contextlib.suppress(serial.SerialException, OSError):
+                    self.port.reset_input_buffer()
+                self._begin(now)
+                return
+        pending.outcome = outcome
+        self._current = None
+        self._tx = None
+        self.start(now, self._timeout_s)
+
+    def abandon(self, reason: str) -> None:
+        """Give up the transaction under way and the queue (the cycle ran out of time)."""
+        for pending in ([self._current] if self._current else []) + list(self._queue):
+            pending.failures.append(reason)
+            pending.outcome = epos.Timeout(self._tx.step if self._tx else epos.HostStep.NOT_STARTED)
+        self._queue.clear()
+        self._current = None
+        self._tx = None
+
+
+def _describe(request: epos.Request) -> str:
+    entry = epos.OBJECTS.get((getattr(request, "index", -1), getattr(request, "subindex", -1)))
+    name = f" {entry.name}" if entry else ""
+    kind = type(request).__name__
+    if hasattr(request, "index"):
+        return f"{kind} 0x{request.index:04X}-{request.subindex:02X}{name}"
+    return kind
+
+
+class Exchange:
+    """Serves several EPOS lines at once, and the IMU stream while it waits.
+
+    One thread, one ``select`` over every port: the drives' handshakes overlap each other and
+    the IMU's bytes, so a cycle costs the slowest line's wire time, not the sum. Handshake
+    timeouts run on real monotonic time even under a simulated clock: they are about the wire.
+    """
+
+    def __init__(self, clock: Any, lines: list[EposLine], imu: Gx1Imu | None = None):
+        self._clock = clock
+        self.lines = lines
+        self.imu = imu
+        self.imu_samples: list[gx1.EulerAccelRate] = []
+        self._by_fd = {line.fileno(): line for line in lines}
+        self._fds = list(self._by_fd) + ([imu.fileno()] if imu is not None else [])
+
+    def _pump_imu(self) -> None:
+        assert self.imu is not None
+        self.imu_samples += self.imu.pump(self._clock.now())
+
+    def take_imu_samples(self) -> list[gx1.EulerAccelRate]:
+        samples, self.imu_samples = self.imu_samples, []
+        return samples
+
+    def run(self, timeout_s: float, *, until_imu_reply: bool = False) -> None:
+        """Run every queued transaction to its end, or until ``timeout_s`` (real) has passed.
+
+        ``until_imu_reply`` also waits for the IMU's outstanding poll replies (needed on a
+        simulated clock, where the answer must come before time moves on).
+        """
+        now = time.monotonic()
+        end = now + timeout_s
+        step_timeout = min(timeout_s, epos.DEFAULT_TIMEOUT_S)
+        for line in self.lines:
+            line.start(now, step_timeout)
+        imu = self.imu
+        while True:
+            waiting_imu = until_imu_reply and imu is not None and imu.polls_outstanding > 0
+            busy = [line for line in self.lines if line.busy]
+            if not busy and not waiting_imu:
+                return
+            deadlines = [d for line in busy if (d := line.deadline) is not None]
+            wake = min([end, *deadlines])
+            readable = _wait_readable(self._fds, wake - time.monotonic())
+            now = time.monotonic()
+            for fd in readable:
+                line = self._by_fd.get(fd)
+                if line is None:
+                    self._pump_imu()
+                else:
+                    line.feed(_read_available(line.port, line.role), now)
+            for line in busy:
+                deadline = line.deadline
+                if deadline is not None and now >= deadline:
+                    line.feed(b"", now)
+            if now >= end:
+                for line in self.lines:
+                    if line.busy:
+                        line.abandon(f"no answer within {timeout_s * 1000:.0f} ms")
+                return
+
+    def call(self, line: EposLine, request: epos.Request, timeout_s: float) -> epos.Response:
+        """One blocking transaction; a line failure or an abort code is a ``DeviceError``."""
+        pending = line.submit(request)
+        self.run(timeout_s * (line.retries + 1))
+        outcome = pending.outcome
+        if isinstance(outcome, epos.TransactionFailure) or outcome is None:
+            tries = len(pending.failures)
+            raise DeviceError(
+                f"{line.role}: {_describe(request)} failed after {tries} tries: "
+                f"{pending.failures[-1] if pending.failures else outcome}"
+            )
+        if isinstance(outcome, epos.Acknowledged):
+            return epos.WriteObjectResponse(0)
+        if not outcome.ok:
+            raise DeviceError(
+                f"{line.role}: {_describe(request)} refused: 0x{outcome.error_code:08X} "
+                f"{epos.abort_message(outcome.error_code)}"
+            )
+        return outcome
+
+    def idle_until(self, t_s: float, spin_s: float = 0.0005) -> None:
+        """Wait for the clock to reach ``t_s``, taking IMU bytes as they come."""
+        clock = self._clock
+        if not clock.simulated and self.imu is not None:
+            while (left := t_s - clock.now()) > spin_s:
+                if _wait_readable([self.imu.fileno()], left - spin_s):
+                    self._pump_imu()
+        clock.sleep_until(t_s)
+
+
+@dataclass(frozen=True)
+class DriveInfo:
+    hardware_version: int
+    software_version: int
+    statusword: int
+
+
+EPOS_24_5 = 0x6210
+HARDWARE_VERSION_MASK = 0xFFF0
+
+
+class EposDrive:
+    """One EPOS in current mode, addressed by node id on its line (0: the drive on the port)."""
+
+    def __init__(self, line: EposLine, role: str, *, node_id: int, timeout_s: float = 0.5):
+        self.line = line
+        self.role = role
+        self.node_id = node_id
+        self.timeout_s = timeout_s
+        self.enabled = False
+
+    def _read(self, exchange: Exchange, entry: epos.ObjectEntry) -> int:
+        response = exchange.call(self.line, entry.read(self.node_id), self.timeout_s)
+        assert isinstance(response, epos.ReadObjectResponse)
+        return entry.decode(response.data)
+
+    def _write(self, exchange: Exchange, entry: epos.ObjectEntry, value: int) -> None:
+        exchange.call(self.line, entry.write(value, self.node_id), self.timeout_s)
+
+    def _expect_state(self, exchange: Exchange, wanted: epos.DriveState, after: str) -> int:
+        statusword = self._read(exchange, epos.STATUSWORD)
+        state = epos.decode_statusword(statusword)
+        if state is not wanted:
+            raise DeviceError(
+                f"{self.role}: after {after} the drive is {state.name.lower()} "
+                f"(statusword 0x{statusword:04X}), expected {wanted.name.lower()}"
+            )
+        return statusword
+
+    def setup(self, exchange: Exchange, *, enable: bool) -> DriveInfo:
+        """Identify the drive, clear a fault, and (``enable``) run the current-mode enable
+        sequence, checking the statusword at each step."""
+        hardware = self._read(exchange, epos.HARDWARE_VERSION)
+        software = self._read(exchange, epos.SOFTWARE_VERSION)
+        if hardware & HARDWARE_VERSION_MASK != EPOS_24_5:
+            warnings.warn(
+                f"{self.role}: hardware version 0x{hardware:04X} is not an EPOS 24/5 (0x6210)",
+                stacklevel=2,
+            )
+        statusword = self._read(exchange, epos.STATUSWORD)
+        if epos.decode_statusword(statusword) is epos.DriveState.FAULT:
+            self._write(exchange, epos.CONTROLWORD, epos.Controlword.DISABLE_VOLTAGE)
+            self._write(exchange, epos.CONTROLWORD, epos.Controlword.FAULT_RESET)
+            statusword = self._read(exchange, epos.STATUSWORD)
+            if statusword & epos.StatuswordBit.FAULT:
+                raise DeviceError(f"{self.role}: {self.fault_reason(exchange)}; reset failed")
+        if enable:
+            self._write(exchange, epos.CURRENT_SETTING, 0)
+            self._write(exchange, epos.MODES_OF_OPERATION, epos.OperationMode.CURRENT)
+            mode = self._read(exchange, epos.MODES_OF_OPERATION_DISPLAY)
+            if mode != epos.OperationMode.CURRENT:
+                raise DeviceError(f"{self.role}: refused current mode (mode display {mode})")
+            self._write(exchange, epos.CONTROLWORD, epos.Controlword.SHUTDOWN)
+            self._expect_state(exchange, epos.DriveState.READY_TO_SWITCH_ON, "shutdown")
+            self._write(exchange, epos.CONTROLWORD, epos.Controlword.SWITCH_ON)
+            self._expect_state(exchange, epos.DriveState.SWITCHED_ON, "switch on")
+            self._write(exchange, epos.CONTROLWORD, epos.Controlword.ENABLE_OPERATION)
+            self.enabled = True
+            statusword = self._expect_state(
+                exchange, epos.DriveState.OPERATION_ENABLED, "enable operation"
+            )
+        return DriveInfo(hardware, software, statusword)
+
+    def fault_reason(self, exchange: Exchange) -> str:
+        """What the drive's error history says (best effort)."""
+        try:
+            code = self._read(exchange, epos.ERROR_HISTORY[0])
+        except DeviceError:
+            return "drive fault"
+        return f"drive fault 0x{code & 0xFFFF:04X} {epos.device_error_message(code & 0xFFFF)}"
+
+    def queue_cycle(self, current_mA: int | None, read_status: bool) -> tuple[Pending | None, ...]:
+        """Queue this cycle's transactions: the setpoint, the velocity, maybe the statusword."""
+        line, node = self.line, self.node_id
+        write = (
+            line.submit(epos.CURRENT_SETTING.write(current_mA, node))
+            if current_mA is not None
+            else None
+        )
+        velocity = line.submit(epos.VELOCITY_ACTUAL.read(node))
+        status = line.submit(epos.STATUSWORD.read(node)) if read_status else None
+        return write, velocity, status
+
+    def disable(self, exchange: Exchange) -> list[str]:
+        """Zero the setpoint, then shut down (power stage off). Returns what failed."""
+        problems = []
+        for entry, value in (
+            (epos.CURRENT_SETTING, 0),
+            (epos.CONTROLWORD, epos.Controlword.SHUTDOWN),
+        ):
+            try:
+                self._write(exchange, entry, value)
+            except DeviceError as exc:
+                problems.append(str(exc))
+        self.enabled = False
+        return problems

@@ -1,0 +1,367 @@
+"""The fixed-rate runner: read, control, write; safety; timing.
+
+Each cycle takes the newest IMU sample and the wheel velocities read in the cycle before,
+computes the torque, and then, with the two drives served in parallel and the IMU stream
+taken as it comes, writes both current setpoints and reads both velocities back. Deadlines
+are absolute (start + k periods); an overrun skips the missed deadlines rather than bursting.
+
+Whatever ends the run (the duration, a fault, a signal, an exception), ``run`` leaves the
+setpoints at zero and the drives disabled before it returns.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+import traceback
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, TextIO
+
+from protocols import epos, gx1
+from twip_hil.config import ImuConfig, RunConfig
+from twip_hil.drivers import DeviceError, EposDrive, Exchange, Gx1Imu, Pending
+from twip_hil.model import TwipParams, saturate
+
+RPM_TO_RAD_S = 2.0 * math.pi / 60.0
+INT16_MIN, INT16_MAX = -0x8000, 0x7FFF
+
+
+class Fault(Exception):
+    """Ends the run with exit status 1; the message is the one-line reason."""
+
+
+# --- conversions (DESIGN.md "Robot conventions") ---------------------------------------------
+
+
+def motor_currents_mA(tau_Nm: float, p: TwipParams, polarities: tuple[int, int]) -> tuple[int, int]:
+    """The two setpoints for a pair torque: half each, through Kt x gear x efficiency."""
+    amps = 0.5 * tau_Nm / p.wheel_torque_per_A
+    return tuple(  # type: ignore[return-value]
+        max(INT16_MIN, min(INT16_MAX, round(1000.0 * amps * polarity))) for polarity in polarities
+    )
+
+
+def wheel_speed_rad_s(rpms: tuple[int, int], p: TwipParams, polarities: tuple[int, int]) -> float:
+    """phi_dot: the mean of both wheels, motor rpm through the gear, each with its polarity."""
+    left, right = rpms
+    pl, pr = polarities
+    return 0.5 * (left * pl + right * pr) / p.gear * RPM_TO_RAD_S
+
+
+class Mounting:
+    """theta and theta_dot from an IMU sample: which angle and rate axis, sign, offset."""
+
+    def __init__(self, imu: ImuConfig) -> None:
+        self._angle = f"{imu.angle}_rad"
+        self._axis = "xyz".index(imu.rate_axis)
+        self._sign = float(imu.sign)
+        self._offset_rad = math.radians(imu.offset_deg)
+
+    def __call__(self, sample: gx1.EulerAccelRate) -> tuple[float, float]:
+        theta = self._sign * getattr(sample, self._angle) - self._offset_rad
+        return theta, self._sign * sample.rate_rad_s[self._axis]
+
+
+# --- the host side of the robot ----------------------------------------------------------------
+
+
+@dataclass
+class HostRobot:
+    """The opened devices: the IMU, both drives, and the exchange that serves their lines."""
+
+    imu: Gx1Imu
+    left: EposDrive
+    right: EposDrive
+    exchange: Exchange
+
+
+class StatusLine:
+    """A live line on a terminal, a few times a second: theta, tau, achieved rate, overruns."""
+
+    def __init__(self, stream: TextIO = sys.stderr, interval_s: float = 0.25) -> None:
+        self._stream = stream
+        self._interval_s = interval_s
+        self._next = 0.0
+        self.enabled = stream.isatty()
+
+    def update(self, t_s: float, theta_rad: float, tau_Nm: float, rate_hz: float, overruns: int):
+        now = time.monotonic()
+        if not self.enabled or now < self._next:
+            return
+        self._next = now + self._interval_s
+        self._stream.write(
+            f"\r t {t_s:7.2f} s  theta {math.degrees(theta_rad):+7.2f} deg  "
+            f"tau {tau_Nm:+6.2f} N m  rate {rate_hz:6.1f} Hz  overruns {overruns}  "
+        )
+        self._stream.flush()
+
+    def close(self) -> None:
+        if self.enabled:
+            self._stream.write("\n")
+            self._stream.flush()
+
+
+class Runner:
+    """Runs the controller against a ``HostRobot`` on an injected clock, recording it all."""
+
+    def __init__(
+        self,
+        config: RunConfig,
+        clock: Any,
+        robot: HostRobot,
+        controller: Any,
+        recorder: Any,
+        *,
+        dry_run: bool = False,
+        truth: Callable[[], dict[str, float]] | None = None,
+        status: StatusLine | None = None,
+    ) -> None:
+        self.config = config
+        self.clock = clock
+        self.robot = robot
+        self.controller = controller
+        self.recorder = recorder
+        self.dry_run = dry_run
+        self.truth = truth
+        self.status = status
+        self.period_s = 1.0 / config.loop.rate_hz
+        d = config.drives
+        self._polarities = (d.left_polarity, d.right_polarity)
+        self._mounting = Mounting(config.imu)
+        self._stop_reason: str | None = None
+        self.cycles = 0
+        self.overruns = 0
+
+    def request_stop(self, reason: str) -> None:
+        """Ask the loop to end at the next cycle (safe from a signal handler)."""
+        if self._stop_reason is None:
+            self._stop_reason = reason
+
+    # --- the run --------------------------------------------------------------------------
+
+    def run(self) -> str | None:
+        """Set up, loop, shut down. Returns the fault reason, or None if the run completed."""
+        reason: str | None = None
+        try:
+            self._setup()
+            self._loop()
+        except Fault as exc:
+            reason = str(exc)
+        except DeviceError as exc:
+            reason = str(exc)
+        except KeyboardInterrupt:
+            reason = "interrupted"
+        except Exception as exc:  # the log and the drives must survive any bug
+            reason = f"internal error: {type(exc).__name__}: {exc}"
+            self.recorder.event("error", "fault", traceback.format_exc())
+        finally:
+            self._shutdown()
+        if reason is None and self._stop_reason is not None:
+            reason = self._stop_reason
+        if reason is not None:
+            self.recorder.event("error", "fault", reason)
+        else:
+            self.recorder.event("info", "state", f"run completed: {self.cycles} cycles")
+        if self.status is not None:
+            self.status.close()
+        return reason
+
+    def _setup(self) -> None:
+        r, rec = self.robot, self.recorder
+        info = r.imu.setup()
+        rec.event(
+            "info",
+            "state",
+            f"imu: 3DM-GX1 firmware {info.firmware}, serial {info.serial_number}, gain scales "
+            f"accel {info.gains.accel} gyro {info.gains.gyro} mag {info.gains.mag}, "
+            f"{r.imu.mode} mode",
+        )
+        for drive in (r.left, r.right):
+            d = drive.setup(r.exchange, enable=not self.dry_run)
+            rec.event(
+                "info",
+                "state",
+                f"{drive.role}: EPOS hardware 0x{d.hardware_version:04X} software "
+                f"0x{d.software_version:04X}, statusword 0x{d.statusword:04X}"
+                + (" (dry run: not enabled)" if self.dry_run else ", current mode enabled"),
+            )
+
+    def _loop(self) -> None:
+        cfg, clock, r, rec = self.config.loop, self.clock, self.robot, self.recorder
+        period = self.period_s
+        params = self.controller.params
+        ref = cfg.phi_dot_ref_rad_s
+        stale_s = cfg.stale_periods * period
+        tilt_limit = math.radians(cfg.tilt_limit_deg)
+        status_every = self.config.drives.status_every
+        poll_mode = r.imu.mode == "poll"
+        wait_reply = poll_mode and clock.simulated
+        io_budget_s = max(2.0 * period, 0.02)
+
+        phi_dot = self._initial_wheel_speed()
+        t0 = clock.now()
+        end = t0 + cfg.duration_s if cfg.duration_s is not None else math.inf
+        previous_start = t0 - period
+        tilted_since: float | None = None
+        imu_errors = r.imu.bad_checksums
+        k = 0
+        while self._stop_reason is None:
+            start = clock.now()
+            for sample in r.exchange.take_imu_samples() + r.imu.pump(start):
+                rec.write("/imu", _imu_message(sample), start)
+            if r.imu.bad_checksums > imu_errors:
+                n, imu_errors = r.imu.bad_checksums - imu_errors, r.imu.bad_checksums
+                rec.event("warning", "serial_error/imu", f"{n} frame(s) with a bad checksum", start)
+            sample = r.imu.latest
+            if sample is None or start - r.imu.latest_rx_s > stale_s:
+                age = start - r.imu.latest_rx_s
+                raise Fault(
+                    f"imu: no new sample for {age * 1000:.0f} ms (limit {stale_s * 1000:.0f})"
+                )
+            theta, theta_dot = self._mounting(sample)
+            if abs(theta) > tilt_limit:
+                tilted_since = start if tilted_since is None else tilted_since
+                if start - tilted_since >= cfg.tilt_grace_s:
+                    raise Fault(
+                        f"tilt {math.degrees(theta):+.1f} deg beyond the "
+                        f"{cfg.tilt_limit_deg:g} deg limit for {cfg.tilt_grace_s:g} s"
+                    )
+            else:
+                tilted_since = None
+
+            c0 = time.perf_counter()
+            tau_asked, terms = self.controller.evaluate(theta, theta_dot, phi_dot, ref)
+            tau_sent = saturate(params, tau_asked)
+            currents = motor_currents_mA(tau_sent, params, self._polarities)
+            compute_us = (time.perf_counter() - c0) * 1e6
+
+            read_status = k % status_every == 0
+            setpoints = (None, None) if self.dry_run else currents
+            left_q = r.left.queue_cycle(setpoints[0], read_status)
+            right_q = r.right.queue_cycle(setpoints[1], read_status)
+            if poll_mode and r.imu.polls_outstanding == 0:
+                r.imu.poll()
+            i0 = time.perf_counter()
+            r.exchange.run(io_budget_s, until_imu_reply=wait_reply)
+            io_us = (time.perf_counter() - i0) * 1e6
+
+            rpms = []
+            for drive, queued, current in (
+                (r.left, left_q, currents[0]),
+                (r.right, right_q, currents[1]),
+            ):
+                rpm, statusword = self._settle(drive, queued)
+                rpms.append(rpm)
+                if not self.dry_run:
+                    rec.write(f"/drive/{drive.role}/command", {"current_mA": current}, start)
+                rec.write(
+                    f"/drive/{drive.role}/state",
+                    {"velocity_rpm": rpm, "current_mA": None, "statusword": statusword},
+                    start,
+                )
+                if statusword is not None and statusword & epos.StatuswordBit.FAULT:
+                    raise Fault(f"{drive.role}: {drive.fault_reason(r.exchange)}")
+            rec.write(
+                "/control",
+                {
+                    "theta_rad": theta,
+                    "theta_dot_rad_s": theta_dot,
+                    "phi_dot_rad_s": phi_dot,
+                    "phi_dot_ref_rad_s": ref,
+                    "tau_asked_Nm": tau_asked,
+                    "tau_sent_Nm": tau_sent,
+                    "controller": self.controller.name,
+                    "terms": terms,
+                },
+                start,
+            )
+            if self.truth is not None:
+                rec.write("/plant/truth", self.truth(), start)
+            phi_dot = wheel_speed_rad_s((rpms[0], rpms[1]), params, self._polarities)
+
+            k += 1
+            self.cycles = k
+            done = clock.now()
+            next_deadline = t0 + k * period
+            missed = 0
+            if done > next_deadline:
+                missed = math.floor((done - next_deadline) / period)
+                k += missed
+                next_deadline = t0 + k * period
+            overrun = done > t0 + (self.cycles) * period
+            self.overruns += overrun
+            rec.write(
+                "/loop",
+                {
+                    "cycle": self.cycles - 1,
+                    "period_us": (start - previous_start) * 1e6,
+                    "compute_us": compute_us,
+                    "io_us": io_us,
+                    "overrun": overrun,
+                    "missed": missed,
+                },
+                start,
+            )
+            previous_start = start
+            if self.status is not None:
+                elapsed = done - t0
+                rate = self.cycles / elapsed if elapsed > 0 else 0.0
+                self.status.update(elapsed, theta, tau_sent, rate, self.overruns)
+            if next_deadline >= end - 1e-9:
+                break
+            r.exchange.idle_until(next_deadline)
+
+    def _initial_wheel_speed(self) -> float:
+        r = self.robot
+        queued = [d.queue_cycle(None, False) for d in (r.left, r.right)]
+        r.exchange.run(max(2.0 * self.period_s, 0.05))
+        rpms = [self._settle(d, q)[0] for d, q in zip((r.left, r.right), queued, strict=True)]
+        return wheel_speed_rad_s((rpms[0], rpms[1]), self.controller.params, self._polarities)
+
+    def _settle(
+        self, drive: EposDrive, queued: tuple[Pending | None, ...]
+    ) -> tuple[int, int | None]:
+        """Check a drive's transactions of this cycle; return (rpm, statusword or None)."""
+        write, velocity, status = queued
+        values = []
+        for pending, entry in (
+            (write, None),
+            (velocity, epos.VELOCITY_ACTUAL),
+            (status, epos.STATUSWORD),
+        ):
+            if pending is None:
+                values.append(None)
+                continue
+            outcome = pending.outcome
+            if outcome is None or isinstance(outcome, epos.TransactionFailure):
+                tries = len(pending.failures)
+                last = pending.failures[-1] if pending.failures else "not answered"
+                raise Fault(f"{drive.role}: line failure after {tries} tries: {last}")
+            if not outcome.ok:
+                raise Fault(
+                    f"{drive.role}: drive refused a request: 0x{outcome.error_code:08X} "
+                    f"{epos.abort_message(outcome.error_code)}"
+                )
+            values.append(entry.decode(outcome.data) if entry is not None else None)
+        return values[1], values[2]
+
+    def _shutdown(self) -> None:
+        r = self.robot
+        for drive in (r.left, r.right):
+            if drive.enabled or not self.dry_run:
+                for problem in drive.disable(r.exchange):
+                    self.recorder.event("error", "warning", f"shutdown: {problem}")
+        r.imu.close()
+
+
+def _imu_message(s: gx1.EulerAccelRate) -> dict[str, Any]:
+    return {
+        "roll_rad": s.roll_rad,
+        "pitch_rad": s.pitch_rad,
+        "yaw_rad": s.yaw_rad,
+        "accel_mps2": list(s.accel_mps2),
+        "rate_rad_s": list(s.rate_rad_s),
+        "timer_ticks": s.timer_ticks,
+    }

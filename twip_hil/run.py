@@ -1,0 +1,158 @@
+"""``twip-hil run``: open the robot's ports (real or emulated alike), record, run, report.
+
+The same code path serves hardware and the emulated robot: it is handed device paths and
+opens them with pyserial either way. Whatever happens, the recorder is finished and the
+drives are left disabled before this returns.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import signal
+import warnings
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from twip_hil.config import RunConfig
+from twip_hil.controller import make_controller
+from twip_hil.drivers import DeviceError, EposDrive, EposLine, Exchange, Gx1Imu, open_port
+from twip_hil.loop import HostRobot, Runner, StatusLine
+from twip_hil.recorder import Recorder
+
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
+@dataclass(frozen=True)
+class RunResult:
+    log_path: Path
+    reason: str | None  # None: the run completed
+
+    @property
+    def exit_code(self) -> int:
+        return 0 if self.reason is None else 1
+
+
+def ports_of(config: RunConfig) -> dict[str, str]:
+    """Role -> device path from the configuration (imu, left, right; or imu, drives)."""
+    d = config.drives
+    ports = {"imu": config.imu.port}
+    if d.gateway_port:
+        ports["drives"] = d.gateway_port
+    else:
+        ports |= {"left": d.left_port, "right": d.right_port}
+    return {role: path for role, path in ports.items() if path}
+
+
+def open_host_robot(
+    config: RunConfig, clock: Any, recorder: Recorder, ports: dict[str, str], opened: list[Any]
+) -> HostRobot:
+    """Open every port (tapped by the recorder) and build the drivers on them.
+
+    Opened ports are appended to ``opened`` as they open, so the caller can close them
+    whatever fails later.
+    """
+    d = config.drives
+
+    def serial_error(role: str, message: str) -> None:
+        recorder.event("warning", f"serial_error/{role}", message)
+
+    def tapped(role: str, baud: int) -> Any:
+        port = open_port(ports[role], baud, role)
+        opened.append(port)
+        return recorder.tap(port, role)
+
+    imu = Gx1Imu(
+        tapped("imu", config.imu.baud), clock, mode=config.imu.mode, timeout_s=config.imu.timeout_s
+    )
+    if "drives" in ports:
+        gateway = EposLine(
+            tapped("drives", d.baud), "drives", retries=d.retries, on_error=serial_error
+        )
+        lines = [gateway]
+        left = EposDrive(gateway, "left", node_id=d.left_node, timeout_s=d.timeout_s)
+        right = EposDrive(gateway, "right", node_id=d.right_node, timeout_s=d.timeout_s)
+    else:
+        # On its own line each drive is node 0: "the drive on this port".
+        lines = [
+            EposLine(tapped(role, d.baud), role, retries=d.retries, on_error=serial_error)
+            for role in ("left", "right")
+        ]
+        left = EposDrive(lines[0], "left", node_id=0, timeout_s=d.timeout_s)
+        right = EposDrive(lines[1], "right", node_id=0, timeout_s=d.timeout_s)
+    return HostRobot(imu, left, right, Exchange(clock, lines, imu))
+
+
+@contextlib.contextmanager
+def stop_on_signals(runner: Runner) -> Iterator[None]:
+    """SIGINT/SIGTERM/SIGHUP end the loop at the next cycle (also when SIGINT was ignored,
+    as it is for a process a shell started in the background)."""
+
+    def handler(signum: int, frame: Any) -> None:
+        runner.request_stop(f"interrupted by {signal.Signals(signum).name}")
+
+    previous = {sig: signal.signal(sig, handler) for sig in STOP_SIGNALS}
+    try:
+        yield
+    finally:
+        for sig, old in previous.items():
+            signal.signal(sig, old)
+
+
+def execute(
+    config: RunConfig,
+    clock: Any,
+    ports: dict[str, str],
+    log_path: Path,
+    metadata: dict[str, Any],
+    *,
+    dry_run: bool = False,
+    truth: Callable[[], dict[str, float]] | None = None,
+    warn: Callable[[str], None] | None = None,
+) -> RunResult:
+    """Run the loop against ``ports``, recording to ``log_path``."""
+    controller = make_controller(config.loop.controller, config.params, config.weights)
+    recorder = Recorder(log_path, clock, metadata)
+    opened: list[Any] = []
+    try:
+        with warnings_to(recorder, warn):
+            try:
+                robot = open_host_robot(config, clock, recorder, ports, opened)
+            except DeviceError as exc:
+                recorder.event("error", "fault", str(exc))
+                return RunResult(recorder.close(), str(exc))
+            runner = Runner(
+                config,
+                clock,
+                robot,
+                controller,
+                recorder,
+                dry_run=dry_run,
+                truth=truth,
+                status=StatusLine(),
+            )
+            with stop_on_signals(runner):
+                reason = runner.run()
+    finally:
+        for port in opened:
+            with contextlib.suppress(Exception):
+                port.close()
+        final = recorder.close()
+    return RunResult(final, reason)
+
+
+@contextlib.contextmanager
+def warnings_to(recorder: Recorder, echo: Callable[[str], None] | None) -> Iterator[None]:
+    """Device warnings (a slow USB adapter, an unexpected drive model) go into the log's
+    /events and, through ``echo``, to the user."""
+
+    def show(message: Any, *args: Any, **kwargs: Any) -> None:
+        recorder.event("warning", "warning", str(message))
+        if echo is not None:
+            echo(f"warning: {message}")
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("always")
+        warnings.showwarning = show
+        yield
