@@ -1,0 +1,340 @@
+"""Reading a twip-hil MCAP log, salvaging what an unfinished or damaged file still holds.
+
+The reader frames the file's top-level records itself (parsing each with ``mcap.records``) so
+that an unfinished ``.active`` file, or a truncated or damaged one, still yields every
+complete chunk before the damage, and says what was lost. Time axis: ``t_s`` is seconds
+from the log start, the earliest message's log_time.
+"""
+
+from __future__ import annotations
+
+import bisect
+import io
+import json
+import struct
+import sys
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from mcap.data_stream import ReadDataStream
+from mcap.opcode import Opcode
+from mcap.records import (
+    Attachment,
+    Channel,
+    Chunk,
+    Header,
+    McapRecord,
+    Message,
+    Metadata,
+    Schema,
+    Statistics,
+)
+from mcap.stream_reader import breakup_chunk
+
+from twip_hil.recorder import RUN_METADATA
+
+MAGIC = b"\x89MCAP0\r\n"
+PROGRESS_MIN_BYTES = 8 * 1024 * 1024
+RECOGNIZED_TOPICS = frozenset({"/control", "/loop", "/events"})
+
+# Records whose loss loses messages (a lost index or summary record is rebuilt on recovery).
+_DATA_OPCODES = frozenset(
+    {Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE, Opcode.CHUNK, Opcode.ATTACHMENT}
+    | {Opcode.METADATA}
+)
+
+
+class LogError(Exception):
+    """The file cannot be replayed; the message is one line for the user."""
+
+
+@dataclass
+class ScanReport:
+    """How far a file could be read, and what was lost."""
+
+    size_bytes: int
+    read_bytes: int = 8
+    header: Header | None = None
+    finished: bool = False  # the data section ended (a Data End record)
+    stop: str | None = None  # why reading stopped before the end of the file
+    dropped: bool = False  # records carrying messages were lost
+    skipped_chunks: list[tuple[int, int]] = field(default_factory=list)  # damaged, log_time span
+    expected_messages: int | None = None  # the Statistics record's count, when present
+
+    @property
+    def lost(self) -> bool:
+        return self.dropped or bool(self.skipped_chunks)
+
+
+def _stream(body: bytes) -> ReadDataStream:
+    return ReadDataStream(io.BytesIO(body))
+
+
+def scan(
+    data: bytes, report: ScanReport, progress: Callable[[int], None] | None = None
+) -> Iterator[McapRecord]:
+    """Yield the file's schema, channel, message, metadata, attachment and statistics records.
+
+    Stops (setting ``report.stop``) at the first incomplete or invalid record; a chunk that is
+    framed correctly but fails to decompress or to match its CRC is skipped and noted. Raises
+    LogError only when the file is not MCAP at all.
+    """
+    if not data:
+        raise LogError("empty file")
+    if data[: len(MAGIC)] != MAGIC:
+        raise LogError("not an MCAP file (no MCAP magic)")
+    size = len(data)
+    pos = len(MAGIC)
+    while pos < size:
+        opcode = data[pos]
+        if size - pos < 9:
+            report.stop = f"the file ends inside a record at byte {pos}"
+            report.dropped |= opcode in _DATA_OPCODES and not report.finished
+            break
+        length = struct.unpack_from("<Q", data, pos + 1)[0]
+        end = pos + 9 + length
+        if report.header is None and opcode != Opcode.HEADER:
+            raise LogError("not a valid MCAP file (no header record)")
+        if opcode == 0 or 0x10 <= opcode < 0x80:
+            report.stop = f"damaged at byte {pos}: no valid record there"
+            report.dropped |= not report.finished
+            break
+        if end > size:
+            report.stop = f"the file ends inside a record at byte {pos}"
+            report.dropped |= opcode in _DATA_OPCODES and not report.finished
+            break
+        body = data[pos + 9 : end]
+        try:
+            records = _parse(opcode, body, length, report)
+        except Exception:  # any garbage inside a framed record: skip that record
+            if opcode == Opcode.CHUNK and length >= 16:
+                report.skipped_chunks.append(struct.unpack_from("<QQ", body))
+            else:
+                report.dropped |= opcode in _DATA_OPCODES
+            records = []
+        pos = end
+        report.read_bytes = pos
+        if progress is not None:
+            progress(pos)
+        yield from records
+        if opcode == Opcode.FOOTER:
+            break
+
+
+def _parse(opcode: int, body: bytes, length: int, report: ScanReport) -> list[McapRecord]:
+    if opcode == Opcode.CHUNK:
+        return breakup_chunk(Chunk.read(_stream(body)), validate_crc=True)
+    if opcode == Opcode.MESSAGE:
+        return [Message.read(_stream(body), length)]
+    if opcode == Opcode.HEADER:
+        report.header = Header.read(_stream(body))
+    elif opcode == Opcode.DATA_END:
+        report.finished = True
+    elif opcode == Opcode.STATISTICS:
+        statistics = Statistics.read(_stream(body))
+        report.expected_messages = statistics.message_count
+    else:
+        reader = {
+            Opcode.SCHEMA: Schema.read,
+            Opcode.CHANNEL: Channel.read,
+            Opcode.METADATA: Metadata.read,
+            Opcode.ATTACHMENT: Attachment.read,
+        }.get(opcode)
+        if reader is not None:
+            return [reader(_stream(body))]
+    return []
+
+
+@dataclass
+class Log:
+    """The readable content of one log file."""
+
+    path: Path
+    report: ScanReport
+    metadata: dict[str, dict[str, str]]
+    schema_names: dict[str, str]  # topic -> schema name
+    times: dict[str, list[int]]  # topic -> log_time_ns of every message read, sorted
+    raw: dict[str, list[tuple[int, bytes]]]  # kept topics: (log_time_ns, data) in file order
+    start_ns: int
+    end_ns: int
+    orphans: int = 0  # messages whose channel record was lost
+    undecodable: int = 0
+    _decoded: dict[str, list[tuple[float, Any]]] = field(default_factory=dict, repr=False)
+
+    @property
+    def run(self) -> dict[str, str]:
+        return self.metadata.get(RUN_METADATA, {})
+
+    @property
+    def counts(self) -> dict[str, int]:
+        return {topic: len(times) for topic, times in self.times.items()}
+
+    def times_s(self, topic: str, window: Window | None = None) -> list[float]:
+        """t_s of every message of ``topic`` (kept or not) inside ``window``."""
+        times = self.times.get(topic, [])
+        lo, hi = 0, len(times)
+        if window is not None and window.start_s is not None:
+            lo = bisect.bisect_left(times, self.start_ns + window.start_s * 1e9)
+        if window is not None and window.end_s is not None:
+            hi = bisect.bisect_left(times, self.start_ns + window.end_s * 1e9)
+        return [self.t_s(t) for t in times[lo:hi]]
+
+    @property
+    def span_s(self) -> float:
+        return (self.end_ns - self.start_ns) / 1e9
+
+    def t_s(self, log_time_ns: int) -> float:
+        return (log_time_ns - self.start_ns) / 1e9
+
+    def messages(self, topic: str, window: Window | None = None) -> list[tuple[float, Any]]:
+        """(t_s, decoded JSON) of a kept topic, in time order, inside ``window``."""
+        decoded = self._decoded.get(topic)
+        if decoded is None:
+            decoded = []
+            for log_time_ns, data in sorted(self.raw.get(topic, ()), key=lambda m: m[0]):
+                try:
+                    message = json.loads(data)
+                except ValueError:
+                    message = None
+                if isinstance(message, dict):
+                    decoded.append((self.t_s(log_time_ns), message))
+                else:
+                    self.undecodable += 1
+            self._decoded[topic] = decoded
+        if window is None or window.everything:
+            return decoded
+        return [m for m in decoded if window.contains(m[0])]
+
+    def notice(self) -> str | None:
+        """One line on what could not be read, or None for a complete, finished log."""
+        messages = sum(self.counts.values())
+        return loss_notice(
+            self.path.name, self.report, self.orphans, messages, self.start_ns, self.end_ns
+        )
+
+
+def loss_notice(
+    name: str, report: ScanReport, orphans: int, messages: int, start_ns: int, end_ns: int
+) -> str | None:
+    parts = []
+    if not report.finished:
+        parts.append("unfinished log (no summary section): read up to the last complete chunk")
+    if report.stop:
+        unread = report.size_bytes - report.read_bytes
+        after = " (in the summary section: no message lost)" if report.finished else ""
+        parts.append(f"{report.stop}, {unread} bytes from there unreadable{after}")
+    for chunk_start_ns, chunk_end_ns in report.skipped_chunks:
+        parts.append(
+            f"a damaged chunk skipped ({(chunk_start_ns - start_ns) / 1e9:.3f}-"
+            f"{(chunk_end_ns - start_ns) / 1e9:.3f} s)"
+        )
+    if orphans:
+        parts.append(f"{orphans} messages without their channel record dropped")
+    expected = report.expected_messages
+    if report.finished and expected is not None and messages + orphans < expected:
+        parts.append(f"{expected - messages - orphans} of {expected} messages missing")
+    if not parts:
+        return None
+    span_s = (end_ns - start_ns) / 1e9
+    return f"{name}: " + "; ".join(parts) + f"; {messages} messages, {span_s:.3f} s of data"
+
+
+@dataclass(frozen=True)
+class Window:
+    """A [start_s, end_s) span of the log's time axis; None means open."""
+
+    start_s: float | None = None
+    end_s: float | None = None
+
+    @property
+    def everything(self) -> bool:
+        return self.start_s is None and self.end_s is None
+
+    def contains(self, t_s: float) -> bool:
+        return (self.start_s is None or t_s >= self.start_s) and (
+            self.end_s is None or t_s < self.end_s
+        )
+
+
+def _progress_bar(size_bytes: int) -> tuple[Callable[[int], None] | None, Callable[[], None]]:
+    """A rich progress bar on stderr for long logs, when stdout is a terminal."""
+    if size_bytes < PROGRESS_MIN_BYTES or not sys.stdout.isatty():
+        return None, lambda: None
+    from rich.console import Console
+    from rich.progress import BarColumn, DownloadColumn, Progress, TimeRemainingColumn
+
+    bar = Progress(
+        "reading",
+        BarColumn(),
+        DownloadColumn(),
+        TimeRemainingColumn(),
+        console=Console(stderr=True),
+        transient=True,
+    )
+    task = bar.add_task("log", total=size_bytes)
+    bar.start()
+    return (lambda pos: bar.update(task, completed=pos)), bar.stop
+
+
+def read_log(path: Path | str, *, topics: frozenset[str] | None = None) -> Log:
+    """Read every complete record of ``path``; keep the data of ``topics`` (None: all).
+
+    LogError when the file cannot be read, is not MCAP, is not a twip-hil log, or holds
+    no complete message.
+    """
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as error:
+        raise LogError(f"cannot read {path}: {error.strerror or error}") from None
+    report = ScanReport(size_bytes=len(data))
+    metadata: dict[str, dict[str, str]] = {}
+    schemas: dict[int, str] = {}
+    channels: dict[int, tuple[str, str]] = {}  # id -> (topic, schema name)
+    times: dict[str, list[int]] = {}
+    raw: dict[str, list[tuple[int, bytes]]] = {}
+    orphans = 0
+    start_ns, end_ns = None, None
+    progress, done = _progress_bar(len(data))
+    try:
+        for record in scan(data, report, progress):
+            if isinstance(record, Message):
+                channel = channels.get(record.channel_id)
+                if channel is None:
+                    orphans += 1
+                    continue
+                topic = channel[0]
+                times.setdefault(topic, []).append(record.log_time)
+                if topics is None or topic in topics:
+                    raw.setdefault(topic, []).append((record.log_time, record.data))
+                t = record.log_time
+                if start_ns is None or t < start_ns:
+                    start_ns = t
+                if end_ns is None or t > end_ns:
+                    end_ns = t
+            elif isinstance(record, Channel):
+                channels[record.id] = (record.topic, schemas.get(record.schema_id, ""))
+            elif isinstance(record, Schema):
+                schemas[record.id] = record.name
+            elif isinstance(record, Metadata):
+                metadata.setdefault(record.name, dict(record.metadata))
+    finally:
+        done()
+    if start_ns is None or end_ns is None:
+        what = "an unfinished log with no complete chunk" if not report.finished else "no messages"
+        raise LogError(f"{path.name}: {what}: nothing to replay")
+    if RUN_METADATA not in metadata and not any(t in times for t in RECOGNIZED_TOPICS):
+        raise LogError(f"{path.name}: not a twip-hil log (no {RUN_METADATA} metadata, no /control)")
+    return Log(
+        path=path,
+        report=report,
+        metadata=metadata,
+        schema_names={topic: schema for topic, schema in channels.values()},
+        times={topic: sorted(ts) for topic, ts in times.items()},
+        raw=raw,
+        start_ns=start_ns,
+        end_ns=end_ns,
+        orphans=orphans,
+    )

@@ -1,0 +1,181 @@
+"""``twip-hil recover``: turn an unfinished or damaged log into a finished, indexed one.
+
+Every record the salvaging reader can read is copied; the output is read back with the mcap
+library's own indexed reader before it is renamed into place.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+from mcap.reader import make_reader
+from mcap.records import Attachment, Channel, Header, Message, Metadata, Schema
+from mcap.writer import CompressionType, Writer
+
+from twip_hil.logread import LogError, ScanReport, loss_notice, scan
+from twip_hil.recorder import ACTIVE_SUFFIX, CHUNK_SIZE_BYTES
+
+RECOVERY_METADATA = "twip-hil.recovery"
+
+
+@dataclass
+class Recovery:
+    out: Path | None
+    messages: int
+    lost: bool
+    notice: str | None
+
+    @property
+    def exit_code(self) -> int:
+        """0: nothing lost, 3: records dropped, 1: nothing recovered."""
+        if self.out is None or self.messages == 0:
+            return 1
+        return 3 if self.lost else 0
+
+
+def default_recovery_path(path: Path) -> Path:
+    """x.mcap.active -> x.mcap; anything else -> x.recovered.mcap."""
+    if path.name.endswith(ACTIVE_SUFFIX):
+        return path.with_name(path.name.removesuffix(ACTIVE_SUFFIX))
+    return path.with_name(path.stem + ".recovered.mcap")
+
+
+def recover(path: Path, out: Path | None = None) -> Recovery:
+    """Copy every readable record of ``path`` into a finished, indexed log at ``out``.
+
+    The output is written beside its name, read back with the mcap library's own reader,
+    and only then renamed into place. LogError for bad usage (unreadable input, existing
+    output); a Recovery with out=None when nothing could be recovered.
+    """
+    out = out or default_recovery_path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as error:
+        raise LogError(f"cannot read {path}: {error.strerror or error}") from None
+    if out.exists() or out.resolve() == path.resolve():
+        raise LogError(f"{out} exists: choose another output with -o")
+    partial = out.with_name(out.name + ".partial")
+    report = ScanReport(size_bytes=len(data))
+    try:
+        copied = _copy_records(data, report, partial, path.name)
+    except LogError as error:
+        partial.unlink(missing_ok=True)
+        return Recovery(None, 0, True, f"{path.name}: {error}")
+    except OSError as error:
+        partial.unlink(missing_ok=True)
+        raise LogError(f"cannot write {partial}: {error.strerror or error}") from None
+    counts, orphans, start_ns, end_ns = copied
+    messages = sum(counts.values())
+    notice = loss_notice(path.name, report, orphans, messages, start_ns or 0, end_ns or 0)
+    if messages == 0:
+        partial.unlink(missing_ok=True)
+        return Recovery(None, 0, True, notice or f"{path.name}: no messages to recover")
+    try:
+        _read_back(partial, counts)
+    except LogError as error:
+        partial.unlink(missing_ok=True)
+        return Recovery(None, 0, True, str(error))
+    os.replace(partial, out)
+    return Recovery(out, messages, _lost(report, orphans, messages), notice)
+
+
+def _lost(report: ScanReport, orphans: int, messages: int) -> bool:
+    expected = report.expected_messages
+    return report.lost or orphans > 0 or (expected is not None and messages + orphans < expected)
+
+
+def _copy_records(
+    data: bytes, report: ScanReport, out: Path, source_name: str
+) -> tuple[dict[str, int], int, int | None, int | None]:
+    counts: dict[str, int] = {}
+    orphans = 0
+    start_ns: int | None = None
+    end_ns: int | None = None
+    schema_ids: dict[int, int] = {}
+    channel_ids: dict[int, tuple[int, str]] = {}
+    records = scan(data, report)
+    with out.open("wb") as fh:
+        writer = Writer(fh, chunk_size=CHUNK_SIZE_BYTES, compression=CompressionType.ZSTD)
+        first = next(records, None)  # reading the first record reads the header
+        header = report.header or Header(profile="", library="")
+        writer.start(profile=header.profile, library=header.library)
+        for record in itertools.chain([first] if first is not None else [], records):
+            if isinstance(record, Message):
+                channel = channel_ids.get(record.channel_id)
+                if channel is None:
+                    orphans += 1
+                    continue
+                writer.add_message(
+                    channel[0], record.log_time, record.data, record.publish_time, record.sequence
+                )
+                counts[channel[1]] = counts.get(channel[1], 0) + 1
+                start_ns = record.log_time if start_ns is None else min(start_ns, record.log_time)
+                end_ns = record.log_time if end_ns is None else max(end_ns, record.log_time)
+            elif isinstance(record, Schema) and record.id not in schema_ids:
+                schema_ids[record.id] = writer.register_schema(
+                    record.name, record.encoding, record.data
+                )
+            elif isinstance(record, Channel) and record.id not in channel_ids:
+                new_id = writer.register_channel(
+                    record.topic,
+                    record.message_encoding,
+                    schema_ids.get(record.schema_id, 0),
+                    dict(record.metadata),
+                )
+                channel_ids[record.id] = (new_id, record.topic)
+            elif isinstance(record, Metadata):
+                writer.add_metadata(record.name, dict(record.metadata))
+            elif isinstance(record, Attachment):
+                writer.add_attachment(
+                    record.create_time, record.log_time, record.name, record.media_type, record.data
+                )
+        writer.add_metadata(
+            RECOVERY_METADATA,
+            {
+                "source": source_name,
+                "messages": str(sum(counts.values())),
+                "source_finished": str(report.finished).lower(),
+                "records_dropped": str(_lost(report, orphans, sum(counts.values()))).lower(),
+            },
+        )
+        writer.finish()
+    return counts, orphans, start_ns, end_ns
+
+
+def _read_back(path: Path, expected: dict[str, int]) -> None:
+    """Re-validate with the mcap library's indexed reader: summary, CRCs, every message."""
+    try:
+        with path.open("rb") as fh:
+            reader = make_reader(fh, validate_crcs=True)
+            summary = reader.get_summary()
+            counts: dict[str, int] = {}
+            for _, channel, _ in reader.iter_messages(log_time_order=False):
+                counts[channel.topic] = counts.get(channel.topic, 0) + 1
+            list(reader.iter_metadata())
+    except Exception as error:  # whatever the reader objects to, the output is not valid
+        raise LogError(f"the recovered log does not read back: {error}") from None
+    if summary is None or summary.statistics is None:
+        raise LogError("the recovered log has no summary section")
+    if counts != expected or summary.statistics.message_count != sum(expected.values()):
+        raise LogError("the recovered log does not read back with the messages written")
+
+
+def recover_command(path: Path, out: Path | None = None) -> int:
+    """``twip-hil recover``: 0 nothing lost, 3 records dropped, 1 nothing recovered, 2 usage."""
+    try:
+        result = recover(path, out)
+    except LogError as error:
+        print(f"twip-hil recover: {error}", file=sys.stderr)
+        return 2
+    if result.out is None:
+        print(f"twip-hil recover: nothing could be recovered: {result.notice}", file=sys.stderr)
+        return result.exit_code
+    if result.notice:
+        print(result.notice, file=sys.stderr)
+    lost = "records were dropped" if result.lost else "nothing lost"
+    print(f"recovered {result.messages} messages to {result.out} ({lost})")
+    return result.exit_code
