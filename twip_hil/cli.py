@@ -358,5 +358,76 @@ def run(
         raise _fail("run", result.reason, 1)
 
 
+@app.command()
+def replay(
+    log: Annotated[Path, typer.Argument(help="An MCAP log (or an unfinished .mcap.active).")],
+    verify: Annotated[
+        bool,
+        typer.Option(
+            "--verify", help="Re-run the controller on the logged inputs; exit 1 on a mismatch."
+        ),
+    ] = False,
+    json_out: Annotated[
+        bool, typer.Option("--json", help="Print the run summary as JSON.")
+    ] = False,
+    csv_dir: Annotated[
+        Path | None, typer.Option("--csv", help="Write one CSV per topic into this directory.")
+    ] = None,
+    plot: Annotated[
+        Path | None, typer.Option("--plot", help="Draw the paper's panels to this image.")
+    ] = None,
+    start: Annotated[
+        float | None, typer.Option("--start", help="Window start, seconds from the log start.")
+    ] = None,
+    end: Annotated[
+        float | None, typer.Option("--end", help="Window end, seconds from the log start.")
+    ] = None,
+    weights: Annotated[
+        str | None,
+        typer.Option(
+            "--weights",
+            metavar="K=V,...",
+            help="Counterfactual: the torque these H-infinity weights would have asked.",
+        ),
+    ] = None,
+    controller: Annotated[
+        str | None,
+        typer.Option(
+            "--controller", help="Counterfactual: the torque hinf or lqr would have asked."
+        ),
+    ] = None,
+) -> None:
+    """Summarize, verify, export or plot a recorded run, from the log alone."""
+    from twip_hil.replay import replay_command
+
+    raise typer.Exit(
+        replay_command(
+            log,
+            check=verify,
+            as_json=json_out,
+            csv_dir=csv_dir,
+            plot_path=plot,
+            start_s=start,
+            end_s=end,
+            weights=weights,
+            controller=controller,
+        )
+    )
+
+
+@app.command()
+def recover(
+    log: Annotated[Path, typer.Argument(help="An unfinished (.active) or truncated MCAP log.")],
+    out: Annotated[
+        Path | None,
+        typer.Option("-o", "--out", help="Output (default: NAME.mcap for NAME.mcap.active)."),
+    ] = None,
+) -> None:
+    """Salvage a log into a finished one: exit 0 nothing lost, 3 records dropped, 1 nothing."""
+    from twip_hil.recover import recover_command
+
+    raise typer.Exit(recover_command(log, out))
+
+
 def main() -> None:
     app()
