@@ -413,7 +413,8 @@ def encode_frame(command: int, words: Sequence[int]) -> bytes:
 # Quantization (device role): round to nearest, saturate vectors at int16, wrap angles
 
 
-def _count(value: float, per_count: float) -> int:
+def quantize(value: float, per_count: float) -> int:
+    """The int16 word for ``value``: round to nearest, saturate at -32768..32767."""
     x = value / per_count
     if x != x:
         raise Gx1Error(f"cannot quantize {value!r}")
@@ -429,7 +430,7 @@ def _angle_count(rad: float) -> int:
 def _counts3(values: Sequence[float], per_count: float) -> list[int]:
     if len(values) != 3:
         raise Gx1Error(f"expected 3 components, got {len(values)}")
-    return [_count(v, per_count) for v in values]
+    return [quantize(v, per_count) for v in values]
 
 
 def _uint16(value: int, name: str) -> int:
@@ -446,7 +447,7 @@ def _int16(value: int, name: str) -> int:
 
 def temperature_count(temperature_C: float) -> int:
     """Raw temperature word for a temperature: inverse of ((raw * 5/65536) - 0.5) * 100."""
-    return _count(temperature_C / 100.0 + 0.5, 5.0 / 65536.0)
+    return quantize(temperature_C / 100.0 + 0.5, 5.0 / 65536.0)
 
 
 def encode_reply(reply: Reply, gains: GainScales = DEFAULT_GAINS) -> bytes:
@@ -497,7 +498,7 @@ def _enc_raw(r: RawSensorBits, g: GainScales) -> bytes:
 def _quat_words(q: Sequence[float]) -> list[int]:
     if len(q) != 4:
         raise Gx1Error(f"a quaternion has 4 components, got {len(q)}")
-    return [_count(v, UNIT_PER_COUNT) for v in q]
+    return [quantize(v, UNIT_PER_COUNT) for v in q]
 
 
 def _enc_quaternion(r: Quaternion, g: GainScales) -> bytes:
@@ -518,7 +519,7 @@ def _enc_matrix(r: OrientationMatrix, g: GainScales) -> bytes:
         raise Gx1Error(f"matrices come from 0x0A or 0x0B, not {r.command!r}")
     if len(r.m) != 3 or any(len(row) != 3 for row in r.m):
         raise Gx1Error("an orientation matrix is 3 x 3")
-    words = [_count(r.m[i][j], UNIT_PER_COUNT) for j in range(3) for i in range(3)]
+    words = [quantize(r.m[i][j], UNIT_PER_COUNT) for j in range(3) for i in range(3)]
     return encode_frame(r.command, [*words, _uint16(r.timer_ticks, "timer_ticks")])
 
 
