@@ -1,11 +1,14 @@
 import dataclasses
 import json
 import math
+import re
 import sys
 
 import pytest
 from mcap.reader import make_reader
+from typer.testing import CliRunner
 
+from twip_hil.cli import app
 from twip_hil.controller import HInfController, LqrController
 from twip_hil.model import TwipParams
 from twip_hil.plot import PlotUnavailable, check_target, plot_panels
@@ -242,3 +245,84 @@ def test_plot_without_matplotlib_says_how_to_install(monkeypatch, tmp_path):
     with pytest.raises(PlotUnavailable):
         plot_panels(tmp_path / "x.png", [0.0], [0.0], [0.0], [0.0], [0.0])
 
+
+runner = CliRunner()
+
+
+def test_sim_command_prints_the_contract_summary(tmp_path):
+    log = tmp_path / "fig3.mcap"
+    result = runner.invoke(app, ["sim", "--json", "--log", str(log)])
+    assert result.exit_code == 0, result.output
+    summary = json.loads(result.stdout)
+    assert set(summary) == {
+        "duration_s",
+        "cycles",
+        "rate_hz",
+        "period_us",
+        "overruns",
+        "theta_deg",
+        "settling_time_s",
+        "tau_Nm",
+        "phi_dot_final_rad_s",
+        "channels",
+        "serial_errors",
+        "faults",
+    }
+    assert summary["cycles"] == 1000 and summary["rate_hz"] == 100.0
+    assert summary["period_us"]["max"] == 10000.0
+    assert summary["theta_deg"]["initial"] == pytest.approx(76.0)
+    assert 2.0 < summary["settling_time_s"] < 5.0
+    assert summary["tau_Nm"]["max_abs"] == 8.0 and summary["tau_Nm"]["saturated_fraction"] > 0
+    assert summary["faults"] == []
+    assert log.exists()
+
+
+def test_sim_command_default_log_readable_summary_and_plot(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    args = ["sim", "--theta0", "20", "--duration", "2", "--push", "1:3:0.1", "--plot", "p.png"]
+    first = runner.invoke(app, args)
+    second = runner.invoke(app, args)
+    assert first.exit_code == 0 and second.exit_code == 0, first.output + second.output
+    assert "logs/run-" in first.stdout and "settling" in first.stdout  # replay's readable report
+    logs = sorted(p.name for p in (tmp_path / "logs").iterdir())
+    assert len(logs) == 2 and all(re.fullmatch(r"run-\d{8}-\d{6}(-\d+)?\.mcap", n) for n in logs)
+    assert (tmp_path / "p.png").read_bytes()[:4] == b"\x89PNG"
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--push", "5:10"], "--push '5:10': expected T:TORQUE:DURATION"),
+        (["--scenario", "fig9"], "unknown scenario 'fig9'"),
+        (["--controller", "pid"], "unknown controller 'pid'"),
+        (["--rate", "-5"], "rate must be a positive"),
+        (["--plot", "out.txt"], "cannot plot to 'out.txt'"),
+    ],
+)
+def test_sim_command_rejects_bad_usage_in_one_line(tmp_path, args, message):
+    result = runner.invoke(app, ["sim", "--log", str(tmp_path / "x.mcap"), *args])
+    assert result.exit_code == 2
+    (line,) = result.stderr.strip().splitlines()
+    assert line.startswith(f"twip-hil sim: {message}")
+    assert not (tmp_path / "x.mcap").exists()
+
+
+def test_sim_command_refuses_to_overwrite_a_log(tmp_path):
+    log = tmp_path / "x.mcap"
+    log.write_bytes(b"keep")
+    result = runner.invoke(app, ["sim", "--log", str(log)])
+    assert result.exit_code == 2 and "exists" in result.stderr
+    assert log.read_bytes() == b"keep"
+
+
+def test_sim_command_exits_1_on_a_fall(tmp_path):
+    log = tmp_path / "fall.mcap"
+    result = runner.invoke(app, ["sim", "--json", "--log", str(log), "--push", "0:30:0.5"])
+    assert result.exit_code == 1
+    assert result.stderr.strip() == (
+        "twip-hil sim: fault at t = 0.23 s: tilt beyond 100 degrees: the robot fell"
+    )
+    summary = json.loads(result.stdout)
+    assert summary["faults"] == [
+        {"t_s": pytest.approx(0.23), "message": "tilt beyond 100 degrees: the robot fell"}
+    ]
