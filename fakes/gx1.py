@@ -13,7 +13,10 @@ time it is answered. Continuous mode sends the ack, then one frame per cycle, ne
 the same cycle, one after the other on the line (so never faster than the wire either). On
 a real-time clock a late device skips the cycles it missed; on a simulated clock it samples
 the plant at each cycle as the clock advances and, when it wakes, sends the frames of every
-cycle that has passed (spaced by at least their wire time in simulated time).
+cycle that has passed (spaced by at least their wire time in simulated time). The plant is
+sampled exactly at each cycle when the IMU is started before the world (its clock subscription
+then runs first and advances the world to each cycle's time); started after, the cycles passed
+in one clock advance all see the plant as at the end of that advance.
 
 Choices where the sources say nothing (specs/gx1.md marks them UNCONFIRMED): the stop command
 ``10 00 00`` gets no reply (``ack_stop=True`` sends ``10 00 00 TT CS``); EEPROM writes are
@@ -382,7 +385,7 @@ class EmulatedGx1:
             case gx1.SetContinuous(streamed):
                 self._streamed = Command(streamed)
                 self._last_frame_cycle = k  # the first frame comes with the next cycle
-                self._wire_free_s = now + (7 + gx1.REPLY_LENGTH[self._streamed]) * self._byte_s
+                self._wire_free_s = now + gx1.REPLY_LENGTH[Command.CONTINUOUS] * self._byte_s
                 return gx1.encode_reply(gx1.ContinuousAck(streamed, ticks))
             case gx1.InitHardIron():
                 counts = self._mag_counts(self._sample(k))
