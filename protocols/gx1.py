@@ -1128,6 +1128,8 @@ class ReplyParser:
         self._sent = CommandParser()
         self._headers: dict[int, int] = {}
         self._single: int | None = None
+        self._stream_only: int | None = None  # the streamed header, if no awaited reply has it
+        self._stream_decoder: _Decoder | None = None
         self.bad_checksums = 0
         self.skipped_bytes = 0
         self.missed_replies = 0
@@ -1209,6 +1211,10 @@ class ReplyParser:
                 headers[c] = REPLY_LENGTH[c]
         self._headers = headers
         self._single = next(iter(headers)) if len(headers) == 1 else None
+        awaited = {e.command for e in self._expected}
+        streamed = self._streaming
+        self._stream_only = streamed if streamed is not None and streamed not in awaited else None
+        self._stream_decoder = None if streamed is None else _DECODERS[streamed]
 
     def feed(self, data: bytes | bytearray) -> list[Reply]:
         buf = self._buf
@@ -1250,6 +1256,8 @@ class ReplyParser:
 
     def _decode(self, header: int, buf: bytearray, pos: int) -> Reply | None:
         """Decode a candidate frame; settle the FIFO and the draining stream if it checks."""
+        if header == self._stream_only:  # the hot path: a frame of the stream
+            return self._stream_decoder(buf, pos, self._scale, None)
         expected = self._expected
         for i, e in enumerate(expected):
             if e.command == header:
