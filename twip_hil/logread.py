@@ -8,6 +8,7 @@ from the log start, the earliest message's log_time.
 
 from __future__ import annotations
 
+import base64
 import bisect
 import io
 import json
@@ -156,7 +157,7 @@ class Log:
     metadata: dict[str, dict[str, str]]
     schema_names: dict[str, str]  # topic -> schema name
     times: dict[str, list[int]]  # topic -> log_time_ns of every message read, sorted
-    raw: dict[str, list[tuple[int, bytes]]]  # kept topics: (log_time_ns, data) in file order
+    raw: dict[str, list[tuple[int, int, bytes]]]  # kept topics: (log_time_ns, n-th in file, data)
     start_ns: int
     end_ns: int
     orphans: int = 0  # messages whose channel record was lost
@@ -181,6 +182,33 @@ class Log:
             hi = bisect.bisect_left(times, self.start_ns + window.end_s * 1e9)
         return [self.t_s(t) for t in times[lo:hi]]
 
+    def ordered(self, topic: str) -> list[tuple[int, float, dict[str, Any]]]:
+        """(n-th message in the file, t_s, decoded JSON) of a kept topic, in file order."""
+        out = []
+        for t_ns, n, data in self.raw.get(topic, ()):
+            try:
+                message = json.loads(data)
+            except ValueError:
+                continue
+            if isinstance(message, dict):
+                out.append((n, self.t_s(t_ns), message))
+        return out
+
+    def serial(self, role: str) -> list[tuple[int, str, float, bytes]]:
+        """(n-th message in the file, "tx"/"rx", t_s, bytes) of a port's traffic, in file order."""
+        chunks = [
+            (n, direction, t, message)
+            for direction in ("tx", "rx")
+            for n, t, message in self.ordered(f"/serial/{role}/{direction}")
+        ]
+        out = []
+        for n, direction, t, message in sorted(chunks, key=lambda c: c[0]):
+            try:
+                out.append((n, direction, t, base64.b64decode(message["data"], validate=True)))
+            except (ValueError, KeyError, TypeError):
+                self.undecodable += 1
+        return out
+
     @property
     def span_s(self) -> float:
         return (self.end_ns - self.start_ns) / 1e9
@@ -193,7 +221,7 @@ class Log:
         decoded = self._decoded.get(topic)
         if decoded is None:
             decoded = []
-            for log_time_ns, data in sorted(self.raw.get(topic, ()), key=lambda m: m[0]):
+            for log_time_ns, _, data in sorted(self.raw.get(topic, ())):
                 try:
                     message = json.loads(data)
                 except ValueError:
@@ -294,13 +322,14 @@ def read_log(path: Path | str, *, topics: frozenset[str] | None = None) -> Log:
     schemas: dict[int, str] = {}
     channels: dict[int, tuple[str, str]] = {}  # id -> (topic, schema name)
     times: dict[str, list[int]] = {}
-    raw: dict[str, list[tuple[int, bytes]]] = {}
-    orphans = 0
+    raw: dict[str, list[tuple[int, int, bytes]]] = {}
+    orphans = ordinal = 0
     start_ns, end_ns = None, None
     progress, done = _progress_bar(len(data))
     try:
         for record in scan(data, report, progress):
             if isinstance(record, Message):
+                ordinal += 1
                 channel = channels.get(record.channel_id)
                 if channel is None:
                     orphans += 1
@@ -308,7 +337,7 @@ def read_log(path: Path | str, *, topics: frozenset[str] | None = None) -> Log:
                 topic = channel[0]
                 times.setdefault(topic, []).append(record.log_time)
                 if topics is None or topic in topics:
-                    raw.setdefault(topic, []).append((record.log_time, record.data))
+                    raw.setdefault(topic, []).append((record.log_time, ordinal, record.data))
                 t = record.log_time
                 if start_ns is None or t < start_ns:
                     start_ns = t
