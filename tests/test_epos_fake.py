@@ -1,0 +1,253 @@
+"""The emulated EPOS 24/5 over real pty pairs, with pyserial as the client: raw worked frames,
+the handshake byte by byte, wire pacing, and current mode end to end against a running world."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+import serial
+
+from fakes.epos import EmulatedEposPort, EposDrive
+from fakes.ports import Line
+from fakes.world import World
+from protocols import epos
+from protocols.epos import Controlword, HostTransaction, ReadObject, ReadObjectResponse
+from twip_hil.clock import RealClock
+
+pytestmark = pytest.mark.timeout(20)
+
+BAUD = 115200
+WHEEL_NM_PER_MA = 0.0139 * 66 * 0.70 / 1000
+WRITE_OK = bytes.fromhex("00 01 00 00 00 00 51 AA")  # the worked WriteObject response
+
+
+def hold(state, tau_Nm, tau_push_Nm, dt_s):
+    return state
+
+
+class Bench:
+    """A real-time world with a left and a right drive, on two lines or one gateway line."""
+
+    def __init__(self, *, gateway: bool) -> None:
+        self.clock = RealClock()
+        self.world = World(hold, self.clock, (0.0, 0.0, 0.0, 0.0))
+        self.left = EposDrive(self.world, self.clock, node_id=1, polarity=1)
+        self.right = EposDrive(self.world, self.clock, node_id=2, polarity=-1)
+        self.world.add_actuator(self.left)
+        self.world.add_actuator(self.right)
+        groups = [{1: self.left, 2: self.right}] if gateway else [{1: self.left}, {2: self.right}]
+        self.lines = [Line(baud=BAUD, clock=self.clock) for _ in groups]
+        self.ports = [
+            EmulatedEposPort(ln, g, self.clock) for ln, g in zip(self.lines, groups, strict=True)
+        ]
+        self.hosts = [serial.Serial(ln.slave_path, BAUD, timeout=1.0) for ln in self.lines]
+        self.world.start()
+        for port in self.ports:
+            port.start()
+
+    def close(self) -> None:
+        for port in self.ports:
+            port.stop()
+        self.world.stop()
+        for host, line in zip(self.hosts, self.lines, strict=True):
+            host.close()
+            line.close()
+
+
+@pytest.fixture
+def bench():
+    made = []
+
+    def make(*, gateway: bool = False) -> Bench:
+        made.append(Bench(gateway=gateway))
+        return made[-1]
+
+    yield make
+    for b in made:
+        b.close()
+    for b in made:
+        assert all(port.error is None for port in b.ports)
+
+
+def transact(host: serial.Serial, request, timeout_s: float = 0.5):
+    """Run one transaction the way a host driver does: bytes read, the clock, bytes written."""
+    tx = HostTransaction(request, timeout_s=timeout_s)
+    host.write(tx.start(time.monotonic()))
+    while not tx.done:
+        host.timeout = max(0.0, min(0.05, tx.deadline - time.monotonic()))
+        data = host.read(max(1, host.in_waiting))
+        out = tx.receive_data(data, time.monotonic())
+        if out:
+            host.write(out)
+    return tx.outcome
+
+
+def handshake(host: serial.Serial, frame: bytes) -> bytes:
+    """Step through the handshake byte by byte; return the response frame."""
+    host.write(frame[:1])
+    assert host.read(1) == b"O"  # ready-ack
+    host.write(frame[1:])
+    assert host.read(2) == b"O\x00"  # end-ack, response opcode
+    host.write(b"O")
+    len_m1 = host.read(1)
+    rest = host.read(2 * len_m1[0] + 4)
+    host.write(b"O")
+    return b"\x00" + len_m1 + rest
+
+
+def silent(host: serial.Serial, wait_s: float = 0.1) -> bool:
+    host.timeout = wait_s
+    return host.read(1) == b""
+
+
+@pytest.mark.parametrize(
+    "request_hex",
+    [
+        "11 03 40 60 00 00 06 00 00 00 63 34",
+        "11 03 40 60 00 00 0F 00 00 00 F2 AA",
+        "11 03 40 60 00 00 80 00 00 00 99 BD",
+        "11 03 60 60 00 00 FD 00 00 00 36 49",
+        "11 03 30 20 00 00 F4 01 00 00 54 BD",
+        "11 03 30 20 00 00 0C FE FF FF 0B A1",
+    ],
+)
+def test_worked_write_frames_get_the_worked_reply(bench, request_hex):
+    host = bench().hosts[0]
+    assert handshake(host, bytes.fromhex(request_hex)) == WRITE_OK
+    assert silent(host)
+
+
+def test_worked_read_frames(bench):
+    b = bench(gateway=True)
+    host = b.hosts[0]
+    assert handshake(host, bytes.fromhex("11 03 30 20 00 00 0C FE FF FF 0B A1")) == WRITE_OK
+    read_2030 = ReadObject(0x2030, 0, 0)
+    frame = epos.parse_frame(handshake(host, read_2030.encode()))
+    assert read_2030.decode_response(frame).value(epos.DataType.INTEGER16) == -500
+    status = handshake(host, bytes.fromhex("10 01 41 60 00 00 9A C3"))
+    assert status == ReadObjectResponse(0, bytes.fromhex("40010000")).encode()
+    version = handshake(host, bytes.fromhex("10 01 03 20 01 02 88 A8"))  # node 2, 0x2003-01
+    assert epos.parse_frame(version).data == bytes.fromhex("00000000 33200000")
+    velocity = handshake(host, bytes.fromhex("10 01 6C 60 00 01 3C 34"))
+    assert velocity == ReadObjectResponse(0).encode()  # the wheels stand still
+    missing = handshake(host, ReadObject(0x1234, 0, 0).encode())
+    assert missing == bytes.fromhex("00 03 00 00 02 06 00 00 00 00 26 E4")  # worked error frame
+
+
+def test_worked_nmt_frame_gets_only_acks(bench):
+    b = bench()
+    host = b.hosts[0]
+    host.write(bytes.fromhex("0E"))
+    assert host.read(1) == b"O"
+    host.write(bytes.fromhex("01 00 00 01 00 D3 3A"))
+    assert host.read(1) == b"O"
+    assert silent(host)
+    assert transact(host, epos.STATUSWORD.read(0)).data == bytes.fromhex("40030000")  # remote
+
+
+def test_bad_crc_gets_f_and_no_response(bench):
+    host = bench().hosts[0]
+    frame = bytearray(ReadObject(0x6041, 0, 0).encode())
+    frame[-2] ^= 0x01
+    host.write(frame[:1])
+    assert host.read(1) == b"O"
+    host.write(frame[1:])
+    assert host.read(1) == b"F"
+    assert silent(host, 0.2)
+    assert transact(host, epos.STATUSWORD.read(0)).ok  # and the drive serves the next one
+
+
+def test_frame_timeout_drops_a_partial_frame(bench):
+    host = bench().hosts[0]
+    frame = ReadObject(0x6041, 0, 0).encode()
+    host.write(frame[:4])
+    assert host.read(1) == b"O"
+    assert silent(host, 0.6)  # longer than the default 500 ms of 0x2005
+    # had the partial frame been kept, 0x10 would complete it as data
+    assert handshake(host, frame) == ReadObjectResponse(0, bytes.fromhex("40010000")).encode()
+
+
+def test_unknown_opcode_gets_illegal_command(bench):
+    host = bench().hosts[0]
+    reply = handshake(host, epos.encode_frame(0x55, bytes(2)))
+    assert epos.parse_frame(reply).data == bytes.fromhex("BF FF 00 0F")
+
+
+def test_pipelined_request_and_ack(bench):
+    host = bench().hosts[0]
+    host.write(ReadObject(0x6041, 0, 0).encode() + b"O")
+    expected = b"OO" + ReadObjectResponse(0, bytes.fromhex("40010000")).encode()
+    assert host.read(len(expected)) == expected
+    host.write(b"O")
+    assert silent(host)
+    assert transact(host, epos.STATUSWORD.read(0)).ok
+
+
+def test_transactions_take_their_wire_time(bench):
+    host = bench().hosts[0]
+    transact(host, epos.VELOCITY_ACTUAL.read(0))
+    n = 10
+    start = time.monotonic()
+    for _ in range(n):
+        assert transact(host, epos.VELOCITY_ACTUAL.read(0)).ok
+    elapsed = time.monotonic() - start
+    # 24 bytes per transaction at 10 bits each; the last end-ack is not waited for
+    assert elapsed >= (24 * n - 1) * 10 / BAUD
+
+
+def enable(host, node_id=0):
+    for entry, value in (
+        (epos.MODES_OF_OPERATION, epos.OperationMode.CURRENT),
+        (epos.CONTROLWORD, Controlword.SHUTDOWN),
+        (epos.CONTROLWORD, Controlword.ENABLE_OPERATION),
+    ):
+        assert transact(host, entry.write(value, node_id)).ok
+    status = transact(host, epos.STATUSWORD.read(node_id)).value(epos.DataType.UNSIGNED16)
+    assert epos.decode_statusword(status) is epos.DriveState.OPERATION_ENABLED
+
+
+def current_actual_mA(host, node_id=0):
+    return transact(host, epos.CURRENT_ACTUAL.read(node_id)).value(epos.DataType.INTEGER16)
+
+
+def test_current_mode_end_to_end(bench):
+    b = bench()
+    left, right = b.hosts
+    enable(left)
+    assert transact(left, epos.CURRENT_SETTING.write(300, 0)).ok
+    time.sleep(0.03)
+    assert current_actual_mA(left) == 300
+    assert (
+        transact(left, epos.CURRENT_ACTUAL_AVERAGED.read(0)).value(epos.DataType.INTEGER16) == 300
+    )
+    assert b.world.snapshot().tau_Nm == pytest.approx(300 * WHEEL_NM_PER_MA, rel=1e-6)
+    # the right drive is mirrored: the same current gives the opposite torque
+    enable(right)
+    assert transact(right, epos.CURRENT_SETTING.write(300, 0)).ok
+    assert transact(left, epos.CURRENT_SETTING.write(0, 0)).ok
+    time.sleep(0.03)
+    assert current_actual_mA(right) == 300 and current_actual_mA(left) == 0
+    assert b.world.snapshot().tau_Nm == pytest.approx(-300 * WHEEL_NM_PER_MA, rel=1e-6)
+
+
+def test_gateway_serves_both_nodes(bench):
+    b = bench(gateway=True)
+    host = b.hosts[0]
+    enable(host, 2)
+    assert transact(host, epos.CURRENT_SETTING.write(300, 2)).ok
+    time.sleep(0.03)
+    assert current_actual_mA(host, 2) == 300
+    assert current_actual_mA(host, 1) == 0
+    assert b.world.snapshot().tau_Nm == pytest.approx(-300 * WHEEL_NM_PER_MA, rel=1e-6)
+    absent = transact(host, epos.STATUSWORD.read(3))
+    assert absent.error_code == epos.AbortCode.WRONG_NODE_ID
+
+
+def test_stop_joins_and_the_line_goes_quiet(bench):
+    b = bench()
+    port, host = b.ports[0], b.hosts[0]
+    port.stop()
+    port.stop()  # idempotent
+    host.write(b"\x10")
+    assert silent(host, 0.1)
