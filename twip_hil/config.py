@@ -68,7 +68,12 @@ class ImuConfig:
 
 @dataclass(frozen=True)
 class DrivesConfig:
-    """The two EPOS lines (or one gateway line reaching both by node id)."""
+    """The two EPOS lines (or one gateway line reaching both by node id).
+
+    ``timeout_s`` bounds each handshake step while setting up (maxon's 500 ms);
+    ``cycle_timeout_s`` bounds it inside the real-time loop, where waiting half a second on
+    a silent drive would leave the other one driving a falling robot.
+    """
 
     left_port: str | None = None
     right_port: str | None = None
@@ -80,6 +85,7 @@ class DrivesConfig:
     right_polarity: int = -1
     retries: int = 2
     timeout_s: float = 0.5
+    cycle_timeout_s: float = 0.05
     status_every: int = 10
 
     def validate(self) -> None:
@@ -90,6 +96,7 @@ class DrivesConfig:
             _choice("drives", key, getattr(self, key), (1, -1))
         _choice("drives", "retries", self.retries, range(11))
         _positive("drives", "timeout_s", self.timeout_s)
+        _positive("drives", "cycle_timeout_s", self.cycle_timeout_s)
         _positive("drives", "status_every", self.status_every)
         if self.gateway_port and (self.left_port or self.right_port):
             raise ConfigError("drives: give either gateway_port or left_port/right_port, not both")

@@ -75,6 +75,16 @@ def _wait_readable(fds: list[int], timeout_s: float) -> list[int]:
     return readable
 
 
+def drain(port: Port, role: str, *, quiet_s: float, limit_s: float) -> None:
+    """Discard input until the line has been quiet for ``quiet_s`` (at most ``limit_s``):
+    the tail of a stream being stopped, or a late answer to a transaction given up."""
+    end = time.monotonic() + limit_s
+    while time.monotonic() < end:
+        if not _wait_readable([port.fileno()], quiet_s):
+            return
+        _read_available(port, role)
+
+
 def _read_available(port: Port, role: str) -> bytes:
     try:
         return port.read(READ_CHUNK)
@@ -158,17 +168,9 @@ class Gx1Imu:
                 raise DeviceError(f"imu: no answer to {what} within {self._timeout_s} s ({hint})")
             _wait_readable([self.port.fileno()], left)
 
-    def _drain(self, quiet_s: float = 0.03, limit_s: float = 0.5) -> None:
-        """Discard bytes until the line has been quiet for ``quiet_s`` (a stream stopping)."""
-        end = time.monotonic() + limit_s
-        while time.monotonic() < end:
-            if not _wait_readable([self.port.fileno()], quiet_s):
-                return
-            _read_available(self.port, self.role)
-
     def setup(self) -> ImuInfo:
         self._send(gx1.encode_stop_continuous())
-        self._drain()
+        drain(self.port, self.role, quiet_s=0.03, limit_s=0.5)
         self._parser = gx1.ReplyParser()
         firmware = self._request(
             gx1.encode_command(gx1.Command.FIRMWARE_VERSION),
@@ -290,6 +292,10 @@ class EposLine:
     def busy(self) -> bool:
         return self._current is not None or bool(self._queue)
 
+    def __len__(self) -> int:
+        """Transactions not yet settled."""
+        return len(self._queue) + (self._current is not None)
+
     @property
     def deadline(self) -> float | None:
         return self._tx.deadline if self._tx is not None else None
@@ -331,9 +337,9 @@ class EposLine:
             if self.on_error is not None:
                 self.on_error(self.role, f"{_describe(pending.request)}: {outcome}")
             if len(pending.failures) <= self.retries:
-                with contextlib.suppress(serial.SerialException, OSError):
-                    self.port.reset_input_buffer()
-                self._begin(now)
+                # A late answer to the try given up must not be read as the retry's.
+                drain(self.port, self.role, quiet_s=0.002, limit_s=self._timeout_s)
+                self._begin(time.monotonic())
                 return
         pending.outcome = outcome
         self._current = None
@@ -383,15 +389,19 @@ class Exchange:
         samples, self.imu_samples = self.imu_samples, []
         return samples
 
-    def run(self, timeout_s: float, *, until_imu_reply: bool = False) -> None:
-        """Run every queued transaction to its end, or until ``timeout_s`` (real) has passed.
+    def run(self, step_timeout_s: float, *, until_imu_reply: bool = False) -> None:
+        """Run every queued transaction to its end, each handshake step bounded by
+        ``step_timeout_s`` (real time), each transaction tried ``retries + 1`` times.
 
         ``until_imu_reply`` also waits for the IMU's outstanding poll replies (needed on a
         simulated clock, where the answer must come before time moves on).
         """
         now = time.monotonic()
+        tries = 1 + max(line.retries for line in self.lines)
+        queued = max(len(line) for line in self.lines)
+        timeout_s = step_timeout_s * 4 * tries * max(queued, 1)
         end = now + timeout_s
-        step_timeout = min(timeout_s, epos.DEFAULT_TIMEOUT_S)
+        step_timeout = step_timeout_s
         for line in self.lines:
             line.start(now, step_timeout)
         imu = self.imu
@@ -423,7 +433,7 @@ class Exchange:
     def call(self, line: EposLine, request: epos.Request, timeout_s: float) -> epos.Response:
         """One blocking transaction; a line failure or an abort code is a ``DeviceError``."""
         pending = line.submit(request)
-        self.run(timeout_s * (line.retries + 1))
+        self.run(timeout_s)
         outcome = pending.outcome
         if isinstance(outcome, epos.TransactionFailure) or outcome is None:
             tries = len(pending.failures)

@@ -198,7 +198,8 @@ class Runner:
         status_every = self.config.drives.status_every
         poll_mode = r.imu.mode == "poll"
         wait_reply = poll_mode and clock.simulated
-        io_budget_s = max(2.0 * period, 0.02)
+        d = self.config.drives
+        step_timeout_s = d.timeout_s if clock.simulated else d.cycle_timeout_s
 
         phi_dot = self._initial_wheel_speed()
         t0 = clock.now()
@@ -244,7 +245,7 @@ class Runner:
             if poll_mode and r.imu.polls_outstanding == 0:
                 r.imu.poll()
             i0 = time.perf_counter()
-            r.exchange.run(io_budget_s, until_imu_reply=wait_reply)
+            r.exchange.run(step_timeout_s, until_imu_reply=wait_reply)
             io_us = (time.perf_counter() - i0) * 1e6
 
             rpms = []
@@ -316,7 +317,7 @@ class Runner:
     def _initial_wheel_speed(self) -> float:
         r = self.robot
         queued = [d.queue_cycle(None, False) for d in (r.left, r.right)]
-        r.exchange.run(max(2.0 * self.period_s, 0.05))
+        r.exchange.run(self.config.drives.timeout_s)
         rpms = [self._settle(d, q)[0] for d, q in zip((r.left, r.right), queued, strict=True)]
         return wheel_speed_rad_s((rpms[0], rpms[1]), self.controller.params, self._polarities)
 
