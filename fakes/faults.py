@@ -1,34 +1,39 @@
-"""Fault injection for the emulated robot: the ``--fault SPEC`` grammar.
+"""Fault injection for the emulated robot: the --fault SPEC grammar.
 
-A spec names one device and what goes wrong with it::
+A spec names one device and what goes wrong with it:
 
-    SPEC  := ROLE ":" ITEM ("," ITEM)*
-    ROLE  := imu | left | right | drives
-    ITEM  := KEY "=" VALUE  |  EVENT "@" TIME  |  EVENT "=" TIME  |  "fault=" EVENT "@" TIME
+    SPEC := ROLE ":" ITEM ("," ITEM)*
+    ROLE := imu | left | right | drives
+    ITEM := KEY "=" VALUE | EVENT "@" TIME | EVENT "=" TIME
+          | "fault=" EVENT "@" TIME
 
-Line faults (any role; they act on the serial line, both directions unless said):
+Line faults (any role; on the serial line, both directions unless said):
 
-    corrupt=P       each byte has random bits flipped with probability P (0..1)
-    drop=P          each byte is lost with probability P (0..1)
-    latency=DUR     bytes to the host arrive DUR later (a pure delay; real-time clock only)
-    stall=T+DUR     from T, for DUR, every byte is lost either way (may be given more than once)
-    disconnect=T    from T on the line is dead: the device neither reads nor writes, the host
-                    sees silence (its port stays open)
-    hangup=T        at T the pty closes, as when a USB adapter is pulled: the host's reads and
-                    writes fail (pyserial raises SerialException) and the port path disappears
+    corrupt=P     each byte gets random bits flipped, probability P (0..1)
+    drop=P        each byte is lost, probability P (0..1)
+    latency=DUR   bytes to the host arrive DUR later: a pure delay, on a
+                  real-time clock only
+    stall=T+DUR   from T, for DUR, every byte is lost (may be repeated)
+    disconnect=T  from T on the line is dead: the device neither reads nor
+                  writes; the host sees silence, its port stays open
+    hangup=T      at T the pty closes, like a pulled USB adapter: the host's
+                  reads and writes fail (pyserial raises SerialException)
+                  and the port path disappears
 
 Device events:
 
-    overcurrent     (left, right, drives) the drive trips into its over-current fault at T
-    silent          (imu) the IMU stops answering at T
+    overcurrent   (left, right, drives) the drive trips into its
+                  over-current fault at T
+    silent        (imu) the IMU stops answering at T
 
-TIME and DUR are a number with an optional unit, ``s`` or ``ms`` (a bare number is seconds),
-counted from the start of the emulated robot. ``drives`` means both drives: their gateway line
-with ``--gateway``, otherwise both drive lines. A key given again overrides the earlier value,
-within one spec or across specs for the same role; stalls accumulate.
+TIME and DUR: a number with an optional unit, s or ms (a bare number is
+seconds), counted from the start of the emulated robot. The role drives
+means both drives: their shared line in gateway mode, otherwise both drive
+lines. A key given again overrides the earlier value, within one spec or
+across specs for the same role; stalls accumulate.
 
-Examples: ``imu:corrupt=1e-3``, ``left:fault=overcurrent@5s``, ``right:drop=0.01,latency=2ms``,
-``imu:stall=3s+0.5s``, ``imu:silent@10s``, ``drives:disconnect=20``.
+Examples: imu:corrupt=1e-3, left:fault=overcurrent@5s, imu:silent@10s,
+right:drop=0.01,latency=2ms, imu:stall=3s+0.5s, drives:disconnect=20.
 """
 
 from __future__ import annotations
