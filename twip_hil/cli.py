@@ -7,6 +7,7 @@ from typing import Annotated
 
 import typer
 
+from fakes import faults as fault_grammar
 from twip_hil import __version__
 
 app = typer.Typer(
@@ -427,6 +428,88 @@ def recover(
     from twip_hil.recover import recover_command
 
     raise typer.Exit(recover_command(log, out))
+
+
+EMULATE_HELP = f"""Serve the emulated robot on pty pairs for any serial client: a
+3DM-GX1 and two EPOS 24/5 speaking their wire protocols, backed by the paper's
+model running in real time.
+
+Prints one JSON line {{"imu": PATH, "left": PATH, "right": PATH}} (with
+--gateway: imu, drives) once the ports are ready, then serves until SIGINT or
+SIGTERM or --duration. Exit status: 0 stopped, 1 a device or the plant failed,
+2 bad usage or input.
+
+--fault SPEC, repeatable. {fault_grammar.__doc__.partition(chr(10) * 2)[2]}"""
+
+
+@app.command(help=EMULATE_HELP)
+def emulate(
+    theta0: Annotated[
+        float, typer.Option("--theta0", help="Initial inclination in degrees, + forward.")
+    ] = 0.0,
+    baud_imu: Annotated[int, typer.Option("--baud-imu", min=1, help="IMU line rate.")] = 38400,
+    baud_drives: Annotated[
+        int, typer.Option("--baud-drives", min=1, help="Drive line rate.")
+    ] = 115200,
+    gateway: Annotated[
+        bool,
+        typer.Option("--gateway", help="One drive line reaching both drives by node id (1, 2)."),
+    ] = False,
+    fault: Annotated[
+        list[str] | None,
+        typer.Option("--fault", metavar="SPEC", help="Inject a fault (grammar above)."),
+    ] = None,
+    duration: Annotated[
+        float | None,
+        typer.Option("--duration", min=0.0, help="Seconds to serve (default: until a signal)."),
+    ] = None,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of the IMU noise and line faults.")] = 0,
+) -> None:
+    import functools
+    import json
+    import math
+    import signal
+    import sys
+    import threading
+    import time
+
+    from fakes.robot import EmulatedRobot
+    from twip_hil.clock import RealClock
+    from twip_hil.model import TwipParams, rk4_step
+
+    if not (math.isfinite(theta0) and abs(theta0) <= 100.0):
+        raise _fail("emulate", f"bad --theta0 {theta0}: within +-100 degrees", 2)
+    stop = threading.Event()
+    handlers = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        try:
+            robot = EmulatedRobot(
+                functools.partial(rk4_step, TwipParams()),
+                RealClock(),
+                theta0_rad=math.radians(theta0),
+                baud_imu=baud_imu,
+                baud_drives=baud_drives,
+                gateway=gateway,
+                faults=fault_grammar.parse_faults(fault or []).values(),
+                seed=seed,
+            )
+        except ValueError as exc:
+            raise _fail("emulate", str(exc), 2) from None
+        except OSError as exc:
+            raise _fail("emulate", f"cannot create the ports: {exc}", 1) from None
+        sys.setswitchinterval(0.0005)  # devices are threads: let them answer within 0.5 ms
+        with robot:
+            typer.echo(json.dumps(robot.ports))
+            sys.stdout.flush()
+            end_s = math.inf if duration is None else time.monotonic() + duration
+            while robot.error is None and not stop.wait(min(0.2, end_s - time.monotonic())):
+                if time.monotonic() >= end_s:
+                    break
+    finally:
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
+    if robot.error is not None:
+        raise _fail("emulate", f"stopped on an error: {robot.error!r}", 1)
 
 
 def main() -> None:
