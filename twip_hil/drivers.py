@@ -338,7 +338,7 @@ class EposLine:
                 self.on_error(self.role, f"{_describe(pending.request)}: {outcome}")
             if len(pending.failures) <= self.retries:
                 # A late answer to the try given up must not be read as the retry's.
-                drain(self.port, self.role, quiet_s=0.002, limit_s=self._timeout_s)
+                drain(self.port, self.role, quiet_s=0.01, limit_s=self._timeout_s)
                 self._begin(time.monotonic())
                 return
         pending.outcome = outcome
