@@ -1,0 +1,472 @@
+"""The MCAP recorder: contract topics and schemas, taps, flushing, closing on every path."""
+
+import base64
+import contextlib
+import json
+import math
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+from twip_hil.clock import RealClock, SimClock
+from twip_hil.logread import LogError, read_log
+from twip_hil.recorder import RUN_METADATA, SCHEMAS, Recorder
+
+TESTS = Path(__file__).parent
+
+MESSAGES = {
+    "/imu": {
+        "roll_rad": 0.01,
+        "pitch_rad": -0.25,
+        "yaw_rad": 3.0,
+        "accel_mps2": [0.1, -0.2, -9.8],
+        "rate_rad_s": [0.0, 0.5, -0.001],
+        "timer_ticks": 4242,
+    },
+    "/drive/left/state": {"velocity_rpm": 1200, "current_mA": None, "statusword": 0x0637},
+    "/drive/right/state": {"velocity_rpm": -1200, "current_mA": -350, "statusword": None},
+    "/drive/left/command": {"current_mA": 812},
+    "/drive/right/command": {"current_mA": -812},
+    "/control": {
+        "theta_rad": -0.25,
+        "theta_dot_rad_s": 0.5,
+        "phi_dot_rad_s": 1.5,
+        "phi_dot_ref_rad_s": 0.0,
+        "tau_asked_Nm": 9.5,
+        "tau_sent_Nm": 8.0,
+        "controller": "hinf",
+        "terms": {"KDsu": 1.25, "Gamma_su_Nm": -0.5},
+    },
+    "/loop": {
+        "cycle": 7,
+        "period_us": 10002.5,
+        "compute_us": 41.0,
+        "io_us": 3100.0,
+        "overrun": False,
+        "missed": 0,
+    },
+    "/plant/truth": {
+        "phi_rad": 2.0,
+        "theta_rad": -0.25,
+        "phi_dot_rad_s": 1.5,
+        "theta_dot_rad_s": 0.5,
+        "tau_Nm": 8.0,
+        "tau_push_Nm": 0.0,
+    },
+}
+METADATA = {
+    "command_line": "twip-hil sim",
+    "config": {"loop": {"rate_hz": 100.0}},
+    "params": "{}",
+    "weights": "{}",
+    "controller": "hinf",
+    "rate_hz": "100.0",
+}
+
+
+def conforms(value, schema) -> bool:
+    """The part of JSON Schema the recorder's schemas use."""
+    kinds = schema.get("type")
+    if kinds is not None:
+        python = {
+            "object": dict,
+            "array": list,
+            "string": str,
+            "boolean": bool,
+            "null": type(None),
+            "integer": int,
+            "number": (int, float),
+        }
+        kinds = [kinds] if isinstance(kinds, str) else kinds
+        if isinstance(value, bool):
+            if "boolean" not in kinds:
+                return False
+        elif not any(isinstance(value, python[k]) for k in kinds):
+            return False
+    if "const" in schema and value != schema["const"]:
+        return False
+    if "enum" in schema and value not in schema["enum"]:
+        return False
+    if "oneOf" in schema and sum(conforms(value, s) for s in schema["oneOf"]) != 1:
+        return False
+    if isinstance(value, dict):
+        if any(key not in value for key in schema.get("required", ())):
+            return False
+        for key, item in value.items():
+            sub = schema.get("properties", {}).get(key, schema.get("additionalProperties"))
+            if isinstance(sub, dict) and not conforms(item, sub):
+                return False
+    if isinstance(value, list):
+        if not schema.get("minItems", 0) <= len(value) <= schema.get("maxItems", len(value)):
+            return False
+        if not all(conforms(item, schema.get("items", {})) for item in value):
+            return False
+    number = isinstance(value, int | float) and not isinstance(value, bool)
+    return not number or schema.get("minimum", value) <= value <= schema.get("maximum", value)
+
+
+class FakePort:
+    """A pyserial-like port with canned input."""
+
+    def __init__(self, incoming: list[bytes]) -> None:
+        self.incoming = list(incoming)
+        self.written = bytearray()
+        self.timeout = 1.0
+        self.closed = False
+
+    def read(self, size=1):
+        return self.incoming.pop(0) if self.incoming else b""
+
+    def read_until(self, expected=b"\n", size=None):
+        return self.read()
+
+    def write(self, data):
+        self.written += data
+        return len(data)
+
+    @property
+    def in_waiting(self):
+        return len(self.incoming[0]) if self.incoming else 0
+
+    def fileno(self):
+        return 42
+
+    def reset_input_buffer(self):
+        self.incoming.clear()
+
+    def close(self):
+        self.closed = True
+
+    def flush(self):
+        self.flushed = True
+
+
+def read_back(path: Path):
+    with path.open("rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        messages = [
+            (schema, channel, message, json.loads(message.data))
+            for schema, channel, message in reader.iter_messages()
+        ]
+        metadata = {m.name: m.metadata for m in reader.iter_metadata()}
+    return summary, messages, metadata
+
+
+def test_every_topic_is_written_with_its_schema_and_read_back(tmp_path):
+    clock = SimClock(start_s=5.0)
+    path = tmp_path / "run.mcap"
+    rec = Recorder(path, clock, METADATA)
+    assert rec.active_path.exists() and not path.exists()
+    for i, (topic, message) in enumerate(MESSAGES.items()):
+        rec.write(topic, message, t_s=5.0 + 0.001 * i)
+    clock.sleep_until(6.0)
+    rec.event("error", "fault", "tilt beyond the limit")
+    port = rec.tap(FakePort([b"\x31\x00", b"", b"\xff"]), "imu")
+    port.write(b"\x10\x00\x31")
+    assert port.read(2) == b"\x31\x00" and port.read() == b"" and port.read() == b"\xff"
+    assert rec.close() == path
+    assert path.exists() and not rec.active_path.exists()
+
+    summary, messages, metadata = read_back(path)
+    by_topic = {}
+    for schema, channel, message, decoded in messages:
+        by_topic.setdefault(channel.topic, []).append((schema, message, decoded))
+        assert schema.encoding == "jsonschema" and channel.message_encoding == "json"
+        assert b"$ref" not in schema.data
+        assert conforms(decoded, json.loads(schema.data)), (channel.topic, decoded)
+        assert message.publish_time == message.log_time > 0
+    for topic, message in MESSAGES.items():
+        assert [d for _, _, d in by_topic[topic]] == [message]
+    assert set(by_topic) == {*MESSAGES, "/events", "/serial/imu/tx", "/serial/imu/rx"}
+    assert [base64.b64decode(d["data"]) for _, _, d in by_topic["/serial/imu/rx"]] == [
+        b"\x31\x00",
+        b"\xff",
+    ]
+    assert base64.b64decode(by_topic["/serial/imu/tx"][0][2]["data"]) == b"\x10\x00\x31"
+
+    # one schema per topic kind: the two drive states share theirs
+    assert len(summary.schemas) == len({s.id for s, _, _, _ in messages}) == len(SCHEMAS) == 8
+    assert {s.name for s, _, _, _ in messages} == set(SCHEMAS)
+
+    (_, event_msg, event), *_ = by_topic["/events"]
+    assert event["level"] == 4 and event["name"] == "fault"
+    assert event["file"] == "test_recorder.py" and event["line"] > 0
+    assert event["timestamp"]["sec"] * 10**9 + event["timestamp"]["nsec"] == event_msg.log_time
+
+    run = metadata[RUN_METADATA]
+    anchor_ns, anchor_s = int(run["anchor_wall_ns"]), float(run["anchor_clock_s"])
+    assert anchor_s == 5.0 and run["clock"] == "sim"
+    assert json.loads(run["config"]) == METADATA["config"]
+    assert "twip-hil" in json.loads(run["versions"])
+    _, imu_msg, _ = by_topic["/imu"][0]
+    assert imu_msg.log_time == anchor_ns
+    _, loop_msg, _ = by_topic["/loop"][0]
+    assert loop_msg.log_time == anchor_ns + 6_000_000  # 6 ms after the anchor
+
+
+def test_foreign_topic_is_refused_and_the_log_stays_usable(tmp_path):
+    rec = Recorder(tmp_path / "x.mcap", SimClock(), {})
+    with pytest.raises(ValueError, match="not a twip-hil log topic"):
+        rec.write("/camera", {"a": 1})
+    with pytest.raises(ValueError):
+        rec.tap(FakePort([]), "bad role")
+    rec.write("/loop", MESSAGES["/loop"])
+    assert rec.close() == tmp_path / "x.mcap"
+    assert read_log(tmp_path / "x.mcap").counts == {"/loop": 1}
+
+
+def test_non_finite_floats_are_written_as_null(tmp_path):
+    rec = Recorder(tmp_path / "x.mcap", SimClock(), {})
+    rec.write("/control", {**MESSAGES["/control"], "tau_asked_Nm": math.nan, "terms": {}})
+    rec.write("/imu", {**MESSAGES["/imu"], "accel_mps2": [math.inf, 0.0, 1.0]})
+    rec.close()
+    _, messages, _ = read_back(tmp_path / "x.mcap")
+    decoded = {c.topic: d for _, c, _, d in messages}
+    assert decoded["/control"]["tau_asked_Nm"] is None
+    assert decoded["/imu"]["accel_mps2"] == [None, 0.0, 1.0]
+
+
+def test_the_tap_passes_everything_else_through(tmp_path):
+    rec = Recorder(tmp_path / "x.mcap", SimClock(), {})
+    raw = FakePort([b"abc", b"de"])
+    with rec.tap(raw, "left") as port:
+        assert port.in_waiting == 3 and port.fileno() == 42
+        port.timeout = 0.25  # attribute writes reach the port
+        assert raw.timeout == 0.25 and port.timeout == 0.25
+        port.flush()
+        assert raw.flushed
+        port.reset_input_buffer()
+        assert port.read(5) == b""  # nothing read: nothing logged
+        port.write(b"O")
+    assert raw.closed and raw.written == b"O"
+    rec.close()
+    assert read_log(tmp_path / "x.mcap").counts == {"/serial/left/tx": 1}
+
+
+def test_unflushed_data_reaches_the_file_within_a_second_of_log_time(tmp_path):
+    clock = SimClock()
+    rec = Recorder(tmp_path / "x.mcap", clock, {"rate_hz": "100"})
+    for k in range(351):  # 3.5 s at 100 Hz, never closed
+        clock.sleep_until(k * 0.01)
+        rec.write("/loop", {**MESSAGES["/loop"], "cycle": k})
+    salvaged = read_log(rec.active_path)
+    assert not salvaged.report.finished
+    assert 2.5 <= salvaged.span_s <= 3.5
+    rec.close()
+    assert read_log(tmp_path / "x.mcap").counts == {"/loop": 351}
+
+
+def test_an_idle_log_is_flushed_by_wall_time(tmp_path):
+    rec = Recorder(tmp_path / "x.mcap", RealClock(), {}, flush_interval_s=0.1)
+    rec.write("/loop", MESSAGES["/loop"])  # then nothing: only the idle flusher can write it
+    deadline = time.monotonic() + 5.0
+    counts = None
+    while counts is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+        with contextlib.suppress(LogError):
+            counts = read_log(rec.active_path).counts
+    assert counts == {"/loop": 1}
+    rec.close()
+
+
+def test_close_is_idempotent_and_safe_against_writing_threads(tmp_path):
+    clock = RealClock()
+    rec = Recorder(tmp_path / "x.mcap", clock, {})
+    written = [0, 0]
+    stop = threading.Event()
+
+    def writer(i: int) -> None:
+        while not stop.is_set():
+            rec.write(
+                "/drive/left/state" if i else "/drive/right/state", MESSAGES["/drive/left/state"]
+            )
+            written[i] += 1
+
+    threads = [threading.Thread(target=writer, args=(i,)) for i in (0, 1)]
+    for t in threads:
+        t.start()
+    time.sleep(0.2)
+    closers = [threading.Thread(target=rec.close) for _ in range(3)]
+    for t in closers:
+        t.start()
+    for t in closers:
+        t.join()
+    stop.set()
+    for t in threads:
+        t.join()
+    assert rec.close() == tmp_path / "x.mcap" and rec.closed
+    counts = read_log(tmp_path / "x.mcap").counts
+    dropped = rec.dropped_after_close
+    assert sum(counts.values()) + dropped == sum(written) and sum(counts.values()) > 0
+
+
+def test_an_exception_in_the_block_still_finishes_the_log(tmp_path):
+    path = tmp_path / "x.mcap"
+    with pytest.raises(ZeroDivisionError), Recorder(path, SimClock(), {}) as rec:
+        rec.write("/loop", MESSAGES["/loop"])
+        _ = 1 / 0
+    assert path.exists() and not rec.active_path.exists()
+    events = read_log(path).messages("/events")
+    assert [m["message"] for _, m in events] == [
+        "log closed on ZeroDivisionError: division by zero"
+    ]
+
+
+def test_an_unfinished_log_is_never_overwritten(tmp_path):
+    rec = Recorder(tmp_path / "x.mcap", SimClock(), {})
+    with pytest.raises(FileExistsError, match="recover"):
+        Recorder(tmp_path / "x.mcap", SimClock(), {})
+    rec.close()
+
+
+def _raise_signal_inside_add_message(rec: Recorder, signum: int) -> None:
+    """Make the next MCAP write deliver ``signum`` to this process half way through."""
+    writer = rec._writer
+    original = writer.add_message
+
+    def add_message(*args, **kwargs):
+        writer.add_message = original
+        os.kill(os.getpid(), signum)
+        time.sleep(0.01)  # the handler runs here, inside the write
+        return original(*args, **kwargs)
+
+    writer.add_message = add_message
+
+
+def test_a_signal_inside_a_write_finishes_the_log_once_the_write_is_done(tmp_path):
+    path = tmp_path / "x.mcap"
+    rec = Recorder(path, SimClock(), {})
+    with rec.finish_on_signals():
+        rec.write("/loop", MESSAGES["/loop"])
+        _raise_signal_inside_add_message(rec, signal.SIGTERM)
+        with pytest.raises(SystemExit) as exit_info:
+            rec.write("/control", MESSAGES["/control"])
+    assert exit_info.value.code == 128 + signal.SIGTERM
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+    log = read_log(path)
+    assert log.counts == {"/loop": 1, "/control": 1, "/events": 1}
+    assert log.messages("/events")[0][1]["message"] == "log finished on SIGTERM"
+
+
+def test_close_from_an_owner_signal_handler_inside_a_write(tmp_path):
+    path = tmp_path / "x.mcap"
+    rec = Recorder(path, SimClock(), {})
+    previous = signal.signal(signal.SIGUSR1, lambda signum, frame: rec.close())
+    try:
+        _raise_signal_inside_add_message(rec, signal.SIGUSR1)
+        rec.write("/loop", MESSAGES["/loop"])
+    finally:
+        signal.signal(signal.SIGUSR1, previous)
+    assert rec.closed and path.exists()
+    assert read_log(path).counts == {"/loop": 1}
+
+
+WRITER_SCRIPT = textwrap.dedent(
+    """
+    import sys, time
+    from twip_hil.clock import RealClock
+    from twip_hil.recorder import Recorder
+    rec = Recorder(sys.argv[1], RealClock(), {"rate_hz": "100"})
+    try:
+        with rec.finish_on_signals():
+            k = 0
+            while True:
+                rec.write("/loop", {"cycle": k, "period_us": 1e4, "compute_us": 1.0,
+                                    "io_us": 1.0, "overrun": False, "missed": 0})
+                if k == 5:
+                    print("ready", flush=True)
+                k += 1
+                time.sleep(0.01)
+    except KeyboardInterrupt:
+        sys.exit(130)
+    """
+)
+
+
+@pytest.mark.parametrize(
+    ("signum", "code"),
+    [(signal.SIGINT, 130), (signal.SIGTERM, 128 + 15), (signal.SIGHUP, 128 + 1)],
+)
+def test_sigint_sigterm_sighup_finish_the_log(tmp_path, signum, code):
+    path = tmp_path / "x.mcap"
+    proc = subprocess.Popen(
+        [sys.executable, "-c", WRITER_SCRIPT, str(path)], stdout=subprocess.PIPE, text=True
+    )
+    assert proc.stdout.readline().strip() == "ready"
+    proc.send_signal(signum)
+    assert proc.wait(timeout=20) == code
+    log = read_log(path)
+    assert log.report.finished and log.notice() is None
+    assert log.counts["/loop"] >= 6
+    assert (
+        log.messages("/events")[-1][1]["message"]
+        == f"log finished on {signal.Signals(signum).name}"
+    )
+
+
+def _mcap_js(cache: Path) -> Path:
+    """node_modules with @mcap/core and a zstd decoder, installed once per cache."""
+    if shutil.which("node") is None or shutil.which("npm") is None:
+        pytest.skip("node/npm not installed: the TypeScript MCAP reader cannot run")
+    if not (cache / "node_modules" / "@mcap" / "core").exists():
+        try:
+            subprocess.run(
+                ["npm", "install", "--prefix", str(cache), "--no-audit", "--no-fund",
+                 "--silent", "@mcap/core@2", "fzstd@0.1"],
+                check=True, capture_output=True, timeout=180,
+            )  # fmt: skip
+        except (subprocess.CalledProcessError, subprocess.TimeoutExpired) as error:
+            pytest.skip(f"npm could not install @mcap/core (offline?): {error}")
+    return cache
+
+
+def _read_with_typescript(js_dir: Path, path: Path, *extra: str) -> dict:
+    out = subprocess.run(
+        ["node", str(TESTS / "read_mcap.mjs"), str(path), *extra],
+        env={**os.environ, "MCAP_JS_DIR": str(js_dir)},
+        check=True, capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    return json.loads(out.stdout)
+
+
+def test_the_typescript_reference_reader_reads_the_log(tmp_path, tmp_path_factory, request):
+    cache = getattr(request.config, "cache", None)
+    js_dir = _mcap_js(cache.mkdir("mcap-js") if cache else tmp_path_factory.mktemp("mcap-js"))
+    clock = SimClock()
+    rec = Recorder(tmp_path / "x.mcap", clock, METADATA, chunk_size_bytes=4096)
+    for k in range(300):
+        clock.sleep_until(k * 0.01)
+        for topic, message in MESSAGES.items():
+            rec.write(topic, message)
+        rec.tap(FakePort([bytes(range(k % 40))]), "imu").read()
+    rec.event("info", "state", "done")
+    rec.close()
+    ours = read_log(tmp_path / "x.mcap")
+
+    theirs = _read_with_typescript(js_dir, tmp_path / "x.mcap")
+    assert theirs["counts"] == ours.counts
+    assert theirs["statistics_count"] == sum(ours.counts.values())
+    assert theirs["library"].startswith("twip-hil/")
+    assert theirs["metadata"][RUN_METADATA]["controller"] == "hinf"
+    for topic, message in MESSAGES.items():
+        first = theirs["first"][topic]
+        assert int(first.pop("__log_time")) == int(first.pop("__publish_time")) > 0
+        assert first == message
+        assert theirs["schemas"][topic]["encoding"] == "jsonschema"
+
+    # an unfinished log: the streaming reader takes every complete chunk before the cut
+    cut = tmp_path / "cut.mcap.active"
+    cut.write_bytes((tmp_path / "x.mcap").read_bytes()[: ours.report.size_bytes // 2])
+    salvaged = read_log(cut)
+    streamed = _read_with_typescript(js_dir, cut, "--stream")
+    assert streamed["counts"] == salvaged.counts and not streamed["done"]
