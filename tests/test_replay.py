@@ -1,0 +1,456 @@
+"""replay and recover: the summary, --verify, salvage of cut and killed logs, bad input."""
+
+import dataclasses
+import json
+import math
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+from mcap.writer import Writer
+
+from twip_hil.clock import SimClock
+from twip_hil.controller import HInfWeights, make_controller
+from twip_hil.logread import read_log
+from twip_hil.model import TwipParams
+from twip_hil.recorder import Recorder
+from twip_hil.recover import recover_command
+from twip_hil.replay import csv_name, replay_command, summarize
+from twip_hil.sim import Push, SimConfig, simulate
+
+CLI = [sys.executable, "-m", "twip_hil"]
+
+
+def simulated_log(path: Path, recorder_cls=Recorder, **changes):
+    """A sim run recorded through ``recorder_cls``, with the run metadata replay needs."""
+    config = SimConfig(
+        **{"theta0_deg": 20.0, "duration_s": 3.0, "scenario": None, **changes}
+    )  # fmt: skip
+    params, weights = TwipParams(), HInfWeights()
+    clock = SimClock()
+    metadata = {
+        "command_line": "test",
+        "params": json.dumps(dataclasses.asdict(params)),
+        "weights": json.dumps(dataclasses.asdict(weights)),
+        "controller": config.controller,
+        "rate_hz": repr(config.rate_hz),
+    }
+    with recorder_cls(path, clock, metadata) as rec:
+        controller = make_controller(config.controller, params, weights)
+        trace = simulate(params, controller, config, recorder=rec, clock=clock)
+    return trace
+
+
+@pytest.fixture(scope="module")
+def sim_log(tmp_path_factory):
+    path = tmp_path_factory.mktemp("sim") / "sim.mcap"
+    trace = simulated_log(path, pushes=(Push(1.5, 6.0, 0.2),))
+    return path, trace
+
+
+def _emulated_run(directory: Path, clock: str) -> Path:
+    path = directory / f"run-{clock}.mcap"
+    out = subprocess.run(
+        [*CLI, "run", "--clock", clock, "--duration", "0.5", "--log", str(path), "--json"],
+        capture_output=True, text=True, timeout=60, cwd=directory,
+    )  # fmt: skip
+    assert out.returncode in (0, 1), out.stderr
+    assert path.exists(), out.stderr
+    return path
+
+
+@pytest.fixture(scope="module")
+def run_logs(tmp_path_factory):
+    """Logs of the emulated robot over ptys: every serial byte, IMU samples, drive traffic."""
+    directory = tmp_path_factory.mktemp("run")
+    return [_emulated_run(directory, clock) for clock in ("sim", "real")]
+
+
+def cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=60)
+
+
+def rewrite(src: Path, dst: Path, topic: str, index: int, change) -> None:
+    """Copy a log with the ``index``-th message on ``topic`` changed by ``change(dict)``."""
+    with src.open("rb") as fh, dst.open("wb") as out:
+        reader, writer = make_reader(fh), Writer(out)
+        writer.start()
+        for metadata in reader.iter_metadata():
+            writer.add_metadata(metadata.name, metadata.metadata)
+        schemas, channels, seen = {}, {}, 0
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            if schema.id not in schemas:
+                schemas[schema.id] = writer.register_schema(
+                    schema.name, schema.encoding, schema.data
+                )
+            if channel.id not in channels:
+                channels[channel.id] = writer.register_channel(
+                    channel.topic, channel.message_encoding, schemas[schema.id]
+                )
+            data = message.data
+            if channel.topic == topic:
+                if seen == index:
+                    decoded = json.loads(data)
+                    change(decoded)
+                    data = json.dumps(decoded).encode()
+                seen += 1
+            writer.add_message(
+                channels[channel.id], message.log_time, data, message.publish_time, message.sequence
+            )
+        writer.finish()
+
+
+# -- the summary -----------------------------------------------------------------------------
+
+
+def test_the_summary_follows_the_recorded_run(sim_log):
+    path, trace = sim_log
+    summary = summarize(path)
+    n = len(trace.t_s)
+    assert n == 300 and summary["cycles"] == n
+    assert summary["rate_hz"] == 100.0 and summary["duration_s"] == pytest.approx(3.0)
+    assert summary["period_us"] == {"p50": 10000.0, "p99": 10000.0, "max": 10000.0}
+    assert summary["overruns"] == 0
+    theta_deg = [math.degrees(v) for v in trace.theta_rad]
+    assert summary["theta_deg"] == {
+        "initial": theta_deg[0],
+        "final": theta_deg[-1],
+        "max_abs": max(abs(v) for v in theta_deg),
+    }
+    outside = [i for i, v in enumerate(theta_deg) if abs(v) >= 2.0]
+    assert summary["settling_time_s"] == pytest.approx(trace.t_s[outside[-1] + 1])
+    assert summary["settling_time_s"] > 1.5  # the push at 1.5 s tipped it out again
+    saturated = sum(a != s for a, s in zip(trace.tau_asked_Nm, trace.tau_Nm, strict=True))
+    assert summary["tau_Nm"] == {
+        "max_abs": max(abs(v) for v in trace.tau_Nm),
+        "saturated_fraction": saturated / n,
+    }
+    assert summary["phi_dot_final_rad_s"] == trace.phi_dot_rad_s[-1]
+    assert summary["channels"] == {"/control": n, "/events": 1, "/loop": n, "/plant/truth": n}
+    assert summary["serial_errors"] == {} and summary["faults"] == []
+
+
+def test_a_fall_is_a_fault_and_never_settles(tmp_path):
+    trace = simulated_log(tmp_path / "fall.mcap", pushes=(Push(0.5, 30.0, 0.5),))
+    assert trace.fault is not None
+    summary = summarize(tmp_path / "fall.mcap")
+    assert summary["settling_time_s"] is None
+    assert [f["message"] for f in summary["faults"]] == [trace.fault]
+
+
+def test_replay_json_prints_exactly_the_summary(sim_log):
+    path, _ = sim_log
+    out = cli("replay", "--json", str(path))
+    assert out.returncode == 0 and out.stderr == ""
+    assert json.loads(out.stdout) == summarize(path)
+    text = cli("replay", str(path))
+    assert text.returncode == 0
+    for expected in ("/control", "twip_hil.Control", "100.00 Hz", "loop timing", "faults:"):
+        assert expected in text.stdout
+
+
+def test_serial_errors_are_counted_per_role(tmp_path):
+    clock = SimClock()
+    with Recorder(tmp_path / "x.mcap", clock, {"rate_hz": "100"}) as rec:
+        rec.tap(type("P", (), {"read": lambda self, n=1: b"\x00"})(), "left").read()
+        rec.event("warning", "serial_error/imu", "bad checksum")
+        rec.event("warning", "serial_error/imu", "bad checksum")
+        rec.event("error", "fault", "imu: no new sample")
+    summary = summarize(tmp_path / "x.mcap")
+    assert summary["serial_errors"] == {"imu": 2, "left": 0}
+    assert summary["faults"] == [{"t_s": 0.0, "message": "imu: no new sample"}]
+
+
+def test_a_window_limits_every_figure(sim_log):
+    path, _ = sim_log
+    out = cli("replay", "--json", "--start", "1", "--end", "2", str(path))
+    window = json.loads(out.stdout)
+    assert window["cycles"] == 100 and window["duration_s"] == pytest.approx(1.0)
+    assert window["channels"] == {"/control": 100, "/events": 1, "/loop": 100, "/plant/truth": 100}
+    bad = cli("replay", "--start", "2", "--end", "1", str(path))
+    assert bad.returncode == 2 and bad.stderr.count("\n") == 1
+
+
+# -- verify ----------------------------------------------------------------------------------
+
+
+def test_verify_passes_on_a_simulated_log(sim_log, capsys):
+    assert replay_command(sim_log[0], check=True) == 0
+    assert "verify: /control: 300 torques recomputed bit for bit (hinf)" in capsys.readouterr().out
+
+
+class NudgingRecorder(Recorder):
+    """Records the 50th /control torque one ulp off: what a logging bug would look like."""
+
+    def write(self, topic, message, t_s=None):
+        if topic == "/control":
+            self.controls = getattr(self, "controls", 0) + 1
+            if self.controls == 50:
+                message = {**message, "tau_asked_Nm": math.nextafter(message["tau_asked_Nm"], 0)}
+        super().write(topic, message, t_s)
+
+
+def test_verify_names_the_first_altered_torque(tmp_path):
+    path = tmp_path / "nudged.mcap"
+    simulated_log(path, recorder_cls=NudgingRecorder)
+    out = cli("replay", "--verify", str(path))
+    assert out.returncode == 1
+    assert out.stderr.count("\n") == 1
+    assert "verify failed: /control at t = 0.490000 s: tau_asked_Nm logged" in out.stderr
+    logged, recomputed = out.stderr.split("logged ")[1].split(", recomputed ")
+    assert math.nextafter(float(recomputed), 0) == float(logged)
+
+
+def test_verify_passes_on_emulated_runs(run_logs, capsys):
+    for path in run_logs:
+        assert replay_command(path, check=True) == 0, capsys.readouterr().err
+        out = capsys.readouterr().out
+        for check in ("verify: /imu: ", "verify: /drive/left: ", "verify: /drive/right: "):
+            assert check in out
+        assert "torques recomputed bit for bit" in out
+
+
+@pytest.mark.parametrize(
+    ("topic", "change", "expected"),
+    [
+        ("/imu", lambda m: m.update(pitch_rad=m["pitch_rad"] + 1e-9), "pitch_rad vs /serial/imu"),
+        ("/drive/right/command", lambda m: m.update(current_mA=m["current_mA"] + 1), "current_mA"),
+        ("/drive/left/state", lambda m: m.update(velocity_rpm=m["velocity_rpm"] - 1), "velocity"),
+        ("/control", lambda m: m.update(tau_asked_Nm=m["tau_asked_Nm"] * 1.5), "tau_asked_Nm"),
+    ],
+)
+def test_verify_catches_an_altered_decoded_topic(
+    run_logs, tmp_path, capsys, topic, change, expected
+):
+    altered = tmp_path / "altered.mcap"
+    rewrite(run_logs[0], altered, topic, 10, change)
+    assert replay_command(altered, check=True) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"verify failed: {topic} at t = " in err[0] and expected in err[0]
+
+
+# -- bad input -------------------------------------------------------------------------------
+
+
+def _foreign_mcap(path: Path) -> None:
+    with path.open("wb") as fh:
+        writer = Writer(fh)
+        writer.start()
+        schema = writer.register_schema("Image", "jsonschema", b"{}")
+        channel = writer.register_channel("/camera", "json", schema)
+        writer.add_message(channel, 1, b"{}", 1)
+        writer.finish()
+
+
+@pytest.mark.parametrize(
+    ("name", "make", "message"),
+    [
+        ("empty.mcap", lambda p: p.write_bytes(b""), "empty file"),
+        ("text.mcap", lambda p: p.write_text("hello\n" * 50), "not an MCAP file"),
+        ("garbage.mcap", lambda p: p.write_bytes(b"\x89MCAP0\r\n" + bytes(range(256)) * 8), "MCAP"),
+        ("foreign.mcap", _foreign_mcap, "not a twip-hil log"),
+        ("missing.mcap", lambda p: None, "No such file"),
+        ("dir.mcap", lambda p: p.mkdir(), "cannot read"),
+    ],
+)
+def test_unusable_files_get_one_line_and_exit_2(tmp_path, name, make, message):
+    path = tmp_path / name
+    make(path)
+    out = cli("replay", str(path))
+    assert out.returncode == 2
+    assert out.stderr.count("\n") == 1 and message in out.stderr
+    assert "Traceback" not in out.stderr and out.stdout == ""
+
+
+# -- cut, damaged and killed logs ------------------------------------------------------------
+
+
+def _chunks(path: Path):
+    with path.open("rb") as fh:
+        return make_reader(fh).get_summary().chunk_indexes
+
+
+def test_a_cut_log_is_replayed_up_to_its_last_complete_chunk(sim_log, tmp_path, capsys):
+    path, _ = sim_log
+    data = path.read_bytes()
+    full = summarize(path)
+    chunks = _chunks(path)
+    assert len(chunks) >= 4
+    cycles = []
+    for i in (1, 2, 3):  # cut half way through chunk i: chunks 0 .. i-1 survive
+        cut = tmp_path / f"cut{i}.mcap.active"
+        cut.write_bytes(data[: chunks[i].chunk_start_offset + chunks[i].chunk_length // 2])
+        assert replay_command(cut, as_json=True) == 0
+        captured = capsys.readouterr()
+        assert "unfinished log" in captured.err and "the file ends inside a record" in captured.err
+        salvaged = json.loads(captured.out)
+        end_ns = chunks[i - 1].message_end_time
+        assert read_log(cut).end_ns == end_ns
+        cycles.append(salvaged["cycles"])
+
+        assert recover_command(cut) == 3
+        assert "records were dropped" in capsys.readouterr().out
+        recovered = tmp_path / f"cut{i}.mcap"
+        assert summarize(recovered) == salvaged
+        assert read_log(recovered).notice() is None
+    assert 0 < cycles[0] < cycles[1] < cycles[2] < full["cycles"]
+
+
+def test_a_log_cut_between_chunks_loses_nothing(sim_log, tmp_path, capsys):
+    path, _ = sim_log
+    chunks = _chunks(path)
+    cut = tmp_path / "between.mcap.active"
+    cut.write_bytes(path.read_bytes()[: chunks[2].chunk_start_offset])  # after chunk 1's indexes
+    assert recover_command(cut) == 0
+    assert "nothing lost" in capsys.readouterr().out
+    assert read_log(tmp_path / "between.mcap").end_ns == chunks[1].message_end_time
+
+
+def test_a_log_cut_in_its_summary_section_loses_nothing(sim_log, tmp_path, capsys):
+    path, _ = sim_log
+    cut = tmp_path / "tail.mcap"
+    cut.write_bytes(path.read_bytes()[:-30])
+    assert recover_command(cut) == 0
+    assert "no message lost" in capsys.readouterr().err
+    assert summarize(tmp_path / "tail.recovered.mcap") == summarize(path)
+
+
+def test_a_damaged_chunk_is_skipped_and_reported(sim_log, tmp_path, capsys):
+    path, _ = sim_log
+    log = read_log(path)
+    with path.open("rb") as fh:
+        chunks = make_reader(fh).get_summary().chunk_indexes
+    assert len(chunks) >= 3
+    data = bytearray(path.read_bytes())
+    middle = chunks[1]
+    data[middle.chunk_start_offset + middle.chunk_length - 10] ^= 0xFF
+    damaged = tmp_path / "damaged.mcap"
+    damaged.write_bytes(bytes(data))
+    assert replay_command(damaged, as_json=True) == 0
+    captured = capsys.readouterr()
+    assert "a damaged chunk skipped" in captured.err
+    assert json.loads(captured.out)["cycles"] < log.counts["/loop"]
+    assert recover_command(damaged) == 3
+
+
+def test_recover_exit_codes(sim_log, tmp_path, capsys):
+    path, _ = sim_log
+    copy = tmp_path / "copy.mcap"
+    copy.write_bytes(path.read_bytes())
+    assert recover_command(copy) == 0
+    assert summarize(tmp_path / "copy.recovered.mcap") == summarize(path)
+    assert recover_command(copy) == 2  # the output exists now
+    header_only = tmp_path / "early.mcap.active"
+    header_only.write_bytes(path.read_bytes()[:600])
+    assert recover_command(header_only) == 1
+    text = tmp_path / "notes.txt"
+    text.write_text("not a log")
+    assert recover_command(text) == 1
+    err = capsys.readouterr().err
+    assert "exists" in err and "nothing could be recovered" in err
+    assert not (tmp_path / "early.mcap").exists()
+
+
+KILLED_WRITER = textwrap.dedent(
+    """
+    import sys, time
+    from twip_hil.clock import RealClock
+    from twip_hil.recorder import Recorder
+    clock = RealClock()
+    rec = Recorder(sys.argv[1], clock, {"rate_hz": "100"})
+    k = 0
+    while True:
+        t = clock.now()
+        rec.write("/imu", {"roll_rad": 0.0, "pitch_rad": 0.1, "yaw_rad": 0.0,
+                           "accel_mps2": [0.0, 0.0, -9.8], "rate_rad_s": [0.0, 0.0, 0.0],
+                           "timer_ticks": k})
+        for side in ("left", "right"):
+            rec.write(f"/drive/{side}/command", {"current_mA": k})
+            rec.write(f"/drive/{side}/state",
+                      {"velocity_rpm": k, "current_mA": None, "statusword": 0x637})
+        for role in ("imu", "left", "right"):
+            rec._write_raw(f"/serial/{role}/tx", b"\\x10\\x01", t)
+            rec._write_raw(f"/serial/{role}/rx", bytes(range(23)), t)
+        rec.write("/control", {"theta_rad": 0.1, "theta_dot_rad_s": 0.0, "phi_dot_rad_s": 0.0,
+                               "phi_dot_ref_rad_s": 0.0, "tau_asked_Nm": 1.0,
+                               "tau_sent_Nm": 1.0, "controller": "hinf", "terms": {}}, t)
+        rec.write("/loop", {"cycle": k, "period_us": 1e4, "compute_us": 1.0, "io_us": 1.0,
+                            "overrun": False, "missed": 0}, t)
+        print(rec.log_time_ns(t), flush=True)
+        k += 1
+        clock.sleep_until(t + 0.01)
+    """
+)
+
+
+def test_a_sigkilled_recording_loses_at_most_the_last_second(tmp_path, capsys):
+    path = tmp_path / "killed.mcap"
+    proc = subprocess.Popen(
+        [sys.executable, "-c", KILLED_WRITER, str(path)], stdout=subprocess.PIPE, text=True
+    )
+    assert proc.stdout.readline()
+    time.sleep(2.5)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=10)
+    last_written_ns = int(proc.stdout.read().split()[-1])
+    active = tmp_path / "killed.mcap.active"
+    assert active.exists() and not path.exists()
+
+    assert replay_command(active, as_json=True) == 0
+    captured = capsys.readouterr()
+    assert "unfinished log" in captured.err
+    salvaged = json.loads(captured.out)
+    log = read_log(active)
+    lost_s = (last_written_ns - log.end_ns) / 1e9
+    assert salvaged["cycles"] >= 100 and 0 <= lost_s <= 1.1
+
+    code = recover_command(active)
+    assert code == (3 if log.report.lost else 0)
+    with path.open("rb") as fh:
+        reader = make_reader(fh)
+        assert reader.get_summary().statistics.message_count == sum(log.counts.values())
+    assert read_log(path).notice() is None and summarize(path) == salvaged
+
+
+# -- export, plot, counterfactual ------------------------------------------------------------
+
+
+def test_csv_has_one_file_per_topic_with_flattened_fields(run_logs, tmp_path, capsys):
+    path = run_logs[0]
+    log = read_log(path)
+    assert replay_command(path, csv_dir=tmp_path / "csv") == 0
+    files = sorted(p.name for p in (tmp_path / "csv").iterdir())
+    assert files == sorted(csv_name(t) for t in log.counts)
+    imu = (tmp_path / "csv" / "imu.csv").read_text().splitlines()
+    assert imu[0].split(",")[:3] == ["t_s", "roll_rad", "pitch_rad"]
+    assert "accel_mps2.0" in imu[0] and "rate_rad_s.2" in imu[0]
+    assert len(imu) == 1 + log.counts["/imu"]
+
+
+def test_plot_draws_the_panels(sim_log, tmp_path, capsys):
+    pytest.importorskip("matplotlib")
+    out = tmp_path / "panels.png"
+    assert replay_command(sim_log[0], plot_path=out, weights="w2r=10") == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_counterfactual_tunings_on_the_recorded_inputs(sim_log, capsys):
+    path, _ = sim_log
+    assert replay_command(path, as_json=True, weights="gamma=5") == 0
+    same = json.loads(capsys.readouterr().out)["counterfactual"]
+    assert same["difference_from_recorded_Nm"] == {"rms": 0.0, "max_abs": 0.0}
+    assert replay_command(path, as_json=True, weights="w2r=10,w1r=3") == 0
+    other = json.loads(capsys.readouterr().out)["counterfactual"]
+    assert other["weights"]["w2r"] == 10.0 and other["weights"]["w1r"] == 3.0
+    assert other["difference_from_recorded_Nm"]["rms"] > 0.01
+    assert replay_command(path, controller="lqr") == 0
+    assert "counterfactual: lqr on the 300 logged inputs" in capsys.readouterr().out
+    assert replay_command(path, weights="nope=1") == 2
+    assert replay_command(path, weights="w2r") == 2
+    assert replay_command(path, controller="pid") == 2
+    assert capsys.readouterr().err.count("\n") == 3
