@@ -32,7 +32,6 @@ NAK = 0x46  # 'F'
 RESPONSE_OPCODE = 0x00
 DEFAULT_TIMEOUT_S = 0.5  # host wait per handshake step (maxon's library and Avalon use 500 ms)
 DEFAULT_FRAME_TIMEOUT_S = 0.5  # object 0x2005 "RS232 Frame Timeout", 500 ms
-MAX_FRAME_BYTES = 2 * 256 + 4  # Len-1 is one byte: at most 256 data words
 
 
 class Opcode(enum.IntEnum):
