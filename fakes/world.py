@@ -5,6 +5,10 @@ actuators (the drives), so every device sees one consistent world. With a real c
 runs its own thread and catches up when late; with a simulated clock it advances synchronously
 whenever the clock does, which makes runs deterministic.
 
+A world can be held still, as a hand holds the robot at its initial inclination until the
+motors are live: time runs and the actuators are called, but the state stays put until a
+release condition holds (``hold_until``).
+
 Ground contact: beyond |theta| = 100 degrees the pendulum lies on the ground. theta is held at
 +-100 degrees and theta_dot is zeroed while it points further into the ground; a motion back
 towards upright is free. The wheels keep turning (phi is not constrained).
@@ -66,6 +70,7 @@ class World:
         self._snap = Snapshot(self._t0_s, phi, theta, phi_dot, theta_dot, 0.0, 0.0)
         self._actuators: list[Actuator] = []
         self._pushes: list[tuple[float, float, float]] = []  # (start_s, end_s, torque_Nm)
+        self._release: Callable[[], bool] | None = None  # set while held
         self._lock = threading.Lock()
         self._running = False
         self._stop = threading.Event()
@@ -86,6 +91,15 @@ class World:
         """A disturbance torque on the pendulum over [start_s, start_s + duration_s) clock time."""
         with self._lock:
             self._pushes.append((float(start_s), float(start_s + duration_s), float(torque_Nm)))
+
+    def hold_until(self, release: Callable[[], bool]) -> None:
+        """Hold the state still until ``release()`` is true (checked once per step)."""
+        with self._lock:
+            self._release = release
+
+    @property
+    def held(self) -> bool:
+        return self._release is not None
 
     def snapshot(self) -> Snapshot:
         return self._snap  # replaced whole after each step, so always consistent
@@ -108,14 +122,16 @@ class World:
                 for start_s, end_s, torque in pushes:
                     if start_s <= t < end_s:
                         push += torque
-                phi, theta, phi_dot, theta_dot = step(state, tau, push, dt)
-                if theta > GROUND_THETA_RAD:
-                    theta, theta_dot = GROUND_THETA_RAD, min(theta_dot, 0.0)
-                elif theta < -GROUND_THETA_RAD:
-                    theta, theta_dot = -GROUND_THETA_RAD, max(theta_dot, 0.0)
-                state = (phi, theta, phi_dot, theta_dot)
+                if self._release is None or self._release():  # else held: a hand takes it all
+                    self._release = None
+                    phi, theta, phi_dot, theta_dot = step(state, tau, push, dt)
+                    if theta > GROUND_THETA_RAD:
+                        theta, theta_dot = GROUND_THETA_RAD, min(theta_dot, 0.0)
+                    elif theta < -GROUND_THETA_RAD:
+                        theta, theta_dot = -GROUND_THETA_RAD, max(theta_dot, 0.0)
+                    state = (phi, theta, phi_dot, theta_dot)
                 n += 1
-                snap = Snapshot(t0 + n * dt, phi, theta, phi_dot, theta_dot, tau, push)
+                snap = Snapshot(t0 + n * dt, *state, tau, push)
                 self._snap = snap
             self._steps = n
 

@@ -183,3 +183,21 @@ def test_real_time_world_records_a_failing_stepper():
     wait_until(lambda: world.error is not None)
     world.stop()
     assert isinstance(world.error, FloatingPointError)
+
+
+def test_a_held_world_keeps_its_state_until_released():
+    clock = SimClock()
+    world = World(pendulum_step, clock, (0.0, 0.2, 0.0, 0.0))
+    motor = ConstantTorque(0.5)
+    world.add_actuator(motor)
+    released = False
+    world.hold_until(lambda: released)
+    world.advance_to(0.1)
+    snap = world.snapshot()
+    assert world.held
+    assert (snap.t_s, snap.theta_rad, snap.theta_dot_rad_s) == (pytest.approx(0.1), 0.2, 0.0)
+    assert snap.tau_Nm == 0.5 and len(motor.calls) == 100  # the drives run while held
+    released = True
+    world.advance_to(0.2)
+    assert not world.held
+    assert world.snapshot().theta_rad != 0.2
