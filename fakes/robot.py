@@ -6,6 +6,10 @@ Faults are placed by role: ``imu`` on the IMU and its line; ``left`` and ``right
 and its line; ``drives`` on both drives and on their line(s), beneath any ``left``/``right``
 values. In gateway mode the drives have no lines of their own, so line faults must name
 ``drives``. Fault times count from the robot's construction.
+
+With ``hold`` the robot is held at ``theta0_rad`` until a drive first enables its power
+stage, as a hand lets go once the motors are live: a host that connects late still starts
+from the given inclination rather than from the ground.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ from fakes.faults import FaultSpec, LineFaults, overlay
 from fakes.gx1 import EmulatedGx1
 from fakes.ports import Line
 from fakes.world import Clock, Stepper, World
+from protocols.epos import DriveState
 
 LEFT_NODE_ID = 1
 RIGHT_NODE_ID = 2
@@ -40,6 +45,7 @@ class EmulatedRobot:
         faults: Iterable[FaultSpec] = (),
         seed: int = 0,
         imu_noise: bool = True,
+        hold: bool = False,
     ) -> None:
         specs = _by_role(faults, gateway)
         self.epoch_s = clock.now()
@@ -51,6 +57,8 @@ class EmulatedRobot:
         except BaseException:
             self._close_lines()
             raise
+        if hold:
+            self.world.hold_until(self._a_drive_is_enabled)
 
     def _build(
         self,
@@ -110,6 +118,9 @@ class EmulatedRobot:
                 )
                 for role, drive in (("left", self.left), ("right", self.right))
             ]
+
+    def _a_drive_is_enabled(self) -> bool:
+        return DriveState.OPERATION_ENABLED in (self.left.state, self.right.state)
 
     @property
     def ports(self) -> dict[str, str]:

@@ -13,7 +13,8 @@ import serial
 
 from fakes.faults import LineFaults, parse_fault
 from fakes.robot import EmulatedRobot
-from protocols.epos import DriveState
+from protocols import epos
+from protocols.epos import Controlword, DriveState
 from twip_hil.clock import SimClock
 
 pytestmark = pytest.mark.timeout(30)
@@ -84,6 +85,30 @@ def test_faults_land_on_their_lines_and_devices():
         assert robot.left.state is not DriveState.FAULT
         clock.sleep_until(2.5)
         assert robot.left.state is DriveState.FAULT
+
+
+def enable(drive, now):
+    """Current mode, then the CiA-402 path to operation enabled, straight into the drive."""
+    for entry, value in (
+        (epos.MODES_OF_OPERATION, epos.OperationMode.CURRENT),
+        (epos.CONTROLWORD, Controlword.SHUTDOWN),
+        (epos.CONTROLWORD, Controlword.ENABLE_OPERATION),
+    ):
+        request = entry.write(value, drive.node_id)
+        assert (
+            drive.write_object(request.index, request.subindex, request.data, now).error_code == 0
+        )
+
+
+def test_a_held_robot_keeps_its_inclination_until_a_drive_is_enabled():
+    clock = SimClock()
+    with EmulatedRobot(falling_step, clock, theta0_rad=0.2, hold=True) as robot:
+        clock.sleep_until(0.5)
+        assert robot.world.snapshot().theta_rad == 0.2
+        enable(robot.right, clock.now())
+        assert robot.right.state is DriveState.OPERATION_ENABLED
+        clock.sleep_until(0.6)
+        assert robot.world.snapshot().theta_rad > 0.2
 
 
 def test_gateway_rejects_line_faults_for_one_drive_and_leaks_nothing():
