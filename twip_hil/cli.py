@@ -436,8 +436,9 @@ model running in real time.
 
 Prints one JSON line {{"imu": PATH, "left": PATH, "right": PATH}} (with
 --gateway: imu, drives) once the ports are ready, then serves until SIGINT or
-SIGTERM or --duration. Exit status: 0 stopped, 1 a device or the plant failed,
-2 bad usage or input.
+SIGTERM or --duration. The robot is held at --theta0 until a drive is first
+enabled, as a hand lets go once the motors are live. Exit status: 0 stopped,
+1 a device or the plant failed, 2 bad usage or input.
 
 --fault SPEC, repeatable. {fault_grammar.__doc__.partition(chr(10) * 2)[2]}"""
 
@@ -492,6 +493,7 @@ def emulate(
                 gateway=gateway,
                 faults=fault_grammar.parse_faults(fault or []).values(),
                 seed=seed,
+                hold=True,
             )
         except ValueError as exc:
             raise _fail("emulate", str(exc), 2) from None
