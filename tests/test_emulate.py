@@ -7,13 +7,14 @@ import selectors
 import signal
 import subprocess
 import sys
+import time
 
 import pytest
 import serial
 
 from fakes.faults import LineFaults, parse_fault
 from fakes.robot import EmulatedRobot
-from protocols import epos
+from protocols import epos, gx1
 from protocols.epos import Controlword, DriveState
 from twip_hil.clock import SimClock
 
@@ -155,10 +156,13 @@ def emulate():
 
 
 def test_emulate_serves_the_robot_until_sigint(emulate):
-    proc, ports = emulate("--seed", "4", "--theta0", "2")
+    proc, ports = emulate("--seed", "4", "--theta0", "10")
     assert list(ports) == ["imu", "left", "right"]
     reply = exchange(ports["imu"], 38400, GYRO_STABILIZED_VECTORS, 23)
     assert len(reply) == 23 and reply[:1] == GYRO_STABILIZED_VECTORS
+    time.sleep(0.5)  # unheld, the robot would be far past 10 degrees by now
+    euler = gx1.decode_reply(gx1.Command.INST_EULER, exchange(ports["imu"], 38400, b"\x0d", 11))
+    assert math.degrees(euler.pitch_rad) == pytest.approx(10.0, abs=1.0)
     for role in ("left", "right"):
         assert exchange(ports[role], 115200, EPOS_READ_OBJECT, 1) == b"O"
     proc.send_signal(signal.SIGINT)
