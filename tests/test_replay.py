@@ -307,7 +307,7 @@ def test_a_log_cut_between_chunks_loses_nothing(sim_log, tmp_path, capsys):
     cut = tmp_path / "between.mcap.active"
     cut.write_bytes(path.read_bytes()[: chunks[2].chunk_start_offset])  # after chunk 1's indexes
     assert recover_command(cut) == 0
-    assert "nothing lost" in capsys.readouterr().out
+    assert "nothing in the file lost" in capsys.readouterr().out
     assert read_log(tmp_path / "between.mcap").end_ns == chunks[1].message_end_time
 
 

@@ -28,6 +28,7 @@ class Recovery:
     messages: int
     lost: bool
     notice: str | None
+    source_finished: bool = True
 
     @property
     def exit_code(self) -> int:
@@ -80,7 +81,7 @@ def recover(path: Path, out: Path | None = None) -> Recovery:
         partial.unlink(missing_ok=True)
         return Recovery(None, 0, True, str(error))
     os.replace(partial, out)
-    return Recovery(out, messages, _lost(report, orphans, messages), notice)
+    return Recovery(out, messages, _lost(report, orphans, messages), notice, report.finished)
 
 
 def _lost(report: ScanReport, orphans: int, messages: int) -> bool:
@@ -177,5 +178,7 @@ def recover_command(path: Path, out: Path | None = None) -> int:
     if result.notice:
         print(result.notice, file=sys.stderr)
     lost = "records were dropped" if result.lost else "nothing lost"
+    if not result.lost and not result.source_finished:
+        lost = "nothing in the file lost; what its writer had not yet flushed never reached it"
     print(f"recovered {result.messages} messages to {result.out} ({lost})")
     return result.exit_code
