@@ -38,7 +38,10 @@ from typing import Any
 
 import numpy as np
 
+from twip_hil.controller import HInfWeights, make_controller
 from twip_hil.logread import Log, LogError, Window, read_log
+from twip_hil.model import saturate
+from twip_hil.plot import PlotUnavailable, plot_panels
 from twip_hil.verify import logged_params, logged_weights, verify
 
 SETTLED_DEG = 2.0
@@ -186,15 +189,8 @@ def counterfactual(
     Returns its summary (torque statistics and the difference from the recorded
     tau_asked_Nm) and the torque per /control cycle of ``window``.
     """
-    from twip_hil.controller import make_controller
-    from twip_hil.model import saturate
-
     params = logged_params(log)
-    base = logged_weights(log) if "weights" in log.run else None
-    if base is None:
-        from twip_hil.controller import HInfWeights
-
-        base = HInfWeights()
+    base = logged_weights(log) if "weights" in log.run else HInfWeights()
     known = {f.name for f in dataclasses.fields(base)}
     unknown = sorted(set(weight_overrides) - known)
     if unknown:
@@ -291,8 +287,6 @@ def plot_log(
     The extra torque line is the counterfactual when given, else the torque asked when the
     actuator saturated it.
     """
-    from twip_hil.plot import PlotUnavailable, plot_panels
-
     control = log.messages("/control", window)
     if not control:
         raise LogError(f"{log.path.name}: no /control messages to plot")
@@ -488,8 +482,11 @@ def replay_command(
             print(_render_counterfactual(cf_summary))
         for line in outputs:
             print(line)
-        for line in verification.checks if verification else ():
-            print(f"verify: {line}")
+        if verification is not None:
+            for line in verification.checks:
+                print(f"verify: {line}")
+            if not verification.checks and verification.mismatch is None:
+                print("verify: nothing to compare (no /control, /imu or drive messages)")
     if verification is not None and verification.mismatch is not None:
         print(f"twip-hil replay: verify failed: {verification.mismatch.line()}", file=sys.stderr)
         return 1

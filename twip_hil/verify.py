@@ -5,7 +5,8 @@ topics: /serial/imu through ``gx1.ReplyParser`` against /imu, each drive line th
 ``epos.Sniffer`` against /drive/<side>/command and /drive/<side>/state. Each logged message
 must match, in order, a decoded one (the log holds more traffic than it publishes: set-up,
 retries, shut-down): an /imu sample equal in every field to a later 0x31 frame; a setpoint or
-a read-back equal to the first acknowledged one on the line at or after the cycle's time.
+a read-back equal to the last one the drive acknowledged on the line since that topic's
+previous message, in the order recorded (the loop records them after each exchange).
 (b) The controller is re-run from every logged /control input with the logged parameters and
 weights, and its torque compared bit for bit with the logged ``tau_asked_Nm``.
 """
@@ -20,7 +21,10 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+from protocols import epos, gx1
+from twip_hil.controller import HInfWeights, make_controller
 from twip_hil.logread import Log, LogError
+from twip_hil.model import TwipParams
 
 
 @dataclass(frozen=True)
@@ -65,15 +69,11 @@ def _same_bits(logged: Any, recomputed: float) -> bool:
 
 def logged_params(log: Log) -> Any:
     """The TwipParams of the run metadata."""
-    from twip_hil.model import TwipParams
-
     return _from_metadata(log, "params", TwipParams)
 
 
 def logged_weights(log: Log) -> Any:
     """The HInfWeights of the run metadata."""
-    from twip_hil.controller import HInfWeights
-
     return _from_metadata(log, "weights", HInfWeights)
 
 
@@ -89,8 +89,6 @@ def _from_metadata(log: Log, key: str, cls: Any) -> Any:
 
 def verify_controller(log: Log) -> tuple[list[str], Mismatch | None]:
     """Recompute every /control tau_asked_Nm from its logged inputs, bit for bit."""
-    from twip_hil.controller import make_controller
-
     params = logged_params(log)
     weights = logged_weights(log) if "weights" in log.run else None
     controllers: dict[str, Any] = {}
@@ -108,9 +106,9 @@ def verify_controller(log: Log) -> tuple[list[str], Mismatch | None]:
             return [], Mismatch("/control", t, "inputs", m, f"no torque: {error}")
         if not _same_bits(m.get("tau_asked_Nm"), tau):
             return [], Mismatch("/control", t, "tau_asked_Nm", m.get("tau_asked_Nm"), tau)
-    names = ", ".join(sorted(str(n) for n in controllers)) or "none"
     if not control:
         return [], None
+    names = ", ".join(sorted(str(n) for n in controllers))
     return [f"/control: {len(control)} torques recomputed bit for bit ({names})"], None
 
 
@@ -148,8 +146,6 @@ def _imu_frames(log: Log) -> list[dict[str, Any]]:
     """The 0x31 samples in the IMU's raw traffic, decoded as the host driver decodes them:
     host bytes tell the parser what to expect, the EEPROM gain scales read at set-up apply
     from then on."""
-    from protocols import gx1
-
     gain_names = {
         gx1.EepromAddress.ACCEL_GAIN_SCALE: "accel",
         gx1.EepromAddress.GYRO_GAIN_SCALE: "gyro",
@@ -230,8 +226,6 @@ def _drive_sides(log: Log, role: str) -> Callable[[int], str | None]:
 
 def _drive_traffic(log: Log, role: str, traffic: dict[str, _DriveTraffic]) -> None:
     """Add the acknowledged setpoints and read-backs on the line ``role`` to ``traffic``."""
-    from protocols import epos
-
     side_of = _drive_sides(log, role)
     reads = {
         (e.index, e.subindex): (name, e)
