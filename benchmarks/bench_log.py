@@ -5,7 +5,9 @@
    taps) recorded on a simulated clock at 100 Hz, so chunks close and flushes happen at the
    rate a real run sees. p50, p99 and max per cycle, medians over repeats; the max includes
    the cycles that compress and write a chunk. Wall time, and the thread's CPU time, which
-   leaves out the time other processes on a shared machine took the core.
+   leaves out the time other processes on a shared machine took the core. Beside them, the
+   same statistics of a fixed pure-Python workload of about the same p50 without any log:
+   the machine's own noise floor (on a virtual machine, stolen time counts as CPU time).
 2. Replay speed as a multiple of real time: the summary and ``--verify`` on a 10-minute log
    from ``twip-hil sim --duration 600``, and on an emulated-robot run (``twip-hil run --clock
    sim``), whose verify also re-decodes every serial byte.
@@ -112,6 +114,35 @@ def log_cycle_costs_us(directory: Path, repeat: int) -> tuple[list[float], list[
     return costs, cpu
 
 
+def noise_floor_us(repeat: int) -> tuple[list[float], list[float]]:
+    """Wall and thread CPU time of CYCLES runs of a fixed loop as long as a logged cycle."""
+    wall, cpu = [], []
+    for _ in range(CYCLES):
+        started, started_cpu = time.perf_counter(), time.thread_time()
+        total = 0
+        for i in range(3000):
+            total += i
+        wall.append((time.perf_counter() - started) * 1e6)
+        cpu.append((time.thread_time() - started_cpu) * 1e6)
+    return wall, cpu
+
+
+def print_costs(title: str, runs: list[tuple[list[float], list[float]]]) -> None:
+    print(title)
+    print(f"  {'':5}{'wall':>10} {'(repeats)':>22} {'thread CPU':>12} {'(repeats)':>20}")
+    for name, pick in (
+        ("p50", lambda c: statistics.median(c)),
+        ("p99", lambda c: sorted(c)[int(0.99 * len(c))]),
+        ("max", max),
+    ):
+        row = f"  {name:5}"
+        for column in (0, 1):
+            values = [pick(r[column]) for r in runs]
+            spread = f"({min(values):.0f} .. {max(values):.0f})"
+            row += f"{statistics.median(values):8.1f} us {spread:>20}"
+        print(row)
+
+
 def replay_speed(path: Path, duration_s: float) -> tuple[float, float, list[str]]:
     """Median multiples of real time for the summary and for --verify, and verify's checks."""
     summary_runs, verify_runs = [], []
@@ -147,21 +178,16 @@ def main() -> None:
         directory = Path(tmp)
         runs = [log_cycle_costs_us(directory, r) for r in range(REPEATS)]
         size_kib = (directory / "cost-0.mcap").stat().st_size / 1024
-        print(f"logging cost per 100 Hz cycle, {CYCLES} cycles x {REPEATS} repeats:")
-        print("  (/imu, 2 states, 2 setpoints, /control, /loop, 6 serial chunks = 13 messages)")
-        print(f"  {'':5}{'wall':>10} {'(repeats)':>22} {'thread CPU':>12} {'(repeats)':>20}")
-        for name, pick in (
-            ("p50", lambda c: statistics.median(c)),
-            ("p99", lambda c: sorted(c)[int(0.99 * len(c))]),
-            ("max", max),
-        ):
-            row = f"  {name:5}"
-            for column in (0, 1):
-                values = [pick(r[column]) for r in runs]
-                spread = f"({min(values):.0f} .. {max(values):.0f})"
-                row += f"{statistics.median(values):8.1f} us {spread:>20}"
-            print(row)
+        print_costs(
+            f"logging cost per 100 Hz cycle, {CYCLES} cycles x {REPEATS} repeats "
+            "(/imu, 2 states, 2 setpoints, /control, /loop, 6 serial chunks: 13 messages):",
+            runs,
+        )
         print(f"  log size {size_kib / (CYCLES / 100):.1f} KiB per second of run")
+        print_costs(
+            "noise floor: a fixed pure-Python loop, no log, same count:",
+            [noise_floor_us(r) for r in range(REPEATS)],
+        )
 
         sim_log = directory / "sim600.mcap"
         wall = record(["sim", "--duration", f"{SIM_S:g}"], sim_log)
