@@ -20,6 +20,10 @@ the injected clock from ``epoch_s`` (the robot's start):
 
 A full host input buffer (a host that does not read) loses the bytes that do not fit, as a
 UART overrun would; they are counted in ``overflowed``.
+
+A pty has no baud rate of its own, so the line reads the speed the host set on its end: a
+host at another rate than the line's gets garbage both ways, as from a real UART at the wrong
+speed (every byte replaced, counted in ``garbled``).
 """
 
 from __future__ import annotations
@@ -79,11 +83,12 @@ class Line:
         self.dropped = 0  # bytes lost to drop faults, stalls and disconnects (both directions)
         self.corrupted = 0  # bytes with flipped bits (both directions)
         self.overflowed = 0  # bytes to the host lost because its input buffer was full
+        self.garbled = 0  # bytes replaced because the host's speed is not the line's
 
         master, slave = os.openpty()
         for fd in (master, slave):
             tty.setraw(fd)
-        speed = getattr(termios, f"B{baud}", None)
+        speed = self._speed = getattr(termios, f"B{baud}", None)
         if speed is not None:  # what a client sees before it sets its own speed
             attrs = termios.tcgetattr(slave)
             attrs[4] = attrs[5] = speed
@@ -226,7 +231,19 @@ class Line:
                 raise
             return b""
 
+    def _host_speed_wrong(self) -> bool:
+        if self._speed is None or self._hung_up or self._closed:
+            return False
+        try:
+            attrs = termios.tcgetattr(self._spare_slave)
+        except termios.error:
+            return False
+        return attrs[4] != self._speed or attrs[5] != self._speed
+
     def _mangle(self, data: bytes, rng: random.Random) -> bytes:
+        if data and self._host_speed_wrong():
+            self.garbled += len(data)
+            return bytes(rng.randrange(256) for _ in data)
         drop_p, corrupt_p = self.faults.drop_p, self.faults.corrupt_p
         if not data or (drop_p == 0.0 and corrupt_p == 0.0):
             return data

@@ -69,7 +69,7 @@ def test_read_times_out_with_nothing(open_line):
 
 def test_pacing_never_faster_than_the_wire(open_line):
     line, host = open_line(baud=38400)
-    n = 384  # 100 ms at 38400 baud
+    n = 1920  # 500 ms at 38400 baud: long enough that one scheduling stall cannot hide pacing
     wire_s = n * BITS_PER_BYTE / 38400
     host.timeout = 0.005
     arrivals = []
@@ -237,3 +237,20 @@ def test_wait_s_sleeps_only_on_a_real_clock():
         start = time.monotonic()
         real_line.wait_s(0.03)
         assert time.monotonic() - start >= 0.03
+
+
+def test_a_host_at_the_wrong_speed_gets_garbage_both_ways():
+    import serial
+
+    from twip_hil.clock import RealClock
+
+    with Line(baud=38400, clock=RealClock(), pace=False, seed=3) as line:
+        with serial.Serial(line.slave_path, 115200, timeout=0.5) as host:
+            host.write(b"\x0e")
+            assert line.read(0.5) != b"\x0e"
+            line.write(b"hello")
+            assert host.read(5) != b"hello"
+            assert line.garbled == 6
+            host.baudrate = 38400
+            host.write(b"\x0e")
+            assert line.read(0.5) == b"\x0e"

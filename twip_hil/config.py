@@ -72,7 +72,9 @@ class DrivesConfig:
 
     ``timeout_s`` bounds each handshake step while setting up (maxon's 500 ms);
     ``cycle_timeout_s`` bounds it inside the real-time loop, where waiting half a second on
-    a silent drive would leave the other one driving a falling robot.
+    a silent drive would leave the other one driving a falling robot. ``frame_timeout_ms`` is
+    written to each line's EPOS (object 0x2005, restored at the end): a drive left mid-frame
+    by a lost byte must forget it before the host, having given up, sends its next opcode.
     """
 
     left_port: str | None = None
@@ -85,7 +87,8 @@ class DrivesConfig:
     right_polarity: int = -1
     retries: int = 2
     timeout_s: float = 0.5
-    cycle_timeout_s: float = 0.05
+    cycle_timeout_s: float = 0.1
+    frame_timeout_ms: int = 50
     status_every: int = 10
 
     def validate(self) -> None:
@@ -97,6 +100,12 @@ class DrivesConfig:
         _choice("drives", "retries", self.retries, range(11))
         _positive("drives", "timeout_s", self.timeout_s)
         _positive("drives", "cycle_timeout_s", self.cycle_timeout_s)
+        _choice("drives", "frame_timeout_ms", self.frame_timeout_ms, range(1, 0x10000))
+        if self.frame_timeout_ms / 1000.0 >= self.cycle_timeout_s:
+            raise ConfigError(
+                "[drives] frame_timeout_ms must be shorter than cycle_timeout_s, so that a "
+                "drive has dropped a broken frame before the host retries"
+            )
         _positive("drives", "status_every", self.status_every)
         if self.gateway_port and (self.left_port or self.right_port):
             raise ConfigError("drives: give either gateway_port or left_port/right_port, not both")

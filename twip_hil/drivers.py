@@ -132,6 +132,7 @@ class Gx1Imu:
         self.latest: gx1.EulerAccelRate | None = None
         self.latest_rx_s = float("-inf")
         self.polls_outstanding = 0
+        self._polled_s = float("-inf")
 
     @property
     def mode(self) -> str:
@@ -152,21 +153,23 @@ class Gx1Imu:
         self._parser.sent(data)
         _write(self.port, data, self.role)
 
-    def _request(self, data: bytes, kind: type, what: str) -> Any:
-        """Send ``data`` and wait (real time, bounded) for a reply of type ``kind``."""
-        self._send(data)
-        deadline = time.monotonic() + self._timeout_s
-        while True:
-            for reply in self._parser.feed(_read_available(self.port, self.role)):
-                if isinstance(reply, kind):
-                    return reply
-            left = deadline - time.monotonic()
-            if left <= 0:
-                self._parser.clear_expected()
-                garbled = self._parser.bad_checksums or self._parser.skipped_bytes
-                hint = "garbled bytes: wrong baud rate?" if garbled else "silent: unplugged?"
-                raise DeviceError(f"imu: no answer to {what} within {self._timeout_s} s ({hint})")
-            _wait_readable([self.port.fileno()], left)
+    def _request(self, data: bytes, kind: type, what: str, tries: int = 3) -> Any:
+        """Send ``data`` and wait (real time, bounded) for a reply of type ``kind``; a reply
+        lost or garbled on the line is asked for again, ``tries`` times in all."""
+        for _ in range(tries):
+            self._send(data)
+            deadline = time.monotonic() + self._timeout_s
+            while (left := deadline - time.monotonic()) > 0:
+                _wait_readable([self.port.fileno()], left)
+                for reply in self._parser.feed(_read_available(self.port, self.role)):
+                    if isinstance(reply, kind):
+                        return reply
+            self._parser.clear_expected()
+        garbled = self._parser.bad_checksums or self._parser.skipped_bytes
+        hint = "garbled bytes: wrong baud rate?" if garbled else "silent: unplugged?"
+        raise DeviceError(
+            f"imu: no answer to {what} within {self._timeout_s:g} s, {tries} tries ({hint})"
+        )
 
     def setup(self) -> ImuInfo:
         self._send(gx1.encode_stop_continuous())
@@ -222,10 +225,21 @@ class Gx1Imu:
                 raise DeviceError(f"imu: no 0x31 sample within {self._timeout_s} s")
             _wait_readable([self.port.fileno()], left)
 
-    def poll(self) -> None:
-        """Ask for one 0x31 sample (poll mode); ``pump`` picks up the reply."""
+    def poll(self, now_s: float | None = None, *, give_up_s: float = 0.0) -> None:
+        """Ask for one 0x31 sample (poll mode); ``pump`` picks up the reply.
+
+        With a poll still unanswered, nothing is sent until it is ``give_up_s`` old; then it
+        is taken as lost (a corrupted reply) and asked again.
+        """
+        now_s = self._clock.now() if now_s is None else now_s
+        if self.polls_outstanding:
+            if now_s - self._polled_s < give_up_s:
+                return
+            self._parser.clear_expected()
+            self.polls_outstanding = 0
         self._send(gx1.encode_command(self.SAMPLE))
         self.polls_outstanding += 1
+        self._polled_s = now_s
 
     def pump(self, now_s: float) -> list[gx1.EulerAccelRate]:
         """Read what has arrived; return the new samples (oldest first)."""
@@ -458,6 +472,15 @@ class Exchange:
                 if _wait_readable([self.imu.fileno()], left - spin_s):
                     self._pump_imu()
         clock.sleep_until(t_s)
+
+
+def set_frame_timeout(exchange: Exchange, line: EposLine, ms: int, timeout_s: float) -> int:
+    """Set the RS-232 frame timeout (0x2005) of the EPOS on ``line``; returns the old value."""
+    entry = epos.RS232_FRAME_TIMEOUT
+    response = exchange.call(line, entry.read(0), timeout_s)
+    assert isinstance(response, epos.ReadObjectResponse)
+    exchange.call(line, entry.write(ms, 0), timeout_s)
+    return entry.decode(response.data)
 
 
 @dataclass(frozen=True)

@@ -21,7 +21,15 @@ from typing import Any, TextIO
 
 from protocols import epos, gx1
 from twip_hil.config import ImuConfig, RunConfig
-from twip_hil.drivers import DeviceError, EposDrive, Exchange, Gx1Imu, Pending
+from twip_hil.drivers import (
+    DeviceError,
+    EposDrive,
+    EposLine,
+    Exchange,
+    Gx1Imu,
+    Pending,
+    set_frame_timeout,
+)
 from twip_hil.model import TwipParams, saturate
 
 RPM_TO_RAD_S = 2.0 * math.pi / 60.0
@@ -131,6 +139,7 @@ class Runner:
         self._polarities = (d.left_polarity, d.right_polarity)
         self._mounting = Mounting(config.imu)
         self._stop_reason: str | None = None
+        self._frame_timeouts_ms: dict[EposLine, int] = {}
         self.cycles = 0
         self.overruns = 0
 
@@ -178,6 +187,15 @@ class Runner:
             f"accel {info.gains.accel} gyro {info.gains.gyro} mag {info.gains.mag}, "
             f"{r.imu.mode} mode",
         )
+        d = self.config.drives
+        for line in r.exchange.lines:
+            old = set_frame_timeout(r.exchange, line, d.frame_timeout_ms, d.timeout_s)
+            self._frame_timeouts_ms[line] = old
+            rec.event(
+                "info",
+                "state",
+                f"{line.role}: RS-232 frame timeout {old} -> {d.frame_timeout_ms} ms",
+            )
         for drive in (r.left, r.right):
             d = drive.setup(r.exchange, enable=not self.dry_run)
             rec.event(
@@ -242,8 +260,8 @@ class Runner:
             setpoints = (None, None) if self.dry_run else currents
             left_q = r.left.queue_cycle(setpoints[0], read_status)
             right_q = r.right.queue_cycle(setpoints[1], read_status)
-            if poll_mode and r.imu.polls_outstanding == 0:
-                r.imu.poll()
+            if poll_mode:
+                r.imu.poll(start, give_up_s=0.5 * period)  # one cycle unanswered: lost
             i0 = time.perf_counter()
             r.exchange.run(step_timeout_s, until_imu_reply=wait_reply)
             io_us = (time.perf_counter() - i0) * 1e6
@@ -354,6 +372,11 @@ class Runner:
             if drive.enabled or not self.dry_run:
                 for problem in drive.disable(r.exchange):
                     self.recorder.event("error", "warning", f"shutdown: {problem}")
+        for line, ms in self._frame_timeouts_ms.items():
+            try:
+                set_frame_timeout(r.exchange, line, ms, self.config.drives.timeout_s)
+            except DeviceError as exc:
+                self.recorder.event("error", "warning", f"shutdown: {exc}")
         r.imu.close()
 
 
