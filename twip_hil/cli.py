@@ -299,12 +299,11 @@ def run(
     if cfg.emulated:
         import functools
 
-        from fakes.faults import parse_fault
         from fakes.robot import EmulatedRobot
         from twip_hil.model import rk4_step
 
         try:
-            specs = [parse_fault(text) for text in fault or []]
+            specs = fault_grammar.parse_faults(fault or []).values()
             robot = EmulatedRobot(
                 functools.partial(rk4_step, cfg.params),
                 ticker,
@@ -314,9 +313,13 @@ def run(
                 gateway=gateway,
                 faults=specs,
                 seed=seed,
+                hold=True,
             )
         except ValueError as exc:
             raise _fail("run", str(exc), 2) from None
+        # The emulated devices are threads of this process: hand the interpreter over to them
+        # within 0.5 ms rather than the default 5 ms, or every handshake turn can wait that.
+        sys.setswitchinterval(0.0005)
         metadata["emulated_robot"] = {
             "theta0_deg": theta0,
             "gateway": gateway,
