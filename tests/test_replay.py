@@ -14,6 +14,7 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
+from protocols import epos
 from twip_hil.clock import SimClock
 from twip_hil.controller import HInfWeights, make_controller
 from twip_hil.logread import read_log
@@ -232,6 +233,85 @@ def test_verify_catches_an_altered_decoded_topic(
     assert replay_command(altered, check=True) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and f"verify failed: {topic} at t = " in err[0] and expected in err[0]
+
+
+class ScriptedPort:
+    """The host end of an EPOS line whose answers the test hands out."""
+
+    def __init__(self) -> None:
+        self.answer = b""
+
+    def read(self, size: int = 1) -> bytes:
+        data, self.answer = self.answer, b""
+        return data
+
+    def write(self, data: bytes) -> int:
+        return len(data)
+
+
+def epos_log(path: Path, *, slow_ready_ack_cycle=None, garbled_cycle=None, report_error=True):
+    """Five cycles of a left drive: the byte-level handshakes (setpoint, velocity) through a
+    tap, then /drive/left/command and state, as the loop records them. The frame timeout is
+    first set to 20 ms; optionally one cycle's ready-ack comes 30 ms late (the drive is slow),
+    or one cycle's velocity response is garbled (and the loop reports it)."""
+    clock = SimClock()
+    with Recorder(path, clock, {"rate_hz": "100"}) as rec:
+        raw = ScriptedPort()
+        port = rec.tap(raw, "left")
+
+        def transaction(request, response, *, late=False, garble=False) -> None:
+            frame, answer = request.encode(), response.encode()
+            port.write(frame[:1])
+            if late:
+                clock.sleep_until(clock.now() + 0.030)
+            raw.answer = b"O"
+            port.read()
+            port.write(frame[1:])
+            raw.answer = b"O" + answer[:1]
+            port.read()
+            port.write(b"O")
+            raw.answer = answer[1:-1] + bytes([answer[-1] ^ 0xFF]) if garble else answer[1:]
+            port.read()
+            port.write(b"O")
+
+        transaction(epos.RS232_FRAME_TIMEOUT.write(20, 0), epos.WriteObjectResponse(0))
+        for k in range(5):
+            clock.sleep_until(0.01 * (k + 1))
+            t = clock.now()
+            current, rpm = 100 * k - 200, 7 * k - 3
+            setpoint = epos.CURRENT_SETTING.write(current, 0)
+            transaction(setpoint, epos.WriteObjectResponse(0), late=k == slow_ready_ack_cycle)
+            velocity = epos.ReadObjectResponse(0, rpm.to_bytes(4, "little", signed=True))
+            transaction(epos.VELOCITY_ACTUAL.read(0), velocity, garble=k == garbled_cycle)
+            if k == garbled_cycle and report_error:
+                rec.event("warning", "serial_error/left", "ReadObject 0x606C: bad CRC")
+            rec.write("/drive/left/command", {"current_mA": current}, t)
+            rec.write(
+                "/drive/left/state",
+                {"velocity_rpm": rpm, "current_mA": None, "statusword": None},
+                t,
+            )
+
+
+def test_verify_decodes_a_slow_drive_on_its_own_clock(tmp_path, capsys):
+    epos_log(tmp_path / "slow.mcap", slow_ready_ack_cycle=2)
+    assert replay_command(tmp_path / "slow.mcap", check=True) == 0
+    assert "verify: /drive/left: 10 setpoints, velocities and statuswords equal to the EPOS" in (
+        capsys.readouterr().out
+    )
+
+
+def test_verify_allows_an_undecodable_frame_only_beside_a_reported_line_error(tmp_path, capsys):
+    epos_log(tmp_path / "reported.mcap", garbled_cycle=3)
+    assert replay_command(tmp_path / "reported.mcap", check=True) == 0
+    out = capsys.readouterr().out
+    assert "9 setpoints, velocities and statuswords equal" in out
+    assert "; 1 beside reported line errors undecodable" in out
+    epos_log(tmp_path / "silent.mcap", garbled_cycle=3, report_error=False)
+    assert replay_command(tmp_path / "silent.mcap", check=True) == 1
+    err = capsys.readouterr().err
+    assert "/drive/left/state at t = 0.040000 s: velocity_rpm vs /serial/left logged 18" in err
+    assert err.strip().endswith("decoded None")
 
 
 # -- bad input -------------------------------------------------------------------------------

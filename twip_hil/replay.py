@@ -394,7 +394,7 @@ def render(log: Log, summary: dict[str, Any], window: Window | None = None) -> s
         + (
             f"|theta| < {SETTLED_DEG:g} deg from {settled:.3f} s"
             if settled is not None
-            else "never"
+            else ("never" if theta["initial"] is not None else "-")
         )
     )
     saturated = tau["saturated_fraction"]

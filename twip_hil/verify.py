@@ -89,10 +89,12 @@ def _from_metadata(log: Log, key: str, cls: Any) -> Any:
 
 def verify_controller(log: Log) -> tuple[list[str], Mismatch | None]:
     """Recompute every /control tau_asked_Nm from its logged inputs, bit for bit."""
+    control = log.messages("/control")
+    if not control:
+        return [], None
     params = logged_params(log)
     weights = logged_weights(log) if "weights" in log.run else None
     controllers: dict[str, Any] = {}
-    control = log.messages("/control")
     for t, m in control:
         name = m.get("controller")
         try:
@@ -106,8 +108,6 @@ def verify_controller(log: Log) -> tuple[list[str], Mismatch | None]:
             return [], Mismatch("/control", t, "inputs", m, f"no torque: {error}")
         if not _same_bits(m.get("tau_asked_Nm"), tau):
             return [], Mismatch("/control", t, "tau_asked_Nm", m.get("tau_asked_Nm"), tau)
-    if not control:
-        return [], None
     names = ", ".join(sorted(str(n) for n in controllers))
     return [f"/control: {len(control)} torques recomputed bit for bit ({names})"], None
 
@@ -206,10 +206,10 @@ class _DriveTraffic:
     """Acknowledged values on one drive's line: (n-th message of the answer, value)."""
 
     line: str = ""
-    command: list[tuple[int, int]] = field(default_factory=list)
-    velocity: list[tuple[int, int]] = field(default_factory=list)
-    statusword: list[tuple[int, int]] = field(default_factory=list)
-    current: list[tuple[int, int]] = field(default_factory=list)
+    command: set[tuple[int, int]] = field(default_factory=set)
+    velocity: set[tuple[int, int]] = field(default_factory=set)
+    statusword: set[tuple[int, int]] = field(default_factory=set)
+    current: set[tuple[int, int]] = field(default_factory=set)
 
 
 def _drive_sides(log: Log, role: str) -> Callable[[int], str | None]:
@@ -224,8 +224,28 @@ def _drive_sides(log: Log, role: str) -> Callable[[int], str | None]:
     return nodes.get
 
 
+def _device_clock(
+    chunks: list[tuple[int, str, float, bytes]],
+) -> list[tuple[int, str, float, bytes]]:
+    """The chunks stamped with a clock that runs only while the host is silent.
+
+    The drive's frame timeout starts when it acts (its ready-ack, its response), which the
+    host sees late when the drive is slow: on the host's clock the sniffer would drop a
+    request that a slow drive still took. Neither clock is right when the host gives up
+    and retries just as a late ack arrives; ``_drive_traffic`` decodes with both.
+    """
+    stamped, device_t, last_t = [], 0.0, None
+    for n, direction, t, data in chunks:
+        if direction == "tx" and last_t is not None:
+            device_t += max(0.0, t - last_t)
+        last_t = t
+        stamped.append((n, direction, device_t, data))
+    return stamped
+
+
 def _drive_traffic(log: Log, role: str, traffic: dict[str, _DriveTraffic]) -> None:
-    """Add the acknowledged setpoints and read-backs on the line ``role`` to ``traffic``."""
+    """Add the acknowledged setpoints and read-backs on the line ``role`` to ``traffic``:
+    what ``epos.Sniffer`` decodes with the host's clock or the drive's."""
     side_of = _drive_sides(log, role)
     reads = {
         (e.index, e.subindex): (name, e)
@@ -236,37 +256,47 @@ def _drive_traffic(log: Log, role: str, traffic: dict[str, _DriveTraffic]) -> No
         )
     }
     setting = (epos.CURRENT_SETTING.index, epos.CURRENT_SETTING.subindex)
-    sniffer = epos.Sniffer()
-    request = None
-    for n, direction, t, data in log.serial(role):
-        frames = sniffer.feed_tx(data, t) if direction == "tx" else sniffer.feed_rx(data, t)
-        for frame in frames:
-            if frame.direction == "tx":
-                request = frame.message
-                continue
-            response, asked, request = frame.message, request, None
-            if response is None or not getattr(response, "ok", False) or asked is None:
-                continue
-            side = side_of(getattr(asked, "node_id", -1))
-            if side is None:
-                continue
-            drive = traffic.setdefault(side, _DriveTraffic(line=f"/serial/{role}"))
-            key = (getattr(asked, "index", None), getattr(asked, "subindex", None))
-            if isinstance(asked, epos.WriteObject) and key == setting:
-                value = epos.CURRENT_SETTING.dtype.decode_written(asked.data)
-                if value is not None:
-                    drive.command.append((n, value))
-            elif isinstance(asked, epos.ReadObject) and key in reads:
-                name, entry = reads[key]
-                getattr(drive, name).append((n, entry.decode(response.data)))
+    frame_timeout = (epos.RS232_FRAME_TIMEOUT.index, epos.RS232_FRAME_TIMEOUT.subindex)
+    chunks = log.serial(role)
+    for stamped in (chunks, _device_clock(chunks)):
+        sniffer = epos.Sniffer()
+        request = None
+        for n, direction, t, data in stamped:
+            frames = sniffer.feed_tx(data, t) if direction == "tx" else sniffer.feed_rx(data, t)
+            for frame in frames:
+                if frame.direction == "tx":
+                    request = frame.message
+                    continue
+                response, asked, request = frame.message, request, None
+                if response is None or not getattr(response, "ok", False) or asked is None:
+                    continue
+                key = (getattr(asked, "index", None), getattr(asked, "subindex", None))
+                written = isinstance(asked, epos.WriteObject)
+                if written and key == frame_timeout and asked.node_id == 0:
+                    # the drive on this port drops partial frames after this long: so does
+                    # the sniffer
+                    ms = epos.RS232_FRAME_TIMEOUT.dtype.decode_written(asked.data)
+                    if ms:
+                        sniffer.frame_timeout_s = ms / 1000.0
+                side = side_of(getattr(asked, "node_id", -1))
+                if side is None:
+                    continue
+                drive = traffic.setdefault(side, _DriveTraffic(line=f"/serial/{role}"))
+                if written and key == setting:
+                    value = epos.CURRENT_SETTING.dtype.decode_written(asked.data)
+                    if value is not None:
+                        drive.command.add((n, value))
+                elif isinstance(asked, epos.ReadObject) and key in reads:
+                    name, entry = reads[key]
+                    getattr(drive, name).add((n, entry.decode(response.data)))
 
 
 class _Cursor:
     """Walks one decoded sequence alongside a topic recorded after it: a message's value is
     the last one acknowledged since the topic's previous message, each used once."""
 
-    def __init__(self, values: list[tuple[int, int]]) -> None:
-        self.values = values
+    def __init__(self, values: set[tuple[int, int]]) -> None:
+        self.values = sorted(values)
         self.i = 0
 
     def take(self, before: int) -> int | None:
@@ -277,7 +307,26 @@ class _Cursor:
         return value
 
 
+class _LineErrors:
+    """Where the loop reported a failed transaction on a line (n-th message of the event)."""
+
+    def __init__(self, log: Log, line: str) -> None:
+        role = line.removeprefix("/serial/")
+        self.at = [
+            n for n, _, m in log.ordered("/events") if m.get("name") == f"serial_error/{role}"
+        ]
+
+    def between(self, after: int, before: int) -> bool:
+        return any(after < n < before for n in self.at)
+
+
 def verify_drives(log: Log) -> tuple[list[str], Mismatch | None]:
+    """Each setpoint and read-back against the EPOS traffic on its line.
+
+    Next to a transaction the loop reported as failed (a serial_error event), a retry may
+    leave the passive decode no frame it can pair: such a message, with nothing decoded, is
+    counted as unverifiable instead of failing; a decoded value that differs always fails.
+    """
     roles = sorted(
         {t.split("/")[2] for t in log.raw if t.startswith("/serial/")} & {"left", "right", "drives"}
     )
@@ -288,34 +337,43 @@ def verify_drives(log: Log) -> tuple[list[str], Mismatch | None]:
         _drive_traffic(log, role, traffic)
     lines = []
     for side in ("left", "right"):
-        commands = log.ordered(f"/drive/{side}/command")
-        states = log.ordered(f"/drive/{side}/state")
-        if not (commands or states):
-            continue
         decoded = traffic.get(side, _DriveTraffic())
-        command = _Cursor(decoded.command)
-        for n, t, m in commands:
-            value = command.take(n)
-            if value != m.get("current_mA"):
-                topic = f"/drive/{side}/command"
-                logged = m.get("current_mA")
-                return [], Mismatch(topic, t, "current_mA vs the line", logged, value, "decoded")
-        cursors = {
-            "velocity_rpm": _Cursor(decoded.velocity),
-            "statusword": _Cursor(decoded.statusword),
-            "current_mA": _Cursor(decoded.current),
-        }
-        for n, t, m in states:
-            for name, cursor in cursors.items():
-                value = cursor.take(n)
-                logged = m.get(name)
-                if (logged is not None or name == "velocity_rpm") and value != logged:
-                    topic = f"/drive/{side}/state"
-                    return [], Mismatch(topic, t, f"{name} vs the line", logged, value, "decoded")
-        lines.append(
-            f"/drive/{side}: {len(commands)} setpoints and {len(states)} read-backs equal to the "
-            f"EPOS frames decoded from {decoded.line or 'no line'}"
-        )
+        errors = _LineErrors(log, decoded.line)
+        checked = unverifiable = 0
+        for topic, fields in (
+            (f"/drive/{side}/command", {"current_mA": decoded.command}),
+            (
+                f"/drive/{side}/state",
+                {
+                    "velocity_rpm": decoded.velocity,
+                    "statusword": decoded.statusword,
+                    "current_mA": decoded.current,
+                },
+            ),
+        ):
+            cursors = {name: _Cursor(values) for name, values in fields.items()}
+            previous = -1
+            for n, t, m in log.ordered(topic):
+                for name, cursor in cursors.items():
+                    value, logged = cursor.take(n), m.get(name)
+                    if logged is None and name != "velocity_rpm":
+                        continue  # not read this cycle
+                    if value is None and errors.between(previous, n):
+                        unverifiable += 1
+                    elif value != logged:
+                        what = f"{name} vs {decoded.line or 'the line'}"
+                        return [], Mismatch(topic, t, what, logged, value, "decoded")
+                    else:
+                        checked += 1
+                previous = n
+        if checked or unverifiable:
+            note = (
+                f"; {unverifiable} beside reported line errors undecodable" if unverifiable else ""
+            )
+            lines.append(
+                f"/drive/{side}: {checked} setpoints, velocities and statuswords equal to the "
+                f"EPOS frames decoded from {decoded.line or 'no line'}{note}"
+            )
     return lines, None
 
 
