@@ -6,7 +6,9 @@ topics: /serial/imu through ``gx1.ReplyParser`` against /imu, each drive line th
 must match, in order, a decoded one (the log holds more traffic than it publishes: set-up,
 retries, shut-down): an /imu sample equal in every field to a later 0x31 frame; a setpoint or
 a read-back equal to the last one the drive acknowledged on the line since that topic's
-previous message, in the order recorded (the loop records them after each exchange).
+previous message, in the order recorded (the loop records them after each exchange). Beside a
+transaction the loop reported as failed, a message with no decodable frame is counted as
+unverifiable rather than failed; a decoded value that differs always fails.
 (b) The controller is re-run from every logged /control input with the logged parameters and
 weights, and its torque compared bit for bit with the logged ``tau_asked_Nm``.
 """
