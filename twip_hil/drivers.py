@@ -268,10 +268,11 @@ class Gx1Imu:
 class Pending:
     """One request queued on a line; ``outcome`` is set when it is answered or given up."""
 
-    __slots__ = ("failures", "outcome", "request")
+    __slots__ = ("failures", "outcome", "request", "retries")
 
-    def __init__(self, request: epos.Request) -> None:
+    def __init__(self, request: epos.Request, retries: int) -> None:
         self.request = request
+        self.retries = retries
         self.outcome: epos.Outcome | None = None
         self.failures: list[str] = []
 
@@ -314,8 +315,8 @@ class EposLine:
     def deadline(self) -> float | None:
         return self._tx.deadline if self._tx is not None else None
 
-    def submit(self, request: epos.Request) -> Pending:
-        pending = Pending(request)
+    def submit(self, request: epos.Request, retries: int | None = None) -> Pending:
+        pending = Pending(request, self.retries if retries is None else retries)
         self._queue.append(pending)
         return pending
 
@@ -350,7 +351,7 @@ class EposLine:
             pending.failures.append(str(outcome))
             if self.on_error is not None:
                 self.on_error(self.role, f"{_describe(pending.request)}: {outcome}")
-            if len(pending.failures) <= self.retries:
+            if len(pending.failures) <= pending.retries:
                 # A late answer to the try given up must not be read as the retry's.
                 drain(self.port, self.role, quiet_s=0.01, limit_s=self._timeout_s)
                 self._begin(time.monotonic())
@@ -403,14 +404,15 @@ class Exchange:
         samples, self.imu_samples = self.imu_samples, []
         return samples
 
-    def run(self, step_timeout_s: float, *, until_imu_reply: bool = False) -> None:
+    def run(self, step_timeout_s: float, *, imu_reply_within_s: float | None = None) -> None:
         """Run every queued transaction to its end, each handshake step bounded by
         ``step_timeout_s`` (real time), each transaction tried ``retries + 1`` times.
 
-        ``until_imu_reply`` also waits for the IMU's outstanding poll replies (needed on a
-        simulated clock, where the answer must come before time moves on).
+        ``imu_reply_within_s`` also waits that long at most for the IMU's outstanding poll
+        replies (on a simulated clock the answer must come before time moves on).
         """
         now = time.monotonic()
+        imu_end = now + (imu_reply_within_s or 0.0)
         tries = 1 + max(line.retries for line in self.lines)
         queued = max(len(line) for line in self.lines)
         timeout_s = step_timeout_s * 4 * tries * max(queued, 1)
@@ -420,12 +422,12 @@ class Exchange:
             line.start(now, step_timeout)
         imu = self.imu
         while True:
-            waiting_imu = until_imu_reply and imu is not None and imu.polls_outstanding > 0
+            waiting_imu = imu is not None and imu.polls_outstanding > 0 and now < imu_end
             busy = [line for line in self.lines if line.busy]
             if not busy and not waiting_imu:
                 return
             deadlines = [d for line in busy if (d := line.deadline) is not None]
-            wake = min([end, *deadlines])
+            wake = min([end, *deadlines] + ([imu_end] if waiting_imu else []))
             readable = _wait_readable(self._fds, wake - time.monotonic())
             now = time.monotonic()
             for fd in readable:
@@ -444,9 +446,11 @@ class Exchange:
                         line.abandon(f"no answer within {timeout_s * 1000:.0f} ms")
                 return
 
-    def call(self, line: EposLine, request: epos.Request, timeout_s: float) -> epos.Response:
+    def call(
+        self, line: EposLine, request: epos.Request, timeout_s: float, retries: int | None = None
+    ) -> epos.Response:
         """One blocking transaction; a line failure or an abort code is a ``DeviceError``."""
-        pending = line.submit(request)
+        pending = line.submit(request, retries)
         self.run(timeout_s)
         outcome = pending.outcome
         if isinstance(outcome, epos.TransactionFailure) or outcome is None:
@@ -481,6 +485,11 @@ def set_frame_timeout(exchange: Exchange, line: EposLine, ms: int, timeout_s: fl
     assert isinstance(response, epos.ReadObjectResponse)
     exchange.call(line, entry.write(ms, 0), timeout_s)
     return entry.decode(response.data)
+
+
+def restore_frame_timeout(exchange: Exchange, line: EposLine, ms: int, timeout_s: float) -> None:
+    """Put back a frame timeout ``set_frame_timeout`` changed (one try: shutting down)."""
+    exchange.call(line, epos.RS232_FRAME_TIMEOUT.write(ms, 0), timeout_s, retries=0)
 
 
 @dataclass(frozen=True)
@@ -576,15 +585,17 @@ class EposDrive:
         status = line.submit(epos.STATUSWORD.read(node)) if read_status else None
         return write, velocity, status
 
-    def disable(self, exchange: Exchange) -> list[str]:
-        """Zero the setpoint, then shut down (power stage off). Returns what failed."""
+    def disable(self, exchange: Exchange, timeout_s: float) -> list[str]:
+        """Zero the setpoint, then shut down (power stage off), one try each within
+        ``timeout_s`` per step (a dead line must not hold up the other drive's shutdown).
+        Returns what failed."""
         problems = []
         for entry, value in (
             (epos.CURRENT_SETTING, 0),
             (epos.CONTROLWORD, epos.Controlword.SHUTDOWN),
         ):
             try:
-                self._write(exchange, entry, value)
+                exchange.call(self.line, entry.write(value, self.node_id), timeout_s, retries=0)
             except DeviceError as exc:
                 problems.append(str(exc))
         self.enabled = False

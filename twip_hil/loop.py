@@ -28,6 +28,7 @@ from twip_hil.drivers import (
     Exchange,
     Gx1Imu,
     Pending,
+    restore_frame_timeout,
     set_frame_timeout,
 )
 from twip_hil.model import TwipParams, saturate
@@ -215,7 +216,7 @@ class Runner:
         tilt_limit = math.radians(cfg.tilt_limit_deg)
         status_every = self.config.drives.status_every
         poll_mode = r.imu.mode == "poll"
-        wait_reply = poll_mode and clock.simulated
+        imu_reply_s = self.config.imu.timeout_s if poll_mode and clock.simulated else None
         d = self.config.drives
         step_timeout_s = d.timeout_s if clock.simulated else d.cycle_timeout_s
 
@@ -263,7 +264,7 @@ class Runner:
             if poll_mode:
                 r.imu.poll(start, give_up_s=0.5 * period)  # one cycle unanswered: lost
             i0 = time.perf_counter()
-            r.exchange.run(step_timeout_s, until_imu_reply=wait_reply)
+            r.exchange.run(step_timeout_s, imu_reply_within_s=imu_reply_s)
             io_us = (time.perf_counter() - i0) * 1e6
 
             rpms = []
@@ -368,13 +369,14 @@ class Runner:
 
     def _shutdown(self) -> None:
         r = self.robot
+        timeout_s = self.config.drives.cycle_timeout_s
         for drive in (r.left, r.right):
             if drive.enabled or not self.dry_run:
-                for problem in drive.disable(r.exchange):
+                for problem in drive.disable(r.exchange, timeout_s):
                     self.recorder.event("error", "warning", f"shutdown: {problem}")
         for line, ms in self._frame_timeouts_ms.items():
             try:
-                set_frame_timeout(r.exchange, line, ms, self.config.drives.timeout_s)
+                restore_frame_timeout(r.exchange, line, ms, timeout_s)
             except DeviceError as exc:
                 self.recorder.event("error", "warning", f"shutdown: {exc}")
         r.imu.close()

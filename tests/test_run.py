@@ -1,0 +1,317 @@
+"""`twip-hil run` end to end: the host code path against the emulated robot over real ptys.
+
+Closed-loop runs use the simulated clock (deterministic, faster than real time); one short
+real-time run checks the live loop with generous bounds.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from protocols import epos
+from twip_hil.logread import read_log
+from twip_hil.replay import summarize
+
+pytestmark = pytest.mark.timeout(120)
+
+TWIP = [sys.executable, "-m", "twip_hil"]
+
+
+def twip(*args: str, timeout: float = 90) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([*TWIP, *args], capture_output=True, text=True, timeout=timeout)
+
+
+def run_json(tmp_path: Path, *args: str, name: str = "run.mcap") -> tuple[dict, Path, str]:
+    """The summary, the log, and "" if the run completed, else its stderr."""
+    log = tmp_path / name
+    out = twip("run", "--json", "--log", str(log), *args)
+    assert out.stdout.strip(), out.stderr
+    return json.loads(out.stdout), log, "" if out.returncode == 0 else out.stderr
+
+
+def control_values(log: Path) -> list[tuple[float, float, float, float, float]]:
+    recorded = read_log(log, topics=frozenset({"/control"}))
+    return [
+        (
+            m["theta_rad"],
+            m["theta_dot_rad_s"],
+            m["phi_dot_rad_s"],
+            m["tau_asked_Nm"],
+            m["tau_sent_Nm"],
+        )
+        for _, m in recorded.messages("/control")
+    ]
+
+
+def requests_written(log: Path, role: str) -> list[epos.WriteObject]:
+    """Every WriteObject the host sent on a drive line, decoded from the raw serial tap."""
+    recorded = read_log(log, topics=frozenset({f"/serial/{role}/tx"}))
+    sniffer = epos.Sniffer()
+    written = []
+    for _, m in recorded.messages(f"/serial/{role}/tx"):
+        for frame in sniffer.feed_tx(base64.b64decode(m["data"])):
+            if isinstance(frame.message, epos.WriteObject):
+                written.append(frame.message)
+    return written
+
+
+def assert_disabled(log: Path, role: str) -> None:
+    """The last setpoint written is 0 mA, and the last controlword is shutdown."""
+    written = requests_written(log, role)
+    currents = [w for w in written if w.index == 0x2030]
+    controlwords = [w for w in written if w.index == 0x6040]
+    assert int.from_bytes(currents[-1].data[:2], "little", signed=True) == 0
+    assert int.from_bytes(controlwords[-1].data[:2], "little") == epos.Controlword.SHUTDOWN
+
+
+def test_sim_clock_run_balances_from_20_degrees(tmp_path: Path):
+    summary, log, status = run_json(tmp_path, "--clock", "sim", "--theta0", "20", "--duration", "6")
+    assert status == "", status
+    assert summary["faults"] == []
+    assert summary["cycles"] == 600
+    assert summary["settling_time_s"] is not None and summary["settling_time_s"] < 3.0
+    assert abs(summary["phi_dot_final_rad_s"]) < 0.05
+    assert abs(summary["theta_deg"]["final"]) < 0.5
+    for topic in (
+        "/imu",
+        "/control",
+        "/loop",
+        "/plant/truth",
+        "/events",
+        "/drive/left/state",
+        "/drive/right/state",
+        "/drive/left/command",
+        "/drive/right/command",
+        "/serial/imu/rx",
+        "/serial/imu/tx",
+        "/serial/left/rx",
+        "/serial/left/tx",
+        "/serial/right/rx",
+        "/serial/right/tx",
+    ):
+        assert summary["channels"].get(topic, 0) > 0, topic
+    assert summary == summarize(log)
+
+
+def test_sim_clock_runs_are_deterministic(tmp_path: Path):
+    args = ("--clock", "sim", "--theta0", "30", "--duration", "2")
+    _, first, _ = run_json(tmp_path, *args, name="a.mcap")
+    _, second, _ = run_json(tmp_path, *args, name="b.mcap")
+    a, b = control_values(first), control_values(second)
+    assert len(a) == 200
+    assert a == b
+
+
+def test_fig3_start_settles_within_5_s_under_the_motor_limit(tmp_path: Path):
+    summary, _, status = run_json(tmp_path, "--clock", "sim", "--theta0", "76", "--duration", "8")
+    assert status == "", status
+    assert summary["settling_time_s"] is not None and summary["settling_time_s"] < 5.0
+    assert summary["tau_Nm"]["max_abs"] <= 8.0 + 1e-9
+
+
+def test_gateway_mode_balances(tmp_path: Path):
+    summary, _, status = run_json(
+        tmp_path, "--clock", "sim", "--gateway", "--theta0", "20", "--duration", "5"
+    )
+    assert status == "", status
+    assert summary["settling_time_s"] is not None and summary["settling_time_s"] < 3.0
+    assert summary["channels"].get("/serial/drives/tx", 0) > 0
+
+
+def test_dry_run_never_writes_a_setpoint(tmp_path: Path):
+    summary, log, status = run_json(
+        tmp_path, "--clock", "sim", "--dry-run", "--theta0", "5", "--duration", "0.5"
+    )
+    assert status == "", status
+    assert "/drive/left/command" not in summary["channels"]
+    for role in ("left", "right"):  # only the line's frame timeout (0x2005), set and restored
+        assert {w.index for w in requests_written(log, role)} == {0x2005}
+
+
+@pytest.mark.parametrize(
+    ("fault", "needle"),
+    [
+        ("left:fault=overcurrent@1s", "left: drive fault 0x2310"),
+        ("imu:silent@1s", "imu: no new sample"),
+        ("right:disconnect=1s", "right: line failure"),
+    ],
+)
+def test_faults_end_the_run_with_the_drives_disabled(tmp_path: Path, fault: str, needle: str):
+    log = tmp_path / "fault.mcap"
+    out = twip(
+        "run",
+        "--clock",
+        "sim",
+        "--log",
+        str(log),
+        "--theta0",
+        "5",
+        "--duration",
+        "4",
+        "--fault",
+        fault,
+    )
+    assert out.returncode == 1
+    last = out.stderr.strip().splitlines()[-1]
+    assert needle in last, out.stderr
+    summary = summarize(log)
+    assert summary["faults"] and needle in summary["faults"][-1]["message"]
+    assert 0.9 <= summary["duration_s"] < 1.5  # the fault came at 1 s of emulated time
+    for role in ("left", "right"):
+        if role not in fault:
+            assert_disabled(log, role)
+
+
+def test_a_tilt_beyond_the_limit_is_a_fault(tmp_path: Path):
+    # 60 degrees with the tilt limit at 30: the robot cannot be back inside within 0.2 s.
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[loop]\ntilt_limit_deg = 30\ntilt_grace_s = 0.2\n")
+    log = tmp_path / "tilt.mcap"
+    out = twip(
+        "run",
+        "--clock",
+        "sim",
+        "--config",
+        str(cfg),
+        "--theta0",
+        "60",
+        "--log",
+        str(log),
+        "--duration",
+        "3",
+    )
+    assert out.returncode == 1
+    assert "beyond the 30 deg limit" in out.stderr.strip().splitlines()[-1]
+    assert_disabled(log, "left")
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (("--port", "imu"), "bad --port"),
+        (("--port", "gps=/dev/null"), "bad --port"),
+        (("--port", "imu=/dev/ttyS99"), "ports missing for left, right"),
+        (("--clock", "wall"), "bad --clock"),
+        (("--rate", "0"), "rate_hz must be positive"),
+        (("--fault", "imu:explode=1"), "explode"),
+        (
+            (
+                "--port",
+                "imu=/dev/a",
+                "--port",
+                "left=/dev/b",
+                "--port",
+                "right=/dev/c",
+                "--clock",
+                "sim",
+            ),
+            "only for the emulated robot",
+        ),
+    ],
+)
+def test_bad_usage_is_one_line_and_exit_2(tmp_path: Path, args: tuple[str, ...], needle: str):
+    out = twip("run", "--log", str(tmp_path / "x.mcap"), *args)
+    assert out.returncode == 2, out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1
+    assert needle in out.stderr
+    assert "Traceback" not in out.stderr
+
+
+def test_unplugged_port_is_a_clear_fault(tmp_path: Path):
+    out = twip(
+        "run",
+        "--log",
+        str(tmp_path / "x.mcap"),
+        "--port",
+        "imu=/dev/does-not-exist",
+        "--port",
+        "left=/dev/nope-l",
+        "--port",
+        "right=/dev/nope-r",
+    )
+    assert out.returncode == 1
+    assert out.stderr.strip().splitlines()[-1].startswith("twip-hil run: imu: cannot open")
+    assert "Traceback" not in out.stderr
+    assert summarize(tmp_path / "x.mcap")["faults"]
+
+
+def test_print_config_shows_the_effective_values():
+    out = twip("run", "--print-config", "--rate", "50")
+    assert out.returncode == 0
+    assert "rate_hz = 50.0" in out.stdout
+    assert "[weights]" in out.stdout
+
+
+@pytest.fixture
+def emulator():
+    proc = subprocess.Popen(
+        [*TWIP, "emulate", "--theta0", "15"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        line = proc.stdout.readline()
+        assert line, proc.stderr.read()
+        yield json.loads(line)
+    finally:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+
+def test_real_time_run_against_emulate_in_another_process(tmp_path: Path, emulator: dict):
+    # Shared CI machines stall processes for 100-300 ms now and then; the emulator is one.
+    # Generous line timeouts keep such a stall from ending the run on a "dead" drive.
+    cfg = tmp_path / "patient.toml"
+    cfg.write_text("[drives]\ncycle_timeout_s = 0.4\nframe_timeout_ms = 200\nretries = 3\n")
+    ports = [f"--port={role}={path}" for role, path in emulator.items()]
+    summary, _, status = run_json(tmp_path, *ports, "--config", str(cfg), "--duration", "4")
+    assert status == "", status
+    # Generous bounds: a shared machine; the benchmark measures the real figures.
+    assert summary["cycles"] >= 300
+    assert summary["settling_time_s"] is not None and summary["settling_time_s"] < 3.5
+
+
+def test_wrong_baud_is_reported(tmp_path: Path, emulator: dict):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[imu]\nbaud = 115200\n")
+    ports = [f"--port={role}={path}" for role, path in emulator.items()]
+    out = twip(
+        "run", "--config", str(cfg), *ports, "--log", str(tmp_path / "b.mcap"), "--duration", "1"
+    )
+    assert out.returncode == 1
+    assert "imu: no answer" in out.stderr
+
+
+def test_sigint_in_the_background_stops_cleanly(tmp_path: Path):
+    log = tmp_path / "int.mcap"
+    # A shell starting a background job sets SIGINT to ignored; run must still handle it.
+    proc = subprocess.Popen(
+        ["sh", "-c", f"exec {' '.join(TWIP)} run --theta0 5 --log {log} &\nwait"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    deadline = time.monotonic() + 20
+    while not any(p.name.startswith("int.mcap") for p in tmp_path.iterdir()):
+        assert time.monotonic() < deadline
+        time.sleep(0.1)
+    time.sleep(1.5)
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=20)
+    assert "interrupted by SIGINT" in err
+    assert log.exists()
+    assert summarize(log)["cycles"] > 50
