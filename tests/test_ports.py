@@ -240,17 +240,15 @@ def test_wait_s_sleeps_only_on_a_real_clock():
 
 
 def test_a_host_at_the_wrong_speed_gets_garbage_both_ways():
-    import serial
-
-    from twip_hil.clock import RealClock
-
-    with Line(baud=38400, clock=RealClock(), pace=False, seed=3) as line:
-        with serial.Serial(line.slave_path, 115200, timeout=0.5) as host:
-            host.write(b"\x0e")
-            assert line.read(0.5) != b"\x0e"
-            line.write(b"hello")
-            assert host.read(5) != b"hello"
-            assert line.garbled == 6
-            host.baudrate = 38400
-            host.write(b"\x0e")
-            assert line.read(0.5) == b"\x0e"
+    with (
+        Line(baud=38400, clock=RealClock(), pace=False, seed=3) as line,
+        serial.Serial(line.slave_path, 115200, timeout=0.5) as host,
+    ):
+        host.write(b"\x0e")
+        assert line.read(0.5) != b"\x0e"
+        line.write(b"hello")
+        assert host.read(5) != b"hello"
+        assert line.garbled == 6
+        host.baudrate = 38400
+        host.write(b"\x0e")
+        assert line.read(0.5) == b"\x0e"

@@ -280,8 +280,8 @@ def test_real_time_run_against_emulate_in_another_process(tmp_path: Path, emulat
     summary, _, status = run_json(tmp_path, *ports, "--config", str(cfg), "--duration", "4")
     assert status == "", status
     # Generous bounds: a shared machine; the benchmark measures the real figures.
-    assert summary["cycles"] >= 300
-    assert summary["settling_time_s"] is not None and summary["settling_time_s"] < 3.5
+    assert summary["cycles"] >= 300, summary
+    assert summary["settling_time_s"] is not None and summary["settling_time_s"] < 3.5, summary
 
 
 def test_wrong_baud_is_reported(tmp_path: Path, emulator: dict):
