@@ -229,7 +229,7 @@ def test_verify_catches_an_altered_decoded_topic(
     run_logs, tmp_path, capsys, topic, change, expected
 ):
     altered = tmp_path / "altered.mcap"
-    rewrite(run_logs[0], altered, topic, 10, change)
+    rewrite(run_logs[0], altered, topic, 11, change)  # cycle 10 reads a statusword, not velocity
     assert replay_command(altered, check=True) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and f"verify failed: {topic} at t = " in err[0] and expected in err[0]

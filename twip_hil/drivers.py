@@ -574,16 +574,16 @@ class EposDrive:
         return f"drive fault 0x{code & 0xFFFF:04X} {epos.device_error_message(code & 0xFFFF)}"
 
     def queue_cycle(self, current_mA: int | None, read_status: bool) -> tuple[Pending | None, ...]:
-        """Queue this cycle's transactions: the setpoint, the velocity, maybe the statusword."""
+        """Queue this cycle's two transactions: the setpoint, then the velocity, or, when
+        ``read_status``, the statusword in its place (a third would not fit a 100 Hz cycle at
+        115200 baud). Returns (write, velocity, status) with None for what is not queued."""
         line, node = self.line, self.node_id
-        write = (
-            line.submit(epos.CURRENT_SETTING.write(current_mA, node))
-            if current_mA is not None
-            else None
-        )
-        velocity = line.submit(epos.VELOCITY_ACTUAL.read(node))
-        status = line.submit(epos.STATUSWORD.read(node)) if read_status else None
-        return write, velocity, status
+        write = None
+        if current_mA is not None:
+            write = line.submit(epos.CURRENT_SETTING.write(current_mA, node))
+        if read_status:
+            return write, None, line.submit(epos.STATUSWORD.read(node))
+        return write, line.submit(epos.VELOCITY_ACTUAL.read(node)), None
 
     def disable(self, exchange: Exchange, timeout_s: float) -> list[str]:
         """Zero the setpoint, then shut down (power stage off), one try each within

@@ -220,7 +220,8 @@ class Runner:
         d = self.config.drives
         step_timeout_s = d.timeout_s if clock.simulated else d.cycle_timeout_s
 
-        phi_dot = self._initial_wheel_speed()
+        rpms = self._initial_rpms()
+        phi_dot = wheel_speed_rad_s((rpms[0], rpms[1]), params, self._polarities)
         t0 = clock.now()
         end = t0 + cfg.duration_s if cfg.duration_s is not None else math.inf
         previous_start = t0 - period
@@ -267,13 +268,12 @@ class Runner:
             r.exchange.run(step_timeout_s, imu_reply_within_s=imu_reply_s)
             io_us = (time.perf_counter() - i0) * 1e6
 
-            rpms = []
-            for drive, queued, current in (
-                (r.left, left_q, currents[0]),
-                (r.right, right_q, currents[1]),
+            for i, (drive, queued, current) in enumerate(
+                ((r.left, left_q, currents[0]), (r.right, right_q, currents[1]))
             ):
                 rpm, statusword = self._settle(drive, queued)
-                rpms.append(rpm)
+                if rpm is not None:
+                    rpms[i] = rpm
                 if not self.dry_run:
                     rec.write(f"/drive/{drive.role}/command", {"current_mA": current}, start)
                 rec.write(
@@ -333,12 +333,12 @@ class Runner:
                 break
             r.exchange.idle_until(next_deadline)
 
-    def _initial_wheel_speed(self) -> float:
+    def _initial_rpms(self) -> list[int]:
+        """Both wheels' velocities before the first cycle (the loop keeps the latest of each)."""
         r = self.robot
         queued = [d.queue_cycle(None, False) for d in (r.left, r.right)]
         r.exchange.run(self.config.drives.timeout_s)
-        rpms = [self._settle(d, q)[0] for d, q in zip((r.left, r.right), queued, strict=True)]
-        return wheel_speed_rad_s((rpms[0], rpms[1]), self.controller.params, self._polarities)
+        return [self._settle(d, q)[0] for d, q in zip((r.left, r.right), queued, strict=True)]
 
     def _settle(
         self, drive: EposDrive, queued: tuple[Pending | None, ...]

@@ -90,7 +90,11 @@ SCHEMAS: dict[str, dict[str, Any]] = {
     ),
     "twip_hil.DriveState": _obj(
         {
-            "velocity_rpm": _int("motor velocity as reported (0x606C), drive polarity included"),
+            "velocity_rpm": _int(
+                "motor velocity as reported (0x606C), drive polarity included; null if not read "
+                "this cycle (the statusword read takes its place)",
+                nullable=True,
+            ),
             "current_mA": _int("actual current (0x6078), null if not read", nullable=True),
             "statusword": _int("CiA-402 statusword (0x6041), null if not read", nullable=True),
         },

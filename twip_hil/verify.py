@@ -358,7 +358,7 @@ def verify_drives(log: Log) -> tuple[list[str], Mismatch | None]:
             for n, t, m in log.ordered(topic):
                 for name, cursor in cursors.items():
                     value, logged = cursor.take(n), m.get(name)
-                    if logged is None and name != "velocity_rpm":
+                    if logged is None:
                         continue  # not read this cycle
                     if value is None and errors.between(previous, n):
                         unverifiable += 1
