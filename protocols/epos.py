@@ -394,6 +394,11 @@ class HostTransaction:
     response frame, or a ``TransactionFailure``; bytes that came after the end are in
     ``unused``. The timeout applies to each step afresh (maxon's library waits 500 ms per step).
     Bytes in hand are used before the deadline is checked.
+
+    ``pipelined`` sends the whole request, and the ack of the response opcode, at once
+    instead of waiting for each turn (as one published client does): two turnarounds fewer
+    per transaction. Whether EPOS firmware tolerates it is UNCONFIRMED; the emulated drive
+    does, as the spec asks of an emulator.
     """
 
     __slots__ = (
@@ -401,15 +406,19 @@ class HostTransaction:
         "_rx",
         "deadline",
         "outcome",
+        "pipelined",
         "request",
         "step",
         "timeout_s",
         "unused",
     )
 
-    def __init__(self, request: Request, *, timeout_s: float = DEFAULT_TIMEOUT_S) -> None:
+    def __init__(
+        self, request: Request, *, timeout_s: float = DEFAULT_TIMEOUT_S, pipelined: bool = False
+    ) -> None:
         self.request = request
         self.timeout_s = timeout_s
+        self.pipelined = pipelined
         self.step = HostStep.NOT_STARTED
         self.outcome: Outcome | None = None
         self.deadline: float | None = None
@@ -425,9 +434,12 @@ class HostTransaction:
         if self.step is not HostStep.NOT_STARTED:
             raise RuntimeError("transaction already started")
         frame = self.request.encode()
-        self._rest = frame[1:]
         self.step = HostStep.READY_ACK
         self.deadline = now + self.timeout_s
+        if self.pipelined:
+            self._rest = b""
+            return frame + (b"O" if self.request.expects_response else b"")
+        self._rest = frame[1:]
         return frame[:1]
 
     def receive_data(self, data: bytes, now: float) -> bytes:
@@ -461,7 +473,8 @@ class HostTransaction:
             pos += 1
             if step is HostStep.RESPONSE_OPCODE:
                 if byte == RESPONSE_OPCODE:
-                    out += b"O"
+                    if not self.pipelined:
+                        out += b"O"
                     self._rx = bytearray(b"\x00")
                     step = self._next(HostStep.RESPONSE_FRAME, now)
                 else:

@@ -310,8 +310,10 @@ class Wire:
         self.events: list = []
         self.trace: list[tuple[str, bytes]] = []
 
-    def run(self, request, *, timeout_s: float = 0.5, t_s: float = 0.0) -> HostTransaction:
-        host = HostTransaction(request, timeout_s=timeout_s)
+    def run(
+        self, request, *, timeout_s: float = 0.5, t_s: float = 0.0, pipelined: bool = False
+    ) -> HostTransaction:
+        host = HostTransaction(request, timeout_s=timeout_s, pipelined=pipelined)
         to_device = host.start(t_s)
         for _ in range(1000):
             device_out = self._device_side(self.to_device(to_device), t_s)
@@ -378,6 +380,26 @@ def test_read_object_succeeds():
         ("rx", response[1:]),
         ("tx", b"O"),
     ]
+
+
+def test_pipelined_host_sends_the_request_and_its_ack_at_once():
+    wire = Wire()
+    host = wire.run(epos.VELOCITY_ACTUAL.read(1), pipelined=True)
+    assert host.outcome == ReadObjectResponse(0, bytes.fromhex("78563412"))
+    request = epos.VELOCITY_ACTUAL.read(1).encode()
+    response = ReadObjectResponse(0, bytes.fromhex("78563412")).encode()
+    # the whole request and the response-opcode ack in one write, as [ML-GR] does; the
+    # device's acks and response in one go; then the host's end-ack: two turnarounds
+    assert wire.trace == [("tx", request + b"O"), ("rx", b"OO" + response), ("tx", b"O")]
+    assert wire.events[-1] == ResponseDelivered(True)
+    assert wire.device.step is DeviceStep.IDLE
+
+
+def test_pipelined_host_sees_a_rejected_frame():
+    wire = Wire(to_device=corrupt_byte(5))
+    host = wire.run(ReadObject(0x6041, 0, 0), pipelined=True)
+    assert host.outcome == FrameRejected()
+    assert wire.device.step is DeviceStep.IDLE  # the early 'O' was dropped as a stray ack
 
 
 def test_write_object_succeeds():

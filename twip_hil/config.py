@@ -75,6 +75,8 @@ class DrivesConfig:
     a silent drive would leave the other one driving a falling robot. ``frame_timeout_ms`` is
     written to each line's EPOS (object 0x2005, restored at the end): a drive left mid-frame
     by a lost byte must forget it before the host, having given up, sends its next opcode.
+    ``pipeline`` sends each request without waiting for the ready-ack (two handshake turns
+    fewer per transaction); the emulated drives accept it, EPOS firmware may not.
     """
 
     left_port: str | None = None
@@ -90,6 +92,7 @@ class DrivesConfig:
     cycle_timeout_s: float = 0.1
     frame_timeout_ms: int = 50
     status_every: int = 10
+    pipeline: bool = False
 
     def validate(self) -> None:
         _choice("drives", "baud", self.baud, EPOS_BAUDS)

@@ -289,10 +289,19 @@ class EposLine:
     ``outcome`` is the failure. Each failure is reported through ``on_error``.
     """
 
-    def __init__(self, port: Port, role: str, *, retries: int = 2, on_error: Any = None):
+    def __init__(
+        self,
+        port: Port,
+        role: str,
+        *,
+        retries: int = 2,
+        on_error: Any = None,
+        pipelined: bool = False,
+    ):
         self.port = port
         self.role = role
         self.retries = retries
+        self.pipelined = pipelined
         self.on_error = on_error
         self.errors = 0
         self._queue: deque[Pending] = deque()
@@ -329,7 +338,9 @@ class EposLine:
 
     def _begin(self, now: float) -> None:
         assert self._current is not None
-        self._tx = epos.HostTransaction(self._current.request, timeout_s=self._timeout_s)
+        self._tx = epos.HostTransaction(
+            self._current.request, timeout_s=self._timeout_s, pipelined=self.pipelined
+        )
         _write(self.port, self._tx.start(now), self.role)
 
     def feed(self, data: bytes, now: float) -> None:
@@ -381,11 +392,14 @@ def _describe(request: epos.Request) -> str:
 
 
 class Exchange:
-    """Serves several EPOS lines at once, and the IMU stream while it waits.
+    """Serves several EPOS lines at once: one thread, one ``select`` over every port, so the
+    drives' handshakes overlap and a cycle costs the slowest line's time, not the sum.
 
-    One thread, one ``select`` over every port: the drives' handshakes overlap each other and
-    the IMU's bytes, so a cycle costs the slowest line's wire time, not the sum. Handshake
-    timeouts run on real monotonic time even under a simulated clock: they are about the wire.
+    The IMU stream is not read here: the kernel buffers it (a pty or UART holds seconds of
+    it) and the loop takes it all at the start of each cycle, rather than waking for every
+    millisecond's chunk. Only a poll reply that must arrive before a simulated clock moves
+    on is waited for. Handshake timeouts run on real monotonic time even under a simulated
+    clock: they are about the wire.
     """
 
     def __init__(self, clock: Any, lines: list[EposLine], imu: Gx1Imu | None = None):
@@ -394,13 +408,9 @@ class Exchange:
         self.imu = imu
         self.imu_samples: list[gx1.EulerAccelRate] = []
         self._by_fd = {line.fileno(): line for line in lines}
-        self._fds = list(self._by_fd) + ([imu.fileno()] if imu is not None else [])
-
-    def _pump_imu(self) -> None:
-        assert self.imu is not None
-        self.imu_samples += self.imu.pump(self._clock.now())
 
     def take_imu_samples(self) -> list[gx1.EulerAccelRate]:
+        """Samples that came with awaited poll replies since the last call."""
         samples, self.imu_samples = self.imu_samples, []
         return samples
 
@@ -428,14 +438,17 @@ class Exchange:
                 return
             deadlines = [d for line in busy if (d := line.deadline) is not None]
             wake = min([end, *deadlines] + ([imu_end] if waiting_imu else []))
-            readable = _wait_readable(self._fds, wake - time.monotonic())
+            fds = list(self._by_fd)
+            if waiting_imu:
+                fds.append(imu.fileno())
+            readable = _wait_readable(fds, wake - time.monotonic())
             now = time.monotonic()
             for fd in readable:
                 line = self._by_fd.get(fd)
-                if line is None:
-                    self._pump_imu()
-                else:
+                if line is not None:
                     line.feed(_read_available(line.port, line.role), now)
+                elif imu is not None:
+                    self.imu_samples += imu.pump(self._clock.now())
             for line in busy:
                 deadline = line.deadline
                 if deadline is not None and now >= deadline:
@@ -467,15 +480,6 @@ class Exchange:
                 f"{epos.abort_message(outcome.error_code)}"
             )
         return outcome
-
-    def idle_until(self, t_s: float, spin_s: float = 0.0005) -> None:
-        """Wait for the clock to reach ``t_s``, taking IMU bytes as they come."""
-        clock = self._clock
-        if not clock.simulated and self.imu is not None:
-            while (left := t_s - clock.now()) > spin_s:
-                if _wait_readable([self.imu.fileno()], left - spin_s):
-                    self._pump_imu()
-        clock.sleep_until(t_s)
 
 
 def set_frame_timeout(exchange: Exchange, line: EposLine, ms: int, timeout_s: float) -> int:

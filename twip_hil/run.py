@@ -68,7 +68,11 @@ def open_host_robot(
     )
     if "drives" in ports:
         gateway = EposLine(
-            tapped("drives", d.baud), "drives", retries=d.retries, on_error=serial_error
+            tapped("drives", d.baud),
+            "drives",
+            retries=d.retries,
+            on_error=serial_error,
+            pipelined=d.pipeline,
         )
         lines = [gateway]
         left = EposDrive(gateway, "left", node_id=d.left_node, timeout_s=d.timeout_s)
@@ -76,7 +80,13 @@ def open_host_robot(
     else:
         # On its own line each drive is node 0: "the drive on this port".
         lines = [
-            EposLine(tapped(role, d.baud), role, retries=d.retries, on_error=serial_error)
+            EposLine(
+                tapped(role, d.baud),
+                role,
+                retries=d.retries,
+                on_error=serial_error,
+                pipelined=d.pipeline,
+            )
             for role in ("left", "right")
         ]
         left = EposDrive(lines[0], "left", node_id=0, timeout_s=d.timeout_s)
