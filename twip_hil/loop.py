@@ -331,7 +331,7 @@ class Runner:
                 self.status.update(elapsed, theta, tau_sent, rate, self.overruns)
             if next_deadline >= end - 1e-9:
                 break
-            r.exchange.idle_until(next_deadline)
+            clock.sleep_until(next_deadline)
 
     def _initial_rpms(self) -> list[int]:
         """Both wheels' velocities before the first cycle (the loop keeps the latest of each)."""

@@ -302,6 +302,7 @@ class Recorder:
         self._damaged = False
         self._failure: OSError | None = None
         self._dirty = False
+        self._taps: list[tuple[str, bytes, float]] = []  # tapped chunks not yet written
         self._last_flush_wall_s = time.monotonic()
         self._last_flush_log_s = self.anchor_clock_s
         self.dropped_after_close = 0
@@ -339,12 +340,22 @@ class Recorder:
         return TappedPort(port, self, role)
 
     def _write_raw(self, topic: str, data: bytes, t_s: float) -> None:
-        # base64 needs no JSON escaping, so the serial taps skip the encoder.
-        self._write_encoded(topic, b'{"data":"' + base64.b64encode(data) + b'"}', t_s)
+        """Queue a tapped chunk; it is written with the next message (or flush, or close).
+
+        A tap runs between the bytes of a handshake, where every microsecond is the line's:
+        the control loop writes its cycle's messages after the exchange, and the chunks
+        queued during it go into the log then, in order, with their own times.
+        """
+        self._taps.append((topic, data, t_s))
+
+    def _write_taps_locked(self) -> None:
+        taps, self._taps = self._taps, []
+        for topic, data, t_s in taps:
+            # base64 needs no JSON escaping, so the serial taps skip the encoder.
+            self._add_locked(topic, b'{"data":"' + base64.b64encode(data) + b'"}', t_s)
 
     def _write_encoded(self, topic: str, data: bytes, t_s: float | None) -> None:
         t = self._clock.now() if t_s is None else t_s
-        ns = self.log_time_ns(t)
         with self._lock:
             self._owner = threading.get_ident()
             try:
@@ -354,14 +365,12 @@ class Recorder:
                 if self._closed or self._damaged:
                     self.dropped_after_close += 1
                     return
-                channel = self._channels.get(topic)
-                kind = schema_for_topic(topic) if channel is None else ""
+                if topic not in self._channels:
+                    schema_for_topic(topic)  # a foreign topic is refused before any write
                 try:
-                    if channel is None:
-                        channel = self._register(kind, topic)
-                    sequence = self._sequence[channel] = self._sequence[channel] + 1
-                    self._writer.add_message(channel, ns, data, ns, sequence)
-                    self._dirty = True
+                    if self._taps:
+                        self._write_taps_locked()
+                    self._add_locked(topic, data, t)
                     if t - self._last_flush_log_s >= self._flush_interval_s or (
                         time.monotonic() - self._last_flush_wall_s >= self._flush_interval_s
                     ):
@@ -373,6 +382,15 @@ class Recorder:
                 self._owner = None
         if self._close_pending or self._pending_signal is not None:
             self._after_interrupted_write()
+
+    def _add_locked(self, topic: str, data: bytes, t_s: float) -> None:
+        ns = self.log_time_ns(t_s)
+        channel = self._channels.get(topic)
+        if channel is None:
+            channel = self._register(schema_for_topic(topic), topic)
+        sequence = self._sequence[channel] = self._sequence[channel] + 1
+        self._writer.add_message(channel, ns, data, ns, sequence)
+        self._dirty = True
 
     def _register(self, kind: str, topic: str) -> int:
         schema = self._schemas.get(kind)
@@ -405,6 +423,8 @@ class Recorder:
             self._after_interrupted_write()
 
     def _flush_locked(self, t_s: float) -> None:
+        if self._taps:
+            self._write_taps_locked()
         self._writer.flush()
         if self._fsync:
             os.fsync(self._file.fileno())
@@ -422,7 +442,7 @@ class Recorder:
                     return
                 self._owner = threading.get_ident()
                 try:
-                    if self._dirty:
+                    if self._dirty or self._taps:
                         self._flush_locked(self._clock.now())
                     else:
                         self._last_flush_wall_s = time.monotonic()
@@ -465,6 +485,7 @@ class Recorder:
         atexit.unregister(self.close)
         try:
             if not self._damaged:
+                self._write_taps_locked()
                 self._writer.finish()
                 self._file.flush()
                 os.fsync(self._file.fileno())
