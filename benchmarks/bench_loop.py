@@ -51,7 +51,7 @@ def bytes_per_cycle(log: Path, cycles: int) -> dict[str, float]:
     return out
 
 
-def trial(rate_hz: float, seconds: float, workdir: Path) -> dict[str, float]:
+def trial(rate_hz: float, seconds: float, workdir: Path, pipeline: bool) -> dict[str, float]:
     proc, ports = emulator()
     try:
         config = configuration.load(
@@ -59,10 +59,14 @@ def trial(rate_hz: float, seconds: float, workdir: Path) -> dict[str, float]:
             {
                 "loop": {"rate_hz": rate_hz, "duration_s": seconds},
                 "imu": {"port": ports["imu"]},
-                "drives": {"left_port": ports["left"], "right_port": ports["right"]},
+                "drives": {
+                    "left_port": ports["left"],
+                    "right_port": ports["right"],
+                    "pipeline": pipeline,
+                },
             },
         )
-        log = workdir / f"loop-{rate_hz:g}.mcap"
+        log = workdir / f"loop-{rate_hz:g}-{pipeline}.mcap"
         cpu0 = time.process_time()
         result = execute(config, RealClock(), ports, log, {"rate_hz": rate_hz})
         cpu_s = time.process_time() - cpu0
@@ -86,34 +90,66 @@ def trial(rate_hz: float, seconds: float, workdir: Path) -> dict[str, float]:
     }
 
 
+def noise_floor(rate_hz: float, seconds: float) -> tuple[float, float]:
+    """A bare loop on the same absolute deadlines, no I/O: (achieved Hz, overrun fraction).
+
+    What this machine's scheduling alone costs a fixed-rate loop; the runs above cannot do
+    better than this.
+    """
+    clock, period = RealClock(), 1.0 / rate_hz
+    t0 = clock.now()
+    k = cycles = overruns = 0
+    while (now := clock.now()) < t0 + seconds:
+        cycles += 1
+        k += 1
+        if now > t0 + k * period:
+            overruns += 1
+            k = int((now - t0) / period) + 1
+        clock.sleep_until(t0 + k * period)
+    return cycles / seconds, overruns / cycles
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=3.0)
-    parser.add_argument("--rates", default="100,125,150,175,200,250")
+    parser.add_argument("--rates", default="100,125,150,175,200")
     args = parser.parse_args(argv)
     rates = [float(r) for r in args.rates.split(",")]
     print("control loop vs the emulated robot (emulate in its own process), real time")
+    floor_hz, floor_overruns = noise_floor(rates[0], args.seconds)
     print(
-        f"{'rate Hz':>8} {'achieved':>9} {'overruns':>9} {'p99 us':>8} {'B/cycle':>8} "
-        f"{'drive wire Hz':>14} {'CPU us/cycle':>13}"
+        f"noise floor, a bare {rates[0]:g} Hz sleep loop without I/O: {floor_hz:.1f} Hz "
+        f"achieved, {100 * floor_overruns:.1f}% overruns"
     )
-    sustained = None
     with tempfile.TemporaryDirectory() as tmp:
-        for rate in rates:
-            r = trial(rate, args.seconds, Path(tmp))
-            ok = r["achieved_hz"] >= 0.99 * rate and r["overrun_fraction"] < 0.01 and not r["fault"]
-            sustained = rate if ok else sustained
+        for pipeline in (False, True):
+            handshake = "pipelined requests" if pipeline else "the documented handshake"
+            print(f"-- EPOS transactions with {handshake}")
             print(
-                f"{rate:8.0f} {r['achieved_hz']:9.1f} {100 * r['overrun_fraction']:8.1f}% "
-                f"{r['period_p99_us']:8.0f} {r['bytes_per_cycle']:8.1f} "
-                f"{r['drive_wire_limit_hz']:14.1f} {r['cpu_us_per_cycle']:13.0f}"
-                + (f"  fault: {r['fault']}" if r["fault"] else "")
+                f"{'rate Hz':>8} {'achieved':>9} {'overruns':>9} {'p99 us':>8} {'B/cycle':>8} "
+                f"{'drive wire Hz':>14} {'CPU us/cycle':>13}"
+            )
+            sustained = None
+            for rate in rates:
+                r = trial(rate, args.seconds, Path(tmp), pipeline)
+                ok = (
+                    r["achieved_hz"] >= 0.99 * rate
+                    and r["overrun_fraction"] < 0.01
+                    and not r["fault"]
+                )
+                if ok:
+                    sustained = rate
+                print(
+                    f"{rate:8.0f} {r['achieved_hz']:9.1f} {100 * r['overrun_fraction']:8.1f}% "
+                    f"{r['period_p99_us']:8.0f} {r['bytes_per_cycle']:8.1f} "
+                    f"{r['drive_wire_limit_hz']:14.1f} {r['cpu_us_per_cycle']:13.0f}"
+                    + (f"  fault: {r['fault']}" if r["fault"] else "")
+                )
+            print(
+                "highest rate sustained (>= 99 % achieved, < 1 % overruns): "
+                + (f"{sustained:g} Hz" if sustained else "none of those tried")
             )
     print(f"IMU 0x31 stream at the default calculation cycle: {IMU_FRAME_RATE_HZ:.1f} frames/s")
-    print(
-        "highest rate sustained (>= 99 % achieved, < 1 % overruns): "
-        + (f"{sustained:g} Hz" if sustained else "none of those tried")
-    )
 
 
 if __name__ == "__main__":
