@@ -8,10 +8,9 @@ Run: ``python benchmarks/bench_epos.py``.
 
 from __future__ import annotations
 
-import statistics
-import time
 from collections.abc import Callable
 
+from benchmarks.timing import REPEATS, median_rate
 from protocols import epos
 from protocols.epos import (
     DeviceConnection,
@@ -21,19 +20,8 @@ from protocols.epos import (
 )
 
 N = 20_000
-REPEATS = 7
 REQUEST = epos.VELOCITY_ACTUAL.read(1)
 RESPONSE = ReadObjectResponse(0, epos.DataType.INTEGER32.encode(-1234))
-
-
-def _median_rate(work: Callable[[], int]) -> float:
-    """Median over REPEATS of items per second, where ``work`` returns the items it did."""
-    rates = []
-    for _ in range(REPEATS):
-        start = time.perf_counter()
-        items = work()
-        rates.append(items / (time.perf_counter() - start))
-    return statistics.median(rates)
 
 
 def codec() -> int:
@@ -92,14 +80,14 @@ def bit_serial(opcode: int, data: bytes) -> int:
 
 def main() -> None:
     print(f"EPOS ReadObject (median of {REPEATS} repeats, one core)")
-    print(f"  bare codec, request+response encode/decode: {_median_rate(codec):>10,.0f} /s")
-    print(f"  in-memory transaction, host+device:         {_median_rate(transactions):>10,.0f} /s")
-    print(f"  host side of a transaction only:            {_median_rate(host_side):>10,.0f} /s")
+    print(f"  bare codec, request+response encode/decode: {median_rate(codec):>10,.0f} /s")
+    print(f"  in-memory transaction, host+device:         {median_rate(transactions):>10,.0f} /s")
+    print(f"  host side of a transaction only:            {median_rate(host_side):>10,.0f} /s")
     print("CRC throughput (data bytes/s)")
     for words in (4, 63):
         data = bytes(range(2 * words))
-        fast = _median_rate(crc_rate(epos.frame_crc, data, N))
-        slow = _median_rate(crc_rate(bit_serial, data, N // 20))
+        fast = median_rate(crc_rate(epos.frame_crc, data, N))
+        slow = median_rate(crc_rate(bit_serial, data, N // 20))
         print(
             f"  {words:>2}-word frame: fast {fast / 1e6:7.2f} MB/s, "
             f"bit-serial CalcFieldCRC {slow / 1e6:6.3f} MB/s ({fast / slow:,.0f}x)"

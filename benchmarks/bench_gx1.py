@@ -8,25 +8,13 @@ Run: ``python benchmarks/bench_gx1.py``.
 from __future__ import annotations
 
 import math
-import statistics
-import time
 from collections.abc import Callable
 
+from benchmarks.timing import REPEATS, median_rate
 from protocols import gx1
 from protocols.gx1 import Command, EulerAccelRate, ReplyParser
 
 FRAMES = 20_000
-REPEATS = 7
-
-
-def _median_rate(work: Callable[[], int]) -> float:
-    """Median over REPEATS of items per second, where ``work`` returns the items it did."""
-    rates = []
-    for _ in range(REPEATS):
-        start = time.perf_counter()
-        items = work()
-        rates.append(items / (time.perf_counter() - start))
-    return statistics.median(rates)
 
 
 def _stream(n: int) -> bytes:
@@ -61,7 +49,7 @@ def main() -> None:
     data = _stream(FRAMES)
     print(f"3DM-GX1 codec, median of {REPEATS} repeats")
     for chunk, what in ((len(data), "one buffer"), (230, "10-frame chunks"), (23, "one frame")):
-        _report(f"0x31 stream decode, {what}:", _median_rate(_decode(data, chunk)), "frames/s")
+        _report(f"0x31 stream decode, {what}:", median_rate(_decode(data, chunk)), "frames/s")
 
     samples = [
         EulerAccelRate(0.0, 0.1 * i, 0.0, (1.0, 0.0, -9.7), (0.0, 0.5, 0.0), i & 0xFFFF)
@@ -73,7 +61,7 @@ def main() -> None:
             gx1.encode_reply(s)
         return len(samples)
 
-    _report("0x31 encode from SI values:", _median_rate(encode), "frames/s")
+    _report("0x31 encode from SI values:", median_rate(encode), "frames/s")
 
     bodies = [data[i : i + 21] for i in range(0, 23 * 5_000, 23)]  # frames without checksum
 
@@ -82,7 +70,7 @@ def main() -> None:
             gx1.checksum(body)
         return len(bodies)
 
-    rate = _median_rate(checksum_frames)
+    rate = median_rate(checksum_frames)
     _report("checksum, 23-byte frames:", rate, "frames/s")
     _report("checksum, 23-byte frames:", rate * 23 / 1e6, "MB/s")
     big = data[: 1 + 2 * (len(data) // 2 - 1)]
@@ -92,7 +80,9 @@ def main() -> None:
         return len(big)
 
     _report(
-        f"checksum, one {len(big) // 1000} kB buffer:", _median_rate(checksum_buffer) / 1e6, "MB/s"
+        f"checksum, one {len(big) // 1000} kB buffer:",
+        median_rate(checksum_buffer) / 1e6,
+        "MB/s",
     )
 
 
