@@ -44,3 +44,31 @@ def test_mounting_axis_sign_and_offset():
     theta, theta_dot = m(_sample())
     assert theta == pytest.approx(-0.3 - math.radians(10.0))
     assert theta_dot == -0.01
+
+
+def _runner(**loop):
+    import dataclasses
+
+    from twip_hil.config import RunConfig
+    from twip_hil.loop import Runner
+
+    config = RunConfig()
+    config = dataclasses.replace(config, loop=dataclasses.replace(config.loop, **loop))
+    return Runner(config, clock=None, robot=None, controller=None, recorder=None)
+
+
+def test_a_robot_lying_at_the_tilt_limit_faults_despite_a_noisy_reading():
+    from twip_hil.loop import Fault
+
+    runner = _runner(tilt_limit_deg=100.0, tilt_grace_s=0.5)
+    readings = [100.05, 99.9, 100.1, 99.8, 100.0, 99.95]  # noise around the ground angle
+    with pytest.raises(Fault, match=r"beyond the 100 deg limit for 0\.5 s"):
+        for k in range(100):
+            runner._check_tilt(math.radians(readings[k % len(readings)]), 0.01 * k)
+
+
+def test_a_tilt_that_comes_back_inside_the_limit_restarts_the_grace():
+    runner = _runner(tilt_limit_deg=30.0, tilt_grace_s=0.5)
+    for k in range(100):  # 0.4 s out, 0.2 s well inside, again and again: never 0.5 s out
+        theta_deg = 35.0 if (k % 60) < 40 else 20.0
+        runner._check_tilt(math.radians(theta_deg), 0.01 * k)

@@ -34,6 +34,7 @@ from twip_hil.drivers import (
 from twip_hil.model import TwipParams, saturate
 
 RPM_TO_RAD_S = 2.0 * math.pi / 60.0
+TILT_HYSTERESIS_DEG = 2.0
 INT16_MIN, INT16_MAX = -0x8000, 0x7FFF
 
 
@@ -141,6 +142,8 @@ class Runner:
         self._mounting = Mounting(config.imu)
         self._stop_reason: str | None = None
         self._frame_timeouts_ms: dict[EposLine, int] = {}
+        self._tilted_since: float | None = None
+        self._imu_errors = 0  # bad checksums already reported
         self.cycles = 0
         self.overruns = 0
 
@@ -212,8 +215,6 @@ class Runner:
         period = self.period_s
         params = self.controller.params
         ref = cfg.phi_dot_ref_rad_s
-        stale_s = cfg.stale_periods * period
-        tilt_limit = math.radians(cfg.tilt_limit_deg)
         status_every = self.config.drives.status_every
         poll_mode = r.imu.mode == "poll"
         imu_reply_s = self.config.imu.timeout_s if poll_mode and clock.simulated else None
@@ -225,32 +226,11 @@ class Runner:
         t0 = clock.now()
         end = t0 + cfg.duration_s if cfg.duration_s is not None else math.inf
         previous_start = t0 - period
-        tilted_since: float | None = None
-        imu_errors = r.imu.bad_checksums
-        k = 0
+        slot = 0  # the deadline this cycle belongs to: t0 + slot periods
         while self._stop_reason is None:
             start = clock.now()
-            for sample in r.exchange.take_imu_samples() + r.imu.pump(start):
-                rec.write("/imu", _imu_message(sample), start)
-            if r.imu.bad_checksums > imu_errors:
-                n, imu_errors = r.imu.bad_checksums - imu_errors, r.imu.bad_checksums
-                rec.event("warning", "serial_error/imu", f"{n} frame(s) with a bad checksum", start)
-            sample = r.imu.latest
-            if sample is None or start - r.imu.latest_rx_s > stale_s:
-                age = start - r.imu.latest_rx_s
-                raise Fault(
-                    f"imu: no new sample for {age * 1000:.0f} ms (limit {stale_s * 1000:.0f})"
-                )
-            theta, theta_dot = self._mounting(sample)
-            if abs(theta) > tilt_limit:
-                tilted_since = start if tilted_since is None else tilted_since
-                if start - tilted_since >= cfg.tilt_grace_s:
-                    raise Fault(
-                        f"tilt {math.degrees(theta):+.1f} deg beyond the "
-                        f"{cfg.tilt_limit_deg:g} deg limit for {cfg.tilt_grace_s:g} s"
-                    )
-            else:
-                tilted_since = None
+            theta, theta_dot = self._read_imu(start)
+            self._check_tilt(theta, start)
 
             c0 = time.perf_counter()
             tau_asked, terms = self.controller.evaluate(theta, theta_dot, phi_dot, ref)
@@ -258,24 +238,24 @@ class Runner:
             currents = motor_currents_mA(tau_sent, params, self._polarities)
             compute_us = (time.perf_counter() - c0) * 1e6
 
-            read_status = k % status_every == 0
+            read_status = self.cycles % status_every == 0
             setpoints = (None, None) if self.dry_run else currents
-            left_q = r.left.queue_cycle(setpoints[0], read_status)
-            right_q = r.right.queue_cycle(setpoints[1], read_status)
+            queued = (
+                r.left.queue_cycle(setpoints[0], read_status),
+                r.right.queue_cycle(setpoints[1], read_status),
+            )
             if poll_mode:
                 r.imu.poll(start, give_up_s=0.5 * period)  # one cycle unanswered: lost
             i0 = time.perf_counter()
             r.exchange.run(step_timeout_s, imu_reply_within_s=imu_reply_s)
             io_us = (time.perf_counter() - i0) * 1e6
 
-            for i, (drive, queued, current) in enumerate(
-                ((r.left, left_q, currents[0]), (r.right, right_q, currents[1]))
-            ):
-                rpm, statusword = self._settle(drive, queued)
+            for i, drive in enumerate((r.left, r.right)):
+                rpm, statusword = self._settle(drive, queued[i])
                 if rpm is not None:
                     rpms[i] = rpm
                 if not self.dry_run:
-                    rec.write(f"/drive/{drive.role}/command", {"current_mA": current}, start)
+                    rec.write(f"/drive/{drive.role}/command", {"current_mA": currents[i]}, start)
                 rec.write(
                     f"/drive/{drive.role}/state",
                     {"velocity_rpm": rpm, "current_mA": None, "statusword": statusword},
@@ -301,21 +281,18 @@ class Runner:
                 rec.write("/plant/truth", self.truth(), start)
             phi_dot = wheel_speed_rad_s((rpms[0], rpms[1]), params, self._polarities)
 
-            k += 1
-            self.cycles = k
             done = clock.now()
-            next_deadline = t0 + k * period
-            missed = 0
-            if done > next_deadline:
-                missed = math.floor((done - next_deadline) / period)
-                k += missed
-                next_deadline = t0 + k * period
-            overrun = done > t0 + (self.cycles) * period
+            slot += 1
+            overrun = done > t0 + slot * period
+            # Late: start the next cycle at once, but skip every deadline that has passed
+            # entirely rather than burst through them to catch up.
+            missed = math.floor((done - t0) / period) - slot if overrun else 0
+            slot += missed
             self.overruns += overrun
             rec.write(
                 "/loop",
                 {
-                    "cycle": self.cycles - 1,
+                    "cycle": self.cycles,
                     "period_us": (start - previous_start) * 1e6,
                     "compute_us": compute_us,
                     "io_us": io_us,
@@ -324,14 +301,55 @@ class Runner:
                 },
                 start,
             )
+            self.cycles += 1
             previous_start = start
             if self.status is not None:
                 elapsed = done - t0
                 rate = self.cycles / elapsed if elapsed > 0 else 0.0
                 self.status.update(elapsed, theta, tau_sent, rate, self.overruns)
+            next_deadline = t0 + slot * period
             if next_deadline >= end - 1e-9:
                 break
             clock.sleep_until(next_deadline)
+
+    def _read_imu(self, now: float) -> tuple[float, float]:
+        """Log the samples that came since the last cycle; theta, theta_dot of the newest.
+
+        Raises ``Fault`` if the newest is older than ``stale_periods`` periods.
+        """
+        r, rec = self.robot, self.recorder
+        for sample in r.exchange.take_imu_samples() + r.imu.pump(now):
+            rec.write("/imu", _imu_message(sample), now)
+        if r.imu.bad_checksums > self._imu_errors:
+            n, self._imu_errors = r.imu.bad_checksums - self._imu_errors, r.imu.bad_checksums
+            rec.event("warning", "serial_error/imu", f"{n} frame(s) with a bad checksum", now)
+        stale_s = self.config.loop.stale_periods * self.period_s
+        age_s = now - r.imu.latest_rx_s
+        if r.imu.latest is None or age_s > stale_s:
+            raise Fault(
+                f"imu: no new sample for {age_s * 1000:.0f} ms (limit {stale_s * 1000:.0f})"
+            )
+        return self._mounting(r.imu.latest)
+
+    def _check_tilt(self, theta: float, now: float) -> None:
+        """Fault once |theta| has been at or beyond the limit for the grace time.
+
+        The tilt counts as over only when |theta| is back TILT_HYSTERESIS_DEG inside the
+        limit: a robot lying on the ground at the limit, its reading noisy, must not keep
+        restarting the grace time.
+        """
+        cfg = self.config.loop
+        limit = math.radians(cfg.tilt_limit_deg)
+        if abs(theta) >= limit:
+            if self._tilted_since is None:
+                self._tilted_since = now
+            elif now - self._tilted_since >= cfg.tilt_grace_s:
+                raise Fault(
+                    f"tilt {math.degrees(theta):+.1f} deg beyond the {cfg.tilt_limit_deg:g} deg "
+                    f"limit for {cfg.tilt_grace_s:g} s"
+                )
+        elif abs(theta) < limit - math.radians(TILT_HYSTERESIS_DEG):
+            self._tilted_since = None
 
     def _initial_rpms(self) -> list[int]:
         """Both wheels' velocities before the first cycle (the loop keeps the latest of each)."""
