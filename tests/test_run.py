@@ -315,3 +315,39 @@ def test_sigint_in_the_background_stops_cleanly(tmp_path: Path):
     assert "interrupted by SIGINT" in err
     assert log.exists()
     assert summarize(log)["cycles"] > 50
+
+
+def test_a_drive_without_the_optional_objects_still_runs(tmp_path: Path):
+    """Another EPOS emulator (or firmware) may lack 0x2005 and 0x6061: the run goes on."""
+    import functools
+
+    from fakes.robot import EmulatedRobot
+    from twip_hil import config as configuration
+    from twip_hil.clock import SimClock
+    from twip_hil.model import rk4_step
+    from twip_hil.run import execute
+
+    clock = SimClock()
+    cfg = configuration.load(None, {"loop": {"duration_s": 1.0}, "imu": {"mode": "poll"}})
+    robot = EmulatedRobot(functools.partial(rk4_step, cfg.params), clock, hold=True)
+    missing = {(0x2005, 0), (0x6061, 0)}
+    for drive in (robot.left, robot.right):
+        read, write = drive.read_object, drive.write_object
+
+        def strict_read(index, sub, now, read=read):
+            if (index, sub) in missing:
+                return epos.ReadObjectResponse(epos.AbortCode.OBJECT_DOES_NOT_EXIST)
+            return read(index, sub, now)
+
+        def strict_write(index, sub, data, now, write=write):
+            if (index, sub) in missing:
+                return epos.WriteObjectResponse(epos.AbortCode.OBJECT_DOES_NOT_EXIST)
+            return write(index, sub, data, now)
+
+        drive.read_object, drive.write_object = strict_read, strict_write
+    warned = []
+    with robot:
+        result = execute(cfg, clock, robot.ports, tmp_path / "strict.mcap", {}, warn=warned.append)
+    assert result.reason is None
+    assert summarize(result.log_path)["cycles"] == 100
+    assert any("0x2005" in w for w in warned) and any("cannot check the mode" in w for w in warned)

@@ -28,6 +28,10 @@ class DeviceError(Exception):
     """A device that cannot be used; the message is one line and starts with its role."""
 
 
+class DeviceRefused(DeviceError):
+    """The drive answered, with an abort code: the line works, the request does not."""
+
+
 class Port(Protocol):
     """The part of a pyserial port the drivers use (a recorder's tap wraps it the same way)."""
 
@@ -153,7 +157,9 @@ class Gx1Imu:
         self._parser.sent(data)
         _write(self.port, data, self.role)
 
-    def _request(self, data: bytes, kind: type, what: str, tries: int = 3) -> Any:
+    def _request(
+        self, data: bytes, kind: type | tuple[type, ...], what: str, tries: int = 3
+    ) -> Any:
         """Send ``data`` and wait (real time, bounded) for a reply of type ``kind``; a reply
         lost or garbled on the line is asked for again, ``tries`` times in all."""
         for _ in range(tries):
@@ -162,6 +168,8 @@ class Gx1Imu:
             while (left := deadline - time.monotonic()) > 0:
                 _wait_readable([self.port.fileno()], left)
                 for reply in self._parser.feed(_read_available(self.port, self.role)):
+                    if type(reply) is gx1.EulerAccelRate:
+                        self.latest, self.latest_rx_s = reply, self._clock.now()
                     if isinstance(reply, kind):
                         return reply
             self._parser.clear_expected()
@@ -203,9 +211,11 @@ class Gx1Imu:
             raise DeviceError(f"imu: implausible gain scales in EEPROM ({exc})") from None
         self._parser.gains = gains
         if self._mode == "stream":
+            # The 7-byte ack is what the sources show; a unit that streams without it is
+            # taken at its first frame.
             self._request(
                 gx1.encode_continuous(self.SAMPLE),
-                gx1.ContinuousAck,
+                (gx1.ContinuousAck, gx1.EulerAccelRate),
                 "the continuous-mode command (0x10)",
             )
         else:
@@ -475,19 +485,24 @@ class Exchange:
         if isinstance(outcome, epos.Acknowledged):
             return epos.WriteObjectResponse(0)
         if not outcome.ok:
-            raise DeviceError(
+            raise DeviceRefused(
                 f"{line.role}: {_describe(request)} refused: 0x{outcome.error_code:08X} "
                 f"{epos.abort_message(outcome.error_code)}"
             )
         return outcome
 
 
-def set_frame_timeout(exchange: Exchange, line: EposLine, ms: int, timeout_s: float) -> int:
-    """Set the RS-232 frame timeout (0x2005) of the EPOS on ``line``; returns the old value."""
+def set_frame_timeout(exchange: Exchange, line: EposLine, ms: int, timeout_s: float) -> int | None:
+    """Set the RS-232 frame timeout (0x2005) of the EPOS on ``line``; returns the old value,
+    or None (with a warning) if the drive refuses: it then keeps its own."""
     entry = epos.RS232_FRAME_TIMEOUT
-    response = exchange.call(line, entry.read(0), timeout_s)
-    assert isinstance(response, epos.ReadObjectResponse)
-    exchange.call(line, entry.write(ms, 0), timeout_s)
+    try:
+        response = exchange.call(line, entry.read(0), timeout_s)
+        assert isinstance(response, epos.ReadObjectResponse)
+        exchange.call(line, entry.write(ms, 0), timeout_s)
+    except DeviceRefused as exc:
+        warnings.warn(f"{exc}; retries after a broken frame may wait for its own", stacklevel=2)
+        return None
     return entry.decode(response.data)
 
 
@@ -555,9 +570,7 @@ class EposDrive:
         if enable:
             self._write(exchange, epos.CURRENT_SETTING, 0)
             self._write(exchange, epos.MODES_OF_OPERATION, epos.OperationMode.CURRENT)
-            mode = self._read(exchange, epos.MODES_OF_OPERATION_DISPLAY)
-            if mode != epos.OperationMode.CURRENT:
-                raise DeviceError(f"{self.role}: refused current mode (mode display {mode})")
+            self._check_current_mode(exchange)
             self._write(exchange, epos.CONTROLWORD, epos.Controlword.SHUTDOWN)
             self._expect_state(exchange, epos.DriveState.READY_TO_SWITCH_ON, "shutdown")
             self._write(exchange, epos.CONTROLWORD, epos.Controlword.SWITCH_ON)
@@ -568,6 +581,17 @@ class EposDrive:
                 exchange, epos.DriveState.OPERATION_ENABLED, "enable operation"
             )
         return DriveInfo(hardware, software, statusword)
+
+    def _check_current_mode(self, exchange: Exchange) -> None:
+        """The mode display (0x6061) must say current mode; a drive without that object is
+        taken at its word, since it accepted the write of 0x6060."""
+        try:
+            mode = self._read(exchange, epos.MODES_OF_OPERATION_DISPLAY)
+        except DeviceRefused as exc:
+            warnings.warn(f"{self.role}: cannot check the mode ({exc})", stacklevel=2)
+            return
+        if mode != epos.OperationMode.CURRENT:
+            raise DeviceError(f"{self.role}: refused current mode (mode display {mode})")
 
     def fault_reason(self, exchange: Exchange) -> str:
         """What the drive's error history says (best effort)."""

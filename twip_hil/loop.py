@@ -194,12 +194,13 @@ class Runner:
         d = self.config.drives
         for line in r.exchange.lines:
             old = set_frame_timeout(r.exchange, line, d.frame_timeout_ms, d.timeout_s)
-            self._frame_timeouts_ms[line] = old
-            rec.event(
-                "info",
-                "state",
-                f"{line.role}: RS-232 frame timeout {old} -> {d.frame_timeout_ms} ms",
-            )
+            if old is not None:
+                self._frame_timeouts_ms[line] = old
+                rec.event(
+                    "info",
+                    "state",
+                    f"{line.role}: RS-232 frame timeout {old} -> {d.frame_timeout_ms} ms",
+                )
         for drive in (r.left, r.right):
             d = drive.setup(r.exchange, enable=not self.dry_run)
             rec.event(
