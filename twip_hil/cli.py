@@ -188,7 +188,9 @@ def run(
     ] = None,
     config_file: Annotated[
         Path | None,
-        typer.Option("--config", help="TOML file: [loop] [imu] [drives] [params] [weights]."),
+        typer.Option(
+            "--config", help="TOML file with the sections loop, imu, drives, params, weights."
+        ),
     ] = None,
     theta0: Annotated[
         float, typer.Option("--theta0", help="Emulated robot only: initial inclination, deg.")
@@ -433,8 +435,9 @@ def recover(
     raise typer.Exit(recover_command(log, out))
 
 
-EMULATE_HELP = f"""Serve the emulated robot on pty pairs for any serial client: a
-3DM-GX1 and two EPOS 24/5 speaking their wire protocols, backed by the paper's
+EMULATE_HELP = f"""Serve the emulated robot on pty pairs for any serial client.
+
+A 3DM-GX1 and two EPOS 24/5 speak their wire protocols, backed by the paper's
 model running in real time.
 
 Prints one JSON line {{"imu": PATH, "left": PATH, "right": PATH}} (with
