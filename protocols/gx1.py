@@ -149,6 +149,19 @@ class EepromAddress(IntEnum):
 
 BAUD_CODE: dict[int, int] = {115200: 21}  # EEPROM 44 value per baud, as far as confirmed
 
+CALC_CYCLE_ADDRESSES = (
+    EepromAddress.CALC_CYCLE_1,
+    EepromAddress.CALC_CYCLE_2,
+    EepromAddress.CALC_CYCLE_3,
+    EepromAddress.CALC_CYCLE_4,
+)
+CALC_CYCLES: dict[str, tuple[int, int, int, int]] = {
+    "default": (16, 16, 256, 1),  # 6.5536 ms, the factory setting (IMU3)
+    "10ms": (4, 10, 250, 10),  # "100 Hz" (JAV, JAGE, IMU3)
+    "3ms": (4, 10, 250, 3),  # "333 Hz" (PROP)
+}
+"""The calculation-cycle EEPROM sets the sources use; each takes effect at the next power-up."""
+
 
 def calc_cycle_s(v238: int, v240: int, v242: int, v246: int) -> float:
     """Internal calculation cycle from the EEPROM factors: their product x 100 ns.

@@ -351,3 +351,24 @@ def test_a_drive_without_the_optional_objects_still_runs(tmp_path: Path):
     assert result.reason is None
     assert summarize(result.log_path)["cycles"] == 100
     assert any("0x2005" in w for w in warned) and any("cannot check the mode" in w for w in warned)
+
+
+def test_the_calculation_cycle_is_written_once_and_announced(tmp_path: Path):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text('[imu]\ncalc_cycle = "10ms"\n')
+    log = tmp_path / "cc.mcap"
+    out = twip(
+        "run", "--clock", "sim", "--config", str(cfg), "--duration", "0.2", "--log", str(log)
+    )
+    assert out.returncode == 0, out.stderr
+    assert "calculation cycle set to 10 ms in EEPROM" in out.stderr
+    recorded = read_log(log, topics=frozenset({"/serial/imu/tx"}))
+    sent = b"".join(base64.b64decode(m["data"]) for _, m in recorded.messages("/serial/imu/tx"))
+    # 0x29 writes (JAV's 100 Hz set): 238 <- 4, 240 <- 10, 242 <- 250, 246 <- 10
+    for frame in (
+        "29 71 00 EE 00 04 AA",
+        "29 71 00 F0 00 0A AA",
+        "29 71 00 F2 00 FA AA",
+        "29 71 00 F6 00 0A AA",
+    ):
+        assert bytes.fromhex(frame) in sent

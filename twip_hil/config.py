@@ -49,7 +49,11 @@ class LoopConfig:
 
 @dataclass(frozen=True)
 class ImuConfig:
-    """The 3DM-GX1 line and how it is mounted: theta = sign x angle - offset."""
+    """The 3DM-GX1 line and how it is mounted: theta = sign x angle - offset.
+
+    ``calc_cycle`` other than "keep" writes that calculation-cycle set to the EEPROM where it
+    differs; the unit uses it from its next power-up.
+    """
 
     port: str | None = None
     baud: int = 38400
@@ -59,6 +63,7 @@ class ImuConfig:
     sign: int = 1
     offset_deg: float = 0.0
     timeout_s: float = 0.5
+    calc_cycle: Literal["keep", "default", "10ms", "3ms"] = "keep"
 
     def validate(self) -> None:
         _choice("imu", "baud", self.baud, GX1_BAUDS)

@@ -126,8 +126,17 @@ class Gx1Imu:
 
     SAMPLE = gx1.Command.EULER_ACCEL_RATE
 
-    def __init__(self, port: Port, clock: Any, *, mode: str = "stream", timeout_s: float = 0.5):
+    def __init__(
+        self,
+        port: Port,
+        clock: Any,
+        *,
+        mode: str = "stream",
+        timeout_s: float = 0.5,
+        calc_cycle: str = "keep",
+    ):
         self.port = port
+        self._calc_cycle = calc_cycle
         self.role = "imu"
         self._clock = clock
         self._mode = mode
@@ -210,6 +219,8 @@ class Gx1Imu:
         except gx1.Gx1Error as exc:
             raise DeviceError(f"imu: implausible gain scales in EEPROM ({exc})") from None
         self._parser.gains = gains
+        if self._calc_cycle != "keep":
+            self._write_calc_cycle(gx1.CALC_CYCLES[self._calc_cycle])
         if self._mode == "stream":
             # The 7-byte ack is what the sources show; a unit that streams without it is
             # taken at its first frame.
@@ -222,6 +233,29 @@ class Gx1Imu:
             self.poll()
         self.wait_for_sample()
         return ImuInfo(firmware.version, serial_number.number, gains)
+
+    def _write_calc_cycle(self, values: tuple[int, int, int, int]) -> None:
+        """Write the calculation-cycle EEPROM where it differs (EEPROM wears: never rewrite)."""
+        changed = False
+        for address, value in zip(gx1.CALC_CYCLE_ADDRESSES, values, strict=True):
+            what = f"the EEPROM read of address {int(address)}"
+            if self._request(gx1.encode_read_eeprom(address), gx1.EepromValue, what).value == value:
+                continue
+            echo = self._request(
+                gx1.encode_write_eeprom(address, value),
+                gx1.EepromWritten,
+                f"the EEPROM write of address {int(address)}",
+            )
+            if echo.value != value:
+                raise DeviceError(f"imu: EEPROM {int(address)} took {echo.value}, not {value}")
+            changed = True
+        if changed:
+            cycle_ms = gx1.calc_cycle_s(*values) * 1000
+            warnings.warn(
+                f"imu: calculation cycle set to {cycle_ms:g} ms in EEPROM; it takes effect at "
+                "the unit's next power-up",
+                stacklevel=2,
+            )
 
     def wait_for_sample(self) -> gx1.EulerAccelRate:
         """Block (real time, bounded) until a sample newer than the current one arrives."""

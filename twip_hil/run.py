@@ -64,7 +64,11 @@ def open_host_robot(
         return recorder.tap(port, role)
 
     imu = Gx1Imu(
-        tapped("imu", config.imu.baud), clock, mode=config.imu.mode, timeout_s=config.imu.timeout_s
+        tapped("imu", config.imu.baud),
+        clock,
+        mode=config.imu.mode,
+        timeout_s=config.imu.timeout_s,
+        calc_cycle=config.imu.calc_cycle,
     )
     if "drives" in ports:
         gateway = EposLine(
