@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 import threading
+import time
 from collections.abc import Callable
 from typing import Protocol
 
@@ -424,7 +425,7 @@ class EmulatedEposPort:
     def handle(self, data: bytes, now: float) -> bytes:
         """Feed bytes from the host; return every byte the drive sends back, at once."""
         out = bytearray(self._device.receive_data(data, now))
-        self._serve(out.extend, lambda: now)
+        self._serve(out.extend, lambda: now, lambda: now)
         return bytes(out)
 
     def start(self) -> None:
@@ -447,22 +448,31 @@ class EmulatedEposPort:
 
         def respond_time() -> float:
             line.wait_s(self.latency_s)
-            return clock.now()
+            return time.monotonic()
 
+        # The handshake and its frame timeout (0x2005) run on real time: they are about the
+        # wire, and a simulated clock stands still while the host waits for an answer. The
+        # drive itself (its current, the plant it reads) follows the injected clock.
         try:
             while not self._stop.is_set():
                 data = line.read(_POLL_S)
                 if data:
                     line.wait_s(len(data) * byte_s)  # the last byte's arrival on a real wire
-                out = self._device.receive_data(data, clock.now())
+                out = self._device.receive_data(data, time.monotonic())
                 if out:
                     line.write(out)
-                self._serve(line.write, respond_time)
+                self._serve(line.write, respond_time, clock.now)
         except OSError as exc:  # the line went away under us
             self.error = exc
 
-    def _serve(self, write: Callable[[bytes], None], respond_time: Callable[[], float]) -> None:
-        """Execute the requests the handshake delivered, sending each response."""
+    def _serve(
+        self,
+        write: Callable[[bytes], None],
+        respond_time: Callable[[], float],
+        drive_time: Callable[[], float],
+    ) -> None:
+        """Execute the requests the handshake delivered (at ``drive_time``), sending each
+        response (at ``respond_time``, the handshake's clock)."""
         device = self._device
         while events := device.events():
             for event in events:
@@ -470,8 +480,8 @@ class EmulatedEposPort:
                     continue
                 request = event.request
                 if request.expects_response:
-                    now = respond_time()
-                    write(device.send(self._execute(request, now), now))
+                    wire_now = respond_time()
+                    write(device.send(self._execute(request, drive_time()), wire_now))
                 elif isinstance(request, SendNMTService):
                     for drive in self._nmt_targets(request.node_id):
                         drive.nmt(request.command)

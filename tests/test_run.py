@@ -372,3 +372,14 @@ def test_the_calculation_cycle_is_written_once_and_announced(tmp_path: Path):
         "29 71 00 F6 00 0A AA",
     ):
         assert bytes.fromhex(frame) in sent
+
+
+@pytest.mark.parametrize("fault", ["drives:corrupt=5e-4", "drives:drop=5e-4", "imu:corrupt=2e-3"])
+def test_a_noisy_line_is_ridden_out_by_retries(tmp_path: Path, fault: str):
+    summary, _, status = run_json(
+        tmp_path, "--clock", "sim", "--theta0", "10", "--duration", "3", "--fault", fault
+    )
+    assert status == "", status
+    assert summary["cycles"] == 300
+    assert sum(summary["serial_errors"].values()) > 0  # there were errors, and they were absorbed
+    assert summary["settling_time_s"] is not None

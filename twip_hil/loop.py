@@ -219,8 +219,7 @@ class Runner:
         status_every = self.config.drives.status_every
         poll_mode = r.imu.mode == "poll"
         imu_reply_s = self.config.imu.timeout_s if poll_mode and clock.simulated else None
-        d = self.config.drives
-        step_timeout_s = d.timeout_s if clock.simulated else d.cycle_timeout_s
+        step_timeout_s = self.config.drives.cycle_timeout_s
 
         rpms = self._initial_rpms()
         phi_dot = wheel_speed_rad_s((rpms[0], rpms[1]), params, self._polarities)
