@@ -452,6 +452,7 @@ class Exchange:
         self.imu = imu
         self.imu_samples: list[gx1.EulerAccelRate] = []
         self._by_fd = {line.fileno(): line for line in lines}
+        self._line_fds = list(self._by_fd)
 
     def take_imu_samples(self) -> list[gx1.EulerAccelRate]:
         """Samples that came with awaited poll replies since the last call."""
@@ -482,9 +483,7 @@ class Exchange:
                 return
             deadlines = [d for line in busy if (d := line.deadline) is not None]
             wake = min([end, *deadlines] + ([imu_end] if waiting_imu else []))
-            fds = list(self._by_fd)
-            if waiting_imu:
-                fds.append(imu.fileno())
+            fds = [*self._line_fds, imu.fileno()] if waiting_imu else self._line_fds
             readable = _wait_readable(fds, wake - time.monotonic())
             now = time.monotonic()
             for fd in readable:
