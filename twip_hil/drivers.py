@@ -22,6 +22,7 @@ import serial
 from protocols import epos, gx1
 
 READ_CHUNK = 4096
+STALL_GRACE_S = 0.02  # waking this much later than planned means this process was stalled
 
 
 class DeviceError(Exception):
@@ -368,6 +369,11 @@ class EposLine:
     def deadline(self) -> float | None:
         return self._tx.deadline if self._tx is not None else None
 
+    def postpone(self, deadline: float) -> None:
+        """Move the current handshake step's deadline to no earlier than ``deadline``."""
+        if self._tx is not None and self._tx.deadline is not None:
+            self._tx.deadline = max(self._tx.deadline, deadline)
+
     def submit(self, request: epos.Request, retries: int | None = None) -> Pending:
         pending = Pending(request, self.retries if retries is None else retries)
         self._queue.append(pending)
@@ -486,6 +492,17 @@ class Exchange:
             fds = [*self._line_fds, imu.fileno()] if waiting_imu else self._line_fds
             readable = _wait_readable(fds, wake - time.monotonic())
             now = time.monotonic()
+            if now - wake > STALL_GRACE_S and not readable:
+                # This process woke well after it meant to: the machine stalled it, and the
+                # device may have been stalled with it. A deadline that passed unseen is no
+                # evidence against the device: look once more, briefly, before judging.
+                end += now - wake
+                readable = _wait_readable(fds, STALL_GRACE_S)
+                now = time.monotonic()
+                if not readable:
+                    for line in busy:
+                        line.postpone(now + STALL_GRACE_S)
+                    continue
             for fd in readable:
                 line = self._by_fd.get(fd)
                 if line is not None:

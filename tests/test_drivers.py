@@ -1,0 +1,110 @@
+"""Host driver behaviour that needs no emulated robot: a scripted EPOS on a socket pair."""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+
+import pytest
+
+from protocols import epos
+from twip_hil import drivers
+from twip_hil.clock import RealClock
+from twip_hil.drivers import DeviceError, EposLine, Exchange
+
+pytestmark = pytest.mark.timeout(20)
+
+
+class SocketPort:
+    """The host end, shaped like the part of a pyserial port the drivers use."""
+
+    def __init__(self, sock: socket.socket) -> None:
+        self.sock = sock
+        sock.setblocking(False)
+
+    def read(self, size: int = 1) -> bytes:
+        try:
+            return self.sock.recv(size)
+        except BlockingIOError:
+            return b""
+
+    def write(self, data: bytes) -> int:
+        self.sock.sendall(data)
+        return len(data)
+
+    def fileno(self) -> int:
+        return self.sock.fileno()
+
+    def reset_input_buffer(self) -> None:
+        while self.read(4096):
+            pass
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def slow_first_answer(sock: socket.socket, delay_s: float) -> threading.Thread:
+    """An EPOS that takes ``delay_s`` before its first ready-ack, then answers at once."""
+
+    def serve() -> None:
+        device = epos.DeviceConnection()
+        first = True
+        while True:
+            try:
+                data = sock.recv(64)
+            except OSError:  # the test closed the pair
+                return
+            if not data:
+                return
+            if first:
+                time.sleep(delay_s)
+                first = False
+            out = device.receive_data(data, time.monotonic())
+            for event in device.events():
+                if isinstance(event, epos.RequestReceived):
+                    response = epos.ReadObjectResponse(0, (1234).to_bytes(4, "little"))
+                    out += device.send(response, time.monotonic())
+            try:
+                sock.sendall(out)
+            except OSError:
+                return
+
+    thread = threading.Thread(target=serve, daemon=True)
+    thread.start()
+    return thread
+
+
+@pytest.fixture
+def line():
+    host, device = socket.socketpair()
+    yield EposLine(SocketPort(host), "left", retries=0), device
+    host.close()
+    device.close()
+
+
+def test_a_deadline_missed_while_this_process_was_stalled_is_not_a_dead_drive(line, monkeypatch):
+    epos_line, device = line
+    slow_first_answer(device, delay_s=0.16)  # stalled with the host, it answers just after
+    real_wait = drivers._wait_readable
+    stalled = []
+
+    def wait(fds, timeout_s):
+        if not stalled:  # the machine freezes this process for 150 ms, past the deadline
+            stalled.append(True)
+            time.sleep(0.15)
+            return []
+        return real_wait(fds, timeout_s)
+
+    monkeypatch.setattr(drivers, "_wait_readable", wait)
+    exchange = Exchange(RealClock(), [epos_line])
+    response = exchange.call(epos_line, epos.VELOCITY_ACTUAL.read(0), timeout_s=0.1)
+    assert epos.VELOCITY_ACTUAL.decode(response.data) == 1234
+
+
+def test_a_slow_drive_while_this_process_runs_still_times_out(line):
+    epos_line, device = line
+    slow_first_answer(device, delay_s=0.3)
+    exchange = Exchange(RealClock(), [epos_line])
+    with pytest.raises(DeviceError, match="timeout waiting for the ready-ack"):
+        exchange.call(epos_line, epos.VELOCITY_ACTUAL.read(0), timeout_s=0.1)
