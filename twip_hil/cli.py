@@ -41,6 +41,22 @@ def _fail(command: str, message: str, code: int) -> typer.Exit:
     return typer.Exit(code)
 
 
+def _serve_device_threads_promptly() -> None:
+    """The emulated devices are threads of this process and pace bytes in ~0.1 ms steps:
+    hand them the interpreter within 0.5 ms (not the default 5 ms), and on Linux cut the
+    timer slack of this and every thread started after it from 50 us to 1 us, or each
+    paced byte and handshake turn overshoots by that much (about 10 % of a transaction)."""
+    import contextlib
+    import ctypes
+    import sys
+
+    sys.setswitchinterval(0.0005)
+    if sys.platform.startswith("linux"):
+        pr_set_timerslack = 29
+        with contextlib.suppress(OSError, AttributeError):  # no prctl: only time is lost
+            ctypes.CDLL(None).prctl(pr_set_timerslack, 1000, 0, 0, 0)
+
+
 def _default_log_path() -> Path:
     """``logs/run-YYYYmmdd-HHMMSS.mcap``, suffixed ``-2``, ``-3``... if that name is taken."""
     import time
@@ -319,9 +335,7 @@ def run(
             )
         except ValueError as exc:
             raise _fail("run", str(exc), 2) from None
-        # The emulated devices are threads of this process: hand the interpreter over to them
-        # within 0.5 ms rather than the default 5 ms, or every handshake turn can wait that.
-        sys.setswitchinterval(0.0005)
+        _serve_device_threads_promptly()
         metadata["emulated_robot"] = {
             "theta0_deg": theta0,
             "gateway": gateway,
@@ -505,7 +519,7 @@ def emulate(
             raise _fail("emulate", str(exc), 2) from None
         except OSError as exc:
             raise _fail("emulate", f"cannot create the ports: {exc}", 1) from None
-        sys.setswitchinterval(0.0005)  # devices are threads: let them answer within 0.5 ms
+        _serve_device_threads_promptly()
         with robot:
             typer.echo(json.dumps(robot.ports))
             sys.stdout.flush()
