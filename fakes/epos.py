@@ -30,10 +30,10 @@ import math
 import threading
 import time
 from collections.abc import Callable
-from typing import Protocol
 
 from fakes.faults import DeviceFaults
-from fakes.ports import BITS_PER_BYTE
+from fakes.ports import BITS_PER_BYTE, Line
+from fakes.world import Clock, Snapshot, World
 from protocols import epos
 from protocols.epos import (
     AbortCode,
@@ -59,31 +59,6 @@ SAVE_SIGNATURE = 0x65766173  # "save" to 0x1010-01
 LOAD_SIGNATURE = 0x64616F6C  # "load" to 0x1011-01
 _POLL_S = 0.02  # the service thread notices stop() at least this often
 _HISTORY_DEPTH = 5  # 0x1003-01..05
-
-
-class Clock(Protocol):
-    simulated: bool
-
-    def now(self) -> float: ...
-
-
-class WheelState(Protocol):
-    """What a drive reads of the world's snapshot."""
-
-    phi_rad: float
-    phi_dot_rad_s: float
-
-
-class WorldView(Protocol):
-    def snapshot(self) -> WheelState: ...
-
-
-class SerialLine(Protocol):
-    baud: int
-
-    def read(self, timeout_s: float) -> bytes: ...
-    def write(self, data: bytes) -> None: ...
-    def wait_s(self, seconds: float) -> None: ...
 
 
 def _key(entry: ObjectEntry) -> tuple[int, int]:
@@ -178,7 +153,7 @@ class EposDrive:
 
     def __init__(
         self,
-        world: WorldView,
+        world: World,
         clock: Clock,
         *,
         node_id: int,
@@ -292,7 +267,7 @@ class EposDrive:
             elif command == NmtCommand.RESET_COMMUNICATION:
                 self._operational = False
 
-    def _read(self, entry: ObjectEntry, snap: WheelState) -> int | bytes:
+    def _read(self, entry: ObjectEntry, snap: Snapshot) -> int | bytes:
         key = _key(entry)
         if key not in _LIVE:
             return self._values[key]
@@ -404,7 +379,7 @@ class EmulatedEposPort:
 
     def __init__(
         self,
-        line: SerialLine,
+        line: Line,
         drives: dict[int, EposDrive],
         clock: Clock,
         *,

@@ -35,9 +35,10 @@ import random
 import threading
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Protocol
 
 from fakes.faults import DeviceFaults
+from fakes.ports import Line
+from fakes.world import Clock, World
 from protocols import gx1
 from protocols.gx1 import Command, EepromAddress, GainScales
 
@@ -88,38 +89,6 @@ class Gx1Noise:
 NO_NOISE = Gx1Noise(0.0, 0.0, 0.0, 0.0, 0.0)
 
 
-class Clock(Protocol):
-    simulated: bool
-
-    def now(self) -> float: ...
-
-
-class _Snapshot(Protocol):
-    theta_rad: float
-    theta_dot_rad_s: float
-
-
-class WorldView(Protocol):
-    """What the IMU needs of ``fakes.world.World``."""
-
-    def snapshot(self) -> _Snapshot: ...
-
-    def advance_to(self, t_s: float) -> None: ...
-
-
-class Line(Protocol):
-    baud: int
-
-    def read(self, timeout_s: float) -> bytes: ...
-
-    def write(self, data: bytes) -> None: ...
-
-    def wait_s(self, seconds: float) -> None: ...
-
-
-Vec3 = tuple[float, float, float]
-
-
 @dataclass(frozen=True, slots=True)
 class _Sample:
     """The device's computation for one cycle: the plant's truth and this cycle's noise."""
@@ -127,10 +96,10 @@ class _Sample:
     cycle: int
     theta_rad: float
     theta_dot_rad_s: float
-    angle_noise: Vec3
-    accel_noise: Vec3
-    rate_noise: Vec3
-    mag_noise: Vec3
+    angle_noise: gx1.Vec3
+    accel_noise: gx1.Vec3
+    rate_noise: gx1.Vec3
+    mag_noise: gx1.Vec3
 
 
 class EmulatedGx1:
@@ -140,7 +109,7 @@ class EmulatedGx1:
     def __init__(
         self,
         line: Line,
-        world: WorldView,
+        world: World,
         clock: Clock,
         *,
         faults: DeviceFaults | None = None,
@@ -178,7 +147,7 @@ class EmulatedGx1:
         self._seed = seed
         bias_rng = random.Random(seed)
         bias_std = self._noise.gyro_bias_rad_s
-        self.gyro_bias_rad_s: Vec3 = (
+        self.gyro_bias_rad_s: gx1.Vec3 = (
             bias_rng.gauss(0.0, bias_std),
             bias_rng.gauss(0.0, bias_std),
             bias_rng.gauss(0.0, bias_std),
@@ -197,7 +166,7 @@ class EmulatedGx1:
         self._last_frame_cycle = -1
         self._wire_free_s = -math.inf  # simulated time at which the last catch-up frame ends
         self._tare_pitch_rad: float | None = None
-        self._captured_bias: Vec3 = (0.0, 0.0, 0.0)
+        self._captured_bias: gx1.Vec3 = (0.0, 0.0, 0.0)
         self._capture_done_s: float | None = None
         self._deferred: list[gx1.CommandEvent] = []  # commands that came during a bias capture
         self._mag_min: list[int] | None = None
@@ -422,7 +391,7 @@ class EmulatedGx1:
             rng = random.Random(self._seed * 0x1_0000_0000 + k)  # noise depends on the cycle only
             n = self._noise
 
-            def draw(std: float) -> Vec3:
+            def draw(std: float) -> gx1.Vec3:
                 if std == 0.0:
                     return (0.0, 0.0, 0.0)
                 return (rng.gauss(0.0, std), rng.gauss(0.0, std), rng.gauss(0.0, std))
@@ -442,24 +411,24 @@ class EmulatedGx1:
                     del self._samples[old]
             return sample
 
-    def _euler(self, s: _Sample) -> Vec3:
+    def _euler(self, s: _Sample) -> gx1.Vec3:
         pitch = s.theta_rad - (self._tare_pitch_rad or 0.0)
         n = s.angle_noise
         return (n[0], pitch + n[1], n[2])
 
     @staticmethod
-    def _accel(s: _Sample) -> Vec3:
+    def _accel(s: _Sample) -> gx1.Vec3:
         g = gx1.STANDARD_GRAVITY_MPS2
         n = s.accel_noise
         return (g * math.sin(s.theta_rad) + n[0], n[1], -g * math.cos(s.theta_rad) + n[2])
 
-    def _rate(self, s: _Sample, *, compensated: bool) -> Vec3:
+    def _rate(self, s: _Sample, *, compensated: bool) -> gx1.Vec3:
         b, n = self.gyro_bias_rad_s, s.rate_noise
         c = self._captured_bias if compensated else (0.0, 0.0, 0.0)
         return (b[0] - c[0] + n[0], s.theta_dot_rad_s + b[1] - c[1] + n[1], b[2] - c[2] + n[2])
 
     @staticmethod
-    def _mag(s: _Sample) -> Vec3:
+    def _mag(s: _Sample) -> gx1.Vec3:
         c, sn = math.cos(s.theta_rad), math.sin(s.theta_rad)
         north, east, down = EARTH_FIELD_GAUSS
         n = s.mag_noise
@@ -524,7 +493,7 @@ class EmulatedGx1:
         return gx1.encode_reply(reply, self.gains)
 
 
-def _adc(values: Vec3, per_count: float) -> tuple[int, int, int]:
+def _adc(values: gx1.Vec3, per_count: float) -> tuple[int, int, int]:
     """12-bit counts around mid-scale 2048, spanning the scaled output's range (a model)."""
     a, b, c = (2048 + (gx1.quantize(v, per_count) >> 4) for v in values)
     return (min(a, 4095), min(b, 4095), min(c, 4095))
@@ -543,7 +512,7 @@ def _quaternion(roll: float, pitch: float, yaw: float) -> tuple[float, float, fl
     )
 
 
-def _matrix(roll: float, pitch: float, yaw: float) -> tuple[Vec3, Vec3, Vec3]:
+def _matrix(roll: float, pitch: float, yaw: float) -> tuple[gx1.Vec3, gx1.Vec3, gx1.Vec3]:
     """Earth-to-sensor rotation of the Z-Y-X Euler angles: v_sensor = M v_earth."""
     cr, sr = math.cos(roll), math.sin(roll)
     cp, sp = math.cos(pitch), math.sin(pitch)

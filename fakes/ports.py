@@ -37,20 +37,14 @@ import termios
 import threading
 import time
 import tty
-from typing import Protocol
 
 from fakes.faults import LineFaults
+from fakes.world import Clock
 
 BITS_PER_BYTE = 10  # start bit, 8 data bits, stop bit
 _CHUNK_WIRE_S = 0.001  # bytes to the host are released in chunks of about this much wire time
 _SELECT_SLICE_S = 0.05  # a blocked read notices close() and hang-ups at least this often
 _READ_SIZE = 4096
-
-
-class Clock(Protocol):
-    simulated: bool
-
-    def now(self) -> float: ...
 
 
 class Line:

@@ -9,6 +9,17 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable
+from typing import Protocol
+
+
+class Clock(Protocol):
+    """What the loop, the recorder and the drivers read: seconds, and whether simulated."""
+
+    simulated: bool
+
+    def now(self) -> float: ...
+
+    def sleep_until(self, t_s: float) -> None: ...
 
 
 class RealClock:

@@ -20,6 +20,7 @@ from typing import Any, Protocol
 import serial
 
 from protocols import epos, gx1
+from twip_hil.clock import Clock
 
 READ_CHUNK = 4096
 STALL_GRACE_S = 0.02  # waking this much later than planned means this process was stalled
@@ -130,7 +131,7 @@ class Gx1Imu:
     def __init__(
         self,
         port: Port,
-        clock: Any,
+        clock: Clock,
         *,
         mode: str = "stream",
         timeout_s: float = 0.5,
@@ -452,7 +453,7 @@ class Exchange:
     clock: they are about the wire.
     """
 
-    def __init__(self, clock: Any, lines: list[EposLine], imu: Gx1Imu | None = None):
+    def __init__(self, clock: Clock, lines: list[EposLine], imu: Gx1Imu | None = None):
         self._clock = clock
         self.lines = lines
         self.imu = imu

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from typing import Any, TextIO
 
 from protocols import epos, gx1
+from twip_hil.clock import Clock
 from twip_hil.config import ImuConfig, RunConfig
 from twip_hil.drivers import (
     DeviceError,
@@ -119,7 +120,7 @@ class Runner:
     def __init__(
         self,
         config: RunConfig,
-        clock: Any,
+        clock: Clock,
         robot: HostRobot,
         controller: Any,
         recorder: Any,

@@ -27,11 +27,12 @@ import time
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 from mcap.writer import CompressionType, Writer
 
 from twip_hil import __version__
+from twip_hil.clock import Clock
 
 CHUNK_SIZE_BYTES = 64 * 1024
 FLUSH_INTERVAL_S = 1.0
@@ -39,12 +40,6 @@ RUN_METADATA = "twip-hil.run"
 ACTIVE_SUFFIX = ".active"
 FINISH_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 LOG_LEVELS = {"debug": 1, "info": 2, "warning": 3, "warn": 3, "error": 4, "fatal": 5}
-
-
-class Clock(Protocol):
-    simulated: bool
-
-    def now(self) -> float: ...
 
 
 def _obj(properties: dict[str, Any], description: str) -> dict[str, Any]:

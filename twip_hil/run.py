@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from twip_hil.clock import Clock
 from twip_hil.config import RunConfig
 from twip_hil.controller import make_controller
 from twip_hil.drivers import DeviceError, EposDrive, EposLine, Exchange, Gx1Imu, open_port
@@ -46,7 +47,7 @@ def ports_of(config: RunConfig) -> dict[str, str]:
 
 
 def open_host_robot(
-    config: RunConfig, clock: Any, recorder: Recorder, ports: dict[str, str], opened: list[Any]
+    config: RunConfig, clock: Clock, recorder: Recorder, ports: dict[str, str], opened: list[Any]
 ) -> HostRobot:
     """Open every port (tapped by the recorder) and build the drivers on them.
 
@@ -116,7 +117,7 @@ def stop_on_signals(runner: Runner) -> Iterator[None]:
 
 def execute(
     config: RunConfig,
-    clock: Any,
+    clock: Clock,
     ports: dict[str, str],
     log_path: Path,
     metadata: dict[str, Any],
