@@ -319,6 +319,7 @@ def run(
 
         from fakes.robot import EmulatedRobot
         from twip_hil.model import rk4_step
+        from twip_hil.recorder import truth_message
 
         try:
             specs = fault_grammar.parse_faults(fault or []).values()
@@ -345,14 +346,14 @@ def run(
 
         def truth() -> dict[str, float]:
             s = robot.world.snapshot()
-            return {
-                "phi_rad": s.phi_rad,
-                "theta_rad": s.theta_rad,
-                "phi_dot_rad_s": s.phi_dot_rad_s,
-                "theta_dot_rad_s": s.theta_dot_rad_s,
-                "tau_Nm": s.tau_Nm,
-                "tau_push_Nm": s.tau_push_Nm,
-            }
+            return truth_message(
+                phi_rad=s.phi_rad,
+                theta_rad=s.theta_rad,
+                phi_dot_rad_s=s.phi_dot_rad_s,
+                theta_dot_rad_s=s.theta_dot_rad_s,
+                tau_Nm=s.tau_Nm,
+                tau_push_Nm=s.tau_push_Nm,
+            )
 
         with robot:
             metadata["ports"] = robot.ports

@@ -33,6 +33,7 @@ from twip_hil.drivers import (
     set_frame_timeout,
 )
 from twip_hil.model import TwipParams, saturate
+from twip_hil.recorder import control_message, loop_message
 
 RPM_TO_RAD_S = 2.0 * math.pi / 60.0
 TILT_HYSTERESIS_DEG = 2.0
@@ -264,20 +265,17 @@ class Runner:
                 )
                 if statusword is not None and statusword & epos.StatuswordBit.FAULT:
                     raise Fault(f"{drive.role}: {drive.fault_reason(r.exchange)}")
-            rec.write(
-                "/control",
-                {
-                    "theta_rad": theta,
-                    "theta_dot_rad_s": theta_dot,
-                    "phi_dot_rad_s": phi_dot,
-                    "phi_dot_ref_rad_s": ref,
-                    "tau_asked_Nm": tau_asked,
-                    "tau_sent_Nm": tau_sent,
-                    "controller": self.controller.name,
-                    "terms": terms,
-                },
-                start,
+            control = control_message(
+                theta_rad=theta,
+                theta_dot_rad_s=theta_dot,
+                phi_dot_rad_s=phi_dot,
+                phi_dot_ref_rad_s=ref,
+                tau_asked_Nm=tau_asked,
+                tau_sent_Nm=tau_sent,
+                controller=self.controller.name,
+                terms=terms,
             )
+            rec.write("/control", control, start)
             if self.truth is not None:
                 rec.write("/plant/truth", self.truth(), start)
             phi_dot = wheel_speed_rad_s((rpms[0], rpms[1]), params, self._polarities)
@@ -290,18 +288,15 @@ class Runner:
             missed = math.floor((done - t0) / period) - slot if overrun else 0
             slot += missed
             self.overruns += overrun
-            rec.write(
-                "/loop",
-                {
-                    "cycle": self.cycles,
-                    "period_us": (start - previous_start) * 1e6,
-                    "compute_us": compute_us,
-                    "io_us": io_us,
-                    "overrun": overrun,
-                    "missed": missed,
-                },
-                start,
+            timing = loop_message(
+                cycle=self.cycles,
+                period_us=(start - previous_start) * 1e6,
+                compute_us=compute_us,
+                io_us=io_us,
+                overrun=overrun,
+                missed=missed,
             )
+            rec.write("/loop", timing, start)
             self.cycles += 1
             previous_start = start
             if self.status is not None:

@@ -20,7 +20,7 @@ from twip_hil.clock import SimClock
 from twip_hil.config import LoopConfig
 from twip_hil.controller import CONTROLLERS, Controller, HInfWeights, make_controller
 from twip_hil.model import State, TwipParams, rk4_step, saturate
-from twip_hil.recorder import Recorder
+from twip_hil.recorder import Recorder, control_message, loop_message, truth_message
 
 PLANT_STEP_S = 0.001
 
@@ -233,44 +233,35 @@ def _record_cycle(
     terms: dict[str, float],
 ) -> None:
     phi, theta, phi_dot, theta_dot = state
-    recorder.write(
-        "/control",
-        {
-            "theta_rad": theta,
-            "theta_dot_rad_s": theta_dot,
-            "phi_dot_rad_s": phi_dot,
-            "phi_dot_ref_rad_s": phi_dot_ref,
-            "tau_asked_Nm": tau_asked,
-            "tau_sent_Nm": tau,
-            "controller": controller_name,
-            "terms": terms,
-        },
-        t_s,
+    control = control_message(
+        theta_rad=theta,
+        theta_dot_rad_s=theta_dot,
+        phi_dot_rad_s=phi_dot,
+        phi_dot_ref_rad_s=phi_dot_ref,
+        tau_asked_Nm=tau_asked,
+        tau_sent_Nm=tau,
+        controller=controller_name,
+        terms=terms,
     )
-    recorder.write(
-        "/loop",
-        {
-            "cycle": cycle,
-            "period_us": period_s * 1e6,
-            "compute_us": compute_us,
-            "io_us": 0.0,
-            "overrun": False,
-            "missed": 0,
-        },
-        t_s,
+    recorder.write("/control", control, t_s)
+    timing = loop_message(
+        cycle=cycle,
+        period_us=period_s * 1e6,
+        compute_us=compute_us,
+        io_us=0.0,
+        overrun=False,
+        missed=0,
     )
-    recorder.write(
-        "/plant/truth",
-        {
-            "phi_rad": phi,
-            "theta_rad": theta,
-            "phi_dot_rad_s": phi_dot,
-            "theta_dot_rad_s": theta_dot,
-            "tau_Nm": tau,
-            "tau_push_Nm": tau_push,
-        },
-        t_s,
+    recorder.write("/loop", timing, t_s)
+    truth = truth_message(
+        phi_rad=phi,
+        theta_rad=theta,
+        phi_dot_rad_s=phi_dot,
+        theta_dot_rad_s=theta_dot,
+        tau_Nm=tau,
+        tau_push_Nm=tau_push,
     )
+    recorder.write("/plant/truth", truth, t_s)
 
 
 def run_sim(
