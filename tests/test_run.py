@@ -277,11 +277,13 @@ def test_real_time_run_against_emulate_in_another_process(tmp_path: Path, emulat
     cfg = tmp_path / "patient.toml"
     cfg.write_text("[drives]\ncycle_timeout_s = 0.4\nframe_timeout_ms = 200\nretries = 3\n")
     ports = [f"--port={role}={path}" for role, path in emulator.items()]
-    summary, _, status = run_json(tmp_path, *ports, "--config", str(cfg), "--duration", "4")
+    summary, _, status = run_json(tmp_path, *ports, "--config", str(cfg), "--duration", "5")
     assert status == "", status
-    # Generous bounds: a shared machine; the benchmark measures the real figures.
+    # Generous bounds: on a shared machine even a bare 100 Hz sleep loop loses up to 7 % of
+    # its cycles to stalls of up to 300 ms; the loop benchmark measures the real figures.
     assert summary["cycles"] >= 300, summary
-    assert summary["settling_time_s"] is not None and summary["settling_time_s"] < 3.5, summary
+    assert summary["settling_time_s"] is not None and summary["settling_time_s"] < 4.5, summary
+    assert abs(summary["theta_deg"]["final"]) < 2.0, summary
 
 
 def test_wrong_baud_is_reported(tmp_path: Path, emulator: dict):
