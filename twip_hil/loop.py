@@ -221,7 +221,10 @@ class Runner:
         status_every = self.config.drives.status_every
         poll_mode = r.imu.mode == "poll"
         imu_reply_s = self.config.imu.timeout_s if poll_mode and clock.simulated else None
-        step_timeout_s = self.config.drives.cycle_timeout_s
+        # Simulated time has no deadline to protect: wait as patiently as during setup, so a
+        # machine's stall is never taken for a dead drive. Real time: the short in-loop bound.
+        d = self.config.drives
+        step_timeout_s = d.timeout_s if clock.simulated else d.cycle_timeout_s
 
         rpms = self._initial_rpms()
         phi_dot = wheel_speed_rad_s((rpms[0], rpms[1]), params, self._polarities)
