@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from twip_hil.controller import HInfController, HInfWeights, LqrController
-from twip_hil.model import FC, TwipParams, normalized, rk4_step
+from twip_hil.control.controller import HInfController, HInfWeights, LqrController
+from twip_hil.control.model import FC, TwipParams, normalized, rk4_step
 from twip_hil.sim import SCENARIOS, run_sim, simulate
 
 STATE = (0.6, -0.8, 1.5)  # theta_rad, theta_dot_rad_s, phi_dot_rad_s

@@ -24,11 +24,11 @@ import time
 from pathlib import Path
 
 from twip_hil.clock import SimClock
-from twip_hil.controller import HInfController
-from twip_hil.logread import read_log
-from twip_hil.recorder import Recorder
-from twip_hil.replay import SUMMARY_TOPICS, summary_of
-from twip_hil.verify import verify
+from twip_hil.control.controller import HInfController
+from twip_hil.record.logread import read_log
+from twip_hil.record.recorder import Recorder
+from twip_hil.record.summary import SUMMARY_TOPICS, summary_of
+from twip_hil.record.verify import verify
 
 CYCLES = 6000  # 60 s of log at 100 Hz per repeat
 REPEATS = 5

@@ -19,11 +19,11 @@ import tempfile
 import time
 from pathlib import Path
 
-from twip_hil import config as configuration
 from twip_hil.clock import RealClock
-from twip_hil.logread import read_log
-from twip_hil.replay import summarize
-from twip_hil.run import execute
+from twip_hil.host import config as configuration
+from twip_hil.host.run import execute
+from twip_hil.record.logread import read_log
+from twip_hil.record.summary import summarize
 
 BITS_PER_BYTE = 10
 IMU_FRAME_RATE_HZ = 1 / 0.0065536  # one 0x31 frame per calculation cycle at the defaults

@@ -2,8 +2,8 @@ from pathlib import Path
 
 import pytest
 
-from twip_hil import config
-from twip_hil.config import ConfigError
+from twip_hil.host import config
+from twip_hil.host.config import ConfigError
 
 
 def test_defaults_follow_the_design_conventions():

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from twip_hil.controller import (
+from twip_hil.control.controller import (
     HINF_TERMS,
     HInfController,
     HInfWeights,
@@ -15,7 +15,7 @@ from twip_hil.controller import (
     make_controller,
     solve_care,
 )
-from twip_hil.model import TwipParams, canonical, linearized, normalizer
+from twip_hil.control.model import TwipParams, canonical, linearized, normalizer
 
 P = TwipParams()
 W = HInfWeights()

@@ -9,9 +9,9 @@ import time
 import pytest
 
 from protocols import epos
-from twip_hil import drivers
 from twip_hil.clock import RealClock
-from twip_hil.drivers import DeviceError, EposLine, Exchange
+from twip_hil.host import drivers
+from twip_hil.host.drivers import DeviceError, EposLine, Exchange
 
 pytestmark = pytest.mark.timeout(20)
 

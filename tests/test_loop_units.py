@@ -5,9 +5,9 @@ import math
 import pytest
 
 from protocols import gx1
-from twip_hil.config import ImuConfig
-from twip_hil.loop import Mounting, motor_currents_mA, wheel_speed_rad_s
-from twip_hil.model import TwipParams
+from twip_hil.control.model import TwipParams
+from twip_hil.host.config import ImuConfig
+from twip_hil.host.loop import Mounting, motor_currents_mA, wheel_speed_rad_s
 
 P = TwipParams()
 POLARITIES = (1, -1)
@@ -49,8 +49,8 @@ def test_mounting_axis_sign_and_offset():
 def _runner(**loop):
     import dataclasses
 
-    from twip_hil.config import RunConfig
-    from twip_hil.loop import Runner
+    from twip_hil.host.config import RunConfig
+    from twip_hil.host.loop import Runner
 
     config = RunConfig()
     config = dataclasses.replace(config, loop=dataclasses.replace(config.loop, **loop))
@@ -58,7 +58,7 @@ def _runner(**loop):
 
 
 def test_a_robot_lying_at_the_tilt_limit_faults_despite_a_noisy_reading():
-    from twip_hil.loop import Fault
+    from twip_hil.host.loop import Fault
 
     runner = _runner(tilt_limit_deg=100.0, tilt_grace_s=0.5)
     readings = [100.05, 99.9, 100.1, 99.8, 100.0, 99.95]  # noise around the ground angle

@@ -6,7 +6,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from twip_hil.model import (
+from twip_hil.control.model import (
     TwipParams,
     accelerations,
     canonical,

@@ -18,8 +18,9 @@ import pytest
 from mcap.reader import make_reader
 
 from twip_hil.clock import RealClock, SimClock
-from twip_hil.logread import LogError, read_log
-from twip_hil.recorder import RUN_METADATA, SCHEMAS, Recorder
+from twip_hil.record.logread import LogError, read_log
+from twip_hil.record.recorder import RUN_METADATA, Recorder
+from twip_hil.record.schemas import SCHEMAS
 
 TESTS = Path(__file__).parent
 
@@ -375,7 +376,7 @@ WRITER_SCRIPT = textwrap.dedent(
     """
     import sys, time
     from twip_hil.clock import RealClock
-    from twip_hil.recorder import Recorder
+    from twip_hil.record.recorder import Recorder
     rec = Recorder(sys.argv[1], RealClock(), {"rate_hz": "100"})
     try:
         with rec.finish_on_signals():

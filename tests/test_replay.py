@@ -16,12 +16,13 @@ from mcap.writer import Writer
 
 from protocols import epos
 from twip_hil.clock import SimClock
-from twip_hil.controller import HInfWeights, make_controller
-from twip_hil.logread import read_log
-from twip_hil.model import TwipParams
-from twip_hil.recorder import Recorder
-from twip_hil.recover import recover_command
-from twip_hil.replay import csv_name, replay_command, summarize
+from twip_hil.control.controller import HInfWeights, make_controller
+from twip_hil.control.model import TwipParams
+from twip_hil.record.logread import read_log
+from twip_hil.record.recorder import Recorder
+from twip_hil.record.recover import recover_command
+from twip_hil.record.replay import csv_name, replay_command
+from twip_hil.record.summary import summarize
 from twip_hil.sim import Push, SimConfig, simulate
 
 CLI = [sys.executable, "-m", "twip_hil"]
@@ -440,7 +441,7 @@ KILLED_WRITER = textwrap.dedent(
     """
     import sys, time
     from twip_hil.clock import RealClock
-    from twip_hil.recorder import Recorder
+    from twip_hil.record.recorder import Recorder
     clock = RealClock()
     rec = Recorder(sys.argv[1], clock, {"rate_hz": "100"})
     k = 0

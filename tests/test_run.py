@@ -18,8 +18,8 @@ from pathlib import Path
 import pytest
 
 from protocols import epos
-from twip_hil.logread import read_log
-from twip_hil.replay import summarize
+from twip_hil.record.logread import read_log
+from twip_hil.record.summary import summarize
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -324,10 +324,10 @@ def test_a_drive_without_the_optional_objects_still_runs(tmp_path: Path):
     import functools
 
     from fakes.robot import EmulatedRobot
-    from twip_hil import config as configuration
     from twip_hil.clock import SimClock
-    from twip_hil.model import rk4_step
-    from twip_hil.run import execute
+    from twip_hil.control.model import rk4_step
+    from twip_hil.host import config as configuration
+    from twip_hil.host.run import execute
 
     clock = SimClock()
     cfg = configuration.load(None, {"loop": {"duration_s": 1.0}, "imu": {"mode": "poll"}})

@@ -9,10 +9,18 @@ from mcap.reader import make_reader
 from typer.testing import CliRunner
 
 from twip_hil.cli import app
-from twip_hil.controller import HInfController, LqrController
-from twip_hil.model import TwipParams
+from twip_hil.control.controller import HInfController, LqrController
+from twip_hil.control.model import TwipParams
 from twip_hil.plot import PlotUnavailable, check_target, plot_panels
-from twip_hil.sim import FIG4_PUSH_NM, SCENARIOS, Push, SimConfig, parse_push, run_sim, simulate
+from twip_hil.sim import (
+    FIG4_PUSH_NM,
+    SCENARIOS,
+    Push,
+    SimConfig,
+    parse_push,
+    run_sim,
+    simulate,
+)
 
 P = TwipParams()
 BAND_RAD = math.radians(2.0)

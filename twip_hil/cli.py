@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import Annotated
 
@@ -39,35 +40,6 @@ def _fail(command: str, message: str, code: int) -> typer.Exit:
     """One line on stderr, then the exit status (1: fault, 2: bad usage or input)."""
     typer.echo(f"twip-hil {command}: {message}", err=True)
     return typer.Exit(code)
-
-
-def _serve_device_threads_promptly() -> None:
-    """The emulated devices are threads of this process and pace bytes in ~0.1 ms steps:
-    hand them the interpreter within 0.5 ms (not the default 5 ms), and on Linux cut the
-    timer slack of this and every thread started after it from 50 us to 1 us, or each
-    paced byte and handshake turn overshoots by that much (about 10 % of a transaction)."""
-    import contextlib
-    import ctypes
-    import sys
-
-    sys.setswitchinterval(0.0005)
-    if sys.platform.startswith("linux"):
-        pr_set_timerslack = 29
-        with contextlib.suppress(OSError, AttributeError):  # no prctl: only time is lost
-            ctypes.CDLL(None).prctl(pr_set_timerslack, 1000, 0, 0, 0)
-
-
-def _default_log_path() -> Path:
-    """``logs/run-YYYYmmdd-HHMMSS.mcap``, suffixed ``-2``, ``-3``... if that name is taken."""
-    import time
-
-    stem = time.strftime("run-%Y%m%d-%H%M%S")
-    path = Path("logs") / f"{stem}.mcap"
-    n = 1
-    while path.exists() or path.with_name(path.name + ".active").exists():
-        n += 1
-        path = Path("logs") / f"{stem}-{n}.mcap"
-    return path
 
 
 @app.command()
@@ -116,58 +88,35 @@ def sim(
     ] = None,
 ) -> None:
     """Simulate the robot under the controller on simulated time (no serial devices)."""
-    import dataclasses
-    import json
-    import shlex
-    import sys
-
     from twip_hil import sim as simulation
-    from twip_hil.plot import PlotUnavailable, check_target, plot_panels
-    from twip_hil.replay import SUMMARY_TOPICS, read_log, render, summary_of
+    from twip_hil.plot import PlotUnavailable, check_target
+    from twip_hil.record.recorder import default_log_path
+    from twip_hil.record.summary import report
 
-    if scenario not in simulation.SCENARIOS:
-        known = ", ".join(simulation.SCENARIOS)
-        raise _fail("sim", f"unknown scenario {scenario!r}: choose one of {known}", 2)
-    changes: dict = {"rate_hz": rate, "phi_dot_ref_rad_s": phi_dot_ref, "controller": controller}
-    if theta0 is not None:
-        changes["theta0_deg"] = theta0
-    if duration is not None:
-        changes["duration_s"] = duration
     try:
-        if push:
-            changes["pushes"] = tuple(simulation.parse_push(p) for p in push)
-        config = dataclasses.replace(simulation.SCENARIOS[scenario], **changes)
+        config = simulation.config_for(
+            scenario,
+            theta0_deg=theta0,
+            duration_s=duration,
+            rate_hz=rate,
+            phi_dot_ref_rad_s=phi_dot_ref,
+            controller=controller,
+            pushes=push or [],
+        )
         if plot is not None:
             check_target(plot)
     except (ValueError, PlotUnavailable) as exc:
         raise _fail("sim", str(exc), 2) from None
-    log_path = log if log is not None else _default_log_path()
+    log_path = log if log is not None else default_log_path()
     if log_path.exists():
         raise _fail("sim", f"{log_path} exists: give another --log", 2)
-
-    command_line = shlex.join(["twip-hil", *sys.argv[1:]])
     try:
-        trace, log_path = simulation.run_sim(config, log_path, command_line=command_line)
+        trace, log_path = simulation.run_sim(config, log_path, command_line=_command_line())
     except OSError as exc:
         raise _fail("sim", f"cannot write the log: {exc}", 2) from None
-    recorded = read_log(log_path, topics=SUMMARY_TOPICS)
-    summary = summary_of(recorded)  # what replay.summarize(log_path) gives, read once
-    typer.echo(json.dumps(summary) if json_out else render(recorded, summary))
+    typer.echo(report(log_path, as_json=json_out))
     if plot is not None:
-        marks = [(p.start_s, f"push {p.torque_Nm:+g} N m") for p in config.pushes]
-        if trace.fault_t_s is not None:
-            marks.append((trace.fault_t_s, "fault"))
-        saturated = any(a != s for a, s in zip(trace.tau_asked_Nm, trace.tau_Nm, strict=True))
-        plot_panels(
-            plot,
-            trace.t_s,
-            trace.theta_rad,
-            trace.theta_dot_rad_s,
-            trace.phi_dot_rad_s,
-            trace.tau_Nm,
-            marks=marks,
-            extra_tau=("asked (unsaturated)", trace.tau_asked_Nm) if saturated else None,
-        )
+        simulation.plot_trace(trace, config, plot)
         if not json_out:
             typer.echo(f"plot -> {plot}")
     if trace.fault is not None:
@@ -243,38 +192,17 @@ def run(
         bool, typer.Option("--print-config", help="Print the effective configuration and exit.")
     ] = False,
 ) -> None:
-    import json
-    import math
-    import shlex
-    import sys
+    from twip_hil.host import config as configuration
+    from twip_hil.host import run as running
+    from twip_hil.host.emulated import EmulatedOptions
+    from twip_hil.record.recorder import default_log_path
+    from twip_hil.record.summary import report
 
-    from twip_hil import config as configuration
-    from twip_hil import run as running
-    from twip_hil.clock import RealClock, SimClock
-    from twip_hil.replay import SUMMARY_TOPICS, read_log, render, summary_of
-
-    overrides: dict[str, dict] = {"loop": {}, "imu": {}, "drives": {}}
+    overrides = _port_overrides(port or [])
     if rate is not None:
         overrides["loop"]["rate_hz"] = rate
     if duration is not None:
         overrides["loop"]["duration_s"] = duration
-    keys = {
-        "imu": ("imu", "port"),
-        "left": ("drives", "left_port"),
-        "right": ("drives", "right_port"),
-        "drives": ("drives", "gateway_port"),
-    }
-    for item in port or []:
-        role, sep, device = item.partition("=")
-        if not sep or role not in keys or not device:
-            raise _fail(
-                "run",
-                f"bad --port {item!r}: expected ROLE=DEVICE with ROLE one of "
-                "imu, left, right, drives",
-                2,
-            )
-        section, key = keys[role]
-        overrides[section][key] = device
     if clock not in ("real", "sim"):
         raise _fail("run", f"bad --clock {clock!r}: real or sim", 2)
     if clock == "sim":
@@ -295,88 +223,48 @@ def run(
     if not cfg.emulated and any(emulated_only.values()):
         used = ", ".join(k for k, v in emulated_only.items() if v)
         raise _fail("run", f"{used}: only for the emulated robot (no --port)", 2)
-
-    log_path = log if log is not None else _default_log_path()
+    log_path = log if log is not None else default_log_path()
     if log_path.exists():
         raise _fail("run", f"{log_path} exists: give another --log", 2)
-    ticker = SimClock() if clock == "sim" else RealClock()
-    metadata = {
-        "command_line": shlex.join(["twip-hil", *sys.argv[1:]]),
-        "config": cfg.to_dict(),
-        "params": cfg.to_dict()["params"],
-        "weights": cfg.to_dict()["weights"],
-        "controller": cfg.loop.controller,
-        "rate_hz": repr(cfg.loop.rate_hz),
-        "emulated": json.dumps(cfg.emulated),
-        "dry_run": json.dumps(dry_run),
-    }
-
-    def warn(message: str) -> None:
-        typer.echo(f"twip-hil run: {message}", err=True)
-
-    if cfg.emulated:
-        import functools
-
-        from fakes.robot import EmulatedRobot
-        from twip_hil.model import rk4_step
-        from twip_hil.recorder import truth_message
-
-        try:
-            specs = fault_grammar.parse_faults(fault or []).values()
-            robot = EmulatedRobot(
-                functools.partial(rk4_step, cfg.params),
-                ticker,
-                theta0_rad=math.radians(theta0),
-                baud_imu=cfg.imu.baud,
-                baud_drives=cfg.drives.baud,
-                gateway=gateway,
-                faults=specs,
-                seed=seed,
-                hold=True,
-            )
-        except ValueError as exc:
-            raise _fail("run", str(exc), 2) from None
-        _serve_device_threads_promptly()
-        metadata["emulated_robot"] = {
-            "theta0_deg": theta0,
-            "gateway": gateway,
-            "faults": fault or [],
-            "seed": seed,
-        }
-
-        def truth() -> dict[str, float]:
-            s = robot.world.snapshot()
-            return truth_message(
-                phi_rad=s.phi_rad,
-                theta_rad=s.theta_rad,
-                phi_dot_rad_s=s.phi_dot_rad_s,
-                theta_dot_rad_s=s.theta_dot_rad_s,
-                tau_Nm=s.tau_Nm,
-                tau_push_Nm=s.tau_push_Nm,
-            )
-
-        with robot:
-            metadata["ports"] = robot.ports
-            result = running.execute(
-                cfg,
-                ticker,
-                robot.ports,
-                log_path,
-                metadata,
-                dry_run=dry_run,
-                truth=truth,
-                warn=warn,
-            )
-    else:
-        ports = running.ports_of(cfg)
-        metadata["ports"] = ports
-        result = running.execute(cfg, ticker, ports, log_path, metadata, dry_run=dry_run, warn=warn)
-
-    recorded = read_log(result.log_path, topics=SUMMARY_TOPICS)
-    summary = summary_of(recorded)
-    typer.echo(json.dumps(summary) if json_out else render(recorded, summary))
+    try:
+        result = running.run(
+            cfg,
+            log_path,
+            command_line=_command_line(),
+            clock=clock,
+            dry_run=dry_run,
+            emulated_robot=EmulatedOptions(theta0, gateway, tuple(fault or ()), seed),
+            warn=lambda message: typer.echo(f"twip-hil run: {message}", err=True),
+        )
+    except ValueError as exc:
+        raise _fail("run", str(exc), 2) from None
+    typer.echo(report(result.log_path, as_json=json_out))
     if result.reason is not None:
         raise _fail("run", result.reason, 1)
+
+
+def _port_overrides(items: list[str]) -> dict[str, dict]:
+    """``--port ROLE=DEVICE`` options as configuration overrides (with empty loop, imu and
+    drives sections for the other options)."""
+    keys = {
+        "imu": ("imu", "port"),
+        "left": ("drives", "left_port"),
+        "right": ("drives", "right_port"),
+        "drives": ("drives", "gateway_port"),
+    }
+    overrides: dict[str, dict] = {"loop": {}, "imu": {}, "drives": {}}
+    for item in items:
+        role, sep, device = item.partition("=")
+        if not sep or role not in keys or not device:
+            raise _fail(
+                "run",
+                f"bad --port {item!r}: expected ROLE=DEVICE with ROLE one of "
+                "imu, left, right, drives",
+                2,
+            )
+        section, key = keys[role]
+        overrides[section][key] = device
+    return overrides
 
 
 @app.command()
@@ -419,7 +307,7 @@ def replay(
     ] = None,
 ) -> None:
     """Summarize, verify, export or plot a recorded run, from the log alone."""
-    from twip_hil.replay import replay_command
+    from twip_hil.record.replay import replay_command
 
     raise typer.Exit(
         replay_command(
@@ -445,7 +333,7 @@ def recover(
     ] = None,
 ) -> None:
     """Salvage a log into a finished one: exit 0 nothing lost, 3 records dropped, 1 nothing."""
-    from twip_hil.recover import recover_command
+    from twip_hil.record.recover import recover_command
 
     raise typer.Exit(recover_command(log, out))
 
@@ -487,52 +375,43 @@ def emulate(
     ] = None,
     seed: Annotated[int, typer.Option("--seed", help="Seed of the IMU noise and line faults.")] = 0,
 ) -> None:
-    import functools
     import json
-    import math
     import signal
-    import sys
     import threading
-    import time
 
-    from fakes.robot import EmulatedRobot
-    from twip_hil.clock import RealClock
-    from twip_hil.model import TwipParams, rk4_step
+    from twip_hil.host import emulated
 
-    if not (math.isfinite(theta0) and abs(theta0) <= 100.0):
-        raise _fail("emulate", f"bad --theta0 {theta0}: within +-100 degrees", 2)
+    def ready(ports: dict[str, str]) -> None:
+        typer.echo(json.dumps(ports))
+        sys.stdout.flush()
+
     stop = threading.Event()
     handlers = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        try:
-            robot = EmulatedRobot(
-                functools.partial(rk4_step, TwipParams()),
-                RealClock(),
-                theta0_rad=math.radians(theta0),
-                baud_imu=baud_imu,
-                baud_drives=baud_drives,
-                gateway=gateway,
-                faults=fault_grammar.parse_faults(fault or []).values(),
-                seed=seed,
-                hold=True,
-            )
-        except ValueError as exc:
-            raise _fail("emulate", str(exc), 2) from None
-        except OSError as exc:
-            raise _fail("emulate", f"cannot create the ports: {exc}", 1) from None
-        _serve_device_threads_promptly()
-        with robot:
-            typer.echo(json.dumps(robot.ports))
-            sys.stdout.flush()
-            end_s = math.inf if duration is None else time.monotonic() + duration
-            while robot.error is None and not stop.wait(min(0.2, end_s - time.monotonic())):
-                if time.monotonic() >= end_s:
-                    break
+        error = emulated.serve(
+            emulated.EmulatedOptions(theta0, gateway, tuple(fault or ()), seed),
+            baud_imu=baud_imu,
+            baud_drives=baud_drives,
+            duration_s=duration,
+            stop=stop,
+            on_ready=ready,
+        )
+    except ValueError as exc:
+        raise _fail("emulate", str(exc), 2) from None
+    except OSError as exc:
+        raise _fail("emulate", f"cannot create the ports: {exc}", 1) from None
     finally:
         for sig, handler in handlers.items():
             signal.signal(sig, handler)
-    if robot.error is not None:
-        raise _fail("emulate", f"stopped on an error: {robot.error!r}", 1)
+    if error is not None:
+        raise _fail("emulate", f"stopped on an error: {error!r}", 1)
+
+
+def _command_line() -> str:
+    """The command line as typed, for the log's metadata."""
+    import shlex
+
+    return shlex.join(["twip-hil", *sys.argv[1:]])
 
 
 def main() -> None:

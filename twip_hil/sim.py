@@ -17,10 +17,11 @@ from pathlib import Path
 from typing import Any
 
 from twip_hil.clock import SimClock
-from twip_hil.config import LoopConfig
-from twip_hil.controller import CONTROLLERS, Controller, HInfWeights, make_controller
-from twip_hil.model import State, TwipParams, rk4_step, saturate
-from twip_hil.recorder import Recorder, control_message, loop_message, truth_message
+from twip_hil.control.controller import CONTROLLERS, Controller, HInfWeights, make_controller
+from twip_hil.control.model import State, TwipParams, rk4_step, saturate
+from twip_hil.host.config import LoopConfig
+from twip_hil.record.messages import control_message, loop_message, truth_message
+from twip_hil.record.recorder import Recorder
 
 PLANT_STEP_S = 0.001
 
@@ -288,3 +289,51 @@ def run_sim(
     with Recorder(log_path, clock, metadata) as recorder, recorder.finish_on_signals():
         trace = simulate(params, controller, config, recorder=recorder, clock=clock)
     return trace, recorder.close()
+
+
+def config_for(
+    scenario: str,
+    *,
+    theta0_deg: float | None = None,
+    duration_s: float | None = None,
+    rate_hz: float = 100.0,
+    phi_dot_ref_rad_s: float = 0.0,
+    controller: str = "hinf",
+    pushes: list[str] | tuple[str, ...] = (),
+) -> SimConfig:
+    """A scenario with the command line's changes (``pushes`` as T:TORQUE:DURATION texts,
+    replacing the scenario's); ValueError for an unknown scenario or a bad value."""
+    if scenario not in SCENARIOS:
+        raise ValueError(f"unknown scenario {scenario!r}: choose one of {', '.join(SCENARIOS)}")
+    changes: dict[str, Any] = {
+        "rate_hz": rate_hz,
+        "phi_dot_ref_rad_s": phi_dot_ref_rad_s,
+        "controller": controller,
+    }
+    if theta0_deg is not None:
+        changes["theta0_deg"] = theta0_deg
+    if duration_s is not None:
+        changes["duration_s"] = duration_s
+    if pushes:
+        changes["pushes"] = tuple(parse_push(p) for p in pushes)
+    return dataclasses.replace(SCENARIOS[scenario], **changes)
+
+
+def plot_trace(trace: Trace, config: SimConfig, path: Path) -> None:
+    """The paper's panels of a simulated run, its pushes and fault marked."""
+    from twip_hil.plot import plot_panels
+
+    marks = [(p.start_s, f"push {p.torque_Nm:+g} N m") for p in config.pushes]
+    if trace.fault_t_s is not None:
+        marks.append((trace.fault_t_s, "fault"))
+    saturated = any(a != s for a, s in zip(trace.tau_asked_Nm, trace.tau_Nm, strict=True))
+    plot_panels(
+        path,
+        trace.t_s,
+        trace.theta_rad,
+        trace.theta_dot_rad_s,
+        trace.phi_dot_rad_s,
+        trace.tau_Nm,
+        marks=marks,
+        extra_tau=("asked (unsaturated)", trace.tau_asked_Nm) if saturated else None,
+    )

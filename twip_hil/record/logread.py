@@ -34,7 +34,7 @@ from mcap.records import (
 )
 from mcap.stream_reader import breakup_chunk
 
-from twip_hil.recorder import RUN_METADATA
+from twip_hil.record.recorder import RUN_METADATA
 
 MAGIC = b"\x89MCAP0\r\n"
 PROGRESS_MIN_BYTES = 8 * 1024 * 1024

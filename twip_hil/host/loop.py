@@ -21,8 +21,9 @@ from typing import Any, TextIO
 
 from protocols import epos, gx1
 from twip_hil.clock import Clock
-from twip_hil.config import ImuConfig, RunConfig
-from twip_hil.drivers import (
+from twip_hil.control.model import TwipParams, saturate
+from twip_hil.host.config import ImuConfig, RunConfig
+from twip_hil.host.drivers import (
     DeviceError,
     EposDrive,
     EposLine,
@@ -32,8 +33,7 @@ from twip_hil.drivers import (
     restore_frame_timeout,
     set_frame_timeout,
 )
-from twip_hil.model import TwipParams, saturate
-from twip_hil.recorder import control_message, loop_message
+from twip_hil.record.messages import control_message, loop_message
 
 RPM_TO_RAD_S = 2.0 * math.pi / 60.0
 TILT_HYSTERESIS_DEG = 2.0

@@ -8,6 +8,7 @@ drives are left disabled before this returns.
 from __future__ import annotations
 
 import contextlib
+import json
 import signal
 import warnings
 from collections.abc import Callable, Iterator
@@ -15,12 +16,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from twip_hil.clock import Clock
-from twip_hil.config import RunConfig
-from twip_hil.controller import make_controller
-from twip_hil.drivers import DeviceError, EposDrive, EposLine, Exchange, Gx1Imu, open_port
-from twip_hil.loop import HostRobot, Runner, StatusLine
-from twip_hil.recorder import Recorder
+from twip_hil.clock import Clock, RealClock, SimClock
+from twip_hil.control.controller import make_controller
+from twip_hil.host import emulated
+from twip_hil.host.config import RunConfig
+from twip_hil.host.drivers import DeviceError, EposDrive, EposLine, Exchange, Gx1Imu, open_port
+from twip_hil.host.loop import HostRobot, Runner, StatusLine
+from twip_hil.record.recorder import Recorder
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
@@ -171,3 +173,54 @@ def warnings_to(recorder: Recorder, echo: Callable[[str], None] | None) -> Itera
         warnings.simplefilter("always")
         warnings.showwarning = show
         yield
+
+
+def run(
+    config: RunConfig,
+    log_path: Path,
+    *,
+    command_line: str,
+    clock: str = "real",
+    dry_run: bool = False,
+    emulated_robot: emulated.EmulatedOptions | None = None,
+    warn: Callable[[str], None] | None = None,
+) -> RunResult:
+    """``twip-hil run``: against the configured ports, or (``config.emulated``) the emulated
+    robot built from ``emulated_robot``, on the ``real`` or ``sim`` clock.
+
+    ValueError for an emulated robot that cannot be built as asked.
+    """
+    ticker = SimClock() if clock == "sim" else RealClock()
+    settings = config.to_dict()
+    metadata: dict[str, Any] = {
+        "command_line": command_line,
+        "config": settings,
+        "params": settings["params"],
+        "weights": settings["weights"],
+        "controller": config.loop.controller,
+        "rate_hz": repr(config.loop.rate_hz),
+        "emulated": json.dumps(config.emulated),
+        "dry_run": json.dumps(dry_run),
+    }
+    if not config.emulated:
+        ports = ports_of(config)
+        metadata["ports"] = ports
+        return execute(config, ticker, ports, log_path, metadata, dry_run=dry_run, warn=warn)
+    options = emulated_robot or emulated.EmulatedOptions()
+    robot = emulated.build(
+        options, config.params, ticker, baud_imu=config.imu.baud, baud_drives=config.drives.baud
+    )
+    emulated.serve_promptly()
+    metadata["emulated_robot"] = options.to_metadata()
+    with robot:
+        metadata["ports"] = robot.ports
+        return execute(
+            config,
+            ticker,
+            robot.ports,
+            log_path,
+            metadata,
+            dry_run=dry_run,
+            truth=emulated.truth_source(robot),
+            warn=warn,
+        )

@@ -24,9 +24,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from protocols import epos, gx1
-from twip_hil.controller import HInfWeights, make_controller
-from twip_hil.logread import Log, LogError
-from twip_hil.model import TwipParams
+from twip_hil.control.controller import HInfWeights, make_controller
+from twip_hil.control.model import TwipParams
+from twip_hil.record.logread import Log, LogError
 
 
 @dataclass(frozen=True)

@@ -16,10 +16,8 @@ from __future__ import annotations
 import atexit
 import base64
 import json
-import math
 import os
 import platform
-import re
 import signal
 import sys
 import threading
@@ -33,6 +31,9 @@ from mcap.writer import CompressionType, Writer
 
 from twip_hil import __version__
 from twip_hil.clock import Clock
+from twip_hil.record.messages import encode_message
+from twip_hil.record.schemas import SCHEMAS, schema_for_topic
+from twip_hil.record.taps import TappedPort
 
 CHUNK_SIZE_BYTES = 64 * 1024
 FLUSH_INTERVAL_S = 1.0
@@ -40,252 +41,6 @@ RUN_METADATA = "twip-hil.run"
 ACTIVE_SUFFIX = ".active"
 FINISH_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 LOG_LEVELS = {"debug": 1, "info": 2, "warning": 3, "warn": 3, "error": 4, "fatal": 5}
-
-
-def _obj(properties: dict[str, Any], description: str) -> dict[str, Any]:
-    return {
-        "type": "object",
-        "description": description,
-        "properties": properties,
-        "required": list(properties),
-    }
-
-
-def _num(description: str) -> dict[str, Any]:
-    return {"type": "number", "description": description}
-
-
-def _int(description: str, *, nullable: bool = False) -> dict[str, Any]:
-    return {"type": ["integer", "null"] if nullable else "integer", "description": description}
-
-
-def _vec3(description: str) -> dict[str, Any]:
-    items = {"type": "number"}
-    return {
-        "type": "array",
-        "items": items,
-        "minItems": 3,
-        "maxItems": 3,
-        "description": description,
-    }
-
-
-# One JSON Schema per topic kind, self-contained (no $ref) so every MCAP tool can use it.
-SCHEMAS: dict[str, dict[str, Any]] = {
-    "twip_hil.Imu": _obj(
-        {
-            "roll_rad": _num("roll angle"),
-            "pitch_rad": _num("pitch angle: the pendulum inclination theta, + leaning forward"),
-            "yaw_rad": _num("yaw angle"),
-            "accel_mps2": _vec3("acceleration x, y, z"),
-            "rate_rad_s": _vec3("angular rate x, y, z; y is theta_dot"),
-            "timer_ticks": _int("the IMU's own timer"),
-        },
-        "A decoded 3DM-GX1 sample in SI units",
-    ),
-    "twip_hil.DriveState": _obj(
-        {
-            "velocity_rpm": _int(
-                "motor velocity as reported (0x606C), drive polarity included; null if not read "
-                "this cycle (the statusword read takes its place)",
-                nullable=True,
-            ),
-            "current_mA": _int("actual current (0x6078), null if not read", nullable=True),
-            "statusword": _int("CiA-402 statusword (0x6041), null if not read", nullable=True),
-        },
-        "An EPOS drive's state as read back",
-    ),
-    "twip_hil.DriveCommand": _obj(
-        {"current_mA": _int("current setpoint sent (0x2030)")},
-        "A current setpoint sent to an EPOS drive",
-    ),
-    "twip_hil.Control": _obj(
-        {
-            "theta_rad": _num("inclination from upright"),
-            "theta_dot_rad_s": _num("inclination rate"),
-            "phi_dot_rad_s": _num("wheel angular velocity, mean of both wheels"),
-            "phi_dot_ref_rad_s": _num("wheel velocity reference"),
-            "tau_asked_Nm": _num("torque the controller asked for, both motors"),
-            "tau_sent_Nm": _num("torque sent after saturation, both motors"),
-            "controller": {"type": "string", "enum": ["hinf", "lqr"]},
-            "terms": {
-                "type": "object",
-                "description": "the control law's intermediate terms",
-                "additionalProperties": {"type": "number"},
-            },
-        },
-        "One control cycle: inputs, intermediate terms and torques",
-    ),
-    "twip_hil.Loop": _obj(
-        {
-            "cycle": _int("cycle number from 0"),
-            "period_us": _num("time since the previous cycle started"),
-            "compute_us": _num("time spent in the control law"),
-            "io_us": _num("time spent on serial I/O"),
-            "overrun": {"type": "boolean", "description": "the cycle exceeded its period"},
-            "missed": _int("cycles skipped to catch up"),
-        },
-        "Timing of one control cycle",
-    ),
-    "twip_hil.PlantTruth": _obj(
-        {
-            "phi_rad": _num("wheel angle"),
-            "theta_rad": _num("inclination"),
-            "phi_dot_rad_s": _num("wheel angular velocity"),
-            "theta_dot_rad_s": _num("inclination rate"),
-            "tau_Nm": _num("motor torque applied to the plant"),
-            "tau_push_Nm": _num("disturbance torque applied to the pendulum"),
-        },
-        "The emulated plant's exact state (emulated runs only)",
-    ),
-    "twip_hil.SerialChunk": _obj(
-        {"data": {"type": "string", "contentEncoding": "base64", "description": "raw bytes"}},
-        "One chunk of raw bytes read from or written to a serial port",
-    ),
-    "foxglove.Log": _obj(
-        {
-            "timestamp": {
-                "type": "object",
-                "title": "time",
-                "properties": {
-                    "sec": {"type": "integer", "minimum": 0},
-                    "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999},
-                },
-            },
-            "level": {
-                "title": "foxglove.LogLevel",
-                "oneOf": [
-                    {"title": title, "const": value}
-                    for value, title in enumerate(
-                        ("UNKNOWN", "DEBUG", "INFO", "WARNING", "ERROR", "FATAL")
-                    )
-                ],
-            },
-            "message": {"type": "string"},
-            "name": {
-                "type": "string",
-                "description": "category: fault, serial_error/<role>, state, warning, push",
-            },
-            "file": {"type": "string"},
-            "line": {"type": "integer", "minimum": 0},
-        },
-        "A log message: faults, state changes, warnings",
-    ),
-}
-for _name, _schema in SCHEMAS.items():
-    _schema["title"] = _name
-
-_TOPIC_KINDS = (
-    (re.compile(r"/imu"), "twip_hil.Imu"),
-    (re.compile(r"/drive/[a-z0-9_]+/state"), "twip_hil.DriveState"),
-    (re.compile(r"/drive/[a-z0-9_]+/command"), "twip_hil.DriveCommand"),
-    (re.compile(r"/control"), "twip_hil.Control"),
-    (re.compile(r"/loop"), "twip_hil.Loop"),
-    (re.compile(r"/plant/truth"), "twip_hil.PlantTruth"),
-    (re.compile(r"/events"), "foxglove.Log"),
-    (re.compile(r"/serial/[a-z0-9_]+/(rx|tx)"), "twip_hil.SerialChunk"),
-)
-
-
-def schema_for_topic(topic: str) -> str:
-    """The schema name of a contract topic; ValueError for a topic outside the contract."""
-    for pattern, name in _TOPIC_KINDS:
-        if pattern.fullmatch(topic):
-            return name
-    raise ValueError(f"topic {topic!r} is not a twip-hil log topic")
-
-
-def _numpy_scalar(value: Any) -> Any:
-    if hasattr(value, "item"):  # numpy scalars and 0-d arrays
-        return value.item()
-    if hasattr(value, "tolist"):
-        return value.tolist()
-    raise TypeError(f"cannot log a {type(value).__name__}")
-
-
-_encode_strict = json.JSONEncoder(
-    separators=(",", ":"), allow_nan=False, default=_numpy_scalar
-).encode
-
-
-def _finite_or_null(value: Any) -> Any:
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: _finite_or_null(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_finite_or_null(v) for v in value]
-    return _finite_or_null(_numpy_scalar(value)) if hasattr(value, "item") else value
-
-
-# -- the messages the loop and the simulation both write: one builder each, so a field
-#    misspelt is an error here, not a column missing from the log
-
-
-def control_message(
-    *,
-    theta_rad: float,
-    theta_dot_rad_s: float,
-    phi_dot_rad_s: float,
-    phi_dot_ref_rad_s: float,
-    tau_asked_Nm: float,
-    tau_sent_Nm: float,
-    controller: str,
-    terms: dict[str, float],
-) -> dict[str, Any]:
-    """/control: the controller's inputs, terms, and the torque asked and sent."""
-    return {
-        "theta_rad": theta_rad,
-        "theta_dot_rad_s": theta_dot_rad_s,
-        "phi_dot_rad_s": phi_dot_rad_s,
-        "phi_dot_ref_rad_s": phi_dot_ref_rad_s,
-        "tau_asked_Nm": tau_asked_Nm,
-        "tau_sent_Nm": tau_sent_Nm,
-        "controller": controller,
-        "terms": terms,
-    }
-
-
-def loop_message(
-    *, cycle: int, period_us: float, compute_us: float, io_us: float, overrun: bool, missed: int
-) -> dict[str, Any]:
-    """/loop: one cycle's timing."""
-    return {
-        "cycle": cycle,
-        "period_us": period_us,
-        "compute_us": compute_us,
-        "io_us": io_us,
-        "overrun": overrun,
-        "missed": missed,
-    }
-
-
-def truth_message(
-    *,
-    phi_rad: float,
-    theta_rad: float,
-    phi_dot_rad_s: float,
-    theta_dot_rad_s: float,
-    tau_Nm: float,
-    tau_push_Nm: float,
-) -> dict[str, Any]:
-    """/plant/truth: the emulated or simulated plant's exact state and torques."""
-    return {
-        "phi_rad": phi_rad,
-        "theta_rad": theta_rad,
-        "phi_dot_rad_s": phi_dot_rad_s,
-        "theta_dot_rad_s": theta_dot_rad_s,
-        "tau_Nm": tau_Nm,
-        "tau_push_Nm": tau_push_Nm,
-    }
-
-
-def encode_message(message: dict[str, Any]) -> bytes:
-    """Compact JSON; a NaN or infinity (not valid JSON) is written as null."""
-    try:
-        return _encode_strict(message).encode()
-    except ValueError:
-        return _encode_strict(_finite_or_null(message)).encode()
 
 
 def default_versions() -> dict[str, str]:
@@ -298,6 +53,17 @@ def default_versions() -> dict[str, str]:
         except PackageNotFoundError:
             continue
     return found
+
+
+def default_log_path(directory: Path = Path("logs")) -> Path:
+    """``logs/run-YYYYmmdd-HHMMSS.mcap``, suffixed ``-2``, ``-3``... if that name is taken."""
+    stem = time.strftime("run-%Y%m%d-%H%M%S")
+    path = directory / f"{stem}.mcap"
+    n = 1
+    while path.exists() or active_path_for(path).exists():
+        n += 1
+        path = directory / f"{stem}-{n}.mcap"
+    return path
 
 
 def active_path_for(path: Path) -> Path:
@@ -607,66 +373,3 @@ def _fsync_directory(directory: Path) -> None:
         pass
     finally:
         os.close(fd)
-
-
-class TappedPort:
-    """A pyserial-like port whose every non-empty chunk read or written is logged.
-
-    Reads go to ``/serial/<role>/rx`` stamped when they return, writes to
-    ``/serial/<role>/tx`` stamped when they are issued. Anything else passes through.
-    """
-
-    def __init__(self, port: Any, recorder: Recorder, role: str) -> None:
-        object.__setattr__(self, "_port", port)
-        object.__setattr__(self, "_recorder", recorder)
-        object.__setattr__(self, "_clock", recorder._clock)
-        object.__setattr__(self, "_rx_topic", f"/serial/{role}/rx")
-        object.__setattr__(self, "_tx_topic", f"/serial/{role}/tx")
-        schema_for_topic(self._rx_topic)  # reject a bad role now, not on the first byte
-
-    def read(self, size: int = 1) -> bytes:
-        return self._logged_rx(self._port.read(size))
-
-    def read_until(self, expected: bytes = b"\n", size: int | None = None) -> bytes:
-        return self._logged_rx(self._port.read_until(expected, size))
-
-    def readline(self, size: int = -1) -> bytes:
-        return self._logged_rx(self._port.readline(size))
-
-    def write(self, data: bytes) -> int | None:
-        t = self._clock.now()
-        written = self._port.write(data)
-        chunk = bytes(data if written is None else memoryview(data)[:written])
-        if chunk:
-            self._recorder._write_raw(self._tx_topic, chunk, t)
-        return written
-
-    def _logged_rx(self, data: bytes) -> bytes:
-        if data:
-            self._recorder._write_raw(self._rx_topic, bytes(data), self._clock.now())
-        return data
-
-    @property
-    def in_waiting(self) -> int:
-        return self._port.in_waiting
-
-    def fileno(self) -> int:
-        return self._port.fileno()
-
-    def reset_input_buffer(self) -> None:
-        self._port.reset_input_buffer()
-
-    def close(self) -> None:
-        self._port.close()
-
-    def __enter__(self) -> TappedPort:
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        self.close()
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._port, name)
-
-    def __setattr__(self, name: str, value: Any) -> None:
-        setattr(self._port, name, value)

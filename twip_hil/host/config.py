@@ -15,8 +15,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from twip_hil.controller import HInfWeights
-from twip_hil.model import TwipParams
+from twip_hil.control.controller import HInfWeights
+from twip_hil.control.model import TwipParams
 
 EPOS_BAUDS = (9600, 14400, 19200, 38400, 57600, 115200)
 GX1_BAUDS = (9600, 19200, 38400, 57600, 115200)

@@ -16,8 +16,8 @@ from mcap.reader import make_reader
 from mcap.records import Attachment, Channel, Header, Message, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
-from twip_hil.logread import LogError, ScanReport, loss_notice, scan
-from twip_hil.recorder import ACTIVE_SUFFIX, CHUNK_SIZE_BYTES
+from twip_hil.record.logread import LogError, ScanReport, loss_notice, scan
+from twip_hil.record.recorder import ACTIVE_SUFFIX, CHUNK_SIZE_BYTES
 
 RECOVERY_METADATA = "twip-hil.recovery"
 

@@ -1,0 +1,103 @@
+"""The messages the loop and the simulation both write, and their JSON encoding.
+
+One builder per message kind, so a field misspelt is an error here, not a column missing
+from the log."""
+
+from __future__ import annotations
+
+import json
+import math
+from typing import Any
+
+
+def _numpy_scalar(value: Any) -> Any:
+    if hasattr(value, "item"):  # numpy scalars and 0-d arrays
+        return value.item()
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    raise TypeError(f"cannot log a {type(value).__name__}")
+
+
+_encode_strict = json.JSONEncoder(
+    separators=(",", ":"), allow_nan=False, default=_numpy_scalar
+).encode
+
+
+def _finite_or_null(value: Any) -> Any:
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _finite_or_null(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite_or_null(v) for v in value]
+    return _finite_or_null(_numpy_scalar(value)) if hasattr(value, "item") else value
+
+
+# -- the messages the loop and the simulation both write: one builder each, so a field
+#    misspelt is an error here, not a column missing from the log
+
+
+def control_message(
+    *,
+    theta_rad: float,
+    theta_dot_rad_s: float,
+    phi_dot_rad_s: float,
+    phi_dot_ref_rad_s: float,
+    tau_asked_Nm: float,
+    tau_sent_Nm: float,
+    controller: str,
+    terms: dict[str, float],
+) -> dict[str, Any]:
+    """/control: the controller's inputs, terms, and the torque asked and sent."""
+    return {
+        "theta_rad": theta_rad,
+        "theta_dot_rad_s": theta_dot_rad_s,
+        "phi_dot_rad_s": phi_dot_rad_s,
+        "phi_dot_ref_rad_s": phi_dot_ref_rad_s,
+        "tau_asked_Nm": tau_asked_Nm,
+        "tau_sent_Nm": tau_sent_Nm,
+        "controller": controller,
+        "terms": terms,
+    }
+
+
+def loop_message(
+    *, cycle: int, period_us: float, compute_us: float, io_us: float, overrun: bool, missed: int
+) -> dict[str, Any]:
+    """/loop: one cycle's timing."""
+    return {
+        "cycle": cycle,
+        "period_us": period_us,
+        "compute_us": compute_us,
+        "io_us": io_us,
+        "overrun": overrun,
+        "missed": missed,
+    }
+
+
+def truth_message(
+    *,
+    phi_rad: float,
+    theta_rad: float,
+    phi_dot_rad_s: float,
+    theta_dot_rad_s: float,
+    tau_Nm: float,
+    tau_push_Nm: float,
+) -> dict[str, Any]:
+    """/plant/truth: the emulated or simulated plant's exact state and torques."""
+    return {
+        "phi_rad": phi_rad,
+        "theta_rad": theta_rad,
+        "phi_dot_rad_s": phi_dot_rad_s,
+        "theta_dot_rad_s": theta_dot_rad_s,
+        "tau_Nm": tau_Nm,
+        "tau_push_Nm": tau_push_Nm,
+    }
+
+
+def encode_message(message: dict[str, Any]) -> bytes:
+    """Compact JSON; a NaN or infinity (not valid JSON) is written as null."""
+    try:
+        return _encode_strict(message).encode()
+    except ValueError:
+        return _encode_strict(_finite_or_null(message)).encode()

@@ -1,0 +1,268 @@
+"""``twip-hil replay``: the run summary, export, plot and counterfactual of a log.
+
+Everything is computed from the log alone (read by ``twip_hil.record.logread``, which salvages
+unfinished and damaged files); the summary is ``twip_hil.record.summary``, ``--verify`` is
+``twip_hil.record.verify``. Time axis: ``t_s`` is seconds from the log start.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from twip_hil.control.controller import HInfWeights, make_controller
+from twip_hil.control.model import saturate
+from twip_hil.plot import PlotUnavailable, plot_panels
+from twip_hil.record.logread import Log, LogError, Window, read_log
+from twip_hil.record.summary import SUMMARY_TOPICS, fmt, render, summary_of
+from twip_hil.record.verify import logged_params, logged_weights, verify
+
+# -- counterfactual --------------------------------------------------------------------------
+
+
+def parse_weights(text: str) -> dict[str, float]:
+    """``w1s=0.5,gamma=4`` -> {"w1s": 0.5, "gamma": 4.0}; LogError on bad syntax."""
+    weights: dict[str, float] = {}
+    for item in filter(None, (part.strip() for part in text.split(","))):
+        key, sep, value = item.partition("=")
+        try:
+            if not sep:
+                raise ValueError
+            weights[key.strip()] = float(value)
+        except ValueError:
+            raise LogError(f"--weights: expected name=number, got {item!r}") from None
+    return weights
+
+
+def counterfactual(
+    log: Log,
+    controller: str | None,
+    weight_overrides: dict[str, float],
+    window: Window | None = None,
+) -> tuple[dict[str, Any], list[float]]:
+    """What another controller or tuning would have asked on the same logged inputs.
+
+    Returns its summary (torque statistics and the difference from the recorded
+    tau_asked_Nm) and the torque per /control cycle of ``window``.
+    """
+    params = logged_params(log)
+    base = logged_weights(log) if "weights" in log.run else HInfWeights()
+    known = {f.name for f in dataclasses.fields(base)}
+    unknown = sorted(set(weight_overrides) - known)
+    if unknown:
+        raise LogError(
+            f"--weights: unknown {', '.join(unknown)} (known: {', '.join(sorted(known))})"
+        )
+    try:
+        weights = dataclasses.replace(base, **weight_overrides)
+        name = controller or log.run.get("controller") or "hinf"
+        ctrl = make_controller(name, params, weights)
+    except ValueError as error:
+        raise LogError(str(error)) from None
+    control = log.messages("/control", window)
+    tau = [
+        ctrl.torque(
+            m["theta_rad"], m["theta_dot_rad_s"], m["phi_dot_rad_s"], m["phi_dot_ref_rad_s"]
+        )
+        for _, m in control
+    ]
+    recorded = np.array([m.get("tau_asked_Nm") for _, m in control], dtype=float)
+    diff = np.array(tau, dtype=float) - recorded
+    summary = {
+        "controller": name,
+        "weights": dataclasses.asdict(weights) if name == "hinf" else None,
+        "cycles": len(tau),
+        "tau_asked_Nm": {
+            "max_abs": float(np.max(np.abs(tau))) if tau else None,
+            "saturated_fraction": (
+                sum(1 for v in tau if saturate(params, v) != v) / len(tau) if tau else None
+            ),
+        },
+        "difference_from_recorded_Nm": {
+            "rms": float(np.sqrt(np.nanmean(diff**2))) if tau else None,
+            "max_abs": float(np.nanmax(np.abs(diff))) if tau else None,
+        },
+    }
+    return summary, tau
+
+
+# -- export and plot -------------------------------------------------------------------------
+
+
+def _flatten(value: Any, prefix: str, out: dict[str, Any]) -> None:
+    if isinstance(value, dict):
+        for key, item in value.items():
+            _flatten(item, f"{prefix}.{key}" if prefix else str(key), out)
+    elif isinstance(value, list):
+        for i, item in enumerate(value):
+            _flatten(item, f"{prefix}.{i}" if prefix else str(i), out)
+    else:
+        out[prefix or "value"] = value
+
+
+def csv_name(topic: str) -> str:
+    """/drive/left/state -> drive_left_state.csv"""
+    return topic.strip("/").replace("/", "_") + ".csv"
+
+
+def export_csv(log: Log, directory: Path, window: Window | None = None) -> list[Path]:
+    """One CSV per topic: t_s, log_time_ns, then the message's fields flattened (a.b, v.0)."""
+    directory.mkdir(parents=True, exist_ok=True)
+    written = []
+    for topic in sorted(log.raw):
+        rows = []
+        columns: dict[str, None] = {"t_s": None}
+        for t, message in log.messages(topic, window):
+            row = {"t_s": f"{t:.9f}"}
+            _flatten(message, "", row)
+            columns.update(dict.fromkeys(row))
+            rows.append(row)
+        if not rows:
+            continue
+        path = directory / csv_name(topic)
+        with path.open("w", newline="") as fh:
+            writer = csv.DictWriter(fh, fieldnames=list(columns), restval="")
+            writer.writeheader()
+            writer.writerows(rows)
+        written.append(path)
+    return written
+
+
+def _nan_for_null(values: list[Any]) -> list[float]:
+    return [v if isinstance(v, int | float) else math.nan for v in values]
+
+
+def plot_log(
+    log: Log,
+    out: Path,
+    window: Window | None = None,
+    counterfactual_tau: tuple[str, list[float]] | None = None,
+) -> Path:
+    """The paper's panels from /control; pushes and faults marked.
+
+    The extra torque line is the counterfactual when given, else the torque asked when the
+    actuator saturated it.
+    """
+    control = log.messages("/control", window)
+    if not control:
+        raise LogError(f"{log.path.name}: no /control messages to plot")
+    t = [t for t, _ in control]
+
+    def series(name: str) -> list[float]:
+        return _nan_for_null([m.get(name) for _, m in control])
+
+    tau_sent = series("tau_sent_Nm")
+    tau_asked = series("tau_asked_Nm")
+    extra = counterfactual_tau
+    if extra is None and any(a != s for a, s in zip(tau_asked, tau_sent, strict=True)):
+        extra = ("asked", tau_asked)
+    marks = [
+        (t_s, str(m.get("name")))
+        for t_s, m in log.messages("/events", window)
+        if m.get("name") in ("push", "fault")
+    ]
+    try:
+        return plot_panels(
+            out,
+            t,
+            series("theta_rad"),
+            series("theta_dot_rad_s"),
+            series("phi_dot_rad_s"),
+            tau_sent,
+            marks=marks,
+            extra_tau=extra,
+        )
+    except (PlotUnavailable, ValueError, OSError) as error:
+        raise LogError(f"--plot: {error}") from None
+
+
+# -- the replay command -------------------------------------------------------------------
+
+
+def _render_counterfactual(cf: dict[str, Any]) -> str:
+    tau = cf["tau_asked_Nm"]
+    diff = cf["difference_from_recorded_Nm"]
+    tuning = ""
+    if cf["weights"]:
+        tuning = " (" + ", ".join(f"{k}={v:g}" for k, v in cf["weights"].items()) + ")"
+    saturated = tau["saturated_fraction"]
+    return "\n".join(
+        [
+            f"counterfactual: {cf['controller']}{tuning} on the {cf['cycles']} logged inputs",
+            f"  tau asked   max |tau| {fmt(tau['max_abs'], '.3f')} N m, beyond the limit in "
+            f"{fmt(None if saturated is None else 100 * saturated, '.1f')} % of cycles",
+            f"  vs recorded rms difference {fmt(diff['rms'], '.4f')} N m, max "
+            f"{fmt(diff['max_abs'], '.4f')} N m",
+        ]
+    )
+
+
+def replay_command(
+    path: Path,
+    *,
+    check: bool = False,
+    as_json: bool = False,
+    csv_dir: Path | None = None,
+    plot_path: Path | None = None,
+    start_s: float | None = None,
+    end_s: float | None = None,
+    weights: str | None = None,
+    controller: str | None = None,
+) -> int:
+    """``twip-hil replay``: 0 done, 1 --verify found a mismatch, 2 unusable input."""
+    try:
+        if start_s is not None and end_s is not None and start_s >= end_s:
+            raise LogError("--start must be before --end")
+        window = Window(start_s, end_s)
+        overrides = parse_weights(weights) if weights else {}
+        everything = check or csv_dir is not None
+        log = read_log(path, topics=None if everything else SUMMARY_TOPICS)
+        notice = log.notice()
+        if notice:
+            print(notice, file=sys.stderr)
+        summary = summary_of(log, window)
+        cf_summary, cf_tau = None, None
+        if weights is not None or controller is not None:
+            cf_summary, cf_tau = counterfactual(log, controller, overrides, window)
+        outputs = []
+        if csv_dir is not None:
+            try:
+                files = export_csv(log, csv_dir, window)
+            except OSError as error:
+                raise LogError(f"--csv: {error}") from None
+            outputs.append(f"csv: {len(files)} files in {csv_dir}")
+        if plot_path is not None:
+            label = f"{cf_summary['controller']} (counterfactual)" if cf_summary else ""
+            extra = (label, cf_tau) if cf_tau is not None else None
+            outputs.append(f"plot: {plot_log(log, plot_path, window, extra)}")
+        verification = verify(log) if check else None
+    except LogError as error:
+        print(f"twip-hil replay: {error}", file=sys.stderr)
+        return 2
+    if as_json:
+        report = dict(summary)
+        if cf_summary is not None:
+            report["counterfactual"] = cf_summary
+        print(json.dumps(report))
+    else:
+        print(render(log, summary, window))
+        if cf_summary is not None:
+            print(_render_counterfactual(cf_summary))
+        for line in outputs:
+            print(line)
+        if verification is not None:
+            for line in verification.checks:
+                print(f"verify: {line}")
+            if not verification.checks and verification.mismatch is None:
+                print("verify: nothing to compare (no /control, /imu or drive messages)")
+    if verification is not None and verification.mismatch is not None:
+        print(f"twip-hil replay: verify failed: {verification.mismatch.line()}", file=sys.stderr)
+        return 1
+    return 0

@@ -1,0 +1,160 @@
+"""The log's topics and their JSON Schemas: one schema per topic kind, self-contained (no
+``$ref``), so Foxglove and every MCAP reader can turn the JSON messages into fields."""
+
+from __future__ import annotations
+
+import re
+from typing import Any
+
+
+def _obj(properties: dict[str, Any], description: str) -> dict[str, Any]:
+    return {
+        "type": "object",
+        "description": description,
+        "properties": properties,
+        "required": list(properties),
+    }
+
+
+def _num(description: str) -> dict[str, Any]:
+    return {"type": "number", "description": description}
+
+
+def _int(description: str, *, nullable: bool = False) -> dict[str, Any]:
+    return {"type": ["integer", "null"] if nullable else "integer", "description": description}
+
+
+def _vec3(description: str) -> dict[str, Any]:
+    items = {"type": "number"}
+    return {
+        "type": "array",
+        "items": items,
+        "minItems": 3,
+        "maxItems": 3,
+        "description": description,
+    }
+
+
+# One JSON Schema per topic kind, self-contained (no $ref) so every MCAP tool can use it.
+SCHEMAS: dict[str, dict[str, Any]] = {
+    "twip_hil.Imu": _obj(
+        {
+            "roll_rad": _num("roll angle"),
+            "pitch_rad": _num("pitch angle: the pendulum inclination theta, + leaning forward"),
+            "yaw_rad": _num("yaw angle"),
+            "accel_mps2": _vec3("acceleration x, y, z"),
+            "rate_rad_s": _vec3("angular rate x, y, z; y is theta_dot"),
+            "timer_ticks": _int("the IMU's own timer"),
+        },
+        "A decoded 3DM-GX1 sample in SI units",
+    ),
+    "twip_hil.DriveState": _obj(
+        {
+            "velocity_rpm": _int(
+                "motor velocity as reported (0x606C), drive polarity included; null if not read "
+                "this cycle (the statusword read takes its place)",
+                nullable=True,
+            ),
+            "current_mA": _int("actual current (0x6078), null if not read", nullable=True),
+            "statusword": _int("CiA-402 statusword (0x6041), null if not read", nullable=True),
+        },
+        "An EPOS drive's state as read back",
+    ),
+    "twip_hil.DriveCommand": _obj(
+        {"current_mA": _int("current setpoint sent (0x2030)")},
+        "A current setpoint sent to an EPOS drive",
+    ),
+    "twip_hil.Control": _obj(
+        {
+            "theta_rad": _num("inclination from upright"),
+            "theta_dot_rad_s": _num("inclination rate"),
+            "phi_dot_rad_s": _num("wheel angular velocity, mean of both wheels"),
+            "phi_dot_ref_rad_s": _num("wheel velocity reference"),
+            "tau_asked_Nm": _num("torque the controller asked for, both motors"),
+            "tau_sent_Nm": _num("torque sent after saturation, both motors"),
+            "controller": {"type": "string", "enum": ["hinf", "lqr"]},
+            "terms": {
+                "type": "object",
+                "description": "the control law's intermediate terms",
+                "additionalProperties": {"type": "number"},
+            },
+        },
+        "One control cycle: inputs, intermediate terms and torques",
+    ),
+    "twip_hil.Loop": _obj(
+        {
+            "cycle": _int("cycle number from 0"),
+            "period_us": _num("time since the previous cycle started"),
+            "compute_us": _num("time spent in the control law"),
+            "io_us": _num("time spent on serial I/O"),
+            "overrun": {"type": "boolean", "description": "the cycle exceeded its period"},
+            "missed": _int("cycles skipped to catch up"),
+        },
+        "Timing of one control cycle",
+    ),
+    "twip_hil.PlantTruth": _obj(
+        {
+            "phi_rad": _num("wheel angle"),
+            "theta_rad": _num("inclination"),
+            "phi_dot_rad_s": _num("wheel angular velocity"),
+            "theta_dot_rad_s": _num("inclination rate"),
+            "tau_Nm": _num("motor torque applied to the plant"),
+            "tau_push_Nm": _num("disturbance torque applied to the pendulum"),
+        },
+        "The emulated plant's exact state (emulated runs only)",
+    ),
+    "twip_hil.SerialChunk": _obj(
+        {"data": {"type": "string", "contentEncoding": "base64", "description": "raw bytes"}},
+        "One chunk of raw bytes read from or written to a serial port",
+    ),
+    "foxglove.Log": _obj(
+        {
+            "timestamp": {
+                "type": "object",
+                "title": "time",
+                "properties": {
+                    "sec": {"type": "integer", "minimum": 0},
+                    "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999},
+                },
+            },
+            "level": {
+                "title": "foxglove.LogLevel",
+                "oneOf": [
+                    {"title": title, "const": value}
+                    for value, title in enumerate(
+                        ("UNKNOWN", "DEBUG", "INFO", "WARNING", "ERROR", "FATAL")
+                    )
+                ],
+            },
+            "message": {"type": "string"},
+            "name": {
+                "type": "string",
+                "description": "category: fault, serial_error/<role>, state, warning, push",
+            },
+            "file": {"type": "string"},
+            "line": {"type": "integer", "minimum": 0},
+        },
+        "A log message: faults, state changes, warnings",
+    ),
+}
+for _name, _schema in SCHEMAS.items():
+    _schema["title"] = _name
+
+_TOPIC_KINDS = (
+    (re.compile(r"/imu"), "twip_hil.Imu"),
+    (re.compile(r"/drive/[a-z0-9_]+/state"), "twip_hil.DriveState"),
+    (re.compile(r"/drive/[a-z0-9_]+/command"), "twip_hil.DriveCommand"),
+    (re.compile(r"/control"), "twip_hil.Control"),
+    (re.compile(r"/loop"), "twip_hil.Loop"),
+    (re.compile(r"/plant/truth"), "twip_hil.PlantTruth"),
+    (re.compile(r"/events"), "foxglove.Log"),
+    (re.compile(r"/serial/[a-z0-9_]+/(rx|tx)"), "twip_hil.SerialChunk"),
+)
+
+
+def schema_for_topic(topic: str) -> str:
+    """The schema name of a contract topic; ValueError for a topic outside the contract."""
+    for pattern, name in _TOPIC_KINDS:
+        if pattern.fullmatch(topic):
+            return name
+    raise ValueError(f"topic {topic!r} is not a twip-hil log topic")
