@@ -160,7 +160,7 @@ class Recorder:
 
     def tap(self, port: Any, role: str) -> TappedPort:
         """Wrap a pyserial-like port so every chunk read or written is logged raw."""
-        return TappedPort(port, self, role)
+        return TappedPort(port, role, self._clock, self._write_raw)
 
     def _write_raw(self, topic: str, data: bytes, t_s: float) -> None:
         """Queue a tapped chunk; it is written with the next message (or flush, or close).

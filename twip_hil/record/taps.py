@@ -3,25 +3,27 @@ so ``replay --verify`` can decode the wire again."""
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from collections.abc import Callable
+from typing import Any
 
+from twip_hil.clock import Clock
 from twip_hil.record.schemas import schema_for_topic
 
-if TYPE_CHECKING:
-    from twip_hil.record.recorder import Recorder
+ChunkSink = Callable[[str, bytes, float], None]  # (topic, chunk, time on the clock)
 
 
 class TappedPort:
     """A pyserial-like port whose every non-empty chunk read or written is logged.
 
     Reads go to ``/serial/<role>/rx`` stamped when they return, writes to
-    ``/serial/<role>/tx`` stamped when they are issued. Anything else passes through.
+    ``/serial/<role>/tx`` stamped when they are issued, each handed to ``sink`` (the
+    recorder queues it). Anything else passes through.
     """
 
-    def __init__(self, port: Any, recorder: Recorder, role: str) -> None:
+    def __init__(self, port: Any, role: str, clock: Clock, sink: ChunkSink) -> None:
         object.__setattr__(self, "_port", port)
-        object.__setattr__(self, "_recorder", recorder)
-        object.__setattr__(self, "_clock", recorder._clock)
+        object.__setattr__(self, "_sink", sink)
+        object.__setattr__(self, "_clock", clock)
         object.__setattr__(self, "_rx_topic", f"/serial/{role}/rx")
         object.__setattr__(self, "_tx_topic", f"/serial/{role}/tx")
         schema_for_topic(self._rx_topic)  # reject a bad role now, not on the first byte
@@ -40,12 +42,12 @@ class TappedPort:
         written = self._port.write(data)
         chunk = bytes(data if written is None else memoryview(data)[:written])
         if chunk:
-            self._recorder._write_raw(self._tx_topic, chunk, t)
+            self._sink(self._tx_topic, chunk, t)
         return written
 
     def _logged_rx(self, data: bytes) -> bytes:
         if data:
-            self._recorder._write_raw(self._rx_topic, bytes(data), self._clock.now())
+            self._sink(self._rx_topic, bytes(data), self._clock.now())
         return data
 
     @property
