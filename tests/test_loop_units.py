@@ -7,7 +7,7 @@ import pytest
 from protocols import gx1
 from twip_hil.control.model import TwipParams
 from twip_hil.host.config import ImuConfig
-from twip_hil.host.loop import Mounting, motor_currents_mA, wheel_speed_rad_s
+from twip_hil.host.conventions import Mounting, motor_currents_mA, wheel_speed_rad_s
 
 P = TwipParams()
 POLARITIES = (1, -1)

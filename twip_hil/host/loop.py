@@ -12,17 +12,17 @@ setpoints at zero and the drives disabled before it returns.
 from __future__ import annotations
 
 import math
-import sys
 import time
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, TextIO
+from typing import Any
 
 from protocols import epos, gx1
 from twip_hil.clock import Clock
-from twip_hil.control.model import TwipParams, saturate
-from twip_hil.host.config import ImuConfig, RunConfig
+from twip_hil.control.model import saturate
+from twip_hil.host.config import RunConfig
+from twip_hil.host.conventions import Mounting, motor_currents_mA, wheel_speed_rad_s
 from twip_hil.host.drivers import (
     DeviceError,
     EposDrive,
@@ -33,47 +33,14 @@ from twip_hil.host.drivers import (
     restore_frame_timeout,
     set_frame_timeout,
 )
+from twip_hil.host.status import StatusLine
 from twip_hil.record.messages import control_message, loop_message
 
-RPM_TO_RAD_S = 2.0 * math.pi / 60.0
 TILT_HYSTERESIS_DEG = 2.0
-INT16_MIN, INT16_MAX = -0x8000, 0x7FFF
 
 
 class Fault(Exception):
     """Ends the run with exit status 1; the message is the one-line reason."""
-
-
-# --- conversions (DESIGN.md "Robot conventions") ---------------------------------------------
-
-
-def motor_currents_mA(tau_Nm: float, p: TwipParams, polarities: tuple[int, int]) -> tuple[int, int]:
-    """The two setpoints for a pair torque: half each, through Kt x gear x efficiency."""
-    amps = 0.5 * tau_Nm / p.wheel_torque_per_A
-    return tuple(  # type: ignore[return-value]
-        max(INT16_MIN, min(INT16_MAX, round(1000.0 * amps * polarity))) for polarity in polarities
-    )
-
-
-def wheel_speed_rad_s(rpms: tuple[int, int], p: TwipParams, polarities: tuple[int, int]) -> float:
-    """phi_dot: the mean of both wheels, motor rpm through the gear, each with its polarity."""
-    left, right = rpms
-    pl, pr = polarities
-    return 0.5 * (left * pl + right * pr) / p.gear * RPM_TO_RAD_S
-
-
-class Mounting:
-    """theta and theta_dot from an IMU sample: which angle and rate axis, sign, offset."""
-
-    def __init__(self, imu: ImuConfig) -> None:
-        self._angle = f"{imu.angle}_rad"
-        self._axis = "xyz".index(imu.rate_axis)
-        self._sign = float(imu.sign)
-        self._offset_rad = math.radians(imu.offset_deg)
-
-    def __call__(self, sample: gx1.EulerAccelRate) -> tuple[float, float]:
-        theta = self._sign * getattr(sample, self._angle) - self._offset_rad
-        return theta, self._sign * sample.rate_rad_s[self._axis]
 
 
 # --- the host side of the robot ----------------------------------------------------------------
@@ -87,32 +54,6 @@ class HostRobot:
     left: EposDrive
     right: EposDrive
     exchange: Exchange
-
-
-class StatusLine:
-    """A live line on a terminal, a few times a second: theta, tau, achieved rate, overruns."""
-
-    def __init__(self, stream: TextIO = sys.stderr, interval_s: float = 0.25) -> None:
-        self._stream = stream
-        self._interval_s = interval_s
-        self._next = 0.0
-        self.enabled = stream.isatty()
-
-    def update(self, t_s: float, theta_rad: float, tau_Nm: float, rate_hz: float, overruns: int):
-        now = time.monotonic()
-        if not self.enabled or now < self._next:
-            return
-        self._next = now + self._interval_s
-        self._stream.write(
-            f"\r t {t_s:7.2f} s  theta {math.degrees(theta_rad):+7.2f} deg  "
-            f"tau {tau_Nm:+6.2f} N m  rate {rate_hz:6.1f} Hz  overruns {overruns}  "
-        )
-        self._stream.flush()
-
-    def close(self) -> None:
-        if self.enabled:
-            self._stream.write("\n")
-            self._stream.flush()
 
 
 class Runner:

@@ -21,7 +21,8 @@ from twip_hil.control.controller import make_controller
 from twip_hil.host import emulated
 from twip_hil.host.config import RunConfig
 from twip_hil.host.drivers import DeviceError, EposDrive, EposLine, Exchange, Gx1Imu, open_port
-from twip_hil.host.loop import HostRobot, Runner, StatusLine
+from twip_hil.host.loop import HostRobot, Runner
+from twip_hil.host.status import StatusLine
 from twip_hil.record.recorder import Recorder
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)

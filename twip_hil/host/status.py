@@ -1,0 +1,34 @@
+"""The live status line of a run on a terminal."""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from typing import TextIO
+
+
+class StatusLine:
+    """A live line on a terminal, a few times a second: theta, tau, achieved rate, overruns."""
+
+    def __init__(self, stream: TextIO = sys.stderr, interval_s: float = 0.25) -> None:
+        self._stream = stream
+        self._interval_s = interval_s
+        self._next = 0.0
+        self.enabled = stream.isatty()
+
+    def update(self, t_s: float, theta_rad: float, tau_Nm: float, rate_hz: float, overruns: int):
+        now = time.monotonic()
+        if not self.enabled or now < self._next:
+            return
+        self._next = now + self._interval_s
+        self._stream.write(
+            f"\r t {t_s:7.2f} s  theta {math.degrees(theta_rad):+7.2f} deg  "
+            f"tau {tau_Nm:+6.2f} N m  rate {rate_hz:6.1f} Hz  overruns {overruns}  "
+        )
+        self._stream.flush()
+
+    def close(self) -> None:
+        if self.enabled:
+            self._stream.write("\n")
+            self._stream.flush()
