@@ -407,6 +407,72 @@ def emulate(
         raise _fail("emulate", f"stopped on an error: {error!r}", 1)
 
 
+@app.command()
+def ports(
+    json_out: Annotated[bool, typer.Option("--json", help="Print a JSON list.")] = False,
+) -> None:
+    """List the serial ports: device, description, VID:PID, serial number, FTDI latency timer."""
+    import dataclasses
+    import json
+
+    from twip_hil.host.probe import list_serial_ports
+
+    found = list_serial_ports()
+    if json_out:
+        typer.echo(json.dumps([dataclasses.asdict(p) for p in found]))
+        return
+    typer.echo("\n".join(p.line() for p in found) if found else "no serial ports found")
+
+
+PROBE_HELP = """Identify what is on each serial line, read-only: a 3DM-GX1 (its stream stopped,
+firmware and serial read; 38400 baud, then its other rates) or an EPOS (identity objects read
+at node 0 and each node id of --nodes; 115200, then the other EPOS rates). Never enables a
+drive or writes a setting. With no PORT, every port `twip-hil ports` lists. Exit status: 0
+every line probed, 1 a line could not be opened or --write-config could not tell the roles,
+2 bad usage.
+"""
+
+
+@app.command(help=PROBE_HELP)
+def probe(
+    port: Annotated[list[str] | None, typer.Argument(help="Serial devices to probe.")] = None,
+    json_out: Annotated[
+        bool, typer.Option("--json", help="Print a JSON list, one object per port.")
+    ] = False,
+    write_config: Annotated[
+        Path | None,
+        typer.Option("--write-config", help="Write the TOML `run --config` takes, roles guessed."),
+    ] = None,
+    nodes: Annotated[
+        str, typer.Option("--nodes", help="EPOS node ids to ask for, e.g. 1-9 or 1,2.")
+    ] = "1-9",
+) -> None:
+    import json
+
+    from twip_hil.host import probe as probing
+
+    try:
+        node_ids = probing.parse_nodes(nodes)
+    except ValueError as exc:
+        raise _fail("probe", str(exc), 2) from None
+    paths = port or [p.device for p in probing.list_serial_ports()]
+    reports = probing.probe(paths, node_ids)
+    if json_out:
+        typer.echo(json.dumps([r.to_json() for r in reports]))
+    else:
+        typer.echo("\n".join(r.line() for r in reports) if reports else "no serial ports found")
+    unopened = [r.port for r in reports if r.error is not None]
+    if write_config is not None:
+        try:
+            write_config.write_text(probing.config_toml(reports))
+        except (probing.RolesUnclear, OSError) as exc:
+            raise _fail("probe", f"no config written: {exc}", 1) from None
+        if not json_out:
+            typer.echo(f"config -> {write_config}")
+    if unopened:
+        raise _fail("probe", f"could not open {', '.join(unopened)}", 1)
+
+
 def _command_line() -> str:
     """The command line as typed, for the log's metadata."""
     import shlex

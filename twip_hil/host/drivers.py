@@ -190,7 +190,9 @@ class Gx1Imu:
             f"imu: no answer to {what} within {self._timeout_s:g} s, {tries} tries ({hint})"
         )
 
-    def setup(self) -> ImuInfo:
+    def identify(self, tries: int = 3) -> tuple[str, int]:
+        """Stop any stream left running and read the firmware version (0xF0) and serial
+        number (0xF1): nothing is written to the unit but the stop and the two queries."""
         self._send(gx1.encode_stop_continuous())
         drain(self.port, self.role, quiet_s=0.03, limit_s=0.5)
         self._parser = gx1.ReplyParser()
@@ -198,12 +200,18 @@ class Gx1Imu:
             gx1.encode_command(gx1.Command.FIRMWARE_VERSION),
             gx1.FirmwareVersion,
             "the firmware query (0xF0)",
+            tries,
         )
         serial_number = self._request(
             gx1.encode_command(gx1.Command.SERIAL_NUMBER),
             gx1.SerialNumber,
             "the serial number query (0xF1)",
+            tries,
         )
+        return firmware.version, serial_number.number
+
+    def setup(self) -> ImuInfo:
+        firmware, serial_number = self.identify()
         scales = {}
         for name, address in (
             ("accel", gx1.EepromAddress.ACCEL_GAIN_SCALE),
@@ -234,7 +242,7 @@ class Gx1Imu:
         else:
             self.poll()
         self.wait_for_sample()
-        return ImuInfo(firmware.version, serial_number.number, gains)
+        return ImuInfo(firmware, serial_number, gains)
 
     def _write_calc_cycle(self, values: tuple[int, int, int, int]) -> None:
         """Write the calculation-cycle EEPROM where it differs (EEPROM wears: never rewrite)."""

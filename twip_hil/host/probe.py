@@ -1,0 +1,313 @@
+"""``twip-hil ports`` and ``twip-hil probe``: which serial line has which device on it.
+
+Probing is read-only. On each line it asks, at one baud after another, what a 3DM-GX1 or an
+EPOS answers about itself, and stops at the first answer that decodes:
+
+- 3DM-GX1 (specs/gx1.md): the stop-continuous command (a stream left running would drown the
+  replies), then the firmware version (0xF0) and serial number (0xF1). 38400 first, the
+  factory default ("Default baud" there), then 115200 (confirmed) and the rates the 3DM-G
+  SDK supports (unconfirmed for the GX1).
+- EPOS (specs/epos.md): ReadObject only, never a write: Version (0x2003-02 hardware,
+  -01 software), Identity serial number (0x1018-04, the object the Avalon tools probe nodes
+  with), Statusword (0x6041), and the node's own id (0x2000). 115200 first (this robot's
+  drives, DESIGN.md), then 38400 (the factory default) and the other rates of §1. Each node id
+  asked (1-9 by default) that answers is a drive on that line: one on a line of its own, two
+  or more behind a gateway.
+
+Bytes meant for the other device, or sent at a wrong baud, can leave an EPOS inside a frame it
+will not finish; it drops it after its RS-232 frame timeout (0x2005, 500 ms: "EPOS will reset
+communication after 500ms of inactivity", libEPOS in specs/epos.md §4), so each EPOS attempt
+first waits for that much quiet on the line.
+"""
+
+from __future__ import annotations
+
+import threading
+import warnings
+from collections.abc import Iterable, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import serial
+from serial.tools import list_ports
+
+from protocols import epos
+from twip_hil.clock import RealClock
+from twip_hil.host.config import toml_value
+from twip_hil.host.drivers import (
+    DeviceError,
+    DeviceRefused,
+    EposLine,
+    Exchange,
+    Gx1Imu,
+    drain,
+    ftdi_latency_timer_ms,
+    open_port,
+)
+
+GX1_PROBE_BAUDS = (38400, 115200, 57600, 19200, 9600)
+EPOS_PROBE_BAUDS = (115200, 38400, 57600, 19200, 14400, 9600)
+DEFAULT_NODES = tuple(range(1, 10))
+REPLY_TIMEOUT_S = 0.1  # GX1 clients wait at most 50 ms for a reply; one EPOS handshake step
+EPOS_QUIET_S = epos.DEFAULT_FRAME_TIMEOUT_S
+LEFT_NODE, RIGHT_NODE = 1, 2  # the robot's convention behind a gateway (DESIGN.md)
+LATENCY_WARN_MS = 1
+
+
+# -- ports ------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class PortInfo:
+    device: str
+    description: str
+    vid_pid: str | None
+    serial_number: str | None
+    latency_timer_ms: int | None  # FTDI adapters only
+
+    def line(self) -> str:
+        parts = [self.device, self.description]
+        if self.vid_pid:
+            parts.append(self.vid_pid)
+        if self.serial_number:
+            parts.append(f"serial {self.serial_number}")
+        if self.latency_timer_ms is not None:
+            warn = " (above 1 ms: each handshake turn waits for it)"
+            slow = self.latency_timer_ms > LATENCY_WARN_MS
+            parts.append(f"latency timer {self.latency_timer_ms} ms{warn if slow else ''}")
+        return "  ".join(parts)
+
+
+def list_serial_ports() -> list[PortInfo]:
+    """The serial ports pyserial finds, sorted by device path."""
+    found = []
+    for p in sorted(list_ports.comports(), key=lambda p: p.device):
+        vid_pid = f"{p.vid:04X}:{p.pid:04X}" if p.vid is not None and p.pid is not None else None
+        found.append(
+            PortInfo(
+                p.device,
+                p.description or "n/a",
+                vid_pid,
+                p.serial_number,
+                ftdi_latency_timer_ms(p.device),
+            )
+        )
+    return found
+
+
+# -- what probing finds ----------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class NodeInfo:
+    node_id: int
+    hardware_version: int
+    software_version: int
+    serial: int
+    statusword: int
+
+
+@dataclass
+class PortReport:
+    """What one line answered: ``device`` None if nothing identified itself."""
+
+    port: str
+    device: str | None = None
+    baud: int | None = None
+    firmware: str | None = None
+    serial: int | None = None
+    nodes: list[NodeInfo] = field(default_factory=list)
+    error: str | None = None  # the port could not be opened
+
+    def to_json(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"port": self.port, "device": self.device, "baud": self.baud}
+        if self.device == "3DM-GX1":
+            out |= {"firmware": self.firmware, "serial": self.serial}
+        elif self.device == "EPOS":
+            out["nodes"] = [asdict(n) for n in self.nodes]
+        if self.error is not None:
+            out["error"] = self.error
+        return out
+
+    def line(self) -> str:
+        if self.error is not None:
+            return f"{self.port}: {self.error}"
+        if self.device is None:
+            return f"{self.port}: nothing answered (3DM-GX1 or EPOS, at any baud)"
+        head = f"{self.port}: {self.device} at {self.baud} baud"
+        if self.device == "3DM-GX1":
+            return f"{head}, firmware {self.firmware}, serial {self.serial}"
+        nodes = "; ".join(
+            f"node {n.node_id}: hardware 0x{n.hardware_version:04X}, software "
+            f"0x{n.software_version:04X}, serial 0x{n.serial:08X}, statusword "
+            f"0x{n.statusword:04X} ({epos.decode_statusword(n.statusword).name.lower()})"
+            for n in self.nodes
+        )
+        return f"{head}, {nodes}"
+
+
+def parse_nodes(text: str) -> tuple[int, ...]:
+    """``1-9`` or ``1,2,5`` (or both, ``1-3,8``): node ids 1..127. ValueError otherwise."""
+    ids: set[int] = set()
+    try:
+        for part in text.split(","):
+            low, dash, high = part.strip().partition("-")
+            first, last = int(low), int(high) if dash else int(low)
+            ids.update(range(first, last + 1))
+    except ValueError:
+        raise ValueError(f"bad --nodes {text!r}: node ids like 1-9 or 1,2,5") from None
+    if not ids or min(ids) < 1 or max(ids) > 127:
+        raise ValueError(f"bad --nodes {text!r}: node ids are 1..127")
+    return tuple(sorted(ids))
+
+
+# -- probing ----------------------------------------------------------------------------------
+
+
+def probe(paths: Iterable[str], nodes: Sequence[int] = DEFAULT_NODES) -> list[PortReport]:
+    """Probe every line at once (each waits mostly on its own timeouts), in the given order."""
+    paths = list(paths)
+    reports = [PortReport(path) for path in paths]
+    threads = [
+        threading.Thread(target=_probe_into, args=(r, nodes), name=f"probe {r.port}")
+        for r in reports
+    ]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    return reports
+
+
+def probe_port(path: str, nodes: Sequence[int] = DEFAULT_NODES) -> PortReport:
+    report = PortReport(path)
+    _probe_into(report, nodes)
+    return report
+
+
+def _probe_into(report: PortReport, nodes: Sequence[int]) -> None:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # a slow adapter is `ports`' to report
+        try:
+            port = open_port(report.port, GX1_PROBE_BAUDS[0], "probe")
+        except DeviceError as exc:
+            report.error = str(exc).removeprefix("probe: ")
+            return
+    try:
+        for baud in GX1_PROBE_BAUDS:
+            if _gx1_at(port, baud, report):
+                return
+        for baud in EPOS_PROBE_BAUDS:
+            if _epos_at(port, baud, nodes, report):
+                return
+    except (serial.SerialException, OSError, DeviceError) as exc:
+        report.error = f"line failed while probing: {exc}"
+    finally:
+        port.close()
+
+
+def _gx1_at(port: serial.Serial, baud: int, report: PortReport) -> bool:
+    port.baudrate = baud
+    port.reset_input_buffer()
+    imu = Gx1Imu(port, RealClock(), timeout_s=REPLY_TIMEOUT_S)
+    try:
+        firmware, serial_number = imu.identify(tries=2)
+    except DeviceError:
+        return False
+    report.device, report.baud, report.firmware, report.serial = (
+        "3DM-GX1",
+        baud,
+        firmware,
+        serial_number,
+    )
+    return True
+
+
+def _epos_at(port: serial.Serial, baud: int, nodes: Sequence[int], report: PortReport) -> bool:
+    port.baudrate = baud
+    drain(port, "probe", quiet_s=EPOS_QUIET_S, limit_s=2 * EPOS_QUIET_S)
+    line = EposLine(port, "probe", retries=1)
+    exchange = Exchange(RealClock(), [line])
+
+    def read(entry: epos.ObjectEntry, node: int, retries: int | None = None) -> int:
+        response = exchange.call(line, entry.read(node), REPLY_TIMEOUT_S, retries)
+        assert isinstance(response, epos.ReadObjectResponse)
+        return entry.decode(response.data)
+
+    try:
+        # Node 0: the drive on this port, whatever its id. One try: silence is the usual
+        # answer here, and a retry would only wait it out twice.
+        read(epos.HARDWARE_VERSION, 0, retries=0)
+    except DeviceRefused:
+        pass  # it answered with an abort code: an EPOS all the same
+    except DeviceError:
+        return False
+    try:
+        own = read(epos.NODE_ID, 0)
+    except DeviceError:
+        own = None
+    found = []
+    for node in sorted(set(nodes) | ({own} if own else set())):
+        try:
+            found.append(
+                NodeInfo(
+                    node,
+                    read(epos.HARDWARE_VERSION, node),
+                    read(epos.SOFTWARE_VERSION, node),
+                    read(epos.IDENTITY_SERIAL_NUMBER, node),
+                    read(epos.STATUSWORD, node),
+                )
+            )
+        except DeviceError:
+            continue  # no such node on this line (error Node-ID, or no answer)
+    report.device, report.baud, report.nodes = "EPOS", baud, found
+    return True
+
+
+# -- a configuration from what was found ------------------------------------------------------
+
+
+class RolesUnclear(ValueError):
+    """The reports do not make one IMU and two drives."""
+
+
+def config_toml(reports: Sequence[PortReport]) -> str:
+    """The ``[imu]`` and ``[drives]`` sections ``run --config`` takes, roles guessed: the IMU;
+    two drives by node id (1 = left, 2 = right) on lines of their own or behind a gateway."""
+    imus = [r for r in reports if r.device == "3DM-GX1"]
+    drives = [r for r in reports if r.device == "EPOS" and r.nodes]
+    if len(imus) != 1:
+        raise RolesUnclear(f"found {len(imus)} 3DM-GX1 IMUs, need exactly one")
+    imu = imus[0]
+    sections = {"imu": {"port": imu.port, "baud": imu.baud}}
+    gateways = [r for r in drives if len(r.nodes) >= 2]
+    if gateways:
+        line = gateways[0]
+        ids = [n.node_id for n in line.nodes]
+        left, right = (LEFT_NODE, RIGHT_NODE) if {LEFT_NODE, RIGHT_NODE} <= set(ids) else ids[:2]
+        sections["drives"] = {
+            "gateway_port": line.port,
+            "baud": line.baud,
+            "left_node": left,
+            "right_node": right,
+        }
+    elif len(drives) == 2:
+        by_id = {r.nodes[0].node_id: r for r in drives}
+        if set(by_id) == {LEFT_NODE, RIGHT_NODE}:
+            left, right = by_id[LEFT_NODE], by_id[RIGHT_NODE]
+        else:
+            raise RolesUnclear(
+                f"two drive lines with node ids {sorted(by_id)}: which is left cannot be told "
+                f"(the convention is node {LEFT_NODE} = left, {RIGHT_NODE} = right)"
+            )
+        if left.baud != right.baud:
+            raise RolesUnclear(f"the drive lines run at {left.baud} and {right.baud} baud")
+        sections["drives"] = {"left_port": left.port, "right_port": right.port, "baud": left.baud}
+    else:
+        raise RolesUnclear(f"found {len(drives)} EPOS lines and no gateway, need two drives")
+    lines = ["# written by twip-hil probe: check the roles before the first run", ""]
+    for name, values in sections.items():
+        lines.append(f"[{name}]")
+        lines += [f"{key} = {toml_value(value)}" for key, value in values.items()]
+        lines.append("")
+    return "\n".join(lines)
