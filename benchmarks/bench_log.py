@@ -78,7 +78,7 @@ def log_cycle_costs_us(directory: Path, repeat: int) -> tuple[list[float], list[
             rec.write(f"/drive/{side}/command", {"current_mA": sign * (812 + k % 50)}, t)
             rec.write(
                 f"/drive/{side}/state",
-                {"velocity_rpm": sign * (1200 + k % 7), "current_mA": None, "statusword": 0x0637},
+                {"velocity_rpm": sign * (1200 + k % 7), "statusword": 0x0637},
                 t,
             )
         ports["imu"].write(b"\x31")

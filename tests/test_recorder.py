@@ -19,6 +19,7 @@ from mcap.reader import make_reader
 
 from twip_hil.clock import RealClock, SimClock
 from twip_hil.record.logread import LogError, read_log
+from twip_hil.record.messages import event_category
 from twip_hil.record.recorder import RUN_METADATA, Recorder
 from twip_hil.record.schemas import SCHEMAS
 
@@ -33,8 +34,8 @@ MESSAGES = {
         "rate_rad_s": [0.0, 0.5, -0.001],
         "timer_ticks": 4242,
     },
-    "/drive/left/state": {"velocity_rpm": 1200, "current_mA": None, "statusword": 0x0637},
-    "/drive/right/state": {"velocity_rpm": -1200, "current_mA": -350, "statusword": None},
+    "/drive/left/state": {"velocity_rpm": 1200, "statusword": 0x0637},
+    "/drive/right/state": {"velocity_rpm": -1200, "current_mA": -350},
     "/drive/left/command": {"current_mA": 812},
     "/drive/right/command": {"current_mA": -812},
     "/control": {
@@ -200,7 +201,9 @@ def test_every_topic_is_written_with_its_schema_and_read_back(tmp_path):
     assert {s.name for s, _, _, _ in messages} == set(SCHEMAS)
 
     (_, event_msg, event), *_ = by_topic["/events"]
-    assert event["level"] == 4 and event["name"] == "fault"
+    assert event["level"] == 4 and event["name"] == "twip-hil"  # Foxglove's node name
+    assert event["message"] == "fault: tilt beyond the limit"
+    assert event_category(event) == ("fault", "tilt beyond the limit")
     assert event["file"] == "test_recorder.py" and event["line"] > 0
     assert event["timestamp"]["sec"] * 10**9 + event["timestamp"]["nsec"] == event_msg.log_time
 
@@ -318,7 +321,7 @@ def test_an_exception_in_the_block_still_finishes_the_log(tmp_path):
         _ = 1 / 0
     assert path.exists() and not rec.active_path.exists()
     events = read_log(path).messages("/events")
-    assert [m["message"] for _, m in events] == [
+    assert [event_category(m)[1] for _, m in events] == [
         "log closed on ZeroDivisionError: division by zero"
     ]
 
@@ -356,7 +359,7 @@ def test_a_signal_inside_a_write_finishes_the_log_once_the_write_is_done(tmp_pat
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
     log = read_log(path)
     assert log.counts == {"/loop": 1, "/control": 1, "/events": 1}
-    assert log.messages("/events")[0][1]["message"] == "log finished on SIGTERM"
+    assert event_category(log.messages("/events")[0][1])[1] == "log finished on SIGTERM"
 
 
 def test_close_from_an_owner_signal_handler_inside_a_write(tmp_path):
@@ -410,7 +413,7 @@ def test_sigint_sigterm_sighup_finish_the_log(tmp_path, signum, code):
     assert log.report.finished and log.notice() is None
     assert log.counts["/loop"] >= 6
     assert (
-        log.messages("/events")[-1][1]["message"]
+        event_category(log.messages("/events")[-1][1])[1]
         == f"log finished on {signal.Signals(signum).name}"
     )
 

@@ -289,7 +289,7 @@ def epos_log(path: Path, *, slow_ready_ack_cycle=None, garbled_cycle=None, repor
             rec.write("/drive/left/command", {"current_mA": current}, t)
             rec.write(
                 "/drive/left/state",
-                {"velocity_rpm": rpm, "current_mA": None, "statusword": None},
+                {"velocity_rpm": rpm},
                 t,
             )
 
@@ -453,7 +453,7 @@ KILLED_WRITER = textwrap.dedent(
         for side in ("left", "right"):
             rec.write(f"/drive/{side}/command", {"current_mA": k})
             rec.write(f"/drive/{side}/state",
-                      {"velocity_rpm": k, "current_mA": None, "statusword": 0x637})
+                      {"velocity_rpm": k, "statusword": 0x637})
         for role in ("imu", "left", "right"):
             rec._write_raw(f"/serial/{role}/tx", b"\\x10\\x01", t)
             rec._write_raw(f"/serial/{role}/rx", bytes(range(23)), t)

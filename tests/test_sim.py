@@ -12,6 +12,7 @@ from twip_hil.cli import app
 from twip_hil.control.controller import HInfController, LqrController
 from twip_hil.control.model import TwipParams
 from twip_hil.plot import PlotUnavailable, check_target, plot_panels
+from twip_hil.record.messages import event_category
 from twip_hil.sim import (
     FIG4_PUSH_NM,
     SCENARIOS,
@@ -206,7 +207,8 @@ def test_run_sim_records_the_contract_topics(tmp_path):
     assert messages["/plant/truth"]["tau_Nm"] == 8.0
     anchor_ns = int(meta.metadata["anchor_wall_ns"])
     assert [(t - anchor_ns) / 1e9 for t, _ in events] == pytest.approx([5.0, 10.0])
-    assert [e["name"] for _, e in events] == ["push", "push"]
+    assert [event_category(e)[0] for _, e in events] == ["push", "push"]
+    assert {e["name"] for _, e in events} == {"twip-hil"}
     assert len(trace.t_s) == 1200
 
 
@@ -218,7 +220,7 @@ def test_run_sim_logs_a_fall_as_a_fault(tmp_path):
         events = [
             json.loads(m.data) for _, _, m in make_reader(f).iter_messages(topics=["/events"])
         ]
-    assert [(e["name"], e["level"]) for e in events] == [("fault", 4)]
+    assert [(event_category(e)[0], e["level"]) for e in events] == [("fault", 4)]
     assert "tilt beyond" in events[0]["message"]
 
 

@@ -93,6 +93,9 @@ HINF_TERMS = (
 )
 """Names of the intermediate terms ``HInfController.evaluate`` reports, in its order."""
 
+LQR_TERMS = ("k_phi_dot", "k_theta_dot", "k_theta")
+"""Names of the gains ``LqrController.evaluate`` reports."""
+
 
 class HInfController:
     """The nonlinear H-infinity law for the entire underactuated system.
@@ -195,8 +198,7 @@ class LqrController:
             float(gains[1]),
             float(gains[2]),
         )
-        self._terms = {"k_phi_dot": self.gains[0], "k_theta_dot": self.gains[1]}
-        self._terms["k_theta"] = self.gains[2]
+        self._terms = dict(zip(LQR_TERMS, self.gains, strict=True))
 
     def torque(
         self, theta: float, theta_dot: float, phi_dot: float, phi_dot_ref: float = 0.0

@@ -660,17 +660,22 @@ class EposDrive:
             return "drive fault"
         return f"drive fault 0x{code & 0xFFFF:04X} {epos.device_error_message(code & 0xFFFF)}"
 
-    def queue_cycle(self, current_mA: int | None, read_status: bool) -> tuple[Pending | None, ...]:
+    def queue_cycle(
+        self, current_mA: int | None, read_status: bool, read_current: bool = False
+    ) -> tuple[Pending | None, ...]:
         """Queue this cycle's two transactions: the setpoint, then the velocity, or, when
-        ``read_status``, the statusword in its place (a third would not fit a 100 Hz cycle at
-        115200 baud). Returns (write, velocity, status) with None for what is not queued."""
+        ``read_status`` (``read_current``), the statusword (the actual current, 0x6078) in its
+        place: a third would not fit a 100 Hz cycle at 115200 baud. Returns (write, velocity,
+        status, current) with None for what is not queued."""
         line, node = self.line, self.node_id
         write = None
         if current_mA is not None:
             write = line.submit(epos.CURRENT_SETTING.write(current_mA, node))
         if read_status:
-            return write, None, line.submit(epos.STATUSWORD.read(node))
-        return write, line.submit(epos.VELOCITY_ACTUAL.read(node)), None
+            return write, None, line.submit(epos.STATUSWORD.read(node)), None
+        if read_current:
+            return write, None, None, line.submit(epos.CURRENT_ACTUAL.read(node))
+        return write, line.submit(epos.VELOCITY_ACTUAL.read(node)), None, None
 
     def disable(self, exchange: Exchange, timeout_s: float) -> list[str]:
         """Zero the setpoint, then shut down (power stage off), one try each within

@@ -185,10 +185,12 @@ class Runner:
             compute_us = (time.perf_counter() - c0) * 1e6
 
             read_status = self.cycles % status_every == 0
+            # The actual current half-way between two statusword reads, in the velocity's place.
+            read_current = status_every > 1 and self.cycles % status_every == status_every // 2
             setpoints = (None, None) if self.dry_run else currents
             queued = (
-                r.left.queue_cycle(setpoints[0], read_status),
-                r.right.queue_cycle(setpoints[1], read_status),
+                r.left.queue_cycle(setpoints[0], read_status, read_current),
+                r.right.queue_cycle(setpoints[1], read_status, read_current),
             )
             if poll_mode:
                 r.imu.poll(start, give_up_s=0.5 * period)  # one cycle unanswered: lost
@@ -197,16 +199,13 @@ class Runner:
             io_us = (time.perf_counter() - i0) * 1e6
 
             for i, drive in enumerate((r.left, r.right)):
-                rpm, statusword = self._settle(drive, queued[i])
+                rpm, statusword, current_mA = self._settle(drive, queued[i])
                 if rpm is not None:
                     rpms[i] = rpm
                 if not self.dry_run:
                     rec.write(f"/drive/{drive.role}/command", {"current_mA": currents[i]}, start)
-                rec.write(
-                    f"/drive/{drive.role}/state",
-                    {"velocity_rpm": rpm, "current_mA": None, "statusword": statusword},
-                    start,
-                )
+                state = _state_message(rpm, current_mA, statusword)
+                rec.write(f"/drive/{drive.role}/state", state, start)
                 if statusword is not None and statusword & epos.StatuswordBit.FAULT:
                     raise Fault(f"{drive.role}: {drive.fault_reason(r.exchange)}")
             control = control_message(
@@ -300,14 +299,16 @@ class Runner:
 
     def _settle(
         self, drive: EposDrive, queued: tuple[Pending | None, ...]
-    ) -> tuple[int, int | None]:
-        """Check a drive's transactions of this cycle; return (rpm, statusword or None)."""
-        write, velocity, status = queued
+    ) -> tuple[int | None, int | None, int | None]:
+        """Check a drive's transactions of this cycle; return (rpm, statusword, current_mA),
+        None for what was not read."""
+        write, velocity, status, current = queued
         values = []
         for pending, entry in (
             (write, None),
             (velocity, epos.VELOCITY_ACTUAL),
             (status, epos.STATUSWORD),
+            (current, epos.CURRENT_ACTUAL),
         ):
             if pending is None:
                 values.append(None)
@@ -323,7 +324,7 @@ class Runner:
                     f"{epos.abort_message(outcome.error_code)}"
                 )
             values.append(entry.decode(outcome.data) if entry is not None else None)
-        return values[1], values[2]
+        return values[1], values[2], values[3]
 
     def _shutdown(self) -> None:
         r = self.robot
@@ -338,6 +339,12 @@ class Runner:
             except DeviceError as exc:
                 self.recorder.event("error", "warning", f"shutdown: {exc}")
         r.imu.close()
+
+
+def _state_message(rpm: int | None, current_mA: int | None, statusword: int | None) -> dict:
+    """/drive/<role>/state: the fields read this cycle (the schema has no null values)."""
+    read = {"velocity_rpm": rpm, "current_mA": current_mA, "statusword": statusword}
+    return {name: value for name, value in read.items() if value is not None}
 
 
 def _imu_message(s: gx1.EulerAccelRate) -> dict[str, Any]:

@@ -95,6 +95,36 @@ def truth_message(
     }
 
 
+EVENT_CATEGORIES = frozenset({"fault", "state", "warning", "push", "serial_error"})
+EVENT_SOURCE = "twip-hil"
+
+
+def event_message(
+    *, ns: int, level: int, category: str, text: str, file: str, line: int
+) -> dict[str, Any]:
+    """/events, a foxglove.Log: ``name`` is who logged it (Foxglove's node name), twip-hil or,
+    for ``serial_error/<role>``, the role; the message is ``CATEGORY: text``."""
+    kind, _, role = category.partition("/")
+    return {
+        "timestamp": {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000},
+        "level": level,
+        "message": f"{kind}: {text}",
+        "name": role or EVENT_SOURCE,
+        "file": file,
+        "line": line,
+    }
+
+
+def event_category(message: dict[str, Any]) -> tuple[str, str]:
+    """(category, text) of an /events message, as ``Recorder.event`` was given them; a log
+    written before the category moved into the message had it as the name."""
+    name, text = str(message.get("name", "")), str(message.get("message", ""))
+    kind, sep, rest = text.partition(": ")
+    if not sep or kind not in EVENT_CATEGORIES:
+        return name, text
+    return (f"serial_error/{name}" if kind == "serial_error" else kind), rest
+
+
 def encode_message(message: dict[str, Any]) -> bytes:
     """Compact JSON; a NaN or infinity (not valid JSON) is written as null."""
     try:

@@ -22,7 +22,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -31,7 +31,7 @@ from mcap.writer import CompressionType, Writer
 
 from twip_hil import __version__
 from twip_hil.clock import Clock
-from twip_hil.record.messages import encode_message
+from twip_hil.record.messages import encode_message, event_message
 from twip_hil.record.schemas import SCHEMAS, schema_for_topic
 from twip_hil.record.taps import TappedPort
 
@@ -75,6 +75,8 @@ class Recorder:
 
     ``metadata`` goes into the ``twip-hil.run`` record; non-string values are JSON-encoded,
     and the clock anchors (and ``clock``/``versions`` when absent) are added here.
+    ``mirror(topic, data, log_time_ns)`` is handed every message written, under the writer's
+    lock: it must return at once (``LiveView.publish`` does).
     """
 
     def __init__(
@@ -86,8 +88,10 @@ class Recorder:
         chunk_size_bytes: int = CHUNK_SIZE_BYTES,
         flush_interval_s: float = FLUSH_INTERVAL_S,
         fsync: bool = False,
+        mirror: Callable[[str, bytes, int], None] | None = None,
     ) -> None:
         self.path = Path(path)
+        self._mirror = mirror  # also gets every message as written (the live view)
         self.active_path = active_path_for(self.path)
         self._clock = clock
         self._flush_interval_s = flush_interval_s
@@ -143,19 +147,19 @@ class Recorder:
         """Log ``message`` on ``topic`` at ``t_s`` (default: now on the injected clock)."""
         self._write_encoded(topic, encode_message(message), t_s)
 
-    def event(self, level: str, name: str, message: str, t_s: float | None = None) -> None:
-        """Log a foxglove.Log on /events; the file and line are the caller's."""
+    def event(self, level: str, category: str, message: str, t_s: float | None = None) -> None:
+        """Log a foxglove.Log on /events (``messages.event_message``: the category, e.g.
+        ``fault`` or ``serial_error/left``, heads the message); file and line are the caller's."""
         t = self._clock.now() if t_s is None else t_s
-        ns = self.log_time_ns(t)
         caller = sys._getframe(1)
-        log = {
-            "timestamp": {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000},
-            "level": LOG_LEVELS.get(level.lower(), 0),
-            "message": message,
-            "name": name,
-            "file": Path(caller.f_code.co_filename).name,
-            "line": caller.f_lineno,
-        }
+        log = event_message(
+            ns=self.log_time_ns(t),
+            level=LOG_LEVELS.get(level.lower(), 0),
+            category=category,
+            text=message,
+            file=Path(caller.f_code.co_filename).name,
+            line=caller.f_lineno,
+        )
         self._write_encoded("/events", encode_message(log), t)
 
     def tap(self, port: Any, role: str) -> TappedPort:
@@ -214,6 +218,8 @@ class Recorder:
         sequence = self._sequence[channel] = self._sequence[channel] + 1
         self._writer.add_message(channel, ns, data, ns, sequence)
         self._dirty = True
+        if self._mirror is not None:
+            self._mirror(topic, data, ns)
 
     def _register(self, kind: str, topic: str) -> int:
         schema = self._schemas.get(kind)

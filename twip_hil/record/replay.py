@@ -21,6 +21,7 @@ from twip_hil.control.controller import HInfWeights, make_controller
 from twip_hil.control.model import saturate
 from twip_hil.plot import PlotUnavailable, plot_panels
 from twip_hil.record.logread import Log, LogError, Window, read_log
+from twip_hil.record.messages import event_category
 from twip_hil.record.summary import SUMMARY_TOPICS, fmt, render, summary_of
 from twip_hil.record.verify import logged_params, logged_weights, verify
 
@@ -164,9 +165,9 @@ def plot_log(
     if extra is None and any(a != s for a, s in zip(tau_asked, tau_sent, strict=True)):
         extra = ("asked", tau_asked)
     marks = [
-        (t_s, str(m.get("name")))
+        (t_s, category)
         for t_s, m in log.messages("/events", window)
-        if m.get("name") in ("push", "fault")
+        if (category := event_category(m)[0]) in ("push", "fault")
     ]
     try:
         return plot_panels(

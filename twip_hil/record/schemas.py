@@ -1,18 +1,27 @@
 """The log's topics and their JSON Schemas: one schema per topic kind, self-contained (no
-``$ref``), so Foxglove and every MCAP reader can turn the JSON messages into fields."""
+``$ref``), so Foxglove and every MCAP reader can turn the JSON messages into fields.
+
+Foxglove's parser (its app and the open-source fork) takes exactly one ``type`` per field,
+and ``properties`` for every object: a value that is not always there is left out of the
+message and out of ``required``, never typed ``["integer", "null"]``.
+"""
 
 from __future__ import annotations
 
 import re
 from typing import Any
 
+from twip_hil.control.controller import HINF_TERMS, LQR_TERMS
 
-def _obj(properties: dict[str, Any], description: str) -> dict[str, Any]:
+
+def _obj(
+    properties: dict[str, Any], description: str, optional: tuple[str, ...] = ()
+) -> dict[str, Any]:
     return {
         "type": "object",
         "description": description,
         "properties": properties,
-        "required": list(properties),
+        "required": [name for name in properties if name not in optional],
     }
 
 
@@ -20,8 +29,8 @@ def _num(description: str) -> dict[str, Any]:
     return {"type": "number", "description": description}
 
 
-def _int(description: str, *, nullable: bool = False) -> dict[str, Any]:
-    return {"type": ["integer", "null"] if nullable else "integer", "description": description}
+def _int(description: str) -> dict[str, Any]:
+    return {"type": "integer", "description": description}
 
 
 def _vec3(description: str) -> dict[str, Any]:
@@ -51,14 +60,14 @@ SCHEMAS: dict[str, dict[str, Any]] = {
     "twip_hil.DriveState": _obj(
         {
             "velocity_rpm": _int(
-                "motor velocity as reported (0x606C), drive polarity included; null if not read "
-                "this cycle (the statusword read takes its place)",
-                nullable=True,
+                "motor velocity as reported (0x606C), drive polarity included; absent when "
+                "not read this cycle (the statusword or current read takes its place)"
             ),
-            "current_mA": _int("actual current (0x6078), null if not read", nullable=True),
-            "statusword": _int("CiA-402 statusword (0x6041), null if not read", nullable=True),
+            "current_mA": _int("actual current (0x6078) as reported; absent if not read"),
+            "statusword": _int("CiA-402 statusword (0x6041), absent if not read"),
         },
-        "An EPOS drive's state as read back",
+        "An EPOS drive's state as read back: the fields read this cycle",
+        optional=("velocity_rpm", "current_mA", "statusword"),
     ),
     "twip_hil.DriveCommand": _obj(
         {"current_mA": _int("current setpoint sent (0x2030)")},
@@ -75,7 +84,8 @@ SCHEMAS: dict[str, dict[str, Any]] = {
             "controller": {"type": "string", "enum": ["hinf", "lqr"]},
             "terms": {
                 "type": "object",
-                "description": "the control law's intermediate terms",
+                "description": "the control law's intermediate terms (hinf) or gains (lqr)",
+                "properties": {name: {"type": "number"} for name in (*HINF_TERMS, *LQR_TERMS)},
                 "additionalProperties": {"type": "number"},
             },
         },
@@ -126,10 +136,14 @@ SCHEMAS: dict[str, dict[str, Any]] = {
                     )
                 ],
             },
-            "message": {"type": "string"},
+            "message": {
+                "type": "string",
+                "description": "'CATEGORY: text', the category one of fault, state, warning, "
+                "push, serial_error",
+            },
             "name": {
                 "type": "string",
-                "description": "category: fault, serial_error/<role>, state, warning, push",
+                "description": "who logged it: twip-hil, or the device role of a serial error",
             },
             "file": {"type": "string"},
             "line": {"type": "integer", "minimum": 0},

@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from twip_hil.record.logread import Log, Window, read_log
+from twip_hil.record.messages import event_category
 
 SETTLED_DEG = 2.0
 SUMMARY_TOPICS = frozenset({"/control", "/loop", "/events"})
@@ -117,12 +118,12 @@ def summary_of(log: Log, window: Window | None = None) -> dict[str, Any]:
     serial_errors = dict.fromkeys(sorted(_serial_roles(channels)), 0)
     faults = []
     for t, m in events:
-        name = str(m.get("name", ""))
+        name, text = event_category(m)
         if name.startswith("serial_error/"):
             role = name.removeprefix("serial_error/")
             serial_errors[role] = serial_errors.get(role, 0) + 1
         elif name == "fault":
-            faults.append({"t_s": _round_s(t), "message": str(m.get("message", ""))})
+            faults.append({"t_s": _round_s(t), "message": text})
 
     return {
         "duration_s": _round_s(duration_s),

@@ -27,6 +27,7 @@ from protocols import epos, gx1
 from twip_hil.control.controller import HInfWeights, make_controller
 from twip_hil.control.model import TwipParams
 from twip_hil.record.logread import Log, LogError
+from twip_hil.record.messages import event_category
 
 
 @dataclass(frozen=True)
@@ -315,7 +316,9 @@ class _LineErrors:
     def __init__(self, log: Log, line: str) -> None:
         role = line.removeprefix("/serial/")
         self.at = [
-            n for n, _, m in log.ordered("/events") if m.get("name") == f"serial_error/{role}"
+            n
+            for n, _, m in log.ordered("/events")
+            if event_category(m)[0] == f"serial_error/{role}"
         ]
 
     def between(self, after: int, before: int) -> bool:
