@@ -191,6 +191,15 @@ def run(
     print_config: Annotated[
         bool, typer.Option("--print-config", help="Print the effective configuration and exit.")
     ] = False,
+    live: Annotated[
+        str | None,
+        typer.Option(
+            "--live",
+            metavar="[HOST:]PORT",
+            help="Serve the run's topics to Foxglove (WebSocket) while it runs, e.g. 8765; "
+            "loopback unless a host is given.",
+        ),
+    ] = None,
 ) -> None:
     from twip_hil.host import config as configuration
     from twip_hil.host import run as running
@@ -226,6 +235,7 @@ def run(
     log_path = log if log is not None else default_log_path()
     if log_path.exists():
         raise _fail("run", f"{log_path} exists: give another --log", 2)
+    view = _live_view("run", live)
     try:
         result = running.run(
             cfg,
@@ -235,12 +245,60 @@ def run(
             dry_run=dry_run,
             emulated_robot=EmulatedOptions(theta0, gateway, tuple(fault or ()), seed),
             warn=lambda message: typer.echo(f"twip-hil run: {message}", err=True),
+            live=view,
         )
     except ValueError as exc:
         raise _fail("run", str(exc), 2) from None
+    finally:
+        if view is not None:
+            view.close()
     typer.echo(report(result.log_path, as_json=json_out))
     if result.reason is not None:
         raise _fail("run", result.reason, 1)
+
+
+def _live_view(command: str, address: str | None):
+    """The live view serving at ``address`` ([HOST:]PORT), announced on stderr; None if no
+    address. Bad address or no foxglove-sdk: exit 2."""
+    if address is None:
+        return None
+    from twip_hil.record import live
+
+    try:
+        view = live.LiveView(*live.parse_address(address))
+    except (ValueError, live.LiveUnavailable) as exc:
+        raise _fail(command, str(exc), 2) from None
+    typer.echo(f"twip-hil {command}: live view on {view.url} (Foxglove: open connection)", err=True)
+    return view
+
+
+def _play_live(log: Path, address: str, speed: float) -> None:
+    """``replay --live``: the log's messages to Foxglove at ``speed`` times their pace."""
+    import math
+
+    from twip_hil.record import live
+    from twip_hil.record.logread import LogError
+
+    if not (math.isfinite(speed) and speed > 0):
+        raise _fail("replay", f"bad --speed {speed}: a positive factor, e.g. 1 or 4", 2)
+    try:
+        host, port = live.parse_address(address)
+    except ValueError as exc:
+        raise _fail("replay", str(exc), 2) from None
+
+    def ready(view: live.LiveView) -> None:
+        typer.echo(f"twip-hil replay: playing to {view.url} at {speed:g}x (Ctrl-C stops)", err=True)
+
+    try:
+        sent = live.replay_live(log, host, port, speed=speed, on_ready=ready)
+    except LogError as exc:
+        raise _fail("replay", str(exc), 2) from None
+    except live.LiveUnavailable as exc:
+        raise _fail("replay", str(exc), 2) from None
+    except KeyboardInterrupt:
+        typer.echo("twip-hil replay: playback stopped", err=True)
+        return
+    typer.echo(f"twip-hil replay: {sent} messages played", err=True)
 
 
 def _port_overrides(items: list[str]) -> dict[str, dict]:
@@ -305,9 +363,23 @@ def replay(
             "--controller", help="Counterfactual: the torque hinf or lqr would have asked."
         ),
     ] = None,
+    live: Annotated[
+        str | None,
+        typer.Option(
+            "--live",
+            metavar="[HOST:]PORT",
+            help="First play the log to Foxglove (WebSocket) at its recorded pace, e.g. 8765.",
+        ),
+    ] = None,
+    speed: Annotated[
+        float, typer.Option("--speed", help="With --live: times the recorded pace.")
+    ] = 1.0,
 ) -> None:
     """Summarize, verify, export or plot a recorded run, from the log alone."""
     from twip_hil.record.replay import replay_command
+
+    if live is not None:
+        _play_live(log, live, speed)
 
     raise typer.Exit(
         replay_command(

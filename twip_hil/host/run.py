@@ -23,6 +23,7 @@ from twip_hil.host.config import RunConfig
 from twip_hil.host.drivers import DeviceError, EposDrive, EposLine, Exchange, Gx1Imu, open_port
 from twip_hil.host.loop import HostRobot, Runner
 from twip_hil.host.status import StatusLine
+from twip_hil.record.live import LiveView
 from twip_hil.record.recorder import Recorder
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
@@ -128,10 +129,12 @@ def execute(
     dry_run: bool = False,
     truth: Callable[[], dict[str, float]] | None = None,
     warn: Callable[[str], None] | None = None,
+    live: LiveView | None = None,
 ) -> RunResult:
-    """Run the loop against ``ports``, recording to ``log_path``."""
+    """Run the loop against ``ports``, recording to ``log_path`` (and serving every message
+    on ``live`` as it is logged)."""
     controller = make_controller(config.loop.controller, config.params, config.weights)
-    recorder = Recorder(log_path, clock, metadata)
+    recorder = Recorder(log_path, clock, metadata, mirror=live.publish if live else None)
     opened: list[Any] = []
     try:
         with warnings_to(recorder, warn):
@@ -185,9 +188,11 @@ def run(
     dry_run: bool = False,
     emulated_robot: emulated.EmulatedOptions | None = None,
     warn: Callable[[str], None] | None = None,
+    live: LiveView | None = None,
 ) -> RunResult:
     """``twip-hil run``: against the configured ports, or (``config.emulated``) the emulated
-    robot built from ``emulated_robot``, on the ``real`` or ``sim`` clock.
+    robot built from ``emulated_robot``, on the ``real`` or ``sim`` clock; ``live``, if
+    given, serves the run's topics while it runs.
 
     ValueError for an emulated robot that cannot be built as asked.
     """
@@ -206,7 +211,9 @@ def run(
     if not config.emulated:
         ports = ports_of(config)
         metadata["ports"] = ports
-        return execute(config, ticker, ports, log_path, metadata, dry_run=dry_run, warn=warn)
+        return execute(
+            config, ticker, ports, log_path, metadata, dry_run=dry_run, warn=warn, live=live
+        )
     options = emulated_robot or emulated.EmulatedOptions()
     robot = emulated.build(
         options, config.params, ticker, baud_imu=config.imu.baud, baud_drives=config.drives.baud
@@ -224,4 +231,5 @@ def run(
             dry_run=dry_run,
             truth=emulated.truth_source(robot),
             warn=warn,
+            live=live,
         )
