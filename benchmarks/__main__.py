@@ -1,12 +1,12 @@
 """Every benchmark, one after another: ``python -m benchmarks`` (from the repository root).
 
-``python -m benchmarks NAME...`` runs only those (gx1, epos, controller, log, loop).
+``python -m benchmarks NAME...`` runs only those (gx1, epos, controller, log, loop, live).
 """
 
 import importlib
 import sys
 
-ALL = ("gx1", "epos", "controller", "log", "loop")
+ALL = ("gx1", "epos", "controller", "log", "loop", "live")
 
 
 def main() -> None:

@@ -2,16 +2,18 @@ import dataclasses
 import json
 import math
 import re
+import struct
 import sys
 
 import pytest
 from mcap.reader import make_reader
 from typer.testing import CliRunner
 
+from twip_hil import plot
 from twip_hil.cli import app
 from twip_hil.control.controller import HInfController, LqrController
 from twip_hil.control.model import TwipParams
-from twip_hil.plot import PlotUnavailable, check_target, plot_panels
+from twip_hil.plot import PlotUnavailable, check_target, plot_panels, push_mark
 from twip_hil.record.messages import event_category
 from twip_hil.sim import (
     FIG4_PUSH_NM,
@@ -232,10 +234,70 @@ def test_plot_panels_draws_the_run(tmp_path, fig4):
         fig4.theta_dot_rad_s,
         fig4.phi_dot_rad_s,
         fig4.tau_Nm,
-        marks=[(p.start_s, f"push {p.torque_Nm:+g} N m") for p in SCENARIOS["fig4"].pushes],
+        marks=[push_mark(p.start_s, p.torque_Nm) for p in SCENARIOS["fig4"].pushes],
         extra_tau=("asked", fig4.tau_asked_Nm),
+        tau_limit_Nm=8.0,
+        dpi=40,
+        size_in=(6.0, 4.0),
     )
-    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    png = out.read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"
+    assert struct.unpack(">II", png[16:24]) == (240, 160)  # --size x --dpi
+
+
+def _texts(fig) -> list[str]:
+    """Every word on a figure: suptitle, axis titles and labels, annotations, legends."""
+    out = [fig.get_suptitle()]
+    for ax in fig.axes:
+        out += [ax.get_title(loc="left"), ax.get_xlabel(), ax.get_ylabel()]
+        out += [t.get_text() for t in ax.texts]
+        if ax.get_legend() is not None:
+            out += [t.get_text() for t in ax.get_legend().get_texts()]
+    return out
+
+
+def test_sim_and_replay_draw_the_paper_figure_alike(tmp_path, monkeypatch):
+    draw = plot.panel_figure
+    figures_out = []
+
+    def keep(*a, **k):
+        fig = draw(*a, **k)
+        figures_out.append(fig)
+        return fig
+
+    monkeypatch.setattr(plot, "panel_figure", keep)
+    log = tmp_path / "fig4.mcap"
+    style = ["--dpi", "40", "--size", "10x6"]
+    sim_cli = ["sim", "--scenario", "fig4", "--duration", "12", "--log", str(log)]
+    result = runner.invoke(app, [*sim_cli, "--plot", str(tmp_path / "sim.png"), *style])
+    assert result.exit_code == 0, result.output
+    result = runner.invoke(app, ["replay", str(log), "--plot", str(tmp_path / "r.png"), *style])
+    assert result.exit_code == 0, result.output
+    sim_fig, replay_fig = figures_out
+    assert _texts(sim_fig) == _texts(replay_fig)  # sim and replay label alike
+    texts = _texts(sim_fig)
+    assert texts[0] == "fig4 · nonlinear $H_\\infty$ · $\\theta_0$ = 60° · 100 Hz"
+    assert [ax.get_ylabel() for ax in sim_fig.axes] == [
+        r"$\theta$ [deg]", r"$\dot{\varphi}$ [rad/s]", r"$\dot{\theta}$ [deg/s]", r"$\tau$ [N m]",
+    ]  # fmt: skip
+    assert texts.count("+10.3") == 2 and texts.count("-10.3") == 2  # pushes at 5 and 10 s
+    ax_tau = sim_fig.axes[3]
+    assert ax_tau.get_ylim() == pytest.approx((-9.2, 9.2))  # the +-8 N m limit, not the asked
+    asked = [line for line in ax_tau.get_lines() if line.get_label() == "asked (unsaturated)"]
+    assert len(asked) == 1 and asked[0].get_alpha() < 0.5
+    assert max(abs(v) for v in asked[0].get_ydata()) > 9.2  # so it is clipped there
+    for name in ("sim.png", "r.png"):
+        png = (tmp_path / name).read_bytes()
+        assert struct.unpack(">II", png[16:24]) == (400, 240)
+
+
+@pytest.mark.parametrize(
+    ("option", "value"), [("--dpi", "5"), ("--size", "11"), ("--size", "0x3"), ("--size", "axb")]
+)
+def test_plot_style_bad_input_is_exit_2(tmp_path, option, value):
+    result = runner.invoke(app, ["sim", "--log", str(tmp_path / "x.mcap"), option, value])
+    assert result.exit_code == 2 and option in result.output
+    assert not (tmp_path / "x.mcap").exists()
 
 
 def test_plot_panels_rejects_mismatched_series(tmp_path):

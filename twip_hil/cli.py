@@ -86,10 +86,14 @@ def sim(
         Path | None,
         typer.Option("--plot", help="Also draw the paper's panels to this image (matplotlib)."),
     ] = None,
+    dpi: Annotated[int, typer.Option("--dpi", help="Plot resolution, dots per inch.")] = 110,
+    size: Annotated[
+        str, typer.Option("--size", metavar="WxH", help="Plot size in inches.")
+    ] = "11x6.5",
 ) -> None:
     """Simulate the robot under the controller on simulated time (no serial devices)."""
     from twip_hil import sim as simulation
-    from twip_hil.plot import PlotUnavailable, check_target
+    from twip_hil.plot import PlotUnavailable, check_dpi, check_target, parse_size
     from twip_hil.record.recorder import default_log_path
     from twip_hil.record.summary import report
 
@@ -103,6 +107,7 @@ def sim(
             controller=controller,
             pushes=push or [],
         )
+        size_in, dpi = parse_size(size), check_dpi(dpi)
         if plot is not None:
             check_target(plot)
     except (ValueError, PlotUnavailable) as exc:
@@ -116,7 +121,7 @@ def sim(
         raise _fail("sim", f"cannot write the log: {exc}", 2) from None
     typer.echo(report(log_path, as_json=json_out))
     if plot is not None:
-        simulation.plot_trace(trace, config, plot)
+        simulation.plot_trace(trace, config, plot, dpi=dpi, size_in=size_in)
         if not json_out:
             typer.echo(f"plot -> {plot}")
     if trace.fault is not None:
@@ -374,9 +379,19 @@ def replay(
     speed: Annotated[
         float, typer.Option("--speed", help="With --live: times the recorded pace.")
     ] = 1.0,
+    dpi: Annotated[int, typer.Option("--dpi", help="Plot resolution, dots per inch.")] = 110,
+    size: Annotated[
+        str, typer.Option("--size", metavar="WxH", help="Plot size in inches.")
+    ] = "11x6.5",
 ) -> None:
     """Summarize, verify, export or plot a recorded run, from the log alone."""
+    from twip_hil.plot import check_dpi, parse_size
     from twip_hil.record.replay import replay_command
+
+    try:
+        size_in, dpi = parse_size(size), check_dpi(dpi)
+    except ValueError as exc:
+        raise _fail("replay", str(exc), 2) from None
 
     if live is not None:
         _play_live(log, live, speed)
@@ -392,6 +407,8 @@ def replay(
             end_s=end,
             weights=weights,
             controller=controller,
+            dpi=dpi,
+            size_in=size_in,
         )
     )
 

@@ -319,15 +319,28 @@ def config_for(
     return dataclasses.replace(SCENARIOS[scenario], **changes)
 
 
-def plot_trace(trace: Trace, config: SimConfig, path: Path) -> None:
-    """The paper's panels of a simulated run, its pushes and fault marked."""
-    from twip_hil.plot import plot_panels
+def plot_trace(
+    trace: Trace,
+    config: SimConfig,
+    path: Path,
+    *,
+    params: TwipParams | None = None,
+    dpi: int | None = None,
+    size_in: tuple[float, float] | None = None,
+) -> None:
+    """The paper's panels of a simulated run, its pushes and fault marked, titled with the
+    scenario, controller, theta0 and rate (``replay --plot`` of its log draws the same)."""
+    from twip_hil import plot
 
-    marks = [(p.start_s, f"push {p.torque_Nm:+g} N m") for p in config.pushes]
+    marks = [
+        plot.push_mark(p.start_s, p.torque_Nm)
+        for p in config.pushes
+        if p.start_s < config.duration_s  # the pushes the run lived to see, as its log has
+    ]
     if trace.fault_t_s is not None:
-        marks.append((trace.fault_t_s, "fault"))
+        marks.append(plot.Mark(trace.fault_t_s, "fault"))
     saturated = any(a != s for a, s in zip(trace.tau_asked_Nm, trace.tau_Nm, strict=True))
-    plot_panels(
+    plot.plot_panels(
         path,
         trace.t_s,
         trace.theta_rad,
@@ -335,5 +348,11 @@ def plot_trace(trace: Trace, config: SimConfig, path: Path) -> None:
         trace.phi_dot_rad_s,
         trace.tau_Nm,
         marks=marks,
-        extra_tau=("asked (unsaturated)", trace.tau_asked_Nm) if saturated else None,
+        extra_tau=(plot.ASKED_LABEL, trace.tau_asked_Nm) if saturated else None,
+        title=plot.panel_title(
+            config.scenario or "sim", config.controller, config.theta0_deg, config.rate_hz
+        ),
+        tau_limit_Nm=(params or TwipParams()).pair_torque_limit_Nm,
+        dpi=dpi or plot.DEFAULT_DPI,
+        size_in=size_in or plot.DEFAULT_SIZE_IN,
     )

@@ -7,10 +7,12 @@ unfinished and damaged files); the summary is ``twip_hil.record.summary``, ``--v
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import json
 import math
+import re
 import sys
 from pathlib import Path
 from typing import Any
@@ -19,7 +21,16 @@ import numpy as np
 
 from twip_hil.control.controller import HInfWeights, make_controller
 from twip_hil.control.model import saturate
-from twip_hil.plot import PlotUnavailable, plot_panels
+from twip_hil.plot import (
+    ASKED_LABEL,
+    DEFAULT_DPI,
+    DEFAULT_SIZE_IN,
+    Mark,
+    PlotUnavailable,
+    panel_title,
+    plot_panels,
+    push_mark,
+)
 from twip_hil.record.logread import Log, LogError, Window, read_log
 from twip_hil.record.messages import event_category
 from twip_hil.record.summary import SUMMARY_TOPICS, fmt, render, summary_of
@@ -140,13 +151,20 @@ def _nan_for_null(values: list[Any]) -> list[float]:
     return [v if isinstance(v, int | float) else math.nan for v in values]
 
 
+PUSH_TEXT = re.compile(r"push of ([-+0-9.eE]+) N m")
+
+
 def plot_log(
     log: Log,
     out: Path,
     window: Window | None = None,
     counterfactual_tau: tuple[str, list[float]] | None = None,
+    *,
+    dpi: int = DEFAULT_DPI,
+    size_in: tuple[float, float] = DEFAULT_SIZE_IN,
 ) -> Path:
-    """The paper's panels from /control; pushes and faults marked.
+    """The paper's panels from /control; pushes and faults marked, titled and labelled as
+    ``sim --plot`` does from the run's metadata.
 
     The extra torque line is the counterfactual when given, else the torque asked when the
     actuator saturated it.
@@ -163,25 +181,66 @@ def plot_log(
     tau_asked = series("tau_asked_Nm")
     extra = counterfactual_tau
     if extra is None and any(a != s for a, s in zip(tau_asked, tau_sent, strict=True)):
-        extra = ("asked", tau_asked)
-    marks = [
-        (t_s, category)
-        for t_s, m in log.messages("/events", window)
-        if (category := event_category(m)[0]) in ("push", "fault")
-    ]
+        extra = (ASKED_LABEL, tau_asked)
+    marks = []
+    for t_s, m in log.messages("/events", window):
+        category, text = event_category(m)
+        push = PUSH_TEXT.match(text) if category == "push" else None
+        if push is not None:
+            marks.append(push_mark(t_s, float(push.group(1))))
+        elif category == "fault":
+            marks.append(Mark(t_s, "fault"))
+    thetas = series("theta_rad")
+    try:
+        limit_Nm = logged_params(log).pair_torque_limit_Nm
+    except LogError:
+        limit_Nm = None  # a log without parameters: no limit line
     try:
         return plot_panels(
             out,
             t,
-            series("theta_rad"),
+            thetas,
             series("theta_dot_rad_s"),
             series("phi_dot_rad_s"),
             tau_sent,
             marks=marks,
             extra_tau=extra,
+            title=_title(log, math.degrees(thetas[0])),
+            tau_limit_Nm=limit_Nm,
+            dpi=dpi,
+            size_in=size_in,
         )
     except (PlotUnavailable, ValueError, OSError) as error:
         raise LogError(f"--plot: {error}") from None
+
+
+def _title(log: Log, theta_first_deg: float) -> str:
+    """Scenario, controller, theta0 and rate from the metadata, as ``sim`` titles its plot;
+    a run's theta0 is the emulated robot's start, or else the first inclination measured."""
+    run = log.run
+
+    def loaded(key: str) -> dict[str, Any]:
+        with contextlib.suppress(ValueError, TypeError):
+            value = json.loads(run.get(key, "{}"))
+            return value if isinstance(value, dict) else {}
+        return {}
+
+    sim = loaded("config").get("sim")
+    rate = run.get("rate_hz")
+    with contextlib.suppress(ValueError, TypeError):
+        rate = float(rate)
+    if isinstance(sim, dict):
+        scenario, theta0 = sim.get("scenario") or "sim", sim.get("theta0_deg")
+    else:
+        robot = loaded("emulated_robot")
+        scenario = "run, emulated robot" if robot else "run"
+        theta0 = robot.get("theta0_deg", round(theta_first_deg, 1))
+    return panel_title(
+        scenario,
+        run.get("controller", "hinf"),
+        theta0 if isinstance(theta0, int | float) else None,
+        rate if isinstance(rate, float) else None,
+    )
 
 
 # -- the replay command -------------------------------------------------------------------
@@ -216,6 +275,8 @@ def replay_command(
     end_s: float | None = None,
     weights: str | None = None,
     controller: str | None = None,
+    dpi: int = DEFAULT_DPI,
+    size_in: tuple[float, float] = DEFAULT_SIZE_IN,
 ) -> int:
     """``twip-hil replay``: 0 done, 1 --verify found a mismatch, 2 unusable input."""
     try:
@@ -242,7 +303,8 @@ def replay_command(
         if plot_path is not None:
             label = f"{cf_summary['controller']} (counterfactual)" if cf_summary else ""
             extra = (label, cf_tau) if cf_tau is not None else None
-            outputs.append(f"plot: {plot_log(log, plot_path, window, extra)}")
+            drawn = plot_log(log, plot_path, window, extra, dpi=dpi, size_in=size_in)
+            outputs.append(f"plot: {drawn}")
         verification = verify(log) if check else None
     except LogError as error:
         print(f"twip-hil replay: {error}", file=sys.stderr)
