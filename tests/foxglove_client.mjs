@@ -15,7 +15,14 @@ const [url, wanted, stall] = [process.argv[2], Number(process.argv[3]), process.
 // "foxglove.websocket.v1" this client library was written for under a new name: offer both.
 const ws = new WebSocket(url, ["foxglove.sdk.v1", FoxgloveClient.SUPPORTED_SUBPROTOCOL]);
 const client = new FoxgloveClient({ ws });
-const out = { server: null, subprotocol: null, channels: [], messages: [], done: false };
+const out = {
+  server: null,
+  subprotocol: null,
+  channels: [],
+  messages: [],
+  status: [],
+  done: false,
+};
 const bySubscription = new Map();
 const decoder = new TextDecoder();
 
@@ -56,5 +63,6 @@ client.on("message", ({ subscriptionId, timestamp, data }) => {
     finish();
   }
 });
+client.on("status", (status) => out.status.push(status));
 client.on("error", (error) => console.error(String(error)));
 setTimeout(finish, stall === "stall" ? 60000 : 20000);

@@ -181,6 +181,7 @@ def test_a_foxglove_client_sees_the_channels_and_decodes_control(tmp_path, ws_js
     view = LiveView("127.0.0.1", 0)
     clock = SimClock()
     rec = Recorder(tmp_path / "x.mcap", clock, {"controller": "hinf"}, mirror=view.publish)
+    view.advertise(["/control", "/loop", "/serial/imu/rx"])  # as run --live does
     try:
         rec.write("/drive/left/state", {"velocity_rpm": 10})
         rec.event("info", "state", "started")
@@ -199,7 +200,11 @@ def test_a_foxglove_client_sees_the_channels_and_decodes_control(tmp_path, ws_js
     finally:
         rec.close()
         view.close()
-    assert out["done"], "the client did not get 20 /control messages"
+    got = {t: sum(m["topic"] == t for m in out["messages"]) for t in {"/control", "/loop"}}
+    advertised = sorted(c["topic"] for c in out["channels"])
+    assert out["done"], (
+        f"the client did not get 20 /control messages: {got}, {advertised}, {out['status']}"
+    )
     _check_channels(out, {"/drive/left/state", "/events", "/control", "/loop"})
     controls = [m for m in out["messages"] if m["topic"] == "/control"]
     for m in controls:
@@ -262,20 +267,24 @@ def _served_url(proc: subprocess.Popen) -> str:
 def test_run_live_serves_the_run(tmp_path, ws_js):
     log = tmp_path / "run.mcap"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "twip_hil", "run", "--duration", "4", "--live", "127.0.0.1:0",
-         "--log", str(log), "--json"],
+        # the simulated clock: the run cannot fault on a loaded machine's stalls
+        [sys.executable, "-m", "twip_hil", "run", "--clock", "sim", "--duration", "6",
+         "--live", "127.0.0.1:0", "--log", str(log), "--json"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     try:
         client = _client(ws_js, _served_url(proc), 20)
         out = json.loads(client.communicate(timeout=30)[0])
-        assert proc.wait(timeout=60) == 0
+        assert proc.wait(timeout=60) == 0, proc.stderr.read()
     finally:
         if proc.poll() is None:
             proc.send_signal(signal.SIGINT)
             proc.wait(timeout=20)
     assert out["done"]
     _check_channels(out, {"/control", "/imu", "/loop", "/drive/left/state", "/plant/truth"})
+    assert {c["topic"] for c in out["channels"]} == {
+        t for t in read_log(log).counts if not t.startswith("/serial/")
+    } | {f"/serial/{role}/{way}" for role in ("imu", "left", "right") for way in ("rx", "tx")}
     logged = {log_ns: m for log_ns, _, m in _raw(log, "/control")}
     for m in out["messages"]:
         if m["topic"] == "/control":

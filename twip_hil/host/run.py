@@ -25,6 +25,7 @@ from twip_hil.host.loop import HostRobot, Runner
 from twip_hil.host.status import StatusLine
 from twip_hil.record.live import LiveView
 from twip_hil.record.recorder import Recorder
+from twip_hil.record.schemas import run_topics
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
@@ -134,6 +135,8 @@ def execute(
     """Run the loop against ``ports``, recording to ``log_path`` (and serving every message
     on ``live`` as it is logged)."""
     controller = make_controller(config.loop.controller, config.params, config.weights)
+    if live is not None:
+        live.advertise(run_topics(list(ports), truth=truth is not None))
     recorder = Recorder(log_path, clock, metadata, mirror=live.publish if live else None)
     opened: list[Any] = []
     try:

@@ -100,6 +100,12 @@ class LiveView:
                 self._channels[topic] = channel
             return channel
 
+    def advertise(self, topics: list[str]) -> None:
+        """Offer these topics now, before their first message: a viewer that connects sees
+        them all at once, rather than a channel appear while it subscribes to the others."""
+        for topic in topics:
+            self._channel(topic)
+
     def publish(self, topic: str, data: bytes, log_time_ns: int) -> None:
         """Hand one message (its JSON bytes) to the server; returns at once."""
         try:
@@ -133,6 +139,7 @@ def replay_live(
         (ns, n, topic, data) for topic, kept in log.raw.items() for ns, n, data in kept
     )
     view = LiveView(host, port)
+    view.advertise([topic for topic in log.raw if _known(topic)])
     stop = stop or threading.Event()
     sent = 0
     try:
@@ -150,3 +157,11 @@ def replay_live(
     finally:
         view.close()
     return sent
+
+
+def _known(topic: str) -> bool:
+    try:
+        schema_for_topic(topic)
+    except ValueError:
+        return False
+    return True

@@ -166,6 +166,16 @@ _TOPIC_KINDS = (
 )
 
 
+def run_topics(roles: list[str], *, truth: bool) -> list[str]:
+    """Every topic a run on the ports of ``roles`` writes (``truth``: an emulated plant)."""
+    topics = ["/imu", "/control", "/loop", "/events"]
+    topics += [
+        f"/drive/{side}/{kind}" for side in ("left", "right") for kind in ("state", "command")
+    ]
+    topics += [f"/serial/{role}/{way}" for role in roles for way in ("rx", "tx")]
+    return topics + (["/plant/truth"] if truth else [])
+
+
 def schema_for_topic(topic: str) -> str:
     """The schema name of a contract topic; ValueError for a topic outside the contract."""
     for pattern, name in _TOPIC_KINDS:
