@@ -54,6 +54,9 @@ MESSAGES = {
         "io_us": 3100.0,
         "overrun": False,
         "missed": 0,
+        "wake_late_us": 35.5,
+        "cpu_us": 180.0,
+        "gc_in_cycle": 0,
     },
     "/plant/truth": {
         "phi_rad": 2.0,
@@ -189,11 +192,17 @@ def test_every_topic_is_written_with_its_schema_and_read_back(tmp_path):
     for topic, message in MESSAGES.items():
         assert [d for _, _, d in by_topic[topic]] == [message]
     assert set(by_topic) == {*MESSAGES, "/events", "/serial/imu/tx", "/serial/imu/rx"}
-    assert [base64.b64decode(d["data"]) for _, _, d in by_topic["/serial/imu/rx"]] == [
-        b"\x31\x00",
-        b"\xff",
-    ]
-    assert base64.b64decode(by_topic["/serial/imu/tx"][0][2]["data"]) == b"\x10\x00\x31"
+    # one message per direction holds the chunks since the last write, each with its place
+    # on the line (tx first here) and its time
+    ((_, rx_msg, rx),) = by_topic["/serial/imu/rx"]
+    assert base64.b64decode(rx["data"]) == b"\x31\x00\xff"
+    assert rx["chunk_bytes"] == [2, 1] and rx["chunk_seq"] == [1, 2]
+    assert rx["chunk_offset_ns"] == [0, 0] and rx_msg.log_time == rec.log_time_ns(6.0)
+    ((_, _, tx),) = by_topic["/serial/imu/tx"]
+    assert base64.b64decode(tx["data"]) == b"\x10\x00\x31" and tx["chunk_seq"] == [0]
+    chunks = read_log(path).serial("imu")
+    assert [c[3] for c in chunks] == [b"\x10\x00\x31", b"\x31\x00", b"\xff"]
+    assert [c[1] for c in chunks] == ["tx", "rx", "rx"]
 
     # one schema per topic kind: the two drive states share theirs
     assert len(summary.schemas) == len({s.id for s, _, _, _ in messages}) == len(SCHEMAS) == 8

@@ -444,6 +444,12 @@ KILLED_WRITER = textwrap.dedent(
     from twip_hil.record.recorder import Recorder
     clock = RealClock()
     rec = Recorder(sys.argv[1], clock, {"rate_hz": "100"})
+    class Line:
+        def read(self, size=1):
+            return bytes(range(23))
+        def write(self, data):
+            return len(data)
+    ports = {role: rec.tap(Line(), role) for role in ("imu", "left", "right")}
     k = 0
     while True:
         t = clock.now()
@@ -455,8 +461,8 @@ KILLED_WRITER = textwrap.dedent(
             rec.write(f"/drive/{side}/state",
                       {"velocity_rpm": k, "current_mA": None, "statusword": 0x637})
         for role in ("imu", "left", "right"):
-            rec._write_raw(f"/serial/{role}/tx", b"\\x10\\x01", t)
-            rec._write_raw(f"/serial/{role}/rx", bytes(range(23)), t)
+            ports[role].write(b"\\x10\\x01")
+            ports[role].read(23)
         rec.write("/control", {"theta_rad": 0.1, "theta_dot_rad_s": 0.0, "phi_dot_rad_s": 0.0,
                                "phi_dot_ref_rad_s": 0.0, "tau_asked_Nm": 1.0,
                                "tau_sent_Nm": 1.0, "controller": "hinf", "terms": {}}, t)

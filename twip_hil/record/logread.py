@@ -8,7 +8,6 @@ from the log start, the earliest message's log_time.
 
 from __future__ import annotations
 
-import base64
 import bisect
 import io
 import json
@@ -35,6 +34,7 @@ from mcap.records import (
 from mcap.stream_reader import breakup_chunk
 
 from twip_hil.record.recorder import RUN_METADATA
+from twip_hil.record.taps import decode_chunks
 
 MAGIC = b"\x89MCAP0\r\n"
 PROGRESS_MIN_BYTES = 8 * 1024 * 1024
@@ -194,20 +194,35 @@ class Log:
                 out.append((n, self.t_s(t_ns), message))
         return out
 
-    def serial(self, role: str) -> list[tuple[int, str, float, bytes]]:
-        """(n-th message in the file, "tx"/"rx", t_s, bytes) of a port's traffic, in file order."""
-        chunks = [
-            (n, direction, t, message)
-            for direction in ("tx", "rx")
-            for n, t, message in self.ordered(f"/serial/{role}/{direction}")
+    def serial(self, role: str) -> list[tuple[float, str, float, bytes]]:
+        """(place, "tx"/"rx", t_s, bytes) of each chunk of a port's traffic, in line order.
+
+        ``place`` orders the chunks among the file's other messages (as their n-th in the
+        file): a chunk comes after every message before the one that holds it, and before
+        every later message that is not a tap. Chunks of one message share its n-th place and
+        are told apart by fractions below the next.
+        """
+        chunks = []  # (index on the line, n-th message in the file, direction, t ns, bytes)
+        for direction in ("tx", "rx"):
+            for t_ns, n, data in self.raw.get(f"/serial/{role}/{direction}", ()):
+                try:
+                    message = json.loads(data)
+                    decoded = decode_chunks(message, t_ns)
+                except (ValueError, KeyError, TypeError, AttributeError):
+                    self.undecodable += 1
+                    continue
+                for chunk_ns, seq, chunk in decoded:
+                    chunks.append((n if seq is None else seq, n, direction, chunk_ns, chunk))
+        chunks.sort(key=lambda c: (c[0], c[1]))
+        places, place = [], 0
+        for _, n, _, _, _ in chunks:
+            place = max(place, n)  # never before a chunk earlier on the line
+            places.append(place)
+        spread = _spread(places)
+        return [
+            (spread[i], direction, self.t_s(t_ns), chunk)
+            for i, (_, _, direction, t_ns, chunk) in enumerate(chunks)
         ]
-        out = []
-        for n, direction, t, message in sorted(chunks, key=lambda c: c[0]):
-            try:
-                out.append((n, direction, t, base64.b64decode(message["data"], validate=True)))
-            except (ValueError, KeyError, TypeError):
-                self.undecodable += 1
-        return out
 
     @property
     def span_s(self) -> float:
@@ -241,6 +256,19 @@ class Log:
         return loss_notice(
             self.path.name, self.report, self.orphans, messages, self.start_ns, self.end_ns
         )
+
+
+def _spread(places: list[int]) -> list[float]:
+    """Equal places made distinct, in order, each run of them kept below the next integer."""
+    out: list[float] = []
+    i = 0
+    while i < len(places):
+        j = i
+        while j < len(places) and places[j] == places[i]:
+            j += 1
+        out.extend(places[i] + (k - i) / (j - i) for k in range(i, j))
+        i = j
+    return out
 
 
 def loss_notice(

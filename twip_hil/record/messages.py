@@ -62,7 +62,16 @@ def control_message(
 
 
 def loop_message(
-    *, cycle: int, period_us: float, compute_us: float, io_us: float, overrun: bool, missed: int
+    *,
+    cycle: int,
+    period_us: float,
+    compute_us: float,
+    io_us: float,
+    overrun: bool,
+    missed: int,
+    wake_late_us: float,
+    cpu_us: float,
+    gc_in_cycle: int,
 ) -> dict[str, Any]:
     """/loop: one cycle's timing."""
     return {
@@ -72,6 +81,9 @@ def loop_message(
         "io_us": io_us,
         "overrun": overrun,
         "missed": missed,
+        "wake_late_us": wake_late_us,
+        "cpu_us": cpu_us,
+        "gc_in_cycle": gc_in_cycle,
     }
 
 

@@ -14,7 +14,6 @@ from a signal handler, any number of times.
 from __future__ import annotations
 
 import atexit
-import base64
 import json
 import os
 import platform
@@ -33,7 +32,7 @@ from twip_hil import __version__
 from twip_hil.clock import Clock
 from twip_hil.record.messages import encode_message
 from twip_hil.record.schemas import SCHEMAS, schema_for_topic
-from twip_hil.record.taps import TappedPort
+from twip_hil.record.taps import TappedPort, encode_chunks
 
 CHUNK_SIZE_BYTES = 64 * 1024
 FLUSH_INTERVAL_S = 1.0
@@ -125,7 +124,7 @@ class Recorder:
         self._damaged = False
         self._failure: OSError | None = None
         self._dirty = False
-        self._taps: list[tuple[str, bytes, float]] = []  # tapped chunks not yet written
+        self._taps: list[TappedPort] = []  # each keeps its chunks until the next write
         self._last_flush_wall_s = time.monotonic()
         self._last_flush_log_s = self.anchor_clock_s
         self.dropped_after_close = 0
@@ -159,23 +158,21 @@ class Recorder:
         self._write_encoded("/events", encode_message(log), t)
 
     def tap(self, port: Any, role: str) -> TappedPort:
-        """Wrap a pyserial-like port so every chunk read or written is logged raw."""
-        return TappedPort(port, role, self._clock, self._write_raw)
+        """Wrap a pyserial-like port so every chunk read or written is logged raw.
 
-    def _write_raw(self, topic: str, data: bytes, t_s: float) -> None:
-        """Queue a tapped chunk; it is written with the next message (or flush, or close).
-
-        A tap runs between the bytes of a handshake, where every microsecond is the line's:
-        the control loop writes its cycle's messages after the exchange, and the chunks
-        queued during it go into the log then, in order, with their own times.
+        The tap keeps its chunks until the next message is written (or a flush, or close):
+        then each direction's chunks since go into the log as one message, in order, each
+        with its own time (``twip_hil.record.taps``).
         """
-        self._taps.append((topic, data, t_s))
+        tapped = TappedPort(port, role, self._clock)
+        self._taps.append(tapped)
+        return tapped
 
     def _write_taps_locked(self) -> None:
-        taps, self._taps = self._taps, []
-        for topic, data, t_s in taps:
-            # base64 needs no JSON escaping, so the serial taps skip the encoder.
-            self._add_locked(topic, b'{"data":"' + base64.b64encode(data) + b'"}', t_s)
+        for tapped in self._taps:
+            for topic, chunks in tapped.take():
+                ns, data = encode_chunks(chunks, self.log_time_ns)
+                self._add_ns_locked(topic, data, ns)
 
     def _write_encoded(self, topic: str, data: bytes, t_s: float | None) -> None:
         t = self._clock.now() if t_s is None else t_s
@@ -191,9 +188,8 @@ class Recorder:
                 if topic not in self._channels:
                     schema_for_topic(topic)  # a foreign topic is refused before any write
                 try:
-                    if self._taps:
-                        self._write_taps_locked()
-                    self._add_locked(topic, data, t)
+                    self._write_taps_locked()
+                    self._add_ns_locked(topic, data, self.log_time_ns(t))
                     if t - self._last_flush_log_s >= self._flush_interval_s or (
                         time.monotonic() - self._last_flush_wall_s >= self._flush_interval_s
                     ):
@@ -206,8 +202,7 @@ class Recorder:
         if self._close_pending or self._pending_signal is not None:
             self._after_interrupted_write()
 
-    def _add_locked(self, topic: str, data: bytes, t_s: float) -> None:
-        ns = self.log_time_ns(t_s)
+    def _add_ns_locked(self, topic: str, data: bytes, ns: int) -> None:
         channel = self._channels.get(topic)
         if channel is None:
             channel = self._register(schema_for_topic(topic), topic)
@@ -246,8 +241,7 @@ class Recorder:
             self._after_interrupted_write()
 
     def _flush_locked(self, t_s: float) -> None:
-        if self._taps:
-            self._write_taps_locked()
+        self._write_taps_locked()
         self._writer.flush()
         if self._fsync:
             os.fsync(self._file.fileno())
@@ -265,7 +259,7 @@ class Recorder:
                     return
                 self._owner = threading.get_ident()
                 try:
-                    if self._dirty or self._taps:
+                    if self._dirty or any(tapped.pending for tapped in self._taps):
                         self._flush_locked(self._clock.now())
                     else:
                         self._last_flush_wall_s = time.monotonic()

@@ -24,6 +24,10 @@ def _int(description: str, *, nullable: bool = False) -> dict[str, Any]:
     return {"type": ["integer", "null"] if nullable else "integer", "description": description}
 
 
+def _int_array(description: str) -> dict[str, Any]:
+    return {"type": "array", "items": {"type": "integer"}, "description": description}
+
+
 def _vec3(description: str) -> dict[str, Any]:
     items = {"type": "number"}
     return {
@@ -89,6 +93,12 @@ SCHEMAS: dict[str, dict[str, Any]] = {
             "io_us": _num("time spent on serial I/O"),
             "overrun": {"type": "boolean", "description": "the cycle exceeded its period"},
             "missed": _int("cycles skipped to catch up"),
+            "wake_late_us": _num(
+                "how late the cycle started after its deadline: the machine's stalls, or the "
+                "previous cycle's overrun"
+            ),
+            "cpu_us": _num("CPU time of the loop's thread in this cycle"),
+            "gc_in_cycle": _int("garbage collections that ran inside the cycle (the goal: 0)"),
         },
         "Timing of one control cycle",
     ),
@@ -104,8 +114,23 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "The emulated plant's exact state (emulated runs only)",
     ),
     "twip_hil.SerialChunk": _obj(
-        {"data": {"type": "string", "contentEncoding": "base64", "description": "raw bytes"}},
-        "One chunk of raw bytes read from or written to a serial port",
+        {
+            "data": {
+                "type": "string",
+                "contentEncoding": "base64",
+                "description": "the raw bytes of every chunk, back to back",
+            },
+            "chunk_bytes": _int_array("bytes in each chunk, in order"),
+            "chunk_offset_ns": _int_array(
+                "each chunk's time after this message's log_time (the first chunk's): a read's "
+                "when it was issued, a write's when it was issued"
+            ),
+            "chunk_seq": _int_array(
+                "each chunk's index on its line, counted over both directions: rx and tx "
+                "merge in the order the host saw them"
+            ),
+        },
+        "Chunks of raw bytes read from or written to a serial port, with their times",
     ),
     "foxglove.Log": _obj(
         {

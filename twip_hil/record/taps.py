@@ -1,54 +1,88 @@
 """Serial taps: a pyserial-like port whose every chunk read or written goes into the log raw,
-so ``replay --verify`` can decode the wire again."""
+so ``replay --verify`` can decode the wire again.
+
+A tap only appends each chunk, its time and its place on the line to a list: it runs between
+the bytes of a handshake, where every microsecond is the line's. The recorder takes the lists
+when it next writes (the loop writes its cycle's messages after the exchange) and logs each
+direction's chunks as one message (``encode_chunks``): a few messages per cycle instead of
+one per chunk, every byte and its time kept.
+"""
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import base64
+from collections.abc import Callable, Iterator
 from typing import Any
 
 from twip_hil.clock import Clock
 from twip_hil.record.schemas import schema_for_topic
 
-ChunkSink = Callable[[str, bytes, float], None]  # (topic, chunk, time on the clock)
+Chunk = tuple[bytes, float, int]  # (bytes, time on the clock, index on the line)
 
 
 class TappedPort:
-    """A pyserial-like port whose every non-empty chunk read or written is logged.
+    """A pyserial-like port whose every non-empty chunk read or written is kept for the log.
 
-    Reads go to ``/serial/<role>/rx`` stamped when they return, writes to
-    ``/serial/<role>/tx`` stamped when they are issued, each handed to ``sink`` (the
-    recorder queues it). Anything else passes through.
+    Reads go to ``/serial/<role>/rx``, stamped when the read is issued (the bytes were there
+    then: the reads never block), writes to ``/serial/<role>/tx``, stamped when issued. Each
+    chunk also gets its index on the line, counted over both directions, so the two topics
+    interleave again in the order the host saw them, even on a simulated clock where every
+    chunk of a cycle has the same time. Anything else passes through.
     """
 
-    def __init__(self, port: Any, role: str, clock: Clock, sink: ChunkSink) -> None:
+    def __init__(self, port: Any, role: str, clock: Clock) -> None:
         object.__setattr__(self, "_port", port)
-        object.__setattr__(self, "_sink", sink)
-        object.__setattr__(self, "_clock", clock)
-        object.__setattr__(self, "_rx_topic", f"/serial/{role}/rx")
-        object.__setattr__(self, "_tx_topic", f"/serial/{role}/tx")
-        schema_for_topic(self._rx_topic)  # reject a bad role now, not on the first byte
+        object.__setattr__(self, "_now", clock.now)
+        object.__setattr__(self, "rx_topic", f"/serial/{role}/rx")
+        object.__setattr__(self, "tx_topic", f"/serial/{role}/tx")
+        object.__setattr__(self, "_rx", [])
+        object.__setattr__(self, "_tx", [])
+        object.__setattr__(self, "_seq", 0)
+        schema_for_topic(self.rx_topic)  # reject a bad role now, not on the first byte
 
     def read(self, size: int = 1) -> bytes:
-        return self._logged_rx(self._port.read(size))
+        t = self._now()
+        return self._logged_rx(self._port.read(size), t)
 
     def read_until(self, expected: bytes = b"\n", size: int | None = None) -> bytes:
-        return self._logged_rx(self._port.read_until(expected, size))
+        t = self._now()
+        return self._logged_rx(self._port.read_until(expected, size), t)
 
     def readline(self, size: int = -1) -> bytes:
-        return self._logged_rx(self._port.readline(size))
+        t = self._now()
+        return self._logged_rx(self._port.readline(size), t)
 
     def write(self, data: bytes) -> int | None:
-        t = self._clock.now()
+        t = self._now()
         written = self._port.write(data)
         chunk = bytes(data if written is None else memoryview(data)[:written])
         if chunk:
-            self._sink(self._tx_topic, chunk, t)
+            seq = self._seq
+            object.__setattr__(self, "_seq", seq + 1)
+            self._tx.append((chunk, t, seq))
         return written
 
-    def _logged_rx(self, data: bytes) -> bytes:
+    def _logged_rx(self, data: bytes, t: float) -> bytes:
         if data:
-            self._sink(self._rx_topic, bytes(data), self._clock.now())
+            seq = self._seq
+            object.__setattr__(self, "_seq", seq + 1)
+            self._rx.append((bytes(data), t, seq))
         return data
+
+    def take(self) -> Iterator[tuple[str, list[Chunk]]]:
+        """(topic, chunks) for each direction with chunks kept since the last call.
+
+        Safe against a concurrent read or write: each list is swapped out whole.
+        """
+        for topic, name in ((self.tx_topic, "_tx"), (self.rx_topic, "_rx")):
+            chunks = getattr(self, name)
+            if chunks:
+                object.__setattr__(self, name, [])
+                yield topic, chunks
+
+    @property
+    def pending(self) -> bool:
+        return bool(self._rx or self._tx)
 
     @property
     def in_waiting(self) -> int:
@@ -74,3 +108,53 @@ class TappedPort:
 
     def __setattr__(self, name: str, value: Any) -> None:
         setattr(self._port, name, value)
+
+
+def encode_chunks(chunks: list[Chunk], log_time_ns: Callable[[float], int]) -> tuple[int, bytes]:
+    """One /serial message of ``chunks``: (its log_time, the JSON).
+
+    ``data`` is every chunk's bytes back to back (base64), so a reader that only wants the
+    byte stream decodes one field; ``chunk_bytes``, ``chunk_offset_ns`` (from the message's
+    log_time, the first chunk's) and ``chunk_seq`` (index on the line) cut it again. Built
+    by hand: base64 and integers need no JSON escaping.
+    """
+    first_ns = log_time_ns(chunks[0][1])
+    sizes, offsets, seqs = [], [], []
+    for data, t, seq in chunks:
+        sizes.append(str(len(data)))
+        offsets.append(str(log_time_ns(t) - first_ns))
+        seqs.append(str(seq))
+    data = base64.b64encode(b"".join(c[0] for c in chunks))
+    return first_ns, b"".join(
+        (
+            b'{"data":"',
+            data,
+            b'","chunk_bytes":[',
+            ",".join(sizes).encode(),
+            b'],"chunk_offset_ns":[',
+            ",".join(offsets).encode(),
+            b'],"chunk_seq":[',
+            ",".join(seqs).encode(),
+            b"]}",
+        )
+    )
+
+
+def decode_chunks(message: dict[str, Any], log_time_ns: int) -> list[tuple[int, int | None, bytes]]:
+    """(time ns, index on the line or None, bytes) of each chunk of a /serial message.
+
+    A message with ``data`` alone (a log written before chunks were batched) is one chunk.
+    ValueError, KeyError or TypeError for a message that does not add up.
+    """
+    data = base64.b64decode(message["data"], validate=True)
+    sizes = message.get("chunk_bytes")
+    if sizes is None:
+        return [(log_time_ns, None, data)]
+    offsets, seqs = message["chunk_offset_ns"], message["chunk_seq"]
+    if not (len(sizes) == len(offsets) == len(seqs)) or sum(sizes) != len(data):
+        raise ValueError("chunk lists disagree with the data")
+    out, pos = [], 0
+    for size, offset, seq in zip(sizes, offsets, seqs, strict=True):
+        out.append((log_time_ns + offset, seq, data[pos : pos + size]))
+        pos += size
+    return out
