@@ -23,11 +23,15 @@ class Clock(Protocol):
 
 
 class RealClock:
-    """Monotonic wall time. ``sleep_until`` sleeps coarsely, then spins the last stretch."""
+    """Monotonic wall time. ``sleep_until`` sleeps, then spins the last ``spin_s``.
+
+    No spin by default: with the timer slack cut (``twip_hil.host.realtime``) a sleep wakes
+    within tens of microseconds, and every microsecond spun is host CPU the cycle pays.
+    """
 
     simulated = False
 
-    def __init__(self, spin_s: float = 0.0005) -> None:
+    def __init__(self, spin_s: float = 0.0) -> None:
         self._spin_s = spin_s
 
     def now(self) -> float:

@@ -252,6 +252,9 @@ def _record_cycle(
         io_us=0.0,
         overrun=False,
         missed=0,
+        wake_late_us=0.0,
+        cpu_us=compute_us,
+        gc_in_cycle=0,
     )
     recorder.write("/loop", timing, t_s)
     truth = truth_message(

@@ -37,6 +37,7 @@ class LoopConfig:
     tilt_limit_deg: float = 100.0
     tilt_grace_s: float = 0.5
     stale_periods: float = 3.0
+    realtime: bool = False  # ask for SCHED_FIFO, mlockall and a CPU of its own for the loop
 
     def validate(self) -> None:
         _positive("loop", "rate_hz", self.rate_hz)

@@ -7,8 +7,6 @@ ports and for ``emulate``.
 
 from __future__ import annotations
 
-import contextlib
-import ctypes
 import functools
 import math
 import sys
@@ -21,6 +19,7 @@ from fakes import faults as fault_grammar
 from fakes.robot import EmulatedRobot
 from twip_hil.clock import Clock, RealClock
 from twip_hil.control.model import TwipParams, rk4_step
+from twip_hil.host.realtime import cut_timer_slack
 from twip_hil.record.messages import truth_message
 
 THETA0_LIMIT_DEG = 100.0  # beyond it the pendulum lies on the ground
@@ -97,10 +96,7 @@ def serve_promptly() -> None:
     timer slack of this and every thread started after it from 50 us to 1 us, or each
     paced byte and handshake turn overshoots by that much (about 10 % of a transaction)."""
     sys.setswitchinterval(0.0005)
-    if sys.platform.startswith("linux"):
-        pr_set_timerslack = 29
-        with contextlib.suppress(OSError, AttributeError):  # no prctl: only time is lost
-            ctypes.CDLL(None).prctl(pr_set_timerslack, 1000, 0, 0, 0)
+    cut_timer_slack()
 
 
 def serve(

@@ -11,9 +11,11 @@ setpoints at zero and the drives disabled before it returns.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 import traceback
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -33,10 +35,12 @@ from twip_hil.host.drivers import (
     restore_frame_timeout,
     set_frame_timeout,
 )
+from twip_hil.host.realtime import SlackCollector, cut_timer_slack, realtime_requested
 from twip_hil.host.status import StatusLine
 from twip_hil.record.messages import control_message, loop_message
 
 TILT_HYSTERESIS_DEG = 2.0
+GC_MARGIN_S = 0.002  # collect in the slack only when this much of it is left
 
 
 class Fault(Exception):
@@ -89,6 +93,7 @@ class Runner:
         self._imu_errors = 0  # bad checksums already reported
         self.cycles = 0
         self.overruns = 0
+        self.collector = SlackCollector()
 
     def request_stop(self, reason: str) -> None:
         """Ask the loop to end at the next cycle (safe from a signal handler)."""
@@ -155,7 +160,25 @@ class Runner:
             )
 
     def _loop(self) -> None:
+        """The cycles, with the run's real-time requests granted (where they are) and garbage
+        collected only in the slack between cycles."""
+        if not self.clock.simulated:
+            cut_timer_slack()
+        with contextlib.ExitStack() as stack:
+            if self.config.loop.realtime:
+                refused = stack.enter_context(realtime_requested())
+                if refused:
+                    warnings.warn(
+                        f"[loop] realtime: the system refused {', '.join(refused)}; the loop "
+                        "runs without them",
+                        stacklevel=2,
+                    )
+            stack.enter_context(self.collector.frozen())
+            self._cycles()
+
+    def _cycles(self) -> None:
         cfg, clock, r, rec = self.config.loop, self.clock, self.robot, self.recorder
+        collector = self.collector
         period = self.period_s
         params = self.controller.params
         ref = cfg.phi_dot_ref_rad_s
@@ -173,8 +196,12 @@ class Runner:
         end = t0 + cfg.duration_s if cfg.duration_s is not None else math.inf
         previous_start = t0 - period
         slot = 0  # the deadline this cycle belongs to: t0 + slot periods
+        deadline = t0
         while self._stop_reason is None:
             start = clock.now()
+            cpu0 = time.thread_time()
+            collector.cycle_started()
+            gc_before = collector.in_cycle
             theta, theta_dot = self._read_imu(start)
             self._check_tilt(theta, start)
 
@@ -225,6 +252,7 @@ class Runner:
             phi_dot = wheel_speed_rad_s((rpms[0], rpms[1]), params, self._polarities)
 
             done = clock.now()
+            collector.cycle_ended()
             slot += 1
             overrun = done > t0 + slot * period
             # Late: start the next cycle at once, but skip every deadline that has passed
@@ -239,6 +267,9 @@ class Runner:
                 io_us=io_us,
                 overrun=overrun,
                 missed=missed,
+                wake_late_us=(start - deadline) * 1e6,
+                cpu_us=(time.thread_time() - cpu0) * 1e6,
+                gc_in_cycle=collector.in_cycle - gc_before,
             )
             rec.write("/loop", timing, start)
             self.cycles += 1
@@ -247,10 +278,12 @@ class Runner:
                 elapsed = done - t0
                 rate = self.cycles / elapsed if elapsed > 0 else 0.0
                 self.status.update(elapsed, theta, tau_sent, rate, self.overruns)
-            next_deadline = t0 + slot * period
-            if next_deadline >= end - 1e-9:
+            deadline = t0 + slot * period
+            if deadline >= end - 1e-9:
                 break
-            clock.sleep_until(next_deadline)
+            if clock.now() < deadline - GC_MARGIN_S:
+                collector.collect(time.perf_counter)
+            clock.sleep_until(deadline)
 
     def _read_imu(self, now: float) -> tuple[float, float]:
         """Log the samples that came since the last cycle; theta, theta_dot of the newest.
