@@ -275,8 +275,12 @@ def test_sim_command_prints_the_contract_summary(tmp_path):
         "channels",
         "serial_errors",
         "faults",
+        "target_rate_hz",
+        "host_turn_latency_us",
+        "rate_warning",
     }
-    assert summary["cycles"] == 1000 and summary["rate_hz"] == 100.0
+    assert summary["cycles"] == 1000 and summary["rate_hz"] == pytest.approx(100.0)
+    assert summary["target_rate_hz"] == 100.0 and summary["rate_warning"] is None
     assert summary["period_us"]["max"] == 10000.0
     assert summary["theta_deg"]["initial"] == pytest.approx(76.0)
     assert 2.0 < summary["settling_time_s"] < 5.0

@@ -196,7 +196,7 @@ def run(
     from twip_hil.host import run as running
     from twip_hil.host.emulated import EmulatedOptions
     from twip_hil.record.recorder import default_log_path
-    from twip_hil.record.summary import report
+    from twip_hil.record.summary import report_and_warning
 
     overrides = _port_overrides(port or [])
     if rate is not None:
@@ -238,7 +238,10 @@ def run(
         )
     except ValueError as exc:
         raise _fail("run", str(exc), 2) from None
-    typer.echo(report(result.log_path, as_json=json_out))
+    text, rate_warning = report_and_warning(result.log_path, as_json=json_out)
+    typer.echo(text)
+    if rate_warning is not None:
+        typer.echo(f"twip-hil run: warning: {rate_warning}", err=True)
     if result.reason is not None:
         raise _fail("run", result.reason, 1)
 

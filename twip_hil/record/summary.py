@@ -4,10 +4,12 @@ Time axis: ``t_s`` is seconds from the log start, the earliest message's log_tim
 
 Run summary (the DESIGN.md contract), derived as follows:
 - ``cycles``: /loop messages (one per control cycle); /control messages if there is no /loop.
-- ``rate_hz``: the configured rate (``rate_hz`` of the twip-hil.run metadata); without it the
-  achieved mean rate, (cycles - 1) / (last cycle time - first cycle time).
-- ``duration_s``: last cycle time - first cycle time + 1 / rate_hz (the last cycle lasts one
-  period), so N on-time cycles give N periods; 0 without cycles.
+- ``target_rate_hz``: the configured rate (``rate_hz`` of the twip-hil.run metadata), null
+  if the log does not say.
+- ``duration_s``: last cycle time - first cycle time + 1 / target_rate_hz (the last cycle
+  lasts one period; without a target, one mean period), so N on-time cycles give N periods;
+  0 without cycles.
+- ``rate_hz``: the achieved rate, cycles / duration_s (null without cycles).
 - ``period_us``: p50, p99 (linear interpolation) and max of /loop ``period_us``, over cycles
   with a finite positive period.
 - ``overruns``: /loop messages with ``overrun`` true.
@@ -20,11 +22,17 @@ Run summary (the DESIGN.md contract), derived as follows:
 - ``channels``: messages per topic; ``serial_errors``: /events named ``serial_error/<role>``
   per role (every role with serial traffic listed, 0 if none); ``faults``: /events named
   ``fault``, as {"t_s", "message"} in time order.
+- ``host_turn_latency_us`` (an addition to the contract): p50, p99, max over the drive lines
+  of the time from a chunk read to the host's next write on that line, the turn the host
+  owes a handshake; from the raw serial timing, null on a simulated clock (no real time).
+- ``rate_warning`` (an addition): null, or one line when the run achieved less than 99 % of
+  its target or overran in more than 1 % of its cycles, with the likeliest cause in /loop.
 With ``--start``/``--end`` every figure covers only the messages inside the window.
 """
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 from datetime import UTC, datetime
@@ -36,7 +44,14 @@ import numpy as np
 from twip_hil.record.logread import Log, Window, read_log
 
 SETTLED_DEG = 2.0
-SUMMARY_TOPICS = frozenset({"/control", "/loop", "/events"})
+DRIVE_ROLES = ("left", "right", "drives")
+SUMMARY_TOPICS = frozenset(
+    {"/control", "/loop", "/events"}
+    | {f"/serial/{role}/{d}" for role in DRIVE_ROLES for d in ("rx", "tx")}
+)
+RATE_SHORTFALL = 0.99  # below this fraction of the target rate, the run says why
+OVERRUN_LIMIT = 0.01  # above this fraction of overrunning cycles, too
+LATE_WAKE_US = 1000.0  # a cycle that starts this late after an on-time one: a machine stall
 
 
 # -- summary ---------------------------------------------------------------------------------
@@ -98,10 +113,10 @@ def summary_of(log: Log, window: Window | None = None) -> dict[str, Any]:
     cycle_times = [t for t, _ in (loop or control)]
     cycles = len(cycle_times)
     span_s = cycle_times[-1] - cycle_times[0] if cycles else 0.0
-    rate_hz = configured_rate_hz(log)
-    if rate_hz is None and cycles > 1 and span_s > 0:
-        rate_hz = (cycles - 1) / span_s
-    duration_s = span_s + (1.0 / rate_hz if rate_hz and cycles else 0.0)
+    target_hz = configured_rate_hz(log)
+    period_s = 1.0 / target_hz if target_hz else (span_s / (cycles - 1) if cycles > 1 else 0.0)
+    duration_s = span_s + (period_s if cycles else 0.0)
+    rate_hz = cycles / duration_s if duration_s > 0 else None
 
     def field_of(messages: list[tuple[float, Any]], name: str) -> list[Any]:
         return [m.get(name) for _, m in messages]
@@ -124,12 +139,14 @@ def summary_of(log: Log, window: Window | None = None) -> dict[str, Any]:
         elif name == "fault":
             faults.append({"t_s": _round_s(t), "message": str(m.get("message", ""))})
 
+    overruns = sum(1 for _, m in loop if m.get("overrun") is True)
     return {
         "duration_s": _round_s(duration_s),
         "cycles": cycles,
         "rate_hz": rate_hz,
+        "target_rate_hz": target_hz,
         "period_us": _percentiles(field_of(loop, "period_us"), positive=True),
-        "overruns": sum(1 for _, m in loop if m.get("overrun") is True),
+        "overruns": overruns,
         "theta_deg": {
             "initial": math.degrees(thetas[0]) if thetas else None,
             "final": math.degrees(thetas[-1]) if thetas else None,
@@ -144,14 +161,86 @@ def summary_of(log: Log, window: Window | None = None) -> dict[str, Any]:
         "channels": dict(sorted(channels.items())),
         "serial_errors": dict(sorted(serial_errors.items())),
         "faults": faults,
+        "host_turn_latency_us": host_turn_latency_us(log, window),
+        "rate_warning": rate_warning(loop, rate_hz, target_hz, overruns),
     }
+
+
+def host_turn_latency_us(log: Log, window: Window | None = None) -> dict[str, float | None]:
+    """p50, p99, max of the host's turns on the drive lines: from a chunk read to the next
+    chunk written on that line (a write after a write is no turn: the host waited for
+    nothing). Null figures on a simulated clock, where no real time passes in a cycle."""
+    turns: list[float] = []
+    if log.run.get("clock") != "sim":
+        window = window or Window()
+        for role in DRIVE_ROLES:
+            last_rx_s = None
+            for _, direction, t_s, _ in log.serial(role):
+                if direction == "rx":
+                    last_rx_s = t_s
+                    continue
+                if last_rx_s is not None and window.contains(t_s):
+                    turns.append((t_s - last_rx_s) * 1e6)
+                last_rx_s = None
+    return _percentiles(turns)
+
+
+def rate_warning(
+    loop: list[tuple[float, Any]], rate_hz: float | None, target_hz: float | None, overruns: int
+) -> str | None:
+    """One line when the run fell short of its rate or overran too often, with the likeliest
+    cause in the /loop timing: the serial I/O longer than the period, the host's own CPU
+    time, or the machine stalling the loop (cycles that woke late after an on-time one)."""
+    cycles = len(loop)
+    if not cycles or not target_hz or rate_hz is None:
+        return None
+    short = rate_hz < RATE_SHORTFALL * target_hz
+    overran = overruns > OVERRUN_LIMIT * cycles
+    if not (short or overran):
+        return None
+    period_us = 1e6 / target_hz
+    io = _percentiles([m.get("io_us") for _, m in loop])["p50"] or 0.0
+    cpu = _percentiles([m.get("cpu_us") for _, m in loop])["p50"] or 0.0
+    stalls = [
+        m["wake_late_us"]
+        for (_, before), (_, m) in itertools.pairwise(loop)
+        if before.get("overrun") is False
+        and _finite([m.get("wake_late_us")])
+        and m["wake_late_us"] > LATE_WAKE_US
+    ]
+    what = []
+    if short:
+        what.append(f"achieved {rate_hz:.1f} Hz of {target_hz:g} Hz")
+    if overran:
+        what.append(f"{overruns} of {cycles} cycles overran ({100 * overruns / cycles:.1f} %)")
+    causes = [
+        (
+            io / period_us,
+            f"serial I/O takes {io / 1000:.2f} ms of the {period_us / 1000:.2f} ms "
+            "period (the wire or the devices are too slow for this rate)",
+        ),
+        (cpu / period_us, f"the host's own CPU time is {cpu / 1000:.2f} ms a cycle"),
+        (
+            len(stalls) / cycles * 10,
+            f"the machine stalled the loop: {len(stalls)} cycles woke more than "
+            f"{LATE_WAKE_US / 1000:g} ms late (up to {max(stalls, default=0) / 1000:.1f} ms)",
+        ),
+    ]
+    share, cause = max(causes, key=lambda c: c[0])
+    return "; ".join(what) + (f": likeliest cause, {cause}" if share > 0 else "")
 
 
 def report(path: Path | str, *, as_json: bool) -> str:
     """What ``run`` and ``sim`` print at their end: the summary as JSON, or rendered."""
+    return report_and_warning(path, as_json=as_json)[0]
+
+
+def report_and_warning(path: Path | str, *, as_json: bool) -> tuple[str, str | None]:
+    """``report``, and the summary's ``rate_warning`` for stderr."""
     log = read_log(path, topics=SUMMARY_TOPICS)
     summary = summary_of(log)
-    return json.dumps(summary) if as_json else render(log, summary)
+    text = json.dumps(summary) if as_json else render(log, summary)
+    return text, summary["rate_warning"]
 
 
 def summarize(path: Path | str) -> dict[str, Any]:
@@ -184,11 +273,11 @@ def render(log: Log, summary: dict[str, Any], window: Window | None = None) -> s
     row("log", f"{log.path} ({size_kib:.1f} KiB, {status})")
     if run.get("command_line"):
         row("command", run["command_line"])
-    rate = summary["rate_hz"]
     row(
         "run",
         f"clock {run.get('clock', '?')}, controller {run.get('controller', '?')}, "
-        f"rate {fmt(rate, 'g', ' Hz')}",
+        f"rate {fmt(summary['rate_hz'], '.2f', ' Hz')} achieved of "
+        f"{fmt(summary['target_rate_hz'], 'g', ' Hz')} asked",
     )
     row("start", _wall(log.start_ns))
     row("end", _wall(log.end_ns))
@@ -208,7 +297,7 @@ def render(log: Log, summary: dict[str, Any], window: Window | None = None) -> s
 
     loop = log.messages("/loop", window)
     lines.append("loop timing:")
-    for name in ("period_us", "compute_us", "io_us"):
+    for name in ("period_us", "compute_us", "io_us", "cpu_us", "wake_late_us"):
         stats = _percentiles([m.get(name) for _, m in loop], positive=name == "period_us")
         lines.append(
             f"  {name:<11} p50 {fmt(stats['p50'], '.1f')}  p99 {fmt(stats['p99'], '.1f')}"
@@ -216,6 +305,13 @@ def render(log: Log, summary: dict[str, Any], window: Window | None = None) -> s
         )
     missed = sum(m.get("missed", 0) for _, m in loop if isinstance(m.get("missed"), int))
     lines.append(f"  overruns    {summary['overruns']}, cycles missed {missed}")
+    turn = summary["host_turn_latency_us"]
+    lines.append(
+        f"  host turn   p50 {fmt(turn['p50'], '.1f')}  p99 {fmt(turn['p99'], '.1f')}"
+        f"  max {fmt(turn['max'], '.1f')} us (last byte read to next byte written)"
+    )
+    if summary["rate_warning"]:
+        lines.append(f"  warning     {summary['rate_warning']}")
 
     theta = summary["theta_deg"]
     tau = summary["tau_Nm"]

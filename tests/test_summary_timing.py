@@ -1,0 +1,74 @@
+"""The summary's timing figures from the log alone: achieved vs target rate, the host's turn
+latency from the raw serial times, and the warning with its likeliest cause."""
+
+from __future__ import annotations
+
+import pytest
+
+from twip_hil.clock import SimClock
+from twip_hil.record.messages import loop_message
+from twip_hil.record.recorder import Recorder
+from twip_hil.record.summary import summarize
+
+
+class Line:
+    """A drive line that answers every read with one byte."""
+
+    def read(self, size: int = 1) -> bytes:
+        return b"O"
+
+    def write(self, data: bytes) -> int:
+        return len(data)
+
+
+def _loop(cycle: int, *, io_us: float, overrun: bool, late_us: float = 0.0) -> dict:
+    return loop_message(
+        cycle=cycle,
+        period_us=20000.0,
+        compute_us=20.0,
+        io_us=io_us,
+        overrun=overrun,
+        missed=1 if overrun else 0,
+        wake_late_us=late_us,
+        cpu_us=150.0,
+        gc_in_cycle=0,
+    )
+
+
+def _record(path, cycles: int, *, clock_name: str, io_us: float, every_s: float) -> None:
+    clock = SimClock()
+    with Recorder(path, clock, {"rate_hz": "100", "clock": clock_name}) as rec:
+        port = rec.tap(Line(), "left")
+        for k in range(cycles):
+            t = k * every_s
+            clock.sleep_until(t)
+            port.write(b"\x10")  # a request: no turn, nothing was awaited
+            clock.sleep_until(t + 0.001)
+            port.read()
+            clock.sleep_until(t + 0.001 + 40e-6)  # the host answers 40 us after the read
+            port.write(b"\x02")
+            clock.sleep_until(t + 0.002)
+            port.read()
+            clock.sleep_until(t + 0.002 + 250e-6 * (k == 0))  # one slow turn
+            port.write(b"O")
+            rec.write("/loop", _loop(k, io_us=io_us, overrun=every_s > 0.01), t)
+
+
+def test_a_run_at_half_its_rate_says_so_and_blames_the_io(tmp_path):
+    _record(tmp_path / "slow.mcap", 50, clock_name="real", io_us=19000.0, every_s=0.02)
+    summary = summarize(tmp_path / "slow.mcap")
+    assert summary["target_rate_hz"] == 100.0
+    assert summary["rate_hz"] == pytest.approx(50 / (49 * 0.02 + 0.01))
+    warning = summary["rate_warning"]
+    assert "achieved" in warning and "50 of 50 cycles overran" in warning
+    assert "serial I/O takes 19.00 ms of the 10.00 ms period" in warning
+    turns = summary["host_turn_latency_us"]
+    assert turns["p50"] == pytest.approx(40.0, abs=0.01)
+    assert turns["max"] == pytest.approx(250.0, abs=0.01)
+
+
+def test_an_on_time_run_has_no_warning_and_a_simulated_clock_no_turn_latency(tmp_path):
+    _record(tmp_path / "ok.mcap", 50, clock_name="sim", io_us=3000.0, every_s=0.01)
+    summary = summarize(tmp_path / "ok.mcap")
+    assert summary["rate_hz"] == pytest.approx(100.0) and summary["rate_warning"] is None
+    assert summary["host_turn_latency_us"] == {"p50": None, "p99": None, "max": None}
