@@ -1,10 +1,12 @@
-"""The control loop against the emulated robot in real time: the highest rate it sustains,
-beside the rate the wires allow, and the host's CPU time per cycle.
+"""The control loop against the emulated robot in real time, beside this machine's noise
+floor: the host's CPU time per cycle and turn latency, the logging cost, the highest rate
+sustained beside the rate the wires allow, and how fast ``replay --verify`` reads the log.
 
-The emulated robot runs in its own process (``twip-hil emulate``), so ``time.process_time``
-here counts the host side alone: drivers, codecs, controller and recorder.
+The emulated robot runs in its own process (``twip-hil emulate``), so the CPU time measured
+here is the host side alone: drivers, codecs, controller and recorder.
 
-    python benchmarks/bench_loop.py [--seconds S] [--rates 100,150,...]
+    python -m benchmarks loop    (or: python benchmarks/bench_loop.py [--seconds S]
+                                  [--rates 100,150,...] [--main-seconds S])
 """
 
 from __future__ import annotations
@@ -13,20 +15,27 @@ import argparse
 import base64
 import json
 import signal
+import statistics
 import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 from twip_hil.clock import RealClock
 from twip_hil.host import config as configuration
 from twip_hil.host.run import execute
 from twip_hil.record.logread import read_log
+from twip_hil.record.recorder import Recorder
 from twip_hil.record.summary import summarize
+from twip_hil.record.verify import verify
 
 BITS_PER_BYTE = 10
 IMU_FRAME_RATE_HZ = 1 / 0.0065536  # one 0x31 frame per calculation cycle at the defaults
+SUSTAINED = (0.99, 0.01)  # achieved fraction of the target, overrun fraction
 
 
 def emulator() -> tuple[subprocess.Popen[str], dict[str, str]]:
@@ -37,21 +46,57 @@ def emulator() -> tuple[subprocess.Popen[str], dict[str, str]]:
     return proc, json.loads(proc.stdout.readline())
 
 
-def bytes_per_cycle(log: Path, cycles: int) -> dict[str, float]:
-    """Bytes both ways on each drive line per control cycle, from the raw serial taps."""
+@contextmanager
+def logging_cost() -> Iterator[list[float]]:
+    """Thread CPU seconds spent in the recorder's write and event (the taps only append)."""
+    spent = [0.0]
+    originals = {name: getattr(Recorder, name) for name in ("write", "event")}
+
+    def timed(method: Any) -> Any:
+        def wrapper(*args: Any, **kwargs: Any) -> Any:
+            t0 = time.thread_time()
+            try:
+                return method(*args, **kwargs)
+            finally:
+                spent[0] += time.thread_time() - t0
+
+        return wrapper
+
+    for name, method in originals.items():
+        setattr(Recorder, name, timed(method))
+    try:
+        yield spent
+    finally:
+        for name, method in originals.items():
+            setattr(Recorder, name, method)
+
+
+def bytes_per_cycle(log: Path, cycles: int) -> float:
+    """Bytes both ways on the busier drive line per control cycle, from the raw taps."""
     recorded = read_log(log)
-    out = {}
-    for role in ("left", "right"):
-        total = sum(
+    return max(
+        sum(
             len(base64.b64decode(m["data"]))
             for direction in ("rx", "tx")
             for _, m in recorded.messages(f"/serial/{role}/{direction}")
         )
-        out[role] = total / cycles
-    return out
+        for role in ("left", "right")
+    ) / max(cycles, 1)
 
 
-def trial(rate_hz: float, seconds: float, workdir: Path, pipeline: bool) -> dict[str, float]:
+def run_metadata(config: configuration.RunConfig) -> dict[str, Any]:
+    """What ``twip-hil run`` records of its configuration, so ``verify`` can re-run the law."""
+    settings = config.to_dict()
+    return {
+        "config": settings,
+        "params": settings["params"],
+        "weights": settings["weights"],
+        "controller": config.loop.controller,
+        "rate_hz": repr(config.loop.rate_hz),
+    }
+
+
+def trial(rate_hz: float, seconds: float, workdir: Path, pipeline: bool) -> dict[str, Any]:
     proc, ports = emulator()
     try:
         config = configuration.load(
@@ -66,89 +111,144 @@ def trial(rate_hz: float, seconds: float, workdir: Path, pipeline: bool) -> dict
                 },
             },
         )
-        log = workdir / f"loop-{rate_hz:g}-{pipeline}.mcap"
-        cpu0 = time.process_time()
-        result = execute(config, RealClock(), ports, log, {"rate_hz": rate_hz})
-        cpu_s = time.process_time() - cpu0
+        log = workdir / f"loop-{rate_hz:g}-{pipeline}-{seconds:g}.mcap"
+        with logging_cost() as logging_s:
+            cpu0 = time.process_time()
+            result = execute(config, RealClock(), ports, log, run_metadata(config))
+            cpu_s = time.process_time() - cpu0
     finally:
         proc.send_signal(signal.SIGINT)
         proc.wait(10)
     summary = summarize(result.log_path)
-    cycles = summary["cycles"]
+    recorded = read_log(result.log_path, topics=frozenset({"/loop"}))
+    loop = [m for _, m in recorded.messages("/loop")]
+    cycles = summary["cycles"] or 1
     per_cycle = bytes_per_cycle(result.log_path, cycles)
-    drive_wire_hz = min(config.drives.baud / BITS_PER_BYTE / b for b in per_cycle.values())
     return {
-        "rate_hz": rate_hz,
-        "achieved_hz": cycles / summary["duration_s"] if summary["duration_s"] else 0.0,
-        "overrun_fraction": summary["overruns"] / cycles if cycles else 1.0,
+        "log": result.log_path,
+        "summary": summary,
+        "achieved_hz": summary["rate_hz"] or 0.0,
+        "overrun_fraction": summary["overruns"] / cycles,
         "period_p99_us": summary["period_us"]["p99"],
-        "bytes_per_cycle": max(per_cycle.values()),
-        "wire_limit_hz": min(drive_wire_hz, IMU_FRAME_RATE_HZ),
-        "drive_wire_limit_hz": drive_wire_hz,
-        "cpu_us_per_cycle": 1e6 * cpu_s / cycles if cycles else float("nan"),
+        "bytes_per_cycle": per_cycle,
+        "drive_wire_limit_hz": config.drives.baud / BITS_PER_BYTE / per_cycle,
+        "process_cpu_us": 1e6 * cpu_s / cycles,
+        "loop_cpu_us": statistics.median(m["cpu_us"] for m in loop) if loop else float("nan"),
+        "logging_us": 1e6 * logging_s[0] / cycles,
+        "messages": sum(recorded.counts.values()) / cycles,
+        "gc_in_cycles": sum(m["gc_in_cycle"] for m in loop),
         "fault": result.reason or "",
     }
 
 
-def noise_floor(rate_hz: float, seconds: float) -> tuple[float, float]:
-    """A bare loop on the same absolute deadlines, no I/O: (achieved Hz, overrun fraction).
-
-    What this machine's scheduling alone costs a fixed-rate loop; the runs above cannot do
-    better than this.
-    """
+def noise_floor(rate_hz: float, seconds: float) -> dict[str, float]:
+    """A bare loop on the same absolute deadlines and the same sleep, no I/O: what this
+    machine's scheduling alone costs a fixed-rate loop (achieved Hz, overrun fraction, and
+    how late it wakes)."""
     clock, period = RealClock(), 1.0 / rate_hz
     t0 = clock.now()
     k = cycles = overruns = 0
+    late_us = []
     while (now := clock.now()) < t0 + seconds:
+        late_us.append((now - (t0 + k * period)) * 1e6)
         cycles += 1
         k += 1
         if now > t0 + k * period:
             overruns += 1
             k = int((now - t0) / period) + 1
         clock.sleep_until(t0 + k * period)
-    return cycles / seconds, overruns / cycles
+    late_us.sort()
+    return {
+        "hz": cycles / seconds,
+        "overruns": overruns / cycles,
+        "late_p50_us": late_us[len(late_us) // 2],
+        "late_p99_us": late_us[int(0.99 * (len(late_us) - 1))],
+    }
+
+
+def verify_speed(log: Path) -> tuple[float, float]:
+    """(seconds of run per second of ``replay --verify``, the run's seconds)."""
+    t0 = time.perf_counter()
+    recorded = read_log(log)
+    result = verify(recorded)
+    spent = time.perf_counter() - t0
+    if result.mismatch is not None:
+        raise SystemExit(f"verify found a mismatch: {result.mismatch.line()}")
+    return recorded.span_s / spent, recorded.span_s
+
+
+def sweep(rates: list[float], seconds: float, workdir: Path, pipeline: bool) -> float | None:
+    handshake = "pipelined requests" if pipeline else "the documented handshake"
+    print(f"-- EPOS transactions with {handshake}")
+    print(
+        f"{'rate Hz':>8} {'achieved':>9} {'overruns':>9} {'p99 us':>8} {'B/cycle':>8} "
+        f"{'drive wire Hz':>14} {'CPU us/cycle':>13}"
+    )
+    sustained = None
+    for rate in rates:
+        r = trial(rate, seconds, workdir, pipeline)
+        if (
+            r["achieved_hz"] >= SUSTAINED[0] * rate
+            and r["overrun_fraction"] < SUSTAINED[1]
+            and not r["fault"]
+        ):
+            sustained = rate
+        print(
+            f"{rate:8.0f} {r['achieved_hz']:9.1f} {100 * r['overrun_fraction']:8.1f}% "
+            f"{r['period_p99_us']:8.0f} {r['bytes_per_cycle']:8.1f} "
+            f"{r['drive_wire_limit_hz']:14.1f} {r['process_cpu_us']:13.0f}"
+            + (f"  fault: {r['fault']}" if r["fault"] else "")
+        )
+        wire = r["drive_wire_limit_hz"]
+    print(
+        "highest rate sustained (>= 99 % achieved, < 1 % overruns): "
+        + (f"{sustained:g} Hz" if sustained else "none of those tried")
+        + f", {(sustained or 0) / min(wire, IMU_FRAME_RATE_HZ):.2f} x the wire-limited rate"
+    )
+    return sustained
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seconds", type=float, default=3.0)
-    parser.add_argument("--rates", default="100,125,150,175,200")
+    parser.add_argument("--seconds", type=float, default=3.0, help="each rate of the sweep")
+    parser.add_argument("--rates", default="100,125,150,175,200,225")
+    parser.add_argument(
+        "--main-seconds", type=float, default=60.0, help="the 100 Hz run the host figures use"
+    )
     args = parser.parse_args(argv)
     rates = [float(r) for r in args.rates.split(",")]
     print("control loop vs the emulated robot (emulate in its own process), real time")
-    floor_hz, floor_overruns = noise_floor(rates[0], args.seconds)
+    floor = noise_floor(100.0, min(args.seconds * 3, 10.0))
     print(
-        f"noise floor, a bare {rates[0]:g} Hz sleep loop without I/O: {floor_hz:.1f} Hz "
-        f"achieved, {100 * floor_overruns:.1f}% overruns"
+        f"noise floor, a bare 100 Hz sleep loop without I/O: {floor['hz']:.1f} Hz achieved, "
+        f"{100 * floor['overruns']:.1f}% overruns, wakes late p50 {floor['late_p50_us']:.0f} us "
+        f"p99 {floor['late_p99_us']:.0f} us"
     )
     with tempfile.TemporaryDirectory() as tmp:
+        r = trial(100.0, args.main_seconds, Path(tmp), pipeline=False)
+        s = r["summary"]
+        turn = s["host_turn_latency_us"]
+        print(f"-- {args.main_seconds:g} s at 100 Hz, the documented handshake")
+        print(
+            f"achieved {r['achieved_hz']:.2f} Hz, {100 * r['overrun_fraction']:.2f}% overruns, "
+            f"{s['cycles']} cycles" + (f", fault: {r['fault']}" if r["fault"] else "")
+        )
+        print(
+            f"host CPU per cycle: {r['process_cpu_us']:.0f} us (the process, set-up included), "
+            f"{r['loop_cpu_us']:.0f} us (the loop's thread, median of /loop cpu_us)"
+        )
+        print(
+            f"host turn latency (last byte read to next byte written): p50 {turn['p50']:.1f} "
+            f"us, p99 {turn['p99']:.1f} us, max {turn['max']:.1f} us"
+        )
+        print(
+            f"logging: {r['messages']:.1f} messages per cycle, {r['logging_us']:.0f} us per "
+            f"cycle; garbage collections inside a cycle: {r['gc_in_cycles']}"
+        )
+        speed, span_s = verify_speed(r["log"])
+        print(f"replay --verify of the {span_s:.0f} s log: {speed:.0f} x real time")
         for pipeline in (False, True):
-            handshake = "pipelined requests" if pipeline else "the documented handshake"
-            print(f"-- EPOS transactions with {handshake}")
-            print(
-                f"{'rate Hz':>8} {'achieved':>9} {'overruns':>9} {'p99 us':>8} {'B/cycle':>8} "
-                f"{'drive wire Hz':>14} {'CPU us/cycle':>13}"
-            )
-            sustained = None
-            for rate in rates:
-                r = trial(rate, args.seconds, Path(tmp), pipeline)
-                ok = (
-                    r["achieved_hz"] >= 0.99 * rate
-                    and r["overrun_fraction"] < 0.01
-                    and not r["fault"]
-                )
-                if ok:
-                    sustained = rate
-                print(
-                    f"{rate:8.0f} {r['achieved_hz']:9.1f} {100 * r['overrun_fraction']:8.1f}% "
-                    f"{r['period_p99_us']:8.0f} {r['bytes_per_cycle']:8.1f} "
-                    f"{r['drive_wire_limit_hz']:14.1f} {r['cpu_us_per_cycle']:13.0f}"
-                    + (f"  fault: {r['fault']}" if r["fault"] else "")
-                )
-            print(
-                "highest rate sustained (>= 99 % achieved, < 1 % overruns): "
-                + (f"{sustained:g} Hz" if sustained else "none of those tried")
-            )
+            sweep(rates, args.seconds, Path(tmp), pipeline)
     print(f"IMU 0x31 stream at the default calculation cycle: {IMU_FRAME_RATE_HZ:.1f} frames/s")
 
 

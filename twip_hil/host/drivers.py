@@ -44,10 +44,56 @@ class Port(Protocol):
     def close(self) -> None: ...
 
 
+class LeanSerial(serial.Serial):
+    """pyserial's port (opened, configured and locked by pyserial), read and written without
+    the ``select`` pyserial adds to every call: the drivers wait on the ports themselves, the
+    descriptor is non-blocking, and in a handshake each turn's system calls are its latency.
+
+    A read returns what has arrived (b"" if nothing, as pyserial's does); a write that the
+    kernel does not take whole finishes through pyserial's own, with its write timeout.
+    """
+
+    def read(self, size: int = 1) -> bytes:
+        data = self._read_now(size)
+        if data or not select.select([self.fd], [], [], 0)[0]:
+            return data
+        # Readable, though the read found nothing (a VMIN = 0 read returns b"" when empty):
+        # bytes that came between the two, or, if a second read finds nothing either,
+        # pyserial's sign of a device gone.
+        data = self._read_now(size)
+        if not data:
+            raise serial.SerialException(
+                "device reports readiness to read but returned no data "
+                "(device disconnected or multiple access on port?)"
+            )
+        return data
+
+    def _read_now(self, size: int) -> bytes:
+        try:
+            return os.read(self.fd, size)
+        except BlockingIOError:
+            return b""
+        except (OSError, TypeError) as exc:  # TypeError: closed (no descriptor)
+            raise serial.SerialException(f"read failed: {exc}") from None
+
+    def write(self, data: bytes) -> int:
+        try:
+            written = os.write(self.fd, data)
+        except BlockingIOError:
+            written = 0
+        except (OSError, TypeError) as exc:
+            raise serial.SerialException(f"write failed: {exc}") from None
+        if written < len(data):
+            super().write(memoryview(data)[written:])
+        return len(data)
+
+
 def open_port(path: str, baud: int, role: str) -> serial.Serial:
     """Open ``path`` raw 8N1 at ``baud``, exclusively, with non-blocking reads."""
+    lean = serial.Serial.__module__ == "serial.serialposix"  # a descriptor to read
     try:
-        port = serial.Serial(path, baud, timeout=0, write_timeout=0.5, exclusive=True)
+        opener = LeanSerial if lean else serial.Serial
+        port = opener(path, baud, timeout=0, write_timeout=0.5, exclusive=True)
     except (serial.SerialException, OSError, ValueError) as exc:
         raise DeviceError(f"{role}: cannot open {path} at {baud} baud: {exc}") from None
     latency_ms = ftdi_latency_timer_ms(path)

@@ -7,16 +7,21 @@ ports and for ``emulate``.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
+import multiprocessing
+import signal
 import sys
 import threading
 import time
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
+from dataclasses import astuple, dataclass, field
+from typing import Any
 
 from fakes import faults as fault_grammar
 from fakes.robot import EmulatedRobot
+from fakes.world import Snapshot
 from twip_hil.clock import Clock, RealClock
 from twip_hil.control.model import TwipParams, rk4_step
 from twip_hil.host.realtime import cut_timer_slack
@@ -75,19 +80,96 @@ def build(
 
 def truth_source(robot: EmulatedRobot) -> Callable[[], dict[str, float]]:
     """A /plant/truth message of the emulated plant's state, now."""
+    return lambda: _truth(robot.world.snapshot())
 
-    def truth() -> dict[str, float]:
-        s = robot.world.snapshot()
-        return truth_message(
-            phi_rad=s.phi_rad,
-            theta_rad=s.theta_rad,
-            phi_dot_rad_s=s.phi_dot_rad_s,
-            theta_dot_rad_s=s.theta_dot_rad_s,
-            tau_Nm=s.tau_Nm,
-            tau_push_Nm=s.tau_push_Nm,
+
+def _truth(s: Snapshot) -> dict[str, float]:
+    return truth_message(
+        phi_rad=s.phi_rad,
+        theta_rad=s.theta_rad,
+        phi_dot_rad_s=s.phi_dot_rad_s,
+        theta_dot_rad_s=s.theta_dot_rad_s,
+        tau_Nm=s.tau_Nm,
+        tau_push_Nm=s.tau_push_Nm,
+    )
+
+
+class RobotProcess:
+    """The emulated robot on the real clock, served by a process of its own.
+
+    In the host's process the devices' threads would share its interpreter, and every paced
+    byte and handshake turn would wait for the loop (or the loop for them). The child builds
+    the robot, hands back its ports, and answers each ``truth()`` with the plant's state over
+    a pipe; it ignores the terminal's signals (the host must still be able to disable the
+    drives through it) and ends when asked or when the host is gone (the pipe closes).
+    """
+
+    START_TIMEOUT_S = 10.0
+
+    def __init__(
+        self, options: EmulatedOptions, params: TwipParams, *, baud_imu: int, baud_drives: int
+    ) -> None:
+        context = multiprocessing.get_context("fork")  # the ptys and the pipe, nothing else
+        self._conn, child = context.Pipe()
+        self._process = context.Process(
+            target=_serve_child,
+            args=(options, params, baud_imu, baud_drives, child),
+            name="twip-hil-emulated-robot",
+            daemon=True,
         )
+        self._process.start()
+        child.close()
+        reply: object = OSError("the emulated robot's process did not start")
+        if self._conn.poll(self.START_TIMEOUT_S):
+            with contextlib.suppress(EOFError):
+                reply = self._conn.recv()
+        if isinstance(reply, BaseException):
+            self.stop()
+            raise reply
+        self.ports: dict[str, str] = reply  # type: ignore[assignment]
 
-    return truth
+    def truth(self) -> dict[str, float]:
+        """A /plant/truth message of the emulated plant's state, now."""
+        self._conn.send_bytes(b"t")
+        return _truth(Snapshot(*self._conn.recv()))
+
+    def stop(self) -> None:
+        with contextlib.suppress(OSError, EOFError):
+            self._conn.send_bytes(b"")
+        self._process.join(2.0)
+        if self._process.is_alive():
+            self._process.terminate()
+            self._process.join(2.0)
+        self._conn.close()
+
+    def __enter__(self) -> RobotProcess:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+def _serve_child(
+    options: EmulatedOptions, params: TwipParams, baud_imu: int, baud_drives: int, conn: Any
+) -> None:
+    for signum in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        signal.signal(signum, signal.SIG_IGN)
+    try:
+        robot = build(options, params, RealClock(), baud_imu=baud_imu, baud_drives=baud_drives)
+    except (ValueError, OSError) as exc:
+        conn.send(exc)
+        return
+    serve_promptly()
+    with robot:
+        conn.send(robot.ports)
+        while True:
+            try:
+                request = conn.recv_bytes()
+            except (EOFError, OSError):
+                return
+            if not request:
+                return
+            conn.send(astuple(robot.world.snapshot()))
 
 
 def serve_promptly() -> None:

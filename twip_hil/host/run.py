@@ -208,11 +208,24 @@ def run(
         metadata["ports"] = ports
         return execute(config, ticker, ports, log_path, metadata, dry_run=dry_run, warn=warn)
     options = emulated_robot or emulated.EmulatedOptions()
-    robot = emulated.build(
-        options, config.params, ticker, baud_imu=config.imu.baud, baud_drives=config.drives.baud
-    )
-    emulated.serve_promptly()
     metadata["emulated_robot"] = options.to_metadata()
+    bauds = {"baud_imu": config.imu.baud, "baud_drives": config.drives.baud}
+    if not ticker.simulated:
+        with emulated.RobotProcess(options, config.params, **bauds) as child:
+            metadata["ports"] = child.ports
+            return execute(
+                config,
+                ticker,
+                child.ports,
+                log_path,
+                metadata,
+                dry_run=dry_run,
+                truth=child.truth,
+                warn=warn,
+            )
+    # On the simulated clock the devices step with the loop: one process, deterministic.
+    robot = emulated.build(options, config.params, ticker, **bauds)
+    emulated.serve_promptly()
     with robot:
         metadata["ports"] = robot.ports
         return execute(

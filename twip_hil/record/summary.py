@@ -300,18 +300,18 @@ def render(log: Log, summary: dict[str, Any], window: Window | None = None) -> s
     for name in ("period_us", "compute_us", "io_us", "cpu_us", "wake_late_us"):
         stats = _percentiles([m.get(name) for _, m in loop], positive=name == "period_us")
         lines.append(
-            f"  {name:<11} p50 {fmt(stats['p50'], '.1f')}  p99 {fmt(stats['p99'], '.1f')}"
+            f"  {name:<12} p50 {fmt(stats['p50'], '.1f')}  p99 {fmt(stats['p99'], '.1f')}"
             f"  max {fmt(stats['max'], '.1f')}"
         )
     missed = sum(m.get("missed", 0) for _, m in loop if isinstance(m.get("missed"), int))
-    lines.append(f"  overruns    {summary['overruns']}, cycles missed {missed}")
+    lines.append(f"  overruns     {summary['overruns']}, cycles missed {missed}")
     turn = summary["host_turn_latency_us"]
     lines.append(
-        f"  host turn   p50 {fmt(turn['p50'], '.1f')}  p99 {fmt(turn['p99'], '.1f')}"
+        f"  host turn    p50 {fmt(turn['p50'], '.1f')}  p99 {fmt(turn['p99'], '.1f')}"
         f"  max {fmt(turn['max'], '.1f')} us (last byte read to next byte written)"
     )
     if summary["rate_warning"]:
-        lines.append(f"  warning     {summary['rate_warning']}")
+        lines.append(f"  warning      {summary['rate_warning']}")
 
     theta = summary["theta_deg"]
     tau = summary["tau_Nm"]
