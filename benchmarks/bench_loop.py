@@ -14,12 +14,16 @@ from __future__ import annotations
 import argparse
 import base64
 import json
+import os
+import pty
+import select
 import signal
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
+import tty
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -96,25 +100,44 @@ def run_metadata(config: configuration.RunConfig) -> dict[str, Any]:
     }
 
 
-def trial(rate_hz: float, seconds: float, workdir: Path, pipeline: bool) -> dict[str, Any]:
+def trial(
+    rate_hz: float,
+    seconds: float,
+    workdir: Path,
+    pipeline: bool,
+    *,
+    realtime: bool = False,
+    warn: list[str] | None = None,
+) -> dict[str, Any]:
     proc, ports = emulator()
     try:
         config = configuration.load(
             None,
             {
-                "loop": {"rate_hz": rate_hz, "duration_s": seconds},
+                "loop": {"rate_hz": rate_hz, "duration_s": seconds, "realtime": realtime},
                 "imu": {"port": ports["imu"]},
                 "drives": {
                     "left_port": ports["left"],
                     "right_port": ports["right"],
                     "pipeline": pipeline,
+                    # A shared machine stalls a process for 100 ms now and then: patient
+                    # line timeouts keep such a stall from ending the measurement.
+                    "cycle_timeout_s": 0.4,
+                    "retries": 3,
                 },
             },
         )
-        log = workdir / f"loop-{rate_hz:g}-{pipeline}-{seconds:g}.mcap"
+        log = workdir / f"loop-{rate_hz:g}-{pipeline}-{seconds:g}-{realtime}.mcap"
         with logging_cost() as logging_s:
             cpu0 = time.process_time()
-            result = execute(config, RealClock(), ports, log, run_metadata(config))
+            result = execute(
+                config,
+                RealClock(),
+                ports,
+                log,
+                run_metadata(config),
+                warn=None if warn is None else warn.append,
+            )
             cpu_s = time.process_time() - cpu0
     finally:
         proc.send_signal(signal.SIGINT)
@@ -137,6 +160,9 @@ def trial(rate_hz: float, seconds: float, workdir: Path, pipeline: bool) -> dict
         "logging_us": 1e6 * logging_s[0] / cycles,
         "messages": sum(recorded.counts.values()) / cycles,
         "gc_in_cycles": sum(m["gc_in_cycle"] for m in loop),
+        "wake_late_p99_us": sorted(m["wake_late_us"] for m in loop)[int(0.99 * (len(loop) - 1))]
+        if loop
+        else float("nan"),
         "fault": result.reason or "",
     }
 
@@ -164,6 +190,35 @@ def noise_floor(rate_hz: float, seconds: float) -> dict[str, float]:
         "late_p50_us": late_us[len(late_us) // 2],
         "late_p99_us": late_us[int(0.99 * (len(late_us) - 1))],
     }
+
+
+def turn_floor_us(turns: int = 1000, answer_s: float = 0.0003) -> float:
+    """Host CPU per handshake turn with no Python around it: one byte written to a pty, a
+    select until another process echoes it ``answer_s`` later (the wire's time), the read.
+    What the kernel alone charges a turn on this machine, now; a cycle of the documented
+    handshake has 16 turns (two transactions of four, on each of two lines), pipelined 8."""
+    master, slave = pty.openpty()
+    tty.setraw(master)
+    tty.setraw(slave)
+    pid = os.fork()
+    if pid == 0:  # the echoing device
+        while (data := os.read(master, 64)) != b"q":
+            time.sleep(answer_s)
+            os.write(master, data)
+        os._exit(0)
+    os.set_blocking(slave, False)
+    try:
+        cpu0 = time.thread_time()
+        for _ in range(turns):
+            os.write(slave, b"x")
+            select.select([slave], [], [], 1.0)
+            os.read(slave, 64)
+        return 1e6 * (time.thread_time() - cpu0) / turns
+    finally:
+        os.write(slave, b"q")
+        os.waitpid(pid, 0)
+        os.close(master)
+        os.close(slave)
 
 
 def verify_speed(log: Path) -> tuple[float, float]:
@@ -224,6 +279,11 @@ def main(argv: list[str] | None = None) -> None:
         f"{100 * floor['overruns']:.1f}% overruns, wakes late p50 {floor['late_p50_us']:.0f} us "
         f"p99 {floor['late_p99_us']:.0f} us"
     )
+    floor_turn_us = turn_floor_us()
+    print(
+        f"system-call floor of a handshake turn (pty write, select, read; no Python): "
+        f"{floor_turn_us:.1f} us host CPU, x 16 turns a cycle = {16 * floor_turn_us:.0f} us"
+    )
     with tempfile.TemporaryDirectory() as tmp:
         r = trial(100.0, args.main_seconds, Path(tmp), pipeline=False)
         s = r["summary"]
@@ -246,7 +306,21 @@ def main(argv: list[str] | None = None) -> None:
             f"cycle; garbage collections inside a cycle: {r['gc_in_cycles']}"
         )
         speed, span_s = verify_speed(r["log"])
-        print(f"replay --verify of the {span_s:.0f} s log: {speed:.0f} x real time")
+        print(f"replay --verify of the {span_s:.0f} s log: {speed:.1f} x real time")
+        rt_seconds = min(args.main_seconds, 10.0)
+        warned: list[str] = []
+        rt = trial(100.0, rt_seconds, Path(tmp), pipeline=False, realtime=True, warn=warned)
+        loop_rt = rt["summary"]
+        print(
+            f"-- {rt_seconds:g} s at 100 Hz with [loop] realtime = true: "
+            f"{'; '.join(warned) or 'SCHED_FIFO, mlockall and CPU affinity granted'}"
+        )
+        print(
+            f"achieved {rt['achieved_hz']:.2f} Hz, {100 * rt['overrun_fraction']:.2f}% overruns, "
+            f"wakes late p99 {rt['wake_late_p99_us']:.0f} us (without: "
+            f"{r['wake_late_p99_us']:.0f} us), host CPU {rt['loop_cpu_us']:.0f} us a cycle, "
+            f"turn p99 {loop_rt['host_turn_latency_us']['p99']:.1f} us"
+        )
         for pipeline in (False, True):
             sweep(rates, args.seconds, Path(tmp), pipeline)
     print(f"IMU 0x31 stream at the default calculation cycle: {IMU_FRAME_RATE_HZ:.1f} frames/s")

@@ -286,6 +286,20 @@ def test_real_time_run_against_emulate_in_another_process(tmp_path: Path, emulat
     assert abs(summary["theta_deg"]["final"]) < 2.0, summary
 
 
+def test_real_time_emulated_robot_in_its_own_process_keeps_faults_and_truth(tmp_path: Path):
+    log = tmp_path / "child.mcap"
+    out = twip(
+        "run", "--theta0", "5", "--duration", "4", "--log", str(log),
+        "--fault", "left:fault=overcurrent@1.5s",
+    )  # fmt: skip
+    assert out.returncode == 1, out.stderr
+    assert "left: drive fault 0x2310" in out.stderr.strip().splitlines()[-1]
+    summary = summarize(log)
+    assert summary["channels"]["/plant/truth"] == summary["cycles"] > 50
+    assert summary["target_rate_hz"] == 100.0 and summary["rate_hz"] > 0
+    assert_disabled(log, "right")
+
+
 def test_wrong_baud_is_reported(tmp_path: Path, emulator: dict):
     cfg = tmp_path / "c.toml"
     cfg.write_text("[imu]\nbaud = 115200\n")
