@@ -8,7 +8,7 @@ import pytest
 from twip_hil.clock import SimClock
 from twip_hil.record.messages import loop_message
 from twip_hil.record.recorder import Recorder
-from twip_hil.record.summary import summarize
+from twip_hil.record.summary import report, summarize
 
 
 class Line:
@@ -65,6 +65,9 @@ def test_a_run_at_half_its_rate_says_so_and_blames_the_io(tmp_path):
     turns = summary["host_turn_latency_us"]
     assert turns["p50"] == pytest.approx(40.0, abs=0.01)
     assert turns["max"] == pytest.approx(250.0, abs=0.01)
+    text = report(tmp_path / "slow.mcap", as_json=False)  # what replay prints
+    assert "Hz achieved of 100 Hz asked" in text and "host turn    p50 40.0" in text
+    assert f"warning      {warning}" in text
 
 
 def test_an_on_time_run_has_no_warning_and_a_simulated_clock_no_turn_latency(tmp_path):

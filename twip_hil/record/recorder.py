@@ -170,6 +170,8 @@ class Recorder:
 
     def _write_taps_locked(self) -> None:
         for tapped in self._taps:
+            if not tapped.pending:
+                continue
             for topic, chunks in tapped.take():
                 ns, data = encode_chunks(chunks, self.log_time_ns)
                 self._add_ns_locked(topic, data, ns)
