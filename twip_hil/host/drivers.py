@@ -534,8 +534,11 @@ class Exchange:
             busy = [line for line in self.lines if line.busy]
             if not busy and not waiting_imu:
                 return
-            deadlines = [d for line in busy if (d := line.deadline) is not None]
-            wake = min([end, *deadlines] + ([imu_end] if waiting_imu else []))
+            wake = imu_end if waiting_imu and imu_end < end else end
+            for line in busy:
+                deadline = line.deadline
+                if deadline is not None and deadline < wake:
+                    wake = deadline
             fds = [*self._line_fds, imu.fileno()] if waiting_imu else self._line_fds
             readable = _wait_readable(fds, wake - time.monotonic())
             now = time.monotonic()

@@ -55,7 +55,10 @@ class TappedPort:
     def write(self, data: bytes) -> int | None:
         t = self._now()
         written = self._port.write(data)
-        chunk = bytes(data if written is None else memoryview(data)[:written])
+        if type(data) is bytes and (written is None or written == len(data)):
+            chunk = data  # the usual case: no copy
+        else:
+            chunk = bytes(data if written is None else memoryview(data)[:written])
         if chunk:
             seq = self._seq
             object.__setattr__(self, "_seq", seq + 1)
