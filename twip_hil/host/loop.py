@@ -281,8 +281,8 @@ class Runner:
             deadline = t0 + slot * period
             if deadline >= end - 1e-9:
                 break
-            if clock.now() < deadline - GC_MARGIN_S:
-                collector.collect(time.perf_counter)
+            if clock.now() < deadline - GC_MARGIN_S or collector.overdue:
+                collector.collect()
             clock.sleep_until(deadline)
 
     def _read_imu(self, now: float) -> tuple[float, float]:

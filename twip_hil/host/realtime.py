@@ -18,6 +18,7 @@ FIFO_PRIORITY = 50  # above every normal thread, below the kernel's own real-tim
 MCL_CURRENT, MCL_FUTURE = 1, 2
 PR_SET_TIMERSLACK = 29
 TIMER_SLACK_NS = 1000
+OVERDUE_FACTOR = 10
 
 
 def cut_timer_slack() -> None:
@@ -109,12 +110,15 @@ class SlackCollector:
     def cycle_ended(self) -> None:
         self._in_slack = True
 
-    def collect(self, clock_now: Callable[[], float]) -> float:
-        """Collect what is due; returns the seconds it took (0 if nothing was)."""
+    @property
+    def overdue(self) -> bool:
+        """Ten times the young generation's threshold allocated without a collection: a loop
+        that never has slack still collects between its cycles."""
+        return gc.get_count()[0] >= OVERDUE_FACTOR * self._thresholds[0]
+
+    def collect(self) -> None:
+        """Collect the generations that are due (none if the young one is not)."""
         count0, count1, count2 = gc.get_count()
         t0, t1, t2 = self._thresholds
-        if count0 < t0:
-            return 0.0
-        start = clock_now()
-        gc.collect(2 if count2 >= t2 else 1 if count1 >= t1 else 0)
-        return clock_now() - start
+        if count0 >= t0:
+            gc.collect(2 if count2 >= t2 else 1 if count1 >= t1 else 0)

@@ -97,7 +97,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
                 "how late the cycle started after its deadline: the machine's stalls, or the "
                 "previous cycle's overrun"
             ),
-            "cpu_us": _num("CPU time of the loop's thread in this cycle"),
+            "cpu_us": _num("CPU time of the loop's thread in this cycle, up to this message"),
             "gc_in_cycle": _int("garbage collections that ran inside the cycle (the goal: 0)"),
         },
         "Timing of one control cycle",
