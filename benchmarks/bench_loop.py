@@ -31,6 +31,7 @@ from typing import Any
 
 from twip_hil.clock import RealClock
 from twip_hil.host import config as configuration
+from twip_hil.host.loop import Runner
 from twip_hil.host.run import execute
 from twip_hil.record.logread import read_log
 from twip_hil.record.recorder import Recorder
@@ -75,6 +76,28 @@ def logging_cost() -> Iterator[list[float]]:
             setattr(Recorder, name, method)
 
 
+@contextmanager
+def loop_phase_cpu() -> Iterator[list[float]]:
+    """Process CPU seconds (every thread, user and system) spent in the loop phase alone:
+    ``Runner._loop``, set-up and shutdown excluded."""
+    spent = [0.0]
+    original = Runner._loop
+
+    def timed(runner: Runner) -> None:
+        t0 = os.times()
+        try:
+            original(runner)
+        finally:
+            t1 = os.times()
+            spent[0] += (t1.user - t0.user) + (t1.system - t0.system)
+
+    Runner._loop = timed  # type: ignore[method-assign]
+    try:
+        yield spent
+    finally:
+        Runner._loop = original  # type: ignore[method-assign]
+
+
 def bytes_per_cycle(log: Path, cycles: int) -> float:
     """Bytes both ways on the busier drive line per control cycle, from the raw taps."""
     recorded = read_log(log)
@@ -114,22 +137,26 @@ def trial(
         config = configuration.load(
             None,
             {
-                "loop": {"rate_hz": rate_hz, "duration_s": seconds, "realtime": realtime},
+                # A shared machine stalls a process for 100 ms now and then: patient limits
+                # keep such a stall from ending the measurement (it shows as overruns).
+                "loop": {
+                    "rate_hz": rate_hz,
+                    "duration_s": seconds,
+                    "realtime": realtime,
+                    "stale_periods": 20.0,
+                },
                 "imu": {"port": ports["imu"]},
                 "drives": {
                     "left_port": ports["left"],
                     "right_port": ports["right"],
                     "pipeline": pipeline,
-                    # A shared machine stalls a process for 100 ms now and then: patient
-                    # line timeouts keep such a stall from ending the measurement.
                     "cycle_timeout_s": 0.4,
                     "retries": 3,
                 },
             },
         )
         log = workdir / f"loop-{rate_hz:g}-{pipeline}-{seconds:g}-{realtime}.mcap"
-        with logging_cost() as logging_s:
-            cpu0 = time.process_time()
+        with logging_cost() as logging_s, loop_phase_cpu() as loop_s:
             result = execute(
                 config,
                 RealClock(),
@@ -138,7 +165,6 @@ def trial(
                 run_metadata(config),
                 warn=None if warn is None else warn.append,
             )
-            cpu_s = time.process_time() - cpu0
     finally:
         proc.send_signal(signal.SIGINT)
         proc.wait(10)
@@ -155,7 +181,7 @@ def trial(
         "period_p99_us": summary["period_us"]["p99"],
         "bytes_per_cycle": per_cycle,
         "drive_wire_limit_hz": config.drives.baud / BITS_PER_BYTE / per_cycle,
-        "process_cpu_us": 1e6 * cpu_s / cycles,
+        "process_cpu_us": 1e6 * loop_s[0] / cycles,
         "loop_cpu_us": statistics.median(m["cpu_us"] for m in loop) if loop else float("nan"),
         "logging_us": 1e6 * logging_s[0] / cycles,
         "messages": sum(recorded.counts.values()) / cycles,
@@ -294,7 +320,7 @@ def main(argv: list[str] | None = None) -> None:
             f"{s['cycles']} cycles" + (f", fault: {r['fault']}" if r["fault"] else "")
         )
         print(
-            f"host CPU per cycle: {r['process_cpu_us']:.0f} us (the process, set-up included), "
+            f"host CPU per cycle in the loop phase: {r['process_cpu_us']:.0f} us (the process), "
             f"{r['loop_cpu_us']:.0f} us (the loop's thread, median of /loop cpu_us)"
         )
         print(
