@@ -137,7 +137,9 @@ def test_foxglove_parses_every_schema_a_run_writes(run_log, studio_bundle):
     assert "KDsu:float64" in fields["twip_hil.Control"]["twip_hil.Control.terms"]
     assert "k_theta:float64" in fields["twip_hil.Control"]["twip_hil.Control.terms"]
     assert "level:uint32" in fields["foxglove.Log"]["foxglove.Log"]
-    assert fields["twip_hil.SerialChunk"]["twip_hil.SerialChunk"] == ["data:uint8[]"]
+    assert fields["twip_hil.SerialChunk"]["twip_hil.SerialChunk"] == [
+        "data:uint8[]", "chunk_bytes:float64[]", "chunk_offset_ns:float64[]", "chunk_seq:float64[]",
+    ]  # fmt: skip
     chunk = parsed["twip_hil.SerialChunk"]["message"]["data"]
     import base64
 

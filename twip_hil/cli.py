@@ -210,7 +210,7 @@ def run(
     from twip_hil.host import run as running
     from twip_hil.host.emulated import EmulatedOptions
     from twip_hil.record.recorder import default_log_path
-    from twip_hil.record.summary import report
+    from twip_hil.record.summary import report_and_warning
 
     overrides = _port_overrides(port or [])
     if rate is not None:
@@ -257,7 +257,10 @@ def run(
     finally:
         if view is not None:
             view.close()
-    typer.echo(report(result.log_path, as_json=json_out))
+    text, rate_warning = report_and_warning(result.log_path, as_json=json_out)
+    typer.echo(text)
+    if rate_warning is not None:
+        typer.echo(f"twip-hil run: warning: {rate_warning}", err=True)
     if result.reason is not None:
         raise _fail("run", result.reason, 1)
 
