@@ -565,6 +565,101 @@ def probe(
         raise _fail("probe", f"could not open {', '.join(unopened)}", 1)
 
 
+SWEEP_HELP = """Run a campaign of simulated runs: the grid (or a Latin hypercube) of the axes.
+
+Each sample is the simulation `sim` runs, the plant perturbed, the controller at the nominal
+model. Axes: NAME=START:STOP:STEP or NAME=V1,V2,... over the inputs theta0_deg, theta_dot0,
+phi_dot0, motor_torque_limit_Nm, rate_hz, delay_ms, gyro_noise, quantize, err_m, err_Mr,
+err_l, err_r, err_Ip, err_Ir, err_k, push_Nm, push_t_s, push_s, phi_dot_ref, controller and
+the weights w1s, w1r, w2r, wus, wur, gamma. Runs on every core, or on a Dask cluster with
+--scheduler. Exit status: 0 done, 1 it failed or was interrupted (the --out file keeps the
+finished batches), 2 bad usage or input.
+"""
+
+
+@app.command(help=SWEEP_HELP)
+def sweep(
+    spec_file: Annotated[
+        Path | None,
+        typer.Option("--spec", help="TOML: duration, boundary, [set], [axes], [random]."),
+    ] = None,
+    axis: Annotated[
+        list[str] | None,
+        typer.Option("--axis", metavar="NAME=START:STOP:STEP|NAME=V1,V2", help="Repeatable."),
+    ] = None,
+    random: Annotated[
+        int | None, typer.Option("--random", help="N Latin-hypercube samples over the axes.")
+    ] = None,
+    seed: Annotated[int | None, typer.Option("--seed", help="Sampling and noise seed [0].")] = None,
+    setting: Annotated[
+        list[str] | None, typer.Option("--set", metavar="NAME=VALUE", help="A fixed input.")
+    ] = None,
+    duration: Annotated[
+        float | None, typer.Option("--duration", help="Simulated seconds per sample [10].")
+    ] = None,
+    boundary: Annotated[
+        str | None,
+        typer.Option("--boundary", help="theta0_deg or push_Nm: its largest recoverable value."),
+    ] = None,
+    out: Annotated[
+        Path | None, typer.Option("--out", help="Parquet file, rewritten as batches finish.")
+    ] = None,
+    workers: Annotated[
+        int | None, typer.Option("--workers", help="Local processes [every core].")
+    ] = None,
+    scheduler: Annotated[
+        str | None, typer.Option("--scheduler", help="A Dask scheduler, tcp://HOST:8786.")
+    ] = None,
+    resume: Annotated[
+        bool, typer.Option("--resume", help="Skip the samples already in --out.")
+    ] = False,
+    json_out: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
+    plot: Annotated[
+        Path | None, typer.Option("--plot", help="Draw the workspace map to this image.")
+    ] = None,
+) -> None:
+    import json
+    from concurrent.futures import BrokenExecutor
+
+    from twip_hil.campaign import spec as campaign
+    from twip_hil.campaign import sweep as sweeping
+    from twip_hil.plot import PlotUnavailable, check_target
+
+    try:
+        spec = campaign.build(
+            spec_file,
+            axes=axis or [],
+            settings=setting or [],
+            random=random,
+            seed=seed,
+            duration_s=duration,
+            boundary=boundary,
+        )
+        if plot is not None:
+            sweeping.plot_axes(spec)
+            check_target(plot)
+        result = sweeping.run_sweep(
+            spec,
+            out=out,
+            resume=resume,
+            workers=workers,
+            scheduler=scheduler,
+            progress=not json_out,
+        )
+    except (ValueError, PlotUnavailable) as exc:
+        raise _fail("sweep", str(exc), 2) from None
+    except KeyboardInterrupt:
+        kept = f"; {out} holds the finished batches (--resume continues)" if out else ""
+        raise _fail("sweep", f"interrupted{kept}", 1) from None
+    except (BrokenExecutor, OSError) as exc:
+        raise _fail("sweep", f"failed: {exc}", 1) from None
+    typer.echo(json.dumps(result.summary()) if json_out else sweeping.report(result, out))
+    if plot is not None:
+        sweeping.plot_workspace(result, spec, plot)
+        if not json_out:
+            typer.echo(f"plot -> {plot}")
+
+
 def _command_line() -> str:
     """The command line as typed, for the log's metadata."""
     import shlex

@@ -237,3 +237,73 @@ def _draw_marks(ax: Any, marks: Sequence[Mark]) -> None:
             color="C2" if mark.direction else "C3",
             annotation_clip=False,
         )
+
+
+@dataclass(frozen=True)
+class WorkspacePanel:
+    """One controller's samples for the workspace map; ``settling_time_s`` None where it never
+    settled; ``boundary``: (x, y) points of the searched boundary, drawn as a line."""
+
+    title: str
+    x: Sequence[float]
+    y: Sequence[float]
+    settling_time_s: Sequence[float | None]
+    recovered: Sequence[bool]
+    boundary: Sequence[tuple[float, float]] = ()
+
+
+def plot_workspace(
+    path: Path | str, panels: Sequence[WorkspacePanel], *, x_label: str, y_label: str
+) -> Path:
+    """The workspace map: a panel per controller, side by side on shared axes; recovered
+    samples coloured by settling time, failures as grey crosses, the boundary as a line."""
+    if not panels or not any(len(p.x) for p in panels):
+        raise ValueError("nothing to plot: no samples")
+    check_target(path)
+    Figure, FigureCanvasAgg = _agg()
+    fig = Figure(figsize=(4.2 * len(panels) + 1.2, 4.2), layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, len(panels), sharex=True, sharey=True, squeeze=False)[0]
+    settled = [
+        t
+        for p in panels
+        for t, ok in zip(p.settling_time_s, p.recovered, strict=True)
+        if ok and t is not None
+    ]
+    top = max(settled, default=1.0) or 1.0
+    scatter = None
+    for ax, panel in zip(axes, panels, strict=True):
+        ok = [i for i, r in enumerate(panel.recovered) if r]
+        bad = [i for i, r in enumerate(panel.recovered) if not r]
+        ax.scatter(
+            [panel.x[i] for i in bad],
+            [panel.y[i] for i in bad],
+            marker="x",
+            s=14,
+            color="0.55",
+            linewidths=0.8,
+            label="not recovered",
+        )
+        scatter = ax.scatter(
+            [panel.x[i] for i in ok],
+            [panel.y[i] for i in ok],
+            c=[panel.settling_time_s[i] for i in ok],
+            cmap="viridis",
+            vmin=0.0,
+            vmax=top,
+            s=16,
+            label="recovered",
+        )
+        if panel.boundary:
+            bx, by = zip(*panel.boundary, strict=True)
+            ax.plot(bx, by, color="C3", marker="o", linewidth=1.2, label="boundary")
+        ax.set_title(panel.title)
+        ax.set_xlabel(x_label)
+        ax.grid(True, alpha=0.3)
+    axes[0].set_ylabel(y_label)
+    axes[-1].legend(loc="lower right", fontsize="small")
+    if scatter is not None:
+        fig.colorbar(scatter, ax=list(axes), label="settling time [s]")
+    out = Path(path)
+    fig.savefig(out, dpi=90)
+    return out

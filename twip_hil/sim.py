@@ -18,12 +18,10 @@ from typing import Any
 
 from twip_hil.clock import SimClock
 from twip_hil.control.controller import CONTROLLERS, Controller, HInfWeights, make_controller
-from twip_hil.control.model import State, TwipParams, rk4_step, saturate
+from twip_hil.control.model import State, TwipParams, control_steps, rk4_step, saturate
 from twip_hil.host.config import LoopConfig
 from twip_hil.record.messages import control_message, loop_message, truth_message
 from twip_hil.record.recorder import Recorder
-
-PLANT_STEP_S = 0.001
 
 FIG4_PUSH_NM = 10.3
 """The fig4 push: 0.2 s of 10.3 N m tips the robot, balancing at 100 Hz under the 8 N m limit,
@@ -150,9 +148,7 @@ def simulate(
     The run ends early, with ``Trace.fault`` set, once |theta| passes the tilt limit (the
     pendulum is on the ground). ``clock``, if given, is advanced to each control instant.
     """
-    period_s = 1.0 / config.rate_hz
-    substeps = max(1, math.ceil(period_s / PLANT_STEP_S - 1e-9))
-    dt_s = period_s / substeps
+    period_s, substeps, dt_s = control_steps(config.rate_hz)
     cycles = round(config.duration_s * config.rate_hz)
     tilt_limit_rad = math.radians(config.tilt_limit_deg)
     pushes = tuple(sorted(config.pushes, key=lambda p: p.start_s))

@@ -20,6 +20,19 @@ Matrix2 = tuple[tuple[float, float], tuple[float, float]]
 Vector2 = tuple[float, float]
 Vector3 = tuple[float, float, float]
 
+PLANT_STEP_S = 0.001
+"""The longest RK4 step of the simulated plant: the control period is split into steps of at
+most this."""
+
+
+def control_steps(rate_hz: float) -> tuple[float, int, float]:
+    """(period_s, substeps, dt_s): the control period and its split into equal plant steps of
+    at most PLANT_STEP_S."""
+    period_s = 1.0 / rate_hz
+    substeps = max(1, math.ceil(period_s / PLANT_STEP_S - 1e-9))
+    return period_s, substeps, period_s / substeps
+
+
 FU = 1.0
 FC = -1.0
 """The input coupling F = (Fu, Fc): tau drives the wheels forward and the pendulum backward."""

@@ -1,0 +1,133 @@
+"""Where batches run: this process, a pool of processes on every core, or a Dask cluster.
+
+Each executor takes a list of batches and yields (batch, outcomes) as batches finish, in
+whatever order they finish. A Dask cluster needs twip-hil installed on its workers (the
+tasks are ``engine.run_batch`` by reference); one thread per worker process suits them, since
+a batch keeps one core busy in numpy.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from contextlib import contextmanager
+from typing import Any, Protocol
+
+from twip_hil.campaign.engine import run_batch
+from twip_hil.campaign.store import INSTALL_HINT
+
+Batch = list[dict[str, Any]]
+CONNECT_TIMEOUT_S = 5.0
+
+
+class ExecutorError(ValueError):
+    """The executor cannot be had (bad worker count, a scheduler that does not answer)."""
+
+
+class Executor(Protocol):
+    workers: int
+
+    def map(self, batches: list[Batch]) -> Iterator[tuple[Batch, dict[str, list[Any]]]]: ...
+
+
+class InProcess:
+    """One worker: this process (no pool to start, nothing to pickle)."""
+
+    workers = 1
+
+    def map(self, batches: list[Batch]) -> Iterator[tuple[Batch, dict[str, list[Any]]]]:
+        for batch in batches:
+            yield batch, run_batch(batch)
+
+
+class LocalPool:
+    """``workers`` processes on this machine."""
+
+    def __init__(self, pool: ProcessPoolExecutor, workers: int) -> None:
+        self._pool = pool
+        self.workers = workers
+
+    def map(self, batches: list[Batch]) -> Iterator[tuple[Batch, dict[str, list[Any]]]]:
+        pending: dict[Future, Batch] = {self._pool.submit(run_batch, b): b for b in batches}
+        try:
+            while pending:
+                finished, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for future in finished:
+                    yield pending.pop(future), future.result()
+        finally:
+            for future in pending:
+                future.cancel()
+
+
+class DaskCluster:
+    """The workers of a running Dask scheduler."""
+
+    def __init__(self, client: Any) -> None:
+        self._client = client
+        workers = client.scheduler_info()["workers"].values()
+        self.workers = sum(w.get("nthreads", 1) for w in workers)
+
+    def map(self, batches: list[Batch]) -> Iterator[tuple[Batch, dict[str, list[Any]]]]:
+        from distributed import as_completed
+
+        futures = {self._client.submit(run_batch, b, pure=False): i for i, b in enumerate(batches)}
+        try:
+            for future in as_completed(futures):
+                yield batches[futures[future]], future.result()
+        finally:
+            self._client.cancel(list(futures))
+
+
+def cpu_count() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:
+        return os.cpu_count() or 1
+
+
+@contextmanager
+def executor(workers: int | None, scheduler: str | None) -> Iterator[Executor]:
+    """The executor for ``--workers`` and ``--scheduler`` (the scheduler wins)."""
+    if workers is not None and workers < 1:
+        raise ExecutorError(f"--workers must be at least 1, got {workers}")
+    if scheduler is not None:
+        with _dask_client(scheduler) as client:
+            yield DaskCluster(client)
+        return
+    count = workers if workers is not None else cpu_count()
+    if count == 1:
+        yield InProcess()
+        return
+    with ProcessPoolExecutor(max_workers=count) as pool:
+        try:
+            yield LocalPool(pool, count)
+        except BaseException:
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+
+
+@contextmanager
+def _dask_client(address: str) -> Iterator[Any]:
+    try:
+        from distributed import Client
+    except ImportError:
+        raise ExecutorError(f"--scheduler needs dask.distributed: {INSTALL_HINT}") from None
+    try:
+        client = Client(address, timeout=CONNECT_TIMEOUT_S, set_as_default=False)
+    except (OSError, TimeoutError, ValueError, TypeError) as exc:
+        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise ExecutorError(
+            f"--scheduler {address}: no Dask scheduler answered within "
+            f"{CONNECT_TIMEOUT_S:g} s ({reason})"
+        ) from None
+    try:
+        if not client.scheduler_info()["workers"]:
+            client.wait_for_workers(1, timeout=CONNECT_TIMEOUT_S)
+    except TimeoutError:
+        client.close()
+        raise ExecutorError(f"--scheduler {address}: the scheduler has no workers") from None
+    try:
+        yield client
+    finally:
+        client.close()

@@ -1,0 +1,154 @@
+"""What a sample is: every input of one simulated run, by name, with its default and its check.
+
+A sample is a plain dict {name: value} holding every name of INPUTS plus ``duration_s`` and
+``seed``: the same dict is a Parquet row's inputs, a resume key and what a worker runs. The
+plant's errors are relative (``err_m = 0.1``: the real pendulum is 10 % heavier than the
+controller's model, which stays at Table 1).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from twip_hil.control.controller import CONTROLLERS, HInfWeights
+from twip_hil.control.model import TwipParams
+from twip_hil.host.config import LoopConfig
+
+TILT_LIMIT_DEG = LoopConfig.tilt_limit_deg
+"""Past this the pendulum is on the ground: the run ends as a fall, as in ``sim``."""
+
+PLANT_ERRORS = {f"err_{name}": name for name in ("m", "Mr", "l", "r", "Ip", "Ir", "k")}
+WEIGHTS = tuple(f.name for f in dataclasses.fields(HInfWeights))
+
+
+@dataclass(frozen=True)
+class Input:
+    kind: type
+    default: Any
+    help: str
+    check: Callable[[Any], bool] = lambda value: True
+    rule: str = ""
+
+
+def _finite(value: float) -> bool:
+    return math.isfinite(value)
+
+
+def _at_least(low: float) -> Callable[[float], bool]:
+    return lambda value: math.isfinite(value) and value >= low
+
+
+def _above(low: float) -> Callable[[float], bool]:
+    return lambda value: math.isfinite(value) and value > low
+
+
+_NOMINAL = TwipParams()
+_WEIGHTS = HInfWeights()
+
+INPUTS: dict[str, Input] = {
+    "controller": Input(str, "hinf", "hinf or lqr", lambda v: v in CONTROLLERS, "hinf or lqr"),
+    "theta0_deg": Input(
+        float,
+        76.0,
+        "initial inclination, deg",
+        lambda v: math.isfinite(v) and abs(v) < TILT_LIMIT_DEG,
+        f"within +-{TILT_LIMIT_DEG:g}",
+    ),
+    "theta_dot0": Input(float, 0.0, "initial theta_dot, rad/s", _finite, "finite"),
+    "phi_dot0": Input(float, 0.0, "initial phi_dot, rad/s", _finite, "finite"),
+    "motor_torque_limit_Nm": Input(
+        float, _NOMINAL.motor_torque_limit_Nm, "per motor, N m", _above(0.0), "> 0"
+    ),
+    "rate_hz": Input(float, 100.0, "controller rate, Hz", _above(0.0), "> 0"),
+    "delay_ms": Input(
+        float, 0.0, "measurement delay, ms", lambda v: 0.0 <= v <= 1000.0, "in [0, 1000]"
+    ),
+    "gyro_noise": Input(float, 0.0, "theta_dot noise std, rad/s", _at_least(0.0), ">= 0"),
+    "quantize": Input(bool, False, "theta at the IMU's 360/65536 deg resolution"),
+    **{
+        name: Input(float, 0.0, f"relative error of the plant's {param}", _above(-1.0), "> -1")
+        for name, param in PLANT_ERRORS.items()
+    },
+    "push_Nm": Input(float, 0.0, "disturbance torque tau_p, N m", _finite, "finite"),
+    "push_t_s": Input(float, 5.0, "push start, s", _at_least(0.0), ">= 0"),
+    "push_s": Input(float, 0.2, "push duration, s", _above(0.0), "> 0"),
+    "phi_dot_ref": Input(float, 0.0, "wheel speed reference, rad/s", _finite, "finite"),
+    **{
+        name: Input(float, getattr(_WEIGHTS, name), "H-infinity weight", _above(0.0), "> 0")
+        for name in WEIGHTS
+    },
+}
+
+DEFAULT_DURATION_S = 10.0
+RUN_KEYS = ("duration_s", "seed")
+"""Besides the inputs, each sample carries the campaign's duration and noise seed."""
+
+
+def parse_value(name: str, text: str) -> Any:
+    """The value of input ``name`` written as ``text``; ValueError naming both if it is bad."""
+    spec = input_named(name)
+    if spec.kind is bool:
+        lowered = text.strip().lower()
+        if lowered in ("1", "true", "on", "yes"):
+            return True
+        if lowered in ("0", "false", "off", "no"):
+            return False
+        raise ValueError(f"{name}={text!r}: expected on or off")
+    if spec.kind is str:
+        value: Any = text.strip()
+    else:
+        try:
+            value = float(text)
+        except ValueError:
+            raise ValueError(f"{name}={text!r}: expected a number") from None
+    return checked(name, value)
+
+
+def checked(name: str, value: Any) -> Any:
+    """``value`` as input ``name``'s type, if its check passes; ValueError otherwise."""
+    spec = input_named(name)
+    if spec.kind is float and isinstance(value, int | float) and not isinstance(value, bool):
+        value = float(value)
+    if not isinstance(value, spec.kind) or not spec.check(value):
+        rule = f" ({spec.rule})" if spec.rule else ""
+        raise ValueError(f"{name}={value!r}: out of range{rule}")
+    return value
+
+
+def input_named(name: str) -> Input:
+    if name not in INPUTS:
+        raise ValueError(f"unknown input {name!r}: choose from {', '.join(INPUTS)}")
+    return INPUTS[name]
+
+
+def defaults() -> dict[str, Any]:
+    return {name: spec.default for name, spec in INPUTS.items()}
+
+
+def plant_params(sample: dict[str, Any]) -> TwipParams:
+    """The real (perturbed) plant of a sample, with its torque limit."""
+    changes = {
+        param: getattr(_NOMINAL, param) * (1.0 + sample[name])
+        for name, param in PLANT_ERRORS.items()
+        if sample[name] != 0.0
+    }
+    return dataclasses.replace(
+        _NOMINAL, motor_torque_limit_Nm=sample["motor_torque_limit_Nm"], **changes
+    )
+
+
+def hinf_weights(sample: dict[str, Any]) -> HInfWeights:
+    return HInfWeights(**{name: sample[name] for name in WEIGHTS})
+
+
+def validate(sample: dict[str, Any]) -> None:
+    """ValueError (one line) if the sample cannot run: a bad value or bad weights together."""
+    for name in INPUTS:
+        checked(name, sample[name])
+    if round(sample["duration_s"] * sample["rate_hz"]) < 1:
+        raise ValueError("duration is shorter than one control period")
+    hinf_weights(sample)

@@ -1,0 +1,243 @@
+"""A campaign's definition: axes, fixed values, duration, boundary; and the samples it spans.
+
+An axis is ``NAME=START:STOP:STEP`` (STOP included when the steps land on it) or
+``NAME=V1,V2,...``. The axes form a grid, in the order given; with ``random`` the samples are
+instead a seeded Latin hypercube: each range axis cut into ``random`` equal strata, one draw
+in each, and each list axis's values dealt out evenly, all shuffled independently.
+
+A spec file (TOML) holds the same, the command line adding to it and overriding it::
+
+    duration = 10.0
+    boundary = "theta0_deg"
+    [set]
+    rate_hz = 100
+    [axes]
+    motor_torque_limit_Nm = [2, 4]
+    err_m = "-0.2:0.2:0.1"
+    [random]
+    n = 200
+    seed = 1
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from twip_hil.campaign import inputs
+
+BOUNDARIES: dict[str, tuple[float, float, float]] = {
+    "theta0_deg": (0.0, inputs.TILT_LIMIT_DEG, 0.1),
+    "push_Nm": (0.0, 50.0, 0.1),
+}
+"""Boundary inputs: (low, high, tolerance). The search assumes the low end recovers and the
+high end does not (theta0 at the tilt limit is on the ground by definition)."""
+
+
+class SpecError(ValueError):
+    """The campaign cannot be run as given: one line for the user."""
+
+
+@dataclass(frozen=True)
+class Axis:
+    name: str
+    values: tuple[Any, ...]
+    span: tuple[float, float] | None = None  # a range axis: (START, STOP), for random draws
+
+
+@dataclass
+class SweepSpec:
+    axes: list[Axis] = field(default_factory=list)
+    fixed: dict[str, Any] = field(default_factory=dict)
+    duration_s: float = inputs.DEFAULT_DURATION_S
+    random: int | None = None
+    seed: int = 0
+    boundary: str | None = None
+
+    def base(self) -> dict[str, Any]:
+        """A sample's values before the axes: defaults, then the fixed ones."""
+        return {**inputs.defaults(), **self.fixed, "duration_s": self.duration_s, "seed": self.seed}
+
+    def points(self) -> list[dict[str, Any]]:
+        """Every sample (or, with a boundary, every point of the other axes), validated."""
+        base = self.base()
+        if not self.axes:
+            samples = [dict(base)]
+        elif self.random is not None:
+            samples = [
+                {**base, **drawn} for drawn in latin_hypercube(self.axes, self.random, self.seed)
+            ]
+        else:
+            names = [axis.name for axis in self.axes]
+            samples = [
+                {**base, **dict(zip(names, values, strict=True))}
+                for values in itertools.product(*(axis.values for axis in self.axes))
+            ]
+        for sample in samples:
+            try:
+                inputs.validate(sample)
+            except ValueError as exc:
+                varying = {a.name: sample[a.name] for a in self.axes}
+                where = f" at {varying}" if varying else ""
+                raise SpecError(f"{exc}{where}") from None
+        return samples
+
+
+def parse_axis(text: str) -> Axis:
+    """``NAME=START:STOP:STEP`` or ``NAME=V1,V2,...``; SpecError for a bad one."""
+    name, sep, values = text.partition("=")
+    name = name.strip()
+    if not sep or not values.strip():
+        raise SpecError(f"--axis {text!r}: expected NAME=START:STOP:STEP or NAME=V1,V2,...")
+    try:
+        inputs.input_named(name)
+        if ":" in values:
+            return _range_axis(name, values)
+        return Axis(name, tuple(inputs.parse_value(name, v) for v in values.split(",")))
+    except ValueError as exc:
+        raise SpecError(f"--axis {text!r}: {exc}") from None
+
+
+def _range_axis(name: str, text: str) -> Axis:
+    if inputs.INPUTS[name].kind is not float:
+        raise ValueError(f"{name} takes a list of values, not a range")
+    parts = text.split(":")
+    if len(parts) != 3:
+        raise ValueError("a range is START:STOP:STEP")
+    try:
+        start, stop, step = (float(p) for p in parts)
+    except ValueError:
+        raise ValueError("START, STOP and STEP must be numbers") from None
+    if not all(math.isfinite(v) for v in (start, stop, step)) or step <= 0 or stop < start:
+        raise ValueError("empty range: it needs START <= STOP and STEP > 0")
+    count = math.floor((stop - start) / step + 1e-9) + 1
+    values = tuple(inputs.checked(name, round(start + i * step, 12)) for i in range(count))
+    inputs.checked(name, stop)
+    return Axis(name, values, (start, stop))
+
+
+def parse_setting(text: str) -> tuple[str, Any]:
+    """``NAME=VALUE`` for --set; SpecError for a bad one."""
+    name, sep, value = text.partition("=")
+    if not sep:
+        raise SpecError(f"--set {text!r}: expected NAME=VALUE")
+    try:
+        return name.strip(), inputs.parse_value(name.strip(), value)
+    except ValueError as exc:
+        raise SpecError(f"--set {text!r}: {exc}") from None
+
+
+def load_spec(path: Path) -> SweepSpec:
+    """A spec file (see the module); SpecError for an unreadable or bad one."""
+    try:
+        data = tomllib.loads(path.read_text())
+    except OSError as exc:
+        raise SpecError(f"cannot read {path}: {exc.strerror or exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise SpecError(f"{path}: not TOML: {exc}") from None
+    unknown = set(data) - {"duration", "boundary", "set", "axes", "random"}
+    if unknown:
+        raise SpecError(f"{path}: unknown keys {', '.join(sorted(unknown))}")
+    spec = SweepSpec()
+    for name, value in data.get("set", {}).items():
+        spec.fixed[name] = _spec_value(path, name, value)
+    for name, value in data.get("axes", {}).items():
+        if isinstance(value, list):
+            text = ",".join(str(v).lower() if isinstance(v, bool) else str(v) for v in value)
+        else:
+            text = str(value)
+        spec.axes.append(parse_axis(f"{name}={text}"))
+    if "duration" in data:
+        spec.duration_s = _number(path, "duration", data["duration"])
+    spec.boundary = data.get("boundary")
+    random = data.get("random", {})
+    if "n" in random:
+        spec.random = int(_number(path, "random.n", random["n"]))
+    spec.seed = int(_number(path, "random.seed", random.get("seed", 0)))
+    return spec
+
+
+def _spec_value(path: Path, name: str, value: Any) -> Any:
+    try:
+        return inputs.checked(name, value)
+    except ValueError as exc:
+        raise SpecError(f"{path}: [set] {exc}") from None
+
+
+def _number(path: Path, key: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise SpecError(f"{path}: {key} must be a number, got {value!r}")
+    return float(value)
+
+
+def check(spec: SweepSpec) -> None:
+    """SpecError for what no sample can show: a bad duration, random count or boundary."""
+    if not (math.isfinite(spec.duration_s) and spec.duration_s > 0):
+        raise SpecError(f"duration must be a positive number of seconds, got {spec.duration_s!r}")
+    names = [axis.name for axis in spec.axes]
+    twice = {n for n in names if names.count(n) > 1}
+    if twice:
+        raise SpecError(f"axis {', '.join(sorted(twice))} given twice")
+    if spec.random is not None:
+        if spec.random < 1:
+            raise SpecError(f"--random needs a positive number of samples, got {spec.random}")
+        if not spec.axes:
+            raise SpecError("--random draws over the axes: give at least one --axis")
+    if spec.boundary is not None:
+        if spec.boundary not in BOUNDARIES:
+            raise SpecError(
+                f"unknown boundary {spec.boundary!r}: choose from {', '.join(BOUNDARIES)}"
+            )
+        if spec.boundary in names:
+            raise SpecError(f"{spec.boundary} is the boundary searched: it cannot be an axis too")
+
+
+def latin_hypercube(axes: list[Axis], n: int, seed: int) -> list[dict[str, Any]]:
+    """``n`` samples of the axes (see the module), the same for the same seed."""
+    rng = np.random.default_rng(seed)
+    columns: dict[str, list[Any]] = {}
+    for axis in axes:
+        if axis.span is not None:
+            low, high = axis.span
+            strata = (rng.permutation(n) + rng.random(n)) / n
+            columns[axis.name] = [float(low + (high - low) * u) for u in strata]
+        else:
+            dealt = [axis.values[i * len(axis.values) // n] for i in range(n)]
+            columns[axis.name] = [dealt[i] for i in rng.permutation(n)]
+    return [{name: values[i] for name, values in columns.items()} for i in range(n)]
+
+
+def build(
+    spec_file: Path | None,
+    *,
+    axes: list[str],
+    settings: list[str],
+    random: int | None,
+    seed: int | None,
+    duration_s: float | None,
+    boundary: str | None,
+) -> SweepSpec:
+    """The spec file (if any) with the command line's options on top, checked."""
+    spec = load_spec(spec_file) if spec_file is not None else SweepSpec()
+    for text in settings:
+        name, value = parse_setting(text)
+        spec.fixed[name] = value
+    given = [parse_axis(text) for text in axes]
+    replaced = {axis.name for axis in given}
+    spec.axes = [a for a in spec.axes if a.name not in replaced] + given
+    if random is not None:
+        spec.random = random
+    if seed is not None:
+        spec.seed = seed
+    if duration_s is not None:
+        spec.duration_s = duration_s
+    if boundary is not None:
+        spec.boundary = boundary
+    check(spec)
+    return spec
