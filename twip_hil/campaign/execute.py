@@ -71,10 +71,11 @@ class DaskCluster:
     def map(self, batches: list[Batch]) -> Iterator[tuple[Batch, dict[str, list[Any]]]]:
         from distributed import as_completed
 
-        futures = {self._client.submit(run_batch, b, pure=False): i for i, b in enumerate(batches)}
+        futures = {self._client.submit(run_batch, b, pure=False): b for b in batches}
         try:
-            for future in as_completed(futures):
-                yield batches[futures[future]], future.result()
+            with self._client.as_current():  # as_completed looks for the current client
+                for future in as_completed(list(futures)):
+                    yield futures[future], future.result()
         finally:
             self._client.cancel(list(futures))
 
