@@ -15,7 +15,7 @@ from twip_hil.campaign import execute, inputs
 from twip_hil.campaign.engine import run_batch, sample_key
 from twip_hil.campaign.spec import SpecError, SweepSpec, build, latin_hypercube, parse_axis
 from twip_hil.campaign.store import COLUMNS
-from twip_hil.campaign.sweep import make_batches, run_sweep
+from twip_hil.campaign.sweep import MAX_BATCH, make_batches, run_sweep
 from twip_hil.cli import app
 
 runner = CliRunner()
@@ -103,7 +103,7 @@ def test_the_boundary_is_the_largest_recoverable_theta0_to_a_tenth_of_a_degree()
         check = run_batch([{**point, "theta0_deg": edge}, {**point, "theta0_deg": edge + 0.1}])
         assert check["recovered"] == [True, False]
     assert result.boundary[0]["theta0_deg"] < result.boundary[1]["theta0_deg"]
-    assert result.summary()["samples"] == len(result.rows) == 2 * (10 + 9 + 9)
+    assert result.summary()["samples"] == len(result.rows) == 2 * (100 + 9)  # two rounds
 
 
 def test_json_summary_keeps_the_contract():
@@ -133,7 +133,7 @@ def test_json_summary_keeps_the_contract():
         "resumed",
         "boundary",
     }
-    assert summary["workers"] == 1 and summary["samples"] == 28
+    assert summary["workers"] == 1 and summary["samples"] == 100 + 9
     (point,) = summary["boundary"]
     assert point["motor_torque_limit_Nm"] == 4.0 and 90.0 < point["theta0_deg"] < 100.0
 
@@ -158,9 +158,9 @@ def test_parquet_holds_a_row_per_sample_and_resume_runs_only_the_rest(tmp_path):
 
 def test_a_killed_sweep_leaves_a_readable_file_that_resume_completes(tmp_path):
     out = tmp_path / "killed.parquet"
-    args = ["--axis", "theta0_deg=0:60:0.02", "--duration", "2", "--workers", "1", "--out",
+    args = ["--axis", "theta0_deg=0:60:0.01", "--duration", "2", "--workers", "1", "--out",
             str(out)]  # fmt: skip
-    total = len(spec_of("theta0_deg=0:60:0.02").points())
+    total = len(spec_of("theta0_deg=0:60:0.01").points())
     proc = subprocess.Popen(
         [sys.executable, "-m", "twip_hil", "sweep", *args, "--json"],
         stdout=subprocess.DEVNULL,
@@ -173,7 +173,7 @@ def test_a_killed_sweep_leaves_a_readable_file_that_resume_completes(tmp_path):
     proc.wait()
     assert proc.returncode == -signal.SIGKILL, proc.stderr.read()
     rows = pq.read_table(out).num_rows
-    assert 0 < rows < total and rows % 1024 == 0  # whole batches only
+    assert 0 < rows < total and rows % MAX_BATCH == 0  # whole batches only
 
     done = runner.invoke(app, ["sweep", *args, "--resume", "--json"])
     assert done.exit_code == 0, done.stderr

@@ -1,10 +1,12 @@
 """The largest recoverable value of one input (theta0: the workspace), per point of the others.
 
-A bisection that tests nine values per round instead of one: each round splits every point's
-bracket (largest value known to recover, smallest known to fail) in ten, so the batches stay
-wide enough for the batch simulator and the rounds few (three from 100 degrees to 0.1). Like
-any bisection it assumes that a point recovers below its boundary and fails above it; where a
-point fails even at the low end, its boundary is None.
+A bisection that tests many values per round instead of one: each round splits every point's
+bracket (largest value known to recover, smallest known to fail) in ten, or in a hundred while
+that keeps a round within WIDE_ROUND samples and its step above the tolerance. So the batches
+stay wide enough for the batch simulator and the rounds few: 100 degrees to 0.1 takes two
+rounds for up to 20 points, three for more. Like any bisection it assumes that a point
+recovers below its boundary and fails above it; where a point fails even at the low end, its
+boundary is None.
 """
 
 from __future__ import annotations
@@ -12,18 +14,15 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
-DIVISIONS = 10
+WIDE_ROUND = 2048
 
 Evaluate = Callable[[list[dict[str, Any]]], list[dict[str, Any]]]
 
 
-def rounds_needed(low: float, high: float, tolerance: float) -> int:
-    """How many rounds bring a bracket of high - low down to the tolerance."""
-    rounds, width = 0, high - low
-    while width > tolerance * (1 + 1e-9):
-        width /= DIVISIONS
-        rounds += 1
-    return rounds
+def _divisions(points: int, width: float, tolerance: float) -> int:
+    if points * 100 <= WIDE_ROUND and width / 100 >= tolerance * (1 - 1e-9):
+        return 100
+    return 10
 
 
 def search(
@@ -37,7 +36,8 @@ def search(
     low, high, tolerance = span
     lo: list[float | None] = [None] * len(points)
     hi = [high] * len(points)
-    trials = {i: _values(low, high, first=True) for i in range(len(points))}
+    divisions = _divisions(len(points), high - low, tolerance)
+    trials = {i: _values(low, high, divisions, first=True) for i in range(len(points))}
     while trials:
         samples = [{**points[i], name: v} for i, values in trials.items() for v in values]
         outcomes = iter(evaluate(samples))
@@ -47,15 +47,18 @@ def search(
             hi[i] = min([*failed, hi[i]])
             passed = [v for v, ok in recovered.items() if ok and v < hi[i]]
             lo[i] = max(passed) if passed else lo[i]
-        trials = {
-            i: _values(lo_i, hi[i], first=False)
+        open_points = [
+            i
             for i, lo_i in enumerate(lo)
             if lo_i is not None and hi[i] - lo_i > tolerance * (1 + 1e-9)
-        }
+        ]
+        widest = max((hi[i] - lo[i] for i in open_points), default=0.0)
+        divisions = _divisions(len(open_points), widest, tolerance)
+        trials = {i: _values(lo[i], hi[i], divisions, first=False) for i in open_points}
     return lo
 
 
-def _values(low: float, high: float, *, first: bool) -> list[float]:
+def _values(low: float, high: float, divisions: int, *, first: bool) -> list[float]:
     """The values a round tests in (low, high): with ``first``, low itself too."""
     start = 0 if first else 1
-    return [round(low + (high - low) * j / DIVISIONS, 9) for j in range(start, DIVISIONS)]
+    return [round(low + (high - low) * j / divisions, 9) for j in range(start, divisions)]

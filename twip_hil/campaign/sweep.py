@@ -16,7 +16,7 @@ from twip_hil.campaign.progress import SweepProgress
 from twip_hil.campaign.spec import BOUNDARIES, SpecError, SweepSpec
 from twip_hil.campaign.store import Store
 
-MAX_BATCH = 1024
+MAX_BATCH = 2048
 MIN_BATCH = 16
 
 

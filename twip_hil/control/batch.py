@@ -24,9 +24,6 @@ from protocols.gx1 import ANGLE_RAD_PER_COUNT
 from twip_hil.control.controller import HInfWeights, LqrController
 from twip_hil.control.model import FC, TwipParams, control_steps
 
-Arrays4 = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
-"""(phi_rad, theta_rad, phi_dot_rad_s, theta_dot_rad_s), one entry per sample."""
-
 SETTLED_RAD = math.radians(2.0)
 """Settled: |theta| below 2 degrees, as in the run summary."""
 
@@ -53,52 +50,38 @@ class BatchPlant:
         for name in ("Muu", "Mcc", "mlr", "mgl", "k", "MuuMcc", "limit_Nm"):
             setattr(self, name, getattr(self, name)[keep])
 
-    def rk4_step(self, state: Arrays4, tau: np.ndarray, dt_s: float) -> None:
+    def rk4_step(self, x: np.ndarray, tau: np.ndarray, dt_s: float) -> None:
         """``model.rk4_step`` for every sample, in place; tau (motor plus push) held over it.
 
+        ``x`` is (6, n): rows 0-3 the state (phi, theta, phi_dot, theta_dot), rows 4-5 room
+        for the accelerations. Each stage is laid out the same way, so rows 2-5 of a stage
+        are its derivative and a stage's state is one call away from the previous one's.
         The arithmetic is the scalar step's in the same order, on preallocated arrays: at a
         thousand samples numpy's cost is in the calls and temporaries, not in the flops.
         """
-        phi, theta, phi_dot, theta_dot = state
-        n = len(theta)
-        pd2, td2, pd3, td3, pd4, td4, th, tmp = np.empty((8, n))
-        acc = np.empty((6, n))
-        a, b = np.empty((4, n)), np.empty((4, n))
         h = 0.5 * dt_s
+        stages = np.empty((3, *x.shape))
+        work = np.empty((8, x.shape[1]))
+        self._accelerations(x, tau, work[:6])
+        previous = x
+        for stage, step in zip(stages, (h, h, dt_s), strict=True):
+            np.multiply(step, previous[2:6], out=stage[0:4])
+            stage[0:4] += x[0:4]
+            self._accelerations(stage, tau, work[:6])
+            previous = stage
+        k2, k3, k4 = stages[0][2:6], stages[1][2:6], stages[2][2:6]
+        total, twice_k3 = work[0:4], work[4:8]
+        np.multiply(2.0, k2, out=total)
+        total += x[2:6]
+        total += np.multiply(2.0, k3, out=twice_k3)
+        total += k4
+        total *= dt_s / 6.0
+        x[0:4] += total
 
-        self._accelerations(theta, theta_dot, phi_dot, tau, a[0], b[0], acc)
-        for i, (pd_i, td_i, step, td_prev) in enumerate(
-            (
-                (pd2, td2, h, theta_dot),
-                (pd3, td3, h, td2),
-                (pd4, td4, dt_s, td3),
-            )
-        ):
-            np.multiply(step, td_prev, out=th)
-            th += theta
-            np.multiply(step, a[i], out=pd_i)
-            pd_i += phi_dot
-            np.multiply(step, b[i], out=td_i)
-            td_i += theta_dot
-            self._accelerations(th, td_i, pd_i, tau, a[i + 1], b[i + 1], acc)
-
-        w = dt_s / 6.0
-        for value, k1, k2, k3, k4 in (
-            (phi, phi_dot, pd2, pd3, pd4),
-            (theta, theta_dot, td2, td3, td4),
-            (phi_dot, a[0], a[1], a[2], a[3]),
-            (theta_dot, b[0], b[1], b[2], b[3]),
-        ):
-            np.multiply(2.0, k2, out=tmp)
-            tmp += k1
-            np.multiply(2.0, k3, out=acc[0])
-            tmp += acc[0]
-            tmp += k4
-            tmp *= w
-            value += tmp
-
-    def _accelerations(self, theta, theta_dot, phi_dot, tau, phi_dd, theta_dd, work) -> None:
-        """``model.accelerations`` into phi_dd and theta_dd (work: 6 scratch arrays)."""
+    def _accelerations(self, x: np.ndarray, tau: np.ndarray, work: np.ndarray) -> None:
+        """``model.accelerations`` at the state in rows 0-3 of ``x``, into rows 4-5 (phi_dd,
+        theta_dd); work: 6 scratch arrays."""
+        theta, phi_dot, theta_dot, phi_dd, theta_dd = x[1], x[2], x[3], x[4], x[5]
         s, Muc, drive, rhs_u, rhs_c, det = work
         np.sin(theta, out=s)
         np.cos(theta, out=Muc)
@@ -323,13 +306,14 @@ class _Sensors:
         if self.history is not None:
             self.history = self.history[:, :, keep]
 
-    def store(self, step: int, theta, phi_dot, theta_dot) -> None:
+    def store(self, step: int, x: np.ndarray) -> None:
         """Keep the state after plant step ``step`` (the state at step * dt_s)."""
         if self.history is not None:
-            slot = self.history[step % self.slots]
-            slot[0], slot[1], slot[2] = theta, phi_dot, theta_dot
+            self.history[step % self.slots] = x[1:4]
 
-    def read(self, step: int, cycle: int, idx, theta, phi_dot, theta_dot):
+    def read(self, step: int, cycle: int, idx: np.ndarray, x: np.ndarray):
+        """(theta, phi_dot, theta_dot) as measured at plant step ``step``."""
+        theta, phi_dot, theta_dot = x[1], x[2], x[3]
         if self.history is not None:
             slots = (step - self.delay_steps) % self.slots
             columns = np.arange(len(slots))
@@ -362,13 +346,9 @@ def simulate_batch(
     cycles = round(duration_s * rate_hz)
     n = len(runs.theta0_rad)
     idx = np.arange(n)
-    state = (
-        np.zeros(n),
-        runs.theta0_rad.copy(),
-        runs.phi_dot0_rad_s.copy(),
-        runs.theta_dot0_rad_s.copy(),
-    )
-    sensors = _Sensors(runs, dt_s, cycles, np.stack([state[1], state[2], state[3]]))
+    x = np.zeros((6, n))  # the state in rows 0-3, see BatchPlant.rk4_step
+    x[1], x[2], x[3] = runs.theta0_rad, runs.phi_dot0_rad_s, runs.theta_dot0_rad_s
+    sensors = _Sensors(runs, dt_s, cycles, x[1:4])
     ref = runs.phi_dot_ref_rad_s
     push = (runs.push_Nm, runs.push_start_s, runs.push_start_s + runs.push_duration_s)
     stats = _Stats(n, cycles)
@@ -377,33 +357,30 @@ def simulate_batch(
     for cycle in range(cycles):
         t_s = cycle * period_s
         if trajectory is not None:
-            trajectory[cycle, idx] = np.stack(state, axis=1)
-        theta_m, phi_dot_m, theta_dot_m = sensors.read(
-            cycle * substeps, cycle, idx, state[1], state[2], state[3]
-        )
+            trajectory[cycle, idx] = x[0:4].T
+        theta_m, phi_dot_m, theta_dot_m = sensors.read(cycle * substeps, cycle, idx, x)
         tau_asked = controller.torque(theta_m, theta_dot_m, phi_dot_m, ref)
         tau = np.minimum(np.maximum(tau_asked, -plant.limit_Nm), plant.limit_Nm)
-        stats.cycle(idx, cycle, state[1], state[2], tau_asked, tau)
+        stats.cycle(idx, cycle, x[1], x[2], tau_asked, tau)
         for step in range(substeps):
             t_mid = t_s + step * dt_s + 0.5 * dt_s
             pushing = (push[1] <= t_mid) & (t_mid < push[2])
             tau_total = tau + np.where(pushing, push[0], 0.0) if pushing.any() else tau
-            plant.rk4_step(state, tau_total, dt_s)
-            sensors.store(cycle * substeps + step + 1, state[1], state[2], state[3])
+            plant.rk4_step(x, tau_total, dt_s)
+            sensors.store(cycle * substeps + step + 1, x)
 
-        down = ~(np.abs(state[1]) < tilt_limit_rad)
+        down = ~(np.abs(x[1]) < tilt_limit_rad)
         if down.any():
             fallen = idx[down]
             stats.max_abs_theta[fallen] = np.maximum(
-                stats.max_abs_theta[fallen], np.abs(state[1][down])
+                stats.max_abs_theta[fallen], np.abs(x[1][down])
             )
             stats.fell[fallen] = True
             keep = ~down
             idx = idx[keep]
-            state = tuple(x[keep] for x in state)
+            x = x[:, keep]
             ref = ref[keep]
-            push = tuple(x[keep] for x in push)
-            tau = tau[keep]
+            push = tuple(values[keep] for values in push)
             for part in (plant, controller, sensors):
                 part.take(keep)
             if not len(idx):
