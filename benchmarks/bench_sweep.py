@@ -96,7 +96,7 @@ def main() -> None:
 
     workers = cpu_count()
     spec = SweepSpec(
-        axes=[parse_axis("theta0_deg=0:70:0.05"), parse_axis("err_m=-0.2,0.2")],
+        axes=[parse_axis("theta0_deg=0:70:0.02"), parse_axis("err_m=-0.2,0.2")],
         duration_s=DURATION_S,
     )
     result = run_sweep(spec, workers=workers)

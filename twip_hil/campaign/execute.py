@@ -42,19 +42,31 @@ class InProcess:
 
 
 class LocalPool:
-    """``workers`` processes on this machine."""
+    """``workers`` processes on this machine, fed one batch each at a time: nothing waits in
+    the pool's queue, so an interrupt ends with the batches running."""
 
     def __init__(self, pool: ProcessPoolExecutor, workers: int) -> None:
         self._pool = pool
         self.workers = workers
 
     def map(self, batches: list[Batch]) -> Iterator[tuple[Batch, dict[str, list[Any]]]]:
-        pending: dict[Future, Batch] = {self._pool.submit(run_batch, b): b for b in batches}
+        waiting = iter(batches)
+        pending: dict[Future, Batch] = {}
+
+        def submit_next() -> None:
+            batch = next(waiting, None)
+            if batch is not None:
+                pending[self._pool.submit(run_batch, batch)] = batch
+
+        for _ in range(self.workers):
+            submit_next()
         try:
             while pending:
                 finished, _ = wait(pending, return_when=FIRST_COMPLETED)
                 for future in finished:
-                    yield pending.pop(future), future.result()
+                    batch = pending.pop(future)
+                    submit_next()
+                    yield batch, future.result()
         finally:
             for future in pending:
                 future.cancel()
@@ -104,6 +116,10 @@ def executor(workers: int | None, scheduler: str | None) -> Iterator[Executor]:
         try:
             yield LocalPool(pool, count)
         except BaseException:
+            # Interrupted or failed: end the running batches now rather than wait for them.
+            # (The executor has no public way to stop its workers before Python 3.14.)
+            for process in list(getattr(pool, "_processes", {}).values()):
+                process.terminate()
             pool.shutdown(wait=False, cancel_futures=True)
             raise
 

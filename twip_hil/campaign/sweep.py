@@ -4,7 +4,11 @@
 from __future__ import annotations
 
 import math
+import signal
+import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -104,7 +108,11 @@ def run_sweep(
     points = spec.points()
     store = Store(out, resume=resume)
     started = time.perf_counter()
-    with executor(workers, scheduler) as pool, SweepProgress(progress) as bar:
+    with (
+        _terminate_as_interrupt(),
+        executor(workers, scheduler) as pool,
+        SweepProgress(progress) as bar,
+    ):
         runner = _Runner(pool, store, bar)
         found = None
         if spec.boundary is None:
@@ -124,6 +132,23 @@ def run_sweep(
             for point, value in zip(points, found, strict=True)
         ]
     return result
+
+
+@contextmanager
+def _terminate_as_interrupt() -> Iterator[None]:
+    """SIGTERM ends the sweep as Ctrl-C does: workers stopped, the finished batches kept."""
+
+    def interrupt(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def plot_axes(spec: SweepSpec) -> tuple[str, str]:
@@ -171,7 +196,8 @@ def report(result: SweepResult, out: Path | None) -> str:
     s = result.summary()
     lines = [
         f"sweep: {s['samples']} samples, {s['recovered']} recovered "
-        f"({s['resumed']} from the file), {s['wall_s']:.2f} s on {s['workers']} workers, "
+        f"({s['resumed']} from the file), {s['wall_s']:.2f} s on {s['workers']} "
+        f"worker{'s' if s['workers'] != 1 else ''}, "
         f"{s['robot_s_per_s'] or 0:,.0f} robot-s/s"
     ]
     if out is not None:
