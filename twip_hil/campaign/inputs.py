@@ -29,7 +29,6 @@ WEIGHTS = tuple(f.name for f in dataclasses.fields(HInfWeights))
 class Input:
     kind: type
     default: Any
-    help: str
     check: Callable[[Any], bool] = lambda value: True
     rule: str = ""
 
@@ -50,37 +49,30 @@ _NOMINAL = TwipParams()
 _WEIGHTS = HInfWeights()
 
 INPUTS: dict[str, Input] = {
-    "controller": Input(str, "hinf", "hinf or lqr", lambda v: v in CONTROLLERS, "hinf or lqr"),
+    "controller": Input(str, "hinf", lambda v: v in CONTROLLERS, "hinf or lqr"),
+    # initial state: deg, rad/s, rad/s
     "theta0_deg": Input(
         float,
         76.0,
-        "initial inclination, deg",
         lambda v: math.isfinite(v) and abs(v) < TILT_LIMIT_DEG,
         f"within +-{TILT_LIMIT_DEG:g}",
     ),
-    "theta_dot0": Input(float, 0.0, "initial theta_dot, rad/s", _finite, "finite"),
-    "phi_dot0": Input(float, 0.0, "initial phi_dot, rad/s", _finite, "finite"),
-    "motor_torque_limit_Nm": Input(
-        float, _NOMINAL.motor_torque_limit_Nm, "per motor, N m", _above(0.0), "> 0"
-    ),
-    "rate_hz": Input(float, 100.0, "controller rate, Hz", _above(0.0), "> 0"),
-    "delay_ms": Input(
-        float, 0.0, "measurement delay, ms", lambda v: 0.0 <= v <= 1000.0, "in [0, 1000]"
-    ),
-    "gyro_noise": Input(float, 0.0, "theta_dot noise std, rad/s", _at_least(0.0), ">= 0"),
-    "quantize": Input(bool, False, "theta at the IMU's 360/65536 deg resolution"),
-    **{
-        name: Input(float, 0.0, f"relative error of the plant's {param}", _above(-1.0), "> -1")
-        for name, param in PLANT_ERRORS.items()
-    },
-    "push_Nm": Input(float, 0.0, "disturbance torque tau_p, N m", _finite, "finite"),
-    "push_t_s": Input(float, 5.0, "push start, s", _at_least(0.0), ">= 0"),
-    "push_s": Input(float, 0.2, "push duration, s", _above(0.0), "> 0"),
-    "phi_dot_ref": Input(float, 0.0, "wheel speed reference, rad/s", _finite, "finite"),
-    **{
-        name: Input(float, getattr(_WEIGHTS, name), "H-infinity weight", _above(0.0), "> 0")
-        for name in WEIGHTS
-    },
+    "theta_dot0": Input(float, 0.0, _finite, "finite"),
+    "phi_dot0": Input(float, 0.0, _finite, "finite"),
+    # actuation and timing: per motor N m, Hz, measurement delay ms, theta_dot noise std rad/s,
+    # theta at the IMU's angle resolution
+    "motor_torque_limit_Nm": Input(float, _NOMINAL.motor_torque_limit_Nm, _above(0.0), "> 0"),
+    "rate_hz": Input(float, 100.0, _above(0.0), "> 0"),
+    "delay_ms": Input(float, 0.0, lambda v: 0.0 <= v <= 1000.0, "in [0, 1000]"),
+    "gyro_noise": Input(float, 0.0, _at_least(0.0), ">= 0"),
+    "quantize": Input(bool, False),
+    **{name: Input(float, 0.0, _above(-1.0), "> -1") for name in PLANT_ERRORS},
+    # one push tau_p: N m, start s, duration s; the wheel speed reference rad/s
+    "push_Nm": Input(float, 0.0, _finite, "finite"),
+    "push_t_s": Input(float, 5.0, _at_least(0.0), ">= 0"),
+    "push_s": Input(float, 0.2, _above(0.0), "> 0"),
+    "phi_dot_ref": Input(float, 0.0, _finite, "finite"),
+    **{name: Input(float, getattr(_WEIGHTS, name), _above(0.0), "> 0") for name in WEIGHTS},
 }
 
 DEFAULT_DURATION_S = 10.0

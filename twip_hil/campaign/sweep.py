@@ -16,6 +16,7 @@ from typing import Any
 from twip_hil.campaign import boundary as boundary_search
 from twip_hil.campaign.engine import batch_key, robot_s, sample_key
 from twip_hil.campaign.execute import Batch, Executor, executor
+from twip_hil.campaign.inputs import INPUTS
 from twip_hil.campaign.progress import SweepProgress
 from twip_hil.campaign.spec import BOUNDARIES, SpecError, SweepSpec
 from twip_hil.campaign.store import Store
@@ -154,8 +155,6 @@ def _terminate_as_interrupt() -> Iterator[None]:
 def plot_axes(spec: SweepSpec) -> tuple[str, str]:
     """(x, y) of the workspace map: y the boundary input or theta0, x the first other numeric
     axis; SpecError if there is none."""
-    from twip_hil.campaign.inputs import INPUTS
-
     y = spec.boundary or "theta0_deg"
     for axis in spec.axes:
         if axis.name != y and INPUTS[axis.name].kind is float:

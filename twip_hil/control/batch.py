@@ -289,16 +289,13 @@ class _Sensors:
         self.slots = int(self.delay_steps.max(initial=0)) + 1
         self.history = np.repeat(initial[None], self.slots, axis=0) if self.slots > 1 else None
         self.quantize = runs.quantize.astype(bool)
-        self.noise = None
-        if np.any(runs.gyro_noise_rad_s > 0):
-            draws = [
-                np.random.default_rng(int(seed)).standard_normal(cycles) if std > 0 else None
-                for seed, std in zip(runs.noise_seed, runs.gyro_noise_rad_s, strict=True)
-            ]
-            self.noise = (
-                np.stack([np.zeros(cycles) if d is None else d for d in draws], axis=1)
-                * runs.gyro_noise_rad_s
-            )
+        self.noise = None  # per cycle and sample, each sample's own seeded draws
+        noisy = np.flatnonzero(runs.gyro_noise_rad_s > 0)
+        if len(noisy):
+            self.noise = np.zeros((cycles, len(initial[0])))
+            for i in noisy:
+                draws = np.random.default_rng(int(runs.noise_seed[i])).standard_normal(cycles)
+                self.noise[:, i] = runs.gyro_noise_rad_s[i] * draws
 
     def take(self, keep: np.ndarray) -> None:
         self.delay_steps = self.delay_steps[keep]
