@@ -581,7 +581,7 @@ finished batches), 2 bad usage or input.
 def sweep(
     spec_file: Annotated[
         Path | None,
-        typer.Option("--spec", help="TOML: duration, boundary, [set], [axes], [random]."),
+        typer.Option("--spec", help="TOML: duration, boundary and the tables set, axes, random."),
     ] = None,
     axis: Annotated[
         list[str] | None,
