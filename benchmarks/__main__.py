@@ -1,12 +1,13 @@
 """Every benchmark, one after another: ``python -m benchmarks`` (from the repository root).
 
-``python -m benchmarks NAME...`` runs only those (gx1, epos, controller, log, loop, live).
+``python -m benchmarks NAME...`` runs only those (gx1, epos, controller, log, loop, live,
+emulator).
 """
 
 import importlib
 import sys
 
-ALL = ("gx1", "epos", "controller", "log", "loop", "live")
+ALL = ("gx1", "epos", "controller", "log", "loop", "live", "emulator")
 
 
 def main() -> None:
