@@ -32,7 +32,7 @@ import time
 from collections.abc import Callable
 
 from fakes.faults import DeviceFaults
-from fakes.ports import BITS_PER_BYTE, Line
+from fakes.ports import Line
 from fakes.world import Clock, Snapshot, World
 from protocols import epos
 from protocols.epos import (
@@ -53,7 +53,6 @@ from protocols.epos import (
 )
 
 CURRENT_LAG_S = 0.001  # current loop: first-order lag of the actual current to the setpoint
-DEFAULT_LATENCY_S = 0.0003  # command processing between the end-ack and the response
 HARDWARE_VERSION_EPOS_24_5 = 0x6210
 SAVE_SIGNATURE = 0x65766173  # "save" to 0x1010-01
 LOAD_SIGNATURE = 0x64616F6C  # "load" to 0x1011-01
@@ -148,7 +147,8 @@ class EposDrive:
 
     It implements the world's Actuator (``torque_Nm``) but does not register itself: whoever
     builds the robot calls ``world.add_actuator(drive)`` once. Fault times count from
-    ``epoch_s`` (default: the clock at construction), like the line's faults.
+    ``epoch_s`` (default: the clock at construction), like the line's faults. Its port waits
+    ``respond_s`` (``faults.respond_s``) before each of its responses: a slower firmware.
     """
 
     def __init__(
@@ -179,6 +179,7 @@ class EposDrive:
         self._qc_per_turn = 4 * encoder_pulses
         self._epoch_s = clock.now() if epoch_s is None else epoch_s
         self._overcurrent_at_s = faults.overcurrent_at_s if faults else None
+        self.respond_s = faults.respond_s if faults else 0.0
         self._lock = threading.Lock()
         self._power_on()
 
@@ -373,25 +374,18 @@ class EmulatedEposPort:
     """The drives reachable on one RS-232 line; node id 0 means the first (the port's own).
 
     ``handle(data, now)`` is the whole device logic without threads or waiting; ``start()``
-    runs it on a service thread reading ``line``, which also lets host bytes take their wire
-    time (the line paces only bytes to the host) and waits ``latency_s`` before each response.
+    runs it on a service thread reading ``line``. Its answers start on the wire once the host's
+    bytes have arrived (``Line.arrived_s``): acks and response go out in one paced write, as
+    fast as the wire allows, unless the addressed drive's ``respond_s`` holds the response.
     """
 
-    def __init__(
-        self,
-        line: Line,
-        drives: dict[int, EposDrive],
-        clock: Clock,
-        *,
-        latency_s: float = DEFAULT_LATENCY_S,
-    ) -> None:
+    def __init__(self, line: Line, drives: dict[int, EposDrive], clock: Clock) -> None:
         if not drives:
             raise ValueError("a port needs at least one drive")
         self._line = line
         self._drives = dict(drives)
         self._own = next(iter(self._drives.values()))
         self._clock = clock
-        self.latency_s = latency_s
         self._device = DeviceConnection(frame_timeout_s=self._own.frame_timeout_s)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -400,7 +394,7 @@ class EmulatedEposPort:
     def handle(self, data: bytes, now: float) -> bytes:
         """Feed bytes from the host; return every byte the drive sends back, at once."""
         out = bytearray(self._device.receive_data(data, now))
-        self._serve(out.extend, lambda: now, lambda: now)
+        self._serve(out, lambda _delay_s: now, lambda: now)
         return bytes(out)
 
     def start(self) -> None:
@@ -419,11 +413,17 @@ class EmulatedEposPort:
 
     def _run(self) -> None:
         line, clock = self._line, self._clock
-        byte_s = BITS_PER_BYTE / line.baud
+        out = bytearray()
+        start_s = 0.0  # the earliest start on the wire of what ``out`` holds
 
-        def respond_time() -> float:
-            line.wait_s(self.latency_s)
-            return time.monotonic()
+        def respond_time(delay_s: float) -> float:
+            """A slower drive sends what it has acked so far, then takes ``delay_s``."""
+            nonlocal start_s
+            if delay_s > 0.0 and not clock.simulated:
+                line.write(bytes(out), start_s)
+                out.clear()
+                start_s = time.monotonic() + delay_s
+            return max(start_s, time.monotonic())
 
         # The handshake and its frame timeout (0x2005) run on real time: they are about the
         # wire, and a simulated clock stands still while the host waits for an answer. The
@@ -431,23 +431,23 @@ class EmulatedEposPort:
         try:
             while not self._stop.is_set():
                 data = line.read(_POLL_S)
-                if data:
-                    line.wait_s(len(data) * byte_s)  # the last byte's arrival on a real wire
-                out = self._device.receive_data(data, time.monotonic())
+                start_s = line.arrived_s if data else time.monotonic()
+                out += self._device.receive_data(data, max(start_s, time.monotonic()))
+                self._serve(out, respond_time, clock.now)
                 if out:
-                    line.write(out)
-                self._serve(line.write, respond_time, clock.now)
+                    line.write(bytes(out), start_s)
+                    out.clear()
         except OSError as exc:  # the line went away under us
             self.error = exc
 
     def _serve(
         self,
-        write: Callable[[bytes], None],
-        respond_time: Callable[[], float],
+        out: bytearray,
+        respond_time: Callable[[float], float],
         drive_time: Callable[[], float],
     ) -> None:
-        """Execute the requests the handshake delivered (at ``drive_time``), sending each
-        response (at ``respond_time``, the handshake's clock)."""
+        """Execute the requests the handshake delivered (at ``drive_time``), adding each
+        response to ``out``; ``respond_time(delay_s)`` gives the handshake's clock at it."""
         device = self._device
         while events := device.events():
             for event in events:
@@ -455,24 +455,28 @@ class EmulatedEposPort:
                     continue
                 request = event.request
                 if request.expects_response:
-                    wire_now = respond_time()
-                    write(device.send(self._execute(request, drive_time()), wire_now))
+                    response, delay_s = self._execute(request, drive_time())
+                    out += device.send(response, respond_time(delay_s))
                 elif isinstance(request, SendNMTService):
                     for drive in self._nmt_targets(request.node_id):
                         drive.nmt(request.command)
         device.frame_timeout_s = self._own.frame_timeout_s
 
-    def _execute(self, request: ReadObject | WriteObject | RawRequest, now: float) -> Response:
+    def _execute(
+        self, request: ReadObject | WriteObject | RawRequest, now: float
+    ) -> tuple[Response, float]:
+        """The response, and the time its drive takes to answer (the gateway's, if none)."""
         if isinstance(request, RawRequest):
-            return epos.RawResponse(AbortCode.ILLEGAL_COMMAND)
+            return epos.RawResponse(AbortCode.ILLEGAL_COMMAND), self._own.respond_s
         drive = self._own if request.node_id == 0 else self._drives.get(request.node_id)
-        if isinstance(request, ReadObject):
-            if drive is None:
-                return ReadObjectResponse(AbortCode.WRONG_NODE_ID)
-            return drive.read_object(request.index, request.subindex, now)
         if drive is None:
-            return WriteObjectResponse(AbortCode.WRONG_NODE_ID)
-        return drive.write_object(request.index, request.subindex, request.data, now)
+            missing = ReadObjectResponse if isinstance(request, ReadObject) else WriteObjectResponse
+            return missing(AbortCode.WRONG_NODE_ID), self._own.respond_s
+        if isinstance(request, ReadObject):
+            return drive.read_object(request.index, request.subindex, now), drive.respond_s
+        return drive.write_object(request.index, request.subindex, request.data, now), (
+            drive.respond_s
+        )
 
     def _nmt_targets(self, node_id: int) -> list[EposDrive]:
         if node_id == 0:

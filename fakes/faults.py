@@ -20,6 +20,16 @@ Line faults (any role; on the serial line, both directions unless said):
                   reads and writes fail (pyserial raises SerialException)
                   and the port path disappears
 
+Device settings:
+
+    respond=DUR   the device takes DUR longer to answer each request, as a
+                  slower firmware would: a drive between its end-ack and
+                  its response frame (behind a gateway, the drive
+                  addressed), the IMU before its reply to a command (its
+                  stream is not delayed); real-time clock only. Without
+                  it the emulated devices answer as fast as they can. The
+                  line's latency, by contrast, delays every byte.
+
 Device events:
 
     overcurrent   (left, right, drives) the drive trips into its
@@ -33,7 +43,8 @@ lines. A key given again overrides the earlier value, within one spec or
 across specs for the same role; stalls accumulate.
 
 Examples: imu:corrupt=1e-3, left:fault=overcurrent@5s, imu:silent@10s,
-right:drop=0.01,latency=2ms, imu:stall=3s+0.5s, drives:disconnect=20.
+right:drop=0.01,latency=2ms, imu:stall=3s+0.5s, drives:disconnect=20,
+left:respond=2ms.
 """
 
 from __future__ import annotations
@@ -47,6 +58,7 @@ ROLES = ("imu", "left", "right", "drives")
 DRIVE_ROLES = ("left", "right", "drives")
 _EVENTS = {"overcurrent": ("overcurrent_at_s", DRIVE_ROLES), "silent": ("silent_at_s", ("imu",))}
 _LINE_KEYS = ("corrupt", "drop", "latency", "stall", "disconnect", "hangup")
+_DEVICE_KEYS = ("respond",)
 
 
 @dataclass(frozen=True)
@@ -74,6 +86,7 @@ class DeviceFaults:
 
     overcurrent_at_s: float | None = None  # drives: trip into the over-current fault
     silent_at_s: float | None = None  # IMU: stop answering
+    respond_s: float = 0.0  # extra time taken to answer each request (real-time clock only)
 
 
 _Faults = TypeVar("_Faults", LineFaults, DeviceFaults)
@@ -172,7 +185,9 @@ def _parse_item(role: str, item: str) -> _Setting:
         return "line", "stalls", (_duration(key, start), _duration(key, length))
     if key in ("disconnect", "hangup"):
         return "line", f"{key}_at_s", _duration(key, value)
-    known = ", ".join((*_LINE_KEYS, *_EVENTS, "fault"))
+    if key == "respond":
+        return "device", "respond_s", _duration(key, value)
+    known = ", ".join((*_LINE_KEYS, *_DEVICE_KEYS, *_EVENTS, "fault"))
     raise ValueError(f"unknown key {key!r} (one of {known})")
 
 

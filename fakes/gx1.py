@@ -117,7 +117,6 @@ class EmulatedGx1:
         noise: bool | Gx1Noise = True,
         eeprom: Mapping[int, int] | None = None,
         temperature_C: float = 25.0,
-        latency_s: float = 0.001,
         bias_capture_s: float = 3.0,
         ack_stop: bool = False,
         firmware_number: int = FIRMWARE_NUMBER,
@@ -153,7 +152,7 @@ class EmulatedGx1:
             bias_rng.gauss(0.0, bias_std),
         )
         self._temperature_C = temperature_C
-        self._latency_s = latency_s
+        self._respond_s = self._faults.respond_s
         self._bias_capture_s = bias_capture_s
         self._ack_stop = ack_stop
         self._firmware = firmware_number
@@ -236,10 +235,9 @@ class EmulatedGx1:
                     timeout_s = min(_MAX_WAIT_S, max(0.0, self.next_due_s() - self._now()))
                 data = line.read(timeout_s)
                 if data and not self._stop.is_set():
-                    line.wait_s(self._latency_s)
                     out = self.handle(data, self._now())
-                    if out:
-                        line.write(out)
+                    if out:  # once the command has arrived, and a slow device has thought
+                        line.write(out, line.arrived_s + self._respond_s)
         except Exception as exc:  # a broken line ends the device; the owner reads .error
             self.error = exc
             self._running = False

@@ -4,14 +4,19 @@ The host opens ``slave_path`` with pyserial exactly as it would open a USB adapt
 delivers bytes instantly, so bytes to the host are paced at the line rate (10 bits per byte,
 8N1), in chunks of about a millisecond of wire time, each released only once its last byte
 would have left a real UART: the host never sees them faster than the wire allows. Timing bugs
-then show against the fakes, not first on the hardware.
+then show against the fakes, not first on the hardware. The device's own thread sleeps until
+each chunk is due and hands it to the host itself (one timed wake-up, no hand-over between
+threads), so a fast device answers within a scheduler wake-up of the wire time. Bytes from the
+host reach the pty at once; ``arrived_s`` says when the last ones read would have arrived on
+a real wire, and a device answers them with ``write(reply, start_s=line.arrived_s)``.
 
 Faults (``fakes.faults.LineFaults``) are applied here, with a seeded RNG, at times measured on
 the injected clock from ``epoch_s`` (the robot's start):
 
 - corruption and drop act per byte on both directions;
-- latency delays bytes to the host without lowering the throughput (real-time clock only: a
-  simulated clock has no real time to wait, like ``wait_s``);
+- latency delays bytes to the host without lowering the throughput (a transmitter thread
+  then holds them in flight; real-time clock only: a simulated clock has no real time to
+  wait, like ``wait_s``);
 - during a stall and after a disconnect every byte either way is lost (the device's writes
   still take their wire time), so the host sees silence on a port that stays open;
 - a hang-up releases the pty: the host's next read raises ``serial.SerialException`` ("device
@@ -98,11 +103,10 @@ class Line:
         self._closed = False
         self._hung_up = False
         self._wire_free_s = 0.0  # monotonic time at which the transmitter is next idle
+        self.arrived_s = 0.0  # when the bytes last read would have arrived on a real wire
         self._pending: collections.deque[tuple[float, bytes]] = collections.deque()
-        self._queued_chunks = 0  # chunks handed to the transmitter so far ...
-        self._sent_chunks = 0  # ... and delivered to the host
         self._tx_thread: threading.Thread | None = None
-        if pace:
+        if pace and self.faults.latency_s > 0.0:  # bytes stay in flight while the device runs
             self._tx_thread = threading.Thread(target=self._transmit, name="twip-line", daemon=True)
             self._tx_thread.start()
 
@@ -124,6 +128,8 @@ class Line:
             )
             if readable:
                 data = self._read_master()
+                if data:  # the host's UART sends the bytes from now on, one after another
+                    self.arrived_s = time.monotonic() + len(data) * self._byte_s
                 if data and self.faults.silenced(self._fault_time()):
                     self.dropped += len(data)
                     data = b""
@@ -133,9 +139,11 @@ class Line:
             if remaining <= 0.0:
                 return b""
 
-    def write(self, data: bytes) -> None:
-        """Send to the host. Paced, return once the bytes are through the wire: with the host
-        (or, with added latency, still in flight)."""
+    def write(self, data: bytes, start_s: float | None = None) -> None:
+        """Send to the host, its first byte starting on the wire no earlier than ``start_s``
+        (monotonic; a reply cannot start before its request has arrived, see ``arrived_s``).
+        Paced: returns once the bytes are through the wire, with the host (or, with added
+        latency, still in flight)."""
         if not data:
             return
         t_s = self._fault_time()
@@ -152,22 +160,27 @@ class Line:
         with self._lock:
             if self._closed or self._hung_up:
                 return
-            start_s = max(time.monotonic(), self._wire_free_s)
-            self._wire_free_s = wire_free_s = start_s + len(data) * self._byte_s
+            begin_s = max(time.monotonic(), self._wire_free_s, start_s or 0.0)
+            self._wire_free_s = wire_free_s = begin_s + len(data) * self._byte_s
             latency_s = self.faults.latency_s
+            chunks = []
             for first in range(0, len(data), self._chunk_bytes):
                 chunk = self._mangle(payload[first : first + self._chunk_bytes], self._tx_rng)
                 last = min(first + self._chunk_bytes, len(data))
-                self._pending.append((start_s + last * self._byte_s + latency_s, chunk))
-                self._queued_chunks += 1
-            target = self._queued_chunks
-            self._tx_ready.notify_all()
-            if latency_s == 0.0:  # done when the host has the last byte
-                self._tx_ready.wait_for(
-                    lambda: self._sent_chunks >= target or self._closed or self._hung_up
-                )
+                chunks.append((begin_s + last * self._byte_s + latency_s, chunk))
+            if self._tx_thread is not None:  # delayed: the transmitter delivers them later
+                self._pending.extend(chunks)
+                self._tx_ready.notify_all()
+        if self._tx_thread is not None:
+            self._closed_event.wait(max(0.0, wire_free_s - time.monotonic()))  # in flight
+            return
+        # Delivered from the writer's own thread: one timed wake-up per chunk, no hand-over.
+        for due_s, chunk in chunks:
+            delay_s = due_s - time.monotonic()
+            if delay_s > 0.0 and self._closed_event.wait(delay_s):
                 return
-        self._closed_event.wait(max(0.0, wire_free_s - time.monotonic()))  # still in flight
+            with self._lock:
+                self._deliver(chunk)
 
     def wait_s(self, seconds: float) -> None:
         """Device latency: a real sleep, or nothing on a simulated clock."""
@@ -275,5 +288,3 @@ class Line:
                     continue
                 self._pending.popleft()
                 self._deliver(chunk)
-                self._sent_chunks += 1
-                self._tx_ready.notify_all()

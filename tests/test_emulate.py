@@ -76,8 +76,11 @@ def test_faults_land_on_their_lines_and_devices():
         parse_fault("left:latency=1ms"),
         parse_fault("right:fault=overcurrent@1s"),
         parse_fault("imu:corrupt=1e-3"),
+        parse_fault("drives:respond=1ms"),
+        parse_fault("right:respond=3ms"),
     ]
     with EmulatedRobot(falling_step, clock, faults=faults) as robot:
+        assert (robot.left.respond_s, robot.right.respond_s) == (0.001, 0.003)
         assert robot.lines["imu"].faults == LineFaults(corrupt_p=1e-3)
         assert robot.lines["left"].faults == LineFaults(drop_p=0.5, latency_s=0.001)
         assert robot.lines["right"].faults == LineFaults(drop_p=0.5)

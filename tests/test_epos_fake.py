@@ -9,6 +9,7 @@ import pytest
 import serial
 
 from fakes.epos import EmulatedEposPort, EposDrive
+from fakes.faults import DeviceFaults
 from fakes.ports import Line
 from fakes.world import World
 from protocols import epos
@@ -29,10 +30,10 @@ def hold(state, tau_Nm, tau_push_Nm, dt_s):
 class Bench:
     """A real-time world with a left and a right drive, on two lines or one gateway line."""
 
-    def __init__(self, *, gateway: bool) -> None:
+    def __init__(self, *, gateway: bool, left_faults: DeviceFaults | None = None) -> None:
         self.clock = RealClock()
         self.world = World(hold, self.clock, (0.0, 0.0, 0.0, 0.0))
-        self.left = EposDrive(self.world, self.clock, node_id=1, polarity=1)
+        self.left = EposDrive(self.world, self.clock, node_id=1, polarity=1, faults=left_faults)
         self.right = EposDrive(self.world, self.clock, node_id=2, polarity=-1)
         self.world.add_actuator(self.left)
         self.world.add_actuator(self.right)
@@ -59,8 +60,8 @@ class Bench:
 def bench():
     made = []
 
-    def make(*, gateway: bool = False) -> Bench:
-        made.append(Bench(gateway=gateway))
+    def make(*, gateway: bool = False, left_faults: DeviceFaults | None = None) -> Bench:
+        made.append(Bench(gateway=gateway, left_faults=left_faults))
         return made[-1]
 
     yield make
@@ -242,6 +243,43 @@ def test_gateway_serves_both_nodes(bench):
     assert b.world.snapshot().tau_Nm == pytest.approx(-300 * WHEEL_NM_PER_MA, rel=1e-6)
     absent = transact(host, epos.STATUSWORD.read(3))
     assert absent.error_code == epos.AbortCode.WRONG_NODE_ID
+
+
+RESPOND_S = 0.2  # a slow firmware, far beyond any scheduling noise
+
+
+def time_to_response(host: serial.Serial, request) -> float:
+    """Seconds from the end of the request's frame written to its response opcode read;
+    the acks must come first, and the response must be the request's."""
+    frame = request.encode()
+    host.write(frame[:1])
+    assert host.read(1) == b"O"
+    host.write(frame[1:])
+    written_s = time.monotonic()
+    assert host.read(1) == b"O"  # the end-ack is not held back
+    assert host.read(1) == b"\x00"
+    elapsed_s = time.monotonic() - written_s
+    host.write(b"O")
+    len_m1 = host.read(1)
+    rest = host.read(2 * len_m1[0] + 4)
+    host.write(b"O")
+    assert request.decode_response(epos.parse_frame(b"\x00" + len_m1 + rest)).ok
+    return elapsed_s
+
+
+def test_a_slow_drive_holds_each_response_for_its_respond_time(bench):
+    b = bench(left_faults=DeviceFaults(respond_s=RESPOND_S))
+    left, right = b.hosts
+    assert time_to_response(left, epos.STATUSWORD.read(0)) >= RESPOND_S
+    assert time_to_response(left, epos.CURRENT_SETTING.write(0, 0)) >= RESPOND_S
+    assert time_to_response(right, epos.STATUSWORD.read(0)) < RESPOND_S / 2
+    assert transact(left, epos.STATUSWORD.read(0), timeout_s=1.0).ok
+
+
+def test_behind_a_gateway_only_the_slow_node_answers_late(bench):
+    host = bench(gateway=True, left_faults=DeviceFaults(respond_s=RESPOND_S)).hosts[0]
+    assert time_to_response(host, epos.STATUSWORD.read(1)) >= RESPOND_S
+    assert time_to_response(host, epos.STATUSWORD.read(2)) < RESPOND_S / 2
 
 
 def test_stop_joins_and_the_line_goes_quiet(bench):

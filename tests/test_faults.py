@@ -2,6 +2,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from fakes import faults
 from fakes.faults import DeviceFaults, FaultSpec, LineFaults, overlay, parse_fault, parse_faults
 
 
@@ -19,6 +20,15 @@ from fakes.faults import DeviceFaults, FaultSpec, LineFaults, overlay, parse_fau
         ("imu:latency=5ms", FaultSpec("imu", line=LineFaults(latency_s=0.005))),
         ("left:disconnect=20", FaultSpec("left", line=LineFaults(disconnect_at_s=20.0))),
         ("left:hangup=1.5s", FaultSpec("left", line=LineFaults(hangup_at_s=1.5))),
+        ("left:respond=2ms", FaultSpec("left", device=DeviceFaults(respond_s=0.002))),
+        ("drives:respond=0.5", FaultSpec("drives", device=DeviceFaults(respond_s=0.5))),
+        ("imu:respond=3ms", FaultSpec("imu", device=DeviceFaults(respond_s=0.003))),
+        (
+            "right:latency=1ms,respond=4ms",
+            FaultSpec(
+                "right", line=LineFaults(latency_s=0.001), device=DeviceFaults(respond_s=4e-3)
+            ),
+        ),
         (
             " Right : drop=0.01 , latency=2ms, stall=1+100ms ,stall=4s+1s",
             FaultSpec(
@@ -43,6 +53,10 @@ def test_valid_specs(text, expected):
         ("imu:drop=nan", "'nan'"),
         ("imu:latency=-2ms", "'-2ms'"),
         ("imu:latency=5min", "'5min'"),
+        ("left:respond=-1ms", "'-1ms'"),
+        ("left:respond=soon", "'soon'"),
+        ("left:respond=inf", "respond"),
+        ("left:respond@2s", "'respond'"),
         ("imu:stall=3s", "stall=T+DURATION"),
         ("imu:stall=3s+", "stall"),
         ("imu:jitter=1", "'jitter'"),
@@ -129,3 +143,10 @@ def test_overlay_puts_the_particular_over_the_general():
     assert overlay(DeviceFaults(overcurrent_at_s=3.0), DeviceFaults()) == DeviceFaults(
         overcurrent_at_s=3.0
     )
+
+
+def test_the_grammar_lists_the_response_delay_apart_from_the_line_latency():
+    grammar = faults.__doc__
+    assert "respond=DUR" in grammar
+    assert "latency=DUR" in grammar
+    assert "left:respond=2ms" in grammar

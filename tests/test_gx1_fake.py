@@ -152,6 +152,36 @@ def test_silent_fault_stops_all_output(imu_port):
     assert ask(host, hx("0E"), 11) == b""
 
 
+def test_a_slow_imu_holds_each_reply_for_its_respond_time(imu_port):
+    respond_s = 0.2
+    _imu, host = imu_port(faults=DeviceFaults(respond_s=respond_s), noise=False)
+    for command, length in ((hx("0E"), 11), (hx("31"), 23)):
+        start_s = time.monotonic()
+        reply = ask(host, command, length)
+        assert time.monotonic() - start_s >= respond_s
+        assert reply[0] == command[0] and gx1.frame_is_valid(reply)
+
+
+def test_respond_time_waits_no_simulated_time():
+    """On a simulated clock a reply comes at once: far sooner than the 5 s asked."""
+    clock = SimClock()
+    line = Line(baud=BAUD, clock=clock, pace=False)
+    imu = EmulatedGx1(
+        line,
+        World(hold, clock, (0.0, 0.0, 0.0, 0.0)),
+        clock,
+        noise=False,
+        faults=DeviceFaults(respond_s=5.0),
+    )
+    with serial.Serial(line.slave_path, BAUD, timeout=2.0) as host:
+        imu.start()
+        try:
+            assert gx1.frame_is_valid(ask(host, hx("0E"), 11))
+        finally:
+            imu.stop()
+            line.close()
+
+
 def run_simulated(noise: bool) -> list[gx1.Reply]:
     """A scripted session on a simulated clock; the host waits for each answer (lockstep)."""
     clock = SimClock()

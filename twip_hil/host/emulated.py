@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import gc
 import math
 import multiprocessing
 import signal
@@ -199,6 +200,7 @@ def serve(
     robot = build(options, TwipParams(), RealClock(), baud_imu=baud_imu, baud_drives=baud_drives)
     serve_promptly()
     with robot:
+        gc.freeze()  # a full collection walks only what is made from now on: no 10 ms pause
         on_ready(robot.ports)
         end_s = math.inf if duration_s is None else time.monotonic() + duration_s
         while robot.error is None and not stop.wait(min(0.2, end_s - time.monotonic())):
