@@ -419,10 +419,11 @@ class EmulatedEposPort:
         def respond_time(delay_s: float) -> float:
             """A slower drive sends what it has acked so far, then takes ``delay_s``."""
             nonlocal start_s
-            if delay_s > 0.0 and not clock.simulated:
+            if delay_s > 0.0:
                 line.write(bytes(out), start_s)
                 out.clear()
-                start_s = time.monotonic() + delay_s
+                line.wait_s(delay_s)
+                start_s = time.monotonic()
             return max(start_s, time.monotonic())
 
         # The handshake and its frame timeout (0x2005) run on real time: they are about the

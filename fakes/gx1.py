@@ -237,7 +237,8 @@ class EmulatedGx1:
                 if data and not self._stop.is_set():
                     out = self.handle(data, self._now())
                     if out:  # once the command has arrived, and a slow device has thought
-                        line.write(out, line.arrived_s + self._respond_s)
+                        line.wait_s(self._respond_s)
+                        line.write(out, line.arrived_s)
         except Exception as exc:  # a broken line ends the device; the owner reads .error
             self.error = exc
             self._running = False
