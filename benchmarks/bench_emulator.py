@@ -193,16 +193,17 @@ def periods(starts_s: list[float]) -> list[float]:
 
 
 def quantiles_us(values_s: list[float]) -> tuple[float, float, float]:
+    """p50, p99 and max in whole us (so that a rounding error prints as 0, not -0)."""
     ordered = sorted(values_s)
-    p = ordered[min(len(ordered) - 1, int(0.99 * len(ordered)))]
-    return 1e6 * statistics.median(ordered), 1e6 * p, 1e6 * ordered[-1]
+    p99 = ordered[min(len(ordered) - 1, int(0.99 * len(ordered)))]
+    return tuple(round(1e6 * v) for v in (statistics.median(ordered), p99, ordered[-1]))
 
 
 def print_row(name: str, values_s: list[float], floor_p50_us: float) -> None:
     p50, p99, top = quantiles_us(values_s)
     over = sum(v > OUTLIER_S for v in values_s)
     print(
-        f"{name:>17} {len(values_s):8d} {p50:9.0f} {p99:9.0f} {top:9.0f} {over:8d}"
+        f"{name:>22} {len(values_s):8d} {p50:9.0f} {p99:9.0f} {top:9.0f} {over:8d}"
         f" {p50 / floor_p50_us if floor_p50_us > 0 else float('nan'):12.1f}"
     )
 
@@ -226,16 +227,13 @@ def turn_run(seconds: float, faults: list[str], floor_p50_us: float) -> None:
         stop(proc)
     print(f"-- device turns, both drives at 115200 and the IMU at 38400 at once, {seconds:g} s")
     print(
-        f"{'turn':>17} {'count':>8} {'p50 us':>9} {'p99 us':>9} {'max us':>9} "
+        f"{'turn':>22} {'count':>8} {'p50 us':>9} {'p99 us':>9} {'max us':>9} "
         f"{'> 5 ms':>8} {'p50 / floor':>12}"
     )
-    merged: dict[str, list[float]] = {}
-    for c in clients:
+    for role, c in zip(("left", "right", "imu"), clients, strict=True):
         for kind, values in c.turns_s.items():
-            merged.setdefault(kind, []).extend(values)
-    for kind, values in merged.items():
-        print_row(kind, values, floor_p50_us)
-    turns = [v for kind, vs in merged.items() if kind != EXECUTION for v in vs]
+            print_row(f"{role} {kind}" if role != "imu" else kind, values, floor_p50_us)
+    turns = [v for c in clients for kind, vs in c.turns_s.items() if kind != EXECUTION for v in vs]
     print_row("all turns", turns, floor_p50_us)
     wire_ms = 1e3 * TRANSACTION_BYTES * BITS_PER_BYTE / 115200
     rtts = [*periods(starts_s["left"]), *periods(starts_s["right"])]
