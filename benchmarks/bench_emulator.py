@@ -14,9 +14,9 @@ to the start of its response opcode, the drive's own time (0 when both come in o
 One thread serves both drive lines at 115200 (ReadObject of 0x606C and WriteObject of 0x2030
 in turn, with the documented handshake) and polls the IMU (0x31, at its 38400) at the same
 time, as the control loop loads the emulator. Then, on a new emulator with its drives at
-38400, one line does ReadObject after ReadObject: the round trip beside the wire time of its
-24 bytes. The noise floor is a bare 1 ms sleep loop of this process, measured first with the
-emulator's timer slack.
+38400, one line does ReadObject after ReadObject: the round trip (this client's own three
+turns included) beside the wire time of its 24 bytes. The noise floor is a bare 1 ms sleep
+loop of this process, measured first with the emulator's timer slack.
 
     python -m benchmarks emulator                        # 10 s of turns
     python -m benchmarks.bench_emulator --seconds 60     # a 60 s run
@@ -192,11 +192,11 @@ def periods(starts_s: list[float]) -> list[float]:
     return [b - a for a, b in itertools.pairwise(starts_s)]
 
 
-def quantiles_us(values_s: list[float]) -> tuple[float, float, float]:
+def quantiles_us(values_s: list[float]) -> tuple[int, int, int]:
     """p50, p99 and max in whole us (so that a rounding error prints as 0, not -0)."""
     ordered = sorted(values_s)
     p99 = ordered[min(len(ordered) - 1, int(0.99 * len(ordered)))]
-    return tuple(round(1e6 * v) for v in (statistics.median(ordered), p99, ordered[-1]))
+    return round(1e6 * statistics.median(ordered)), round(1e6 * p99), round(1e6 * ordered[-1])
 
 
 def print_row(name: str, values_s: list[float], floor_p50_us: float) -> None:
@@ -260,7 +260,7 @@ def round_trip_run(seconds: float) -> None:
     print(
         f"p50 {p50:.2f} ms, p99 {p99:.2f} ms, max {top:.2f} ms over {wire_ms:.2f} ms of wire "
         f"time (p50 x{p50 / wire_ms:.2f}); {sum(r > 2 * wire_ms / 1e3 for r in reads)} reads "
-        f"over twice the wire time"
+        f"over twice the wire time, {sum(r > 0.05 for r in reads)} over 50 ms"
     )
 
 
