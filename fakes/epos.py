@@ -474,10 +474,10 @@ class EmulatedEposPort:
             missing = ReadObjectResponse if isinstance(request, ReadObject) else WriteObjectResponse
             return missing(AbortCode.WRONG_NODE_ID), self._own.respond_s
         if isinstance(request, ReadObject):
-            return drive.read_object(request.index, request.subindex, now), drive.respond_s
-        return drive.write_object(request.index, request.subindex, request.data, now), (
-            drive.respond_s
-        )
+            response = drive.read_object(request.index, request.subindex, now)
+        else:
+            response = drive.write_object(request.index, request.subindex, request.data, now)
+        return response, drive.respond_s
 
     def _nmt_targets(self, node_id: int) -> list[EposDrive]:
         if node_id == 0:
