@@ -162,6 +162,7 @@ def _serve_child(
         return
     serve_promptly()
     with robot:
+        gc.freeze()  # the heap forked from the host too: a full collection would walk it all
         conn.send(robot.ports)
         while True:
             try:
