@@ -20,7 +20,7 @@ from mcap.reader import make_reader
 from twip_hil.clock import RealClock, SimClock
 from twip_hil.record.logread import LogError, read_log
 from twip_hil.record.messages import event_category
-from twip_hil.record.recorder import RUN_METADATA, Recorder
+from twip_hil.record.recorder import RUN_METADATA, LogPathError, Recorder
 from twip_hil.record.schemas import SCHEMAS
 
 TESTS = Path(__file__).parent
@@ -337,7 +337,7 @@ def test_an_exception_in_the_block_still_finishes_the_log(tmp_path):
 
 def test_an_unfinished_log_is_never_overwritten(tmp_path):
     rec = Recorder(tmp_path / "x.mcap", SimClock(), {})
-    with pytest.raises(FileExistsError, match="recover"):
+    with pytest.raises(LogPathError, match="recover"):
         Recorder(tmp_path / "x.mcap", SimClock(), {})
     rec.close()
 
@@ -483,3 +483,75 @@ def test_the_typescript_reference_reader_reads_the_log(tmp_path, tmp_path_factor
     salvaged = read_log(cut)
     streamed = _read_with_typescript(js_dir, cut, "--stream")
     assert streamed["counts"] == salvaged.counts and not streamed["done"]
+
+
+FULL_DISK_WRITER = textwrap.dedent(
+    """
+    import resource, signal, sys
+    from twip_hil.clock import SimClock
+    from twip_hil.record.recorder import LogWriteError, Recorder
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit fails with EFBIG
+    resource.setrlimit(resource.RLIMIT_FSIZE, (20_000, 20_000))
+    clock = SimClock()
+    rec = Recorder(sys.argv[1], clock, {"rate_hz": "100"})
+    try:
+        for k in range(100_000):
+            clock.sleep_until(k * 0.01)
+            rec.write("/loop", {"cycle": k, "period_us": 1e4, "compute_us": 1.0 * k,
+                                "io_us": 1.0, "overrun": False, "missed": 0})
+    except LogWriteError as error:
+        print("raised", k, error)
+    rec.write("/events", {"message": "after"})  # dropped, counted, never raises
+    print("closed", rec.close())
+    print("failure", rec.failure)
+    """
+)
+
+
+def test_a_full_disk_keeps_what_was_flushed_and_says_what_was_lost(tmp_path):
+    path = tmp_path / "full.mcap"
+    out = subprocess.run(
+        [sys.executable, "-c", FULL_DISK_WRITER, str(path)],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert out.returncode == 0 and out.stderr == "", out.stderr
+    raised, closed, failure = out.stdout.splitlines()
+    written = int(raised.split()[1])
+    assert "File too large" in raised and "keeps at least the run up to t = " in raised
+    assert closed == f"closed {path}.active" and not path.exists()
+    kept_s = float(failure.split("t = ")[1].split()[0])
+    lost = int(failure.split("at most ")[1].split()[0])
+    log = read_log(Path(f"{path}.active"))
+    # every message is in the file or counted as lost: the failed write, the one after too
+    assert log.counts["/loop"] <= written + 1 <= log.counts["/loop"] + lost - 1
+    assert kept_s <= log.span_s <= kept_s + 1.01
+
+
+def test_a_log_directory_removed_mid_run_is_a_failure_not_a_traceback(tmp_path):
+    directory = tmp_path / "logs"
+    rec = Recorder(directory / "x.mcap", SimClock(), {})
+    rec.write("/loop", MESSAGES["/loop"])
+    shutil.rmtree(directory)
+    rec.close()
+    assert "could not be finished" in rec.failure and "removed" in rec.failure
+
+
+@pytest.mark.parametrize(
+    ("make", "needle"),
+    [
+        (lambda d: (d / "file").write_text("x") and d / "file" / "x.mcap", "is not a directory"),
+        (lambda d: (d / "f").write_text("x") and d / "f" / "sub" / "x.mcap", "Not a directory"),
+        (lambda d: Path("/proc/x.mcap"), "cannot create the log /proc/x.mcap.active"),
+        (lambda d: (d / "x.mcap").write_text("x") and d / "x.mcap", "exists: give another"),
+    ],
+)
+def test_a_log_that_cannot_be_created_is_one_line(tmp_path, make, needle):
+    with pytest.raises(LogPathError, match=needle):
+        Recorder(make(tmp_path), SimClock(), {})
+
+
+def test_default_log_names_never_collide(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    recorders = [Recorder(None, SimClock(), {}) for _ in range(3)]
+    paths = [rec.close() for rec in recorders]
+    assert len(set(paths)) == 3 and all(p.exists() and p.parent.name == "logs" for p in paths)

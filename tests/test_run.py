@@ -201,7 +201,7 @@ def test_a_tilt_beyond_the_limit_is_a_fault(tmp_path: Path):
         (("--port", "gps=/dev/null"), "bad --port"),
         (("--port", "imu=/dev/ttyS99"), "ports missing for left, right"),
         (("--clock", "wall"), "bad --clock"),
-        (("--rate", "0"), "rate_hz must be positive"),
+        (("--rate", "0"), "command line: [loop] rate_hz must be within 1..1000 Hz"),
         (("--fault", "imu:explode=1"), "explode"),
         (
             (

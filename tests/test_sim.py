@@ -146,7 +146,8 @@ def test_parse_push(text, push):
         ("5:ten:0.2", "must be numbers"),
         ("-1:2:0.2", "start must be a time"),
         ("1:2:0", "duration must be positive"),
-        ("1:nan:0.2", "torque must be a finite"),
+        ("1:nan:0.2", "torque must be within"),
+        ("1:1e300:0.2", "torque must be within"),
         ("", "expected T:TORQUE:DURATION"),
     ],
 )
@@ -159,6 +160,9 @@ def test_parse_push_rejects_garbage(text, message):
     ("change", "message"),
     [
         ({"rate_hz": 0.0}, "rate must be"),
+        ({"rate_hz": 1e9}, "rate must be within 1..10000 Hz"),
+        ({"duration_s": 1e9}, "duration must be positive, at most 3600 s"),
+        ({"theta0_deg": math.nan}, "theta0 must lie within"),
         ({"duration_s": -1.0}, "duration must be"),
         ({"duration_s": 0.001}, "shorter than one control period"),
         ({"theta0_deg": 120.0}, "theta0 must lie within"),

@@ -94,8 +94,7 @@ def sim(
     """Simulate the robot under the controller on simulated time (no serial devices)."""
     from twip_hil import sim as simulation
     from twip_hil.plot import PlotUnavailable, check_dpi, check_target, parse_size
-    from twip_hil.record.recorder import default_log_path
-    from twip_hil.record.summary import report
+    from twip_hil.record.recorder import LogWriteError
 
     try:
         config = simulation.config_for(
@@ -110,22 +109,33 @@ def sim(
         size_in, dpi = parse_size(size), check_dpi(dpi)
         if plot is not None:
             check_target(plot)
+        trace, log_path = simulation.run_sim(config, log, command_line=_command_line())
     except (ValueError, PlotUnavailable) as exc:
         raise _fail("sim", str(exc), 2) from None
-    log_path = log if log is not None else default_log_path()
-    if log_path.exists():
-        raise _fail("sim", f"{log_path} exists: give another --log", 2)
-    try:
-        trace, log_path = simulation.run_sim(config, log_path, command_line=_command_line())
-    except OSError as exc:
-        raise _fail("sim", f"cannot write the log: {exc}", 2) from None
-    typer.echo(report(log_path, as_json=json_out))
+    except LogWriteError as exc:
+        raise _fail("sim", str(exc), 1) from None
+    summary, _, unreadable = _summary(log_path, json_out)
+    if summary:
+        typer.echo(summary)
     if plot is not None:
         simulation.plot_trace(trace, config, plot, dpi=dpi, size_in=size_in)
         if not json_out:
             typer.echo(f"plot -> {plot}")
-    if trace.fault is not None:
-        raise _fail("sim", f"fault at t = {trace.fault_t_s:.2f} s: {trace.fault}", 1)
+    if trace.fault is not None or unreadable:
+        fault = f"fault at t = {trace.fault_t_s:.2f} s: {trace.fault}" if trace.fault else ""
+        raise _fail("sim", "; ".join(filter(None, (fault, unreadable))), 1)
+
+
+def _summary(log_path: Path, as_json: bool) -> tuple[str, str | None, str | None]:
+    """The summary ``run`` and ``sim`` print from their log and its rate warning, or why the
+    log gives none."""
+    from twip_hil.record.logread import LogError
+    from twip_hil.record.summary import report_and_warning
+
+    try:
+        return *report_and_warning(log_path, as_json=as_json), None
+    except LogError as exc:
+        return "", None, f"no summary: {exc}"
 
 
 RUN_HELP = """Run the controller against the robot's serial ports, or the emulated robot.
@@ -209,8 +219,6 @@ def run(
     from twip_hil.host import config as configuration
     from twip_hil.host import run as running
     from twip_hil.host.emulated import EmulatedOptions
-    from twip_hil.record.recorder import default_log_path
-    from twip_hil.record.summary import report_and_warning
 
     overrides = _port_overrides(port or [])
     if rate is not None:
@@ -237,14 +245,11 @@ def run(
     if not cfg.emulated and any(emulated_only.values()):
         used = ", ".join(k for k, v in emulated_only.items() if v)
         raise _fail("run", f"{used}: only for the emulated robot (no --port)", 2)
-    log_path = log if log is not None else default_log_path()
-    if log_path.exists():
-        raise _fail("run", f"{log_path} exists: give another --log", 2)
     view = _live_view("run", live)
     try:
         result = running.run(
             cfg,
-            log_path,
+            log,
             command_line=_command_line(),
             clock=clock,
             dry_run=dry_run,
@@ -257,12 +262,13 @@ def run(
     finally:
         if view is not None:
             view.close()
-    text, rate_warning = report_and_warning(result.log_path, as_json=json_out)
-    typer.echo(text)
+    summary, rate_warning, unreadable = _summary(result.log_path, json_out)
+    if summary:
+        typer.echo(summary)
     if rate_warning is not None:
         typer.echo(f"twip-hil run: warning: {rate_warning}", err=True)
-    if result.reason is not None:
-        raise _fail("run", result.reason, 1)
+    if result.reason is not None or unreadable:
+        raise _fail("run", "; ".join(filter(None, (result.reason, unreadable))), 1)
 
 
 def _live_view(command: str, address: str | None):
@@ -329,6 +335,8 @@ def _port_overrides(items: list[str]) -> dict[str, dict]:
                 2,
             )
         section, key = keys[role]
+        if key in overrides[section]:
+            raise _fail("run", f"--port {role}= given twice: one device per role", 2)
         overrides[section][key] = device
     return overrides
 

@@ -21,7 +21,15 @@ class PlotUnavailable(RuntimeError):
 
 def check_target(path: Path | str) -> None:
     """Fail before a run, not after it: PlotUnavailable (saying how to install matplotlib)
-    without matplotlib, ValueError for a file type it cannot write."""
+    without matplotlib, ValueError for a file type it cannot write or a directory that is
+    missing or not writable."""
+    import os
+
+    directory = Path(path).parent
+    if not directory.is_dir():
+        raise ValueError(f"cannot plot to {str(path)!r}: no directory {str(directory)!r}")
+    if not os.access(directory, os.W_OK):
+        raise ValueError(f"cannot plot to {str(path)!r}: {str(directory)!r} is not writable")
     _, canvas = _agg()
     suffix = Path(path).suffix.lstrip(".").lower()
     supported = canvas.get_supported_filetypes()

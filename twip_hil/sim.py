@@ -19,9 +19,13 @@ from typing import Any
 from twip_hil.clock import SimClock
 from twip_hil.control.controller import CONTROLLERS, Controller, HInfWeights, make_controller
 from twip_hil.control.model import State, TwipParams, control_steps, rk4_step, saturate
-from twip_hil.host.config import LoopConfig
+from twip_hil.host.config import RANGES, LoopConfig
 from twip_hil.record.messages import control_message, loop_message, truth_message
 from twip_hil.record.recorder import Recorder
+
+RATE_RANGE_HZ = (1.0, 10_000.0)
+MAX_DURATION_S = 3600.0
+MAX_PUSH_NM = 1000.0
 
 FIG4_PUSH_NM = 10.3
 """The fig4 push: 0.2 s of 10.3 N m tips the robot, balancing at 100 Hz under the 8 N m limit,
@@ -40,8 +44,10 @@ class Push:
     def __post_init__(self) -> None:
         if not (math.isfinite(self.start_s) and self.start_s >= 0):
             raise ValueError(f"push start must be a time >= 0 s, got {self.start_s!r}")
-        if not math.isfinite(self.torque_Nm):
-            raise ValueError(f"push torque must be a finite number, got {self.torque_Nm!r}")
+        if not (math.isfinite(self.torque_Nm) and abs(self.torque_Nm) <= MAX_PUSH_NM):
+            raise ValueError(
+                f"push torque must be within +-{MAX_PUSH_NM:g} N m, got {self.torque_Nm!r}"
+            )
         if not (math.isfinite(self.duration_s) and self.duration_s > 0):
             raise ValueError(f"push duration must be positive, got {self.duration_s!r}")
 
@@ -78,11 +84,16 @@ class SimConfig:
     tilt_limit_deg: float = LoopConfig.tilt_limit_deg
 
     def __post_init__(self) -> None:
+        low_hz, high_hz = RATE_RANGE_HZ
         if not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
             raise ValueError(f"rate must be a positive number of Hz, got {self.rate_hz!r}")
-        if not (math.isfinite(self.duration_s) and self.duration_s > 0):
+        if not low_hz <= self.rate_hz <= high_hz:
             raise ValueError(
-                f"duration must be a positive number of seconds, got {self.duration_s!r}"
+                f"rate must be within {low_hz:g}..{high_hz:g} Hz, got {self.rate_hz!r}"
+            )
+        if not (math.isfinite(self.duration_s) and 0 < self.duration_s <= MAX_DURATION_S):
+            raise ValueError(
+                f"duration must be positive, at most {MAX_DURATION_S:g} s, got {self.duration_s!r}"
             )
         if round(self.duration_s * self.rate_hz) < 1:
             raise ValueError("duration is shorter than one control period")
@@ -90,8 +101,11 @@ class SimConfig:
             raise ValueError(
                 f"theta0 must lie within +-{self.tilt_limit_deg:g} degrees, got {self.theta0_deg!r}"
             )
-        if not math.isfinite(self.phi_dot_ref_rad_s):
-            raise ValueError(f"phi_dot_ref must be a finite number, got {self.phi_dot_ref_rad_s!r}")
+        phi_dot_ref = RANGES["loop"]["phi_dot_ref_rad_s"]
+        if not phi_dot_ref.contains(self.phi_dot_ref_rad_s):
+            raise ValueError(
+                f"phi_dot_ref must be {phi_dot_ref.describe()}, got {self.phi_dot_ref_rad_s!r}"
+            )
         if self.controller not in CONTROLLERS:
             raise ValueError(
                 f"unknown controller {self.controller!r}: choose one of {', '.join(CONTROLLERS)}"
@@ -266,13 +280,15 @@ def _record_cycle(
 
 def run_sim(
     config: SimConfig,
-    log_path: Path,
+    log_path: Path | None,
     *,
     params: TwipParams | None = None,
     weights: HInfWeights | None = None,
     command_line: str = "",
 ) -> tuple[Trace, Path]:
-    """Simulate ``config`` and record it to an MCAP log; returns the trace and the log's path."""
+    """Simulate ``config`` and record it to an MCAP log at ``log_path`` (None: a default
+    name); returns the trace and the log's path. LogPathError (a ValueError) when the log
+    cannot be created, LogWriteError when writing it fails."""
     params = params if params is not None else TwipParams()
     weights = weights if weights is not None else HInfWeights()
     controller = make_controller(config.controller, params, weights)

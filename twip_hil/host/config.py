@@ -20,10 +20,80 @@ from twip_hil.control.model import TwipParams
 
 EPOS_BAUDS = (9600, 14400, 19200, 38400, 57600, 115200)
 GX1_BAUDS = (9600, 19200, 38400, 57600, 115200)
+EPOS_PEAK_CURRENT_A = 10.0  # the EPOS 24/5's maximal output current
 
 
 class ConfigError(ValueError):
     """A configuration value that cannot be used; the message names where it came from."""
+
+
+@dataclass(frozen=True)
+class Range:
+    """The values a number may take: ``low <= x <= high`` (``low < x`` when not
+    ``low_inclusive``). Every number of the configuration has one, so no value can overflow
+    a timer, spin a loop forever or command the drives beyond what they deliver."""
+
+    low: float
+    high: float
+    unit: str = ""
+    low_inclusive: bool = True
+
+    def contains(self, value: float) -> bool:
+        above = value >= self.low if self.low_inclusive else value > self.low
+        return above and value <= self.high
+
+    def describe(self) -> str:
+        unit = f" {self.unit}" if self.unit else ""
+        if self.low == 0 and not self.low_inclusive:
+            return f"positive, at most {self.high:g}{unit}"
+        return f"within {self.low:g}..{self.high:g}{unit}"
+
+
+def _positive_up_to(high: float, unit: str = "") -> Range:
+    return Range(0.0, high, unit, low_inclusive=False)
+
+
+RANGES: dict[str, dict[str, Range]] = {
+    "loop": {
+        "rate_hz": Range(1.0, 1000.0, "Hz"),
+        "duration_s": _positive_up_to(1e6, "s"),
+        "phi_dot_ref_rad_s": Range(-50.0, 50.0, "rad/s"),
+        "tilt_limit_deg": _positive_up_to(180.0, "deg"),
+        "tilt_grace_s": Range(0.0, 60.0, "s"),
+        "stale_periods": _positive_up_to(1000.0, "periods"),
+    },
+    "imu": {
+        "offset_deg": Range(-180.0, 180.0, "deg"),
+        "timeout_s": _positive_up_to(60.0, "s"),
+    },
+    "drives": {
+        "left_node": Range(0, 127),
+        "right_node": Range(0, 127),
+        "retries": Range(0, 10),
+        "timeout_s": _positive_up_to(60.0, "s"),
+        "cycle_timeout_s": _positive_up_to(10.0, "s"),
+        "frame_timeout_ms": Range(1, 0xFFFF, "ms"),
+        "status_every": Range(1, 1000, "cycles"),
+    },
+    "params": {
+        "m": _positive_up_to(1000.0, "kg"),
+        "Mr": _positive_up_to(1000.0, "kg"),
+        "l": _positive_up_to(10.0, "m"),
+        "r": _positive_up_to(10.0, "m"),
+        "Ip": _positive_up_to(1000.0, "kg m^2"),
+        "Ir": _positive_up_to(1000.0, "kg m^2"),
+        "k": Range(0.0, 100.0, "N m s/rad"),
+        "g": _positive_up_to(100.0, "m/s^2"),
+        "kt_Nm_A": _positive_up_to(10.0, "N m/A"),
+        "gear": Range(1.0, 10000.0),
+        "efficiency": Range(0.01, 1.0),
+        "motor_torque_limit_Nm": _positive_up_to(100.0, "N m"),
+    },
+    "weights": {
+        name: _positive_up_to(1e4) for name in ("w1s", "w1r", "w2r", "wus", "wur", "gamma")
+    },
+}
+"""Every number of the configuration and its range (README: Configuration)."""
 
 
 @dataclass(frozen=True)
@@ -40,12 +110,7 @@ class LoopConfig:
     realtime: bool = False  # ask for SCHED_FIFO, mlockall and a CPU of its own for the loop
 
     def validate(self) -> None:
-        _positive("loop", "rate_hz", self.rate_hz)
-        if self.duration_s is not None:
-            _positive("loop", "duration_s", self.duration_s)
-        _positive("loop", "tilt_limit_deg", self.tilt_limit_deg)
-        _non_negative("loop", "tilt_grace_s", self.tilt_grace_s)
-        _positive("loop", "stale_periods", self.stale_periods)
+        _check_ranges("loop", self)
 
 
 @dataclass(frozen=True)
@@ -67,9 +132,9 @@ class ImuConfig:
     calc_cycle: Literal["keep", "default", "10ms", "3ms"] = "keep"
 
     def validate(self) -> None:
+        _check_ranges("imu", self)
         _choice("imu", "baud", self.baud, GX1_BAUDS)
         _choice("imu", "sign", self.sign, (1, -1))
-        _positive("imu", "timeout_s", self.timeout_s)
 
 
 @dataclass(frozen=True)
@@ -101,21 +166,15 @@ class DrivesConfig:
     pipeline: bool = False
 
     def validate(self) -> None:
+        _check_ranges("drives", self)
         _choice("drives", "baud", self.baud, EPOS_BAUDS)
-        for key in ("left_node", "right_node"):
-            _choice("drives", key, getattr(self, key), range(128))
         for key in ("left_polarity", "right_polarity"):
             _choice("drives", key, getattr(self, key), (1, -1))
-        _choice("drives", "retries", self.retries, range(11))
-        _positive("drives", "timeout_s", self.timeout_s)
-        _positive("drives", "cycle_timeout_s", self.cycle_timeout_s)
-        _choice("drives", "frame_timeout_ms", self.frame_timeout_ms, range(1, 0x10000))
         if self.frame_timeout_ms / 1000.0 >= self.cycle_timeout_s:
             raise ConfigError(
                 "[drives] frame_timeout_ms must be shorter than cycle_timeout_s, so that a "
                 "drive has dropped a broken frame before the host retries"
             )
-        _positive("drives", "status_every", self.status_every)
         if self.gateway_port and (self.left_port or self.right_port):
             raise ConfigError("drives: give either gateway_port or left_port/right_port, not both")
         if self.gateway_port and self.left_node == self.right_node:
@@ -142,10 +201,14 @@ class RunConfig:
         self.loop.validate()
         self.imu.validate()
         self.drives.validate()
-        for f in dataclasses.fields(self.params):
-            value = getattr(self.params, f.name)
-            if not (value >= 0 if f.name == "k" else value > 0):
-                raise ConfigError(f"[params] {f.name} must be positive, got {value!r}")
+        _check_ranges("params", self.params)
+        _check_ranges("weights", self.weights)
+        peak_A = self.params.motor_torque_limit_Nm / self.params.wheel_torque_per_A
+        if peak_A > EPOS_PEAK_CURRENT_A:
+            raise ConfigError(
+                f"[params] motor_torque_limit_Nm / (kt_Nm_A x gear x efficiency) asks "
+                f"{peak_A:.4g} A of a drive, beyond the EPOS 24/5's {EPOS_PEAK_CURRENT_A:g} A"
+            )
         d = self.drives
         if not self.emulated:
             missing = []
@@ -181,31 +244,50 @@ def toml_value(value: Any) -> str:
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, str):
-        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        return _toml_string(value)
     return repr(value)
 
 
+def _toml_string(text: str) -> str:
+    """A TOML basic string: quote and backslash escaped, control characters as \\uXXXX."""
+    escaped = (
+        "\\" + ch
+        if ch in '"\\'
+        else f"\\u{ord(ch):04x}"
+        if ord(ch) < 0x20 or ord(ch) == 0x7F
+        else ch
+        for ch in text
+    )
+    return '"' + "".join(escaped) + '"'
+
+
 def load(path: Path | None = None, overrides: dict[str, dict[str, Any]] | None = None) -> RunConfig:
-    """Defaults, then the TOML file at ``path``, then ``overrides`` (section -> key -> value)."""
+    """Defaults, then the TOML file at ``path``, then ``overrides`` (section -> key -> value).
+
+    A value out of its range is blamed on the layer that set it; a conflict between values
+    on every layer given (the file, the command line)."""
     sections: dict[str, dict[str, Any]] = {}
-    origin = "defaults"
+    layers = []
     if path is not None:
-        origin = str(path)
+        layers.append(str(path))
         try:
-            text = Path(path).read_text(encoding="utf-8")
+            text = Path(path).read_bytes().decode("utf-8")
         except OSError as exc:
             raise ConfigError(f"{path}: cannot read config file ({exc.strerror})") from None
+        except UnicodeDecodeError as exc:
+            raise ConfigError(f"{path}: not UTF-8 text (byte {exc.start})") from None
         try:
             sections = tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"{path}: not valid TOML ({exc})") from None
-    config = _build(RunConfig(), sections, origin)
-    if overrides:
+    config = _build(RunConfig(), sections, str(path))
+    if overrides and any(overrides.values()):
+        layers.append("command line")
         config = _build(config, overrides, "command line")
     try:
         config.validate()
     except ConfigError as exc:
-        raise ConfigError(f"{origin}: {exc}") from None
+        raise ConfigError(f"{' + '.join(layers) or 'defaults'}: {exc}") from None
     return config
 
 
@@ -227,6 +309,10 @@ def _build(base: RunConfig, sections: dict[str, Any], origin: str) -> RunConfig:
                     f"{origin}: [{name}] unknown key {key!r} (known: {', '.join(sorted(fields_))})"
                 )
             changes[key] = _coerce(f"{origin}: [{name}] {key}", hints[key], value)
+            try:
+                _check_range(name, key, changes[key])
+            except ConfigError as exc:
+                raise ConfigError(f"{origin}: {exc}") from None
         try:
             replaced[name] = dataclasses.replace(current, **changes)
         except ValueError as exc:
@@ -270,14 +356,15 @@ def _coerce(where: str, hint: Any, value: Any) -> Any:
     raise ConfigError(f"{where}: unsupported setting type {hint!r}")
 
 
-def _positive(section: str, key: str, value: float) -> None:
-    if not value > 0:
-        raise ConfigError(f"[{section}] {key} must be positive, got {value!r}")
+def _check_range(section: str, key: str, value: Any) -> None:
+    allowed = RANGES.get(section, {}).get(key)
+    if allowed is not None and value is not None and not allowed.contains(value):
+        raise ConfigError(f"[{section}] {key} must be {allowed.describe()}, got {value!r}")
 
 
-def _non_negative(section: str, key: str, value: float) -> None:
-    if not value >= 0:
-        raise ConfigError(f"[{section}] {key} must not be negative, got {value!r}")
+def _check_ranges(section: str, values: Any) -> None:
+    for key in RANGES[section]:
+        _check_range(section, key, getattr(values, key))
 
 
 def _choice(section: str, key: str, value: Any, allowed: Any) -> None:

@@ -124,7 +124,7 @@ def execute(
     config: RunConfig,
     clock: Clock,
     ports: dict[str, str],
-    log_path: Path,
+    log_path: Path | None,
     metadata: dict[str, Any],
     *,
     dry_run: bool = False,
@@ -132,8 +132,8 @@ def execute(
     warn: Callable[[str], None] | None = None,
     live: LiveView | None = None,
 ) -> RunResult:
-    """Run the loop against ``ports``, recording to ``log_path`` (and serving every message
-    on ``live`` as it is logged)."""
+    """Run the loop against ``ports``, recording to ``log_path`` (None: a default name; and
+    serving every message on ``live`` as it is logged)."""
     controller = make_controller(config.loop.controller, config.params, config.weights)
     if live is not None:
         live.advertise(run_topics(list(ports), truth=truth is not None))
@@ -163,7 +163,7 @@ def execute(
             with contextlib.suppress(Exception):
                 port.close()
         final = recorder.close()
-    return RunResult(final, reason)
+    return RunResult(final, recorder.failure or reason)
 
 
 @contextlib.contextmanager
@@ -184,7 +184,7 @@ def warnings_to(recorder: Recorder, echo: Callable[[str], None] | None) -> Itera
 
 def run(
     config: RunConfig,
-    log_path: Path,
+    log_path: Path | None,
     *,
     command_line: str,
     clock: str = "real",

@@ -14,6 +14,7 @@ from a signal handler, any number of times.
 from __future__ import annotations
 
 import atexit
+import contextlib
 import json
 import os
 import platform
@@ -24,7 +25,7 @@ import time
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 from mcap.writer import CompressionType, Writer
 
@@ -54,33 +55,80 @@ def default_versions() -> dict[str, str]:
     return found
 
 
-def default_log_path(directory: Path = Path("logs")) -> Path:
-    """``logs/run-YYYYmmdd-HHMMSS.mcap``, suffixed ``-2``, ``-3``... if that name is taken."""
+class LogPathError(ValueError):
+    """The log cannot be created where asked; the message is one line for the user."""
+
+
+class LogWriteError(OSError):
+    """Writing the log failed mid-run; the message says what the file keeps."""
+
+
+def default_log_paths(directory: Path = Path("logs")) -> Iterator[Path]:
+    """``logs/run-YYYYmmdd-HHMMSS.mcap``, then the same suffixed ``-2``, ``-3``...: the
+    recorder takes the first it can create exclusively, so concurrent runs never collide."""
     stem = time.strftime("run-%Y%m%d-%H%M%S")
-    path = directory / f"{stem}.mcap"
-    n = 1
-    while path.exists() or active_path_for(path).exists():
-        n += 1
-        path = directory / f"{stem}-{n}.mcap"
-    return path
+    yield directory / f"{stem}.mcap"
+    for n in range(2, 10_000):
+        yield directory / f"{stem}-{n}.mcap"
 
 
 def active_path_for(path: Path) -> Path:
     return path.with_name(path.name + ACTIVE_SUFFIX)
 
 
+def create_log_file(path: Path | None) -> tuple[Path, BinaryIO]:
+    """Create ``path``'s ``.active`` file exclusively (None: the first free default name).
+
+    LogPathError, one line, for anything that stops it: a parent that is not a directory, no
+    permission, a finished log or an unfinished one already there.
+    """
+    candidates = default_log_paths() if path is None else iter([Path(path)])
+    for candidate in candidates:
+        try:
+            candidate.parent.mkdir(parents=True, exist_ok=True)
+        except FileExistsError:
+            raise LogPathError(
+                f"cannot create the log: {candidate.parent} is not a directory"
+            ) from None
+        except OSError as exc:
+            raise LogPathError(
+                f"cannot create the log directory {candidate.parent}: {exc.strerror or exc}"
+            ) from None
+        active = active_path_for(candidate)
+        try:
+            exists = candidate.exists()
+            file = None if exists else open(active, "xb")  # noqa: SIM115 - the recorder's
+        except FileExistsError:
+            if path is None:
+                continue
+            raise LogPathError(
+                f"{active} exists: an unfinished log; "
+                "salvage it with `twip-hil recover` or remove it"
+            ) from None
+        except OSError as exc:
+            raise LogPathError(f"cannot create the log {active}: {exc.strerror or exc}") from None
+        if file is not None:
+            return candidate, file
+        if path is not None:
+            raise LogPathError(f"{candidate} exists: give another --log")
+    raise LogPathError("no free default log name in logs/: give --log")
+
+
 class Recorder:
     """Records one run to ``path`` (via ``path.mcap.active``; see the module docstring).
 
-    ``metadata`` goes into the ``twip-hil.run`` record; non-string values are JSON-encoded,
-    and the clock anchors (and ``clock``/``versions`` when absent) are added here.
+    ``path`` None: the first free default name (``default_log_paths``). ``metadata`` goes
+    into the ``twip-hil.run`` record; non-string values are JSON-encoded, and the clock
+    anchors (and ``clock``/``versions`` when absent) are added here. LogPathError when the
+    log cannot be created. A write that fails (a full disk) raises LogWriteError once; from
+    then on messages are counted as lost, and ``failure`` says what the file keeps.
     ``mirror(topic, data, log_time_ns)`` is handed every message written, under the writer's
     lock: it must return at once (``LiveView.publish`` does).
     """
 
     def __init__(
         self,
-        path: Path | str,
+        path: Path | str | None,
         clock: Clock,
         metadata: dict[str, Any],
         *,
@@ -89,33 +137,33 @@ class Recorder:
         fsync: bool = False,
         mirror: Callable[[str, bytes, int], None] | None = None,
     ) -> None:
-        self.path = Path(path)
+        self.path, self._file = create_log_file(None if path is None else Path(path))
         self._mirror = mirror  # also gets every message as written (the live view)
         self.active_path = active_path_for(self.path)
         self._clock = clock
         self._flush_interval_s = flush_interval_s
         self._fsync = fsync
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         try:
-            self._file = open(self.active_path, "xb")  # noqa: SIM115 - closed in close()
-        except FileExistsError:
-            raise FileExistsError(
-                f"{self.active_path} exists: an unfinished log; "
-                "salvage it with `twip-hil recover` or remove it"
+            self._writer = Writer(
+                self._file, chunk_size=chunk_size_bytes, compression=CompressionType.ZSTD
+            )
+            self._writer.start(profile="", library=f"twip-hil/{__version__}")
+            self.anchor_wall_ns = time.time_ns()
+            self.anchor_clock_s = clock.now()
+            record = {k: v if isinstance(v, str) else json.dumps(v) for k, v in metadata.items()}
+            record.setdefault("clock", "sim" if clock.simulated else "real")
+            record.setdefault("versions", json.dumps(default_versions()))
+            record["anchor_wall_ns"] = str(self.anchor_wall_ns)
+            record["anchor_clock_s"] = repr(float(self.anchor_clock_s))
+            self._writer.add_metadata(RUN_METADATA, record)
+            self._writer.flush()
+        except OSError as exc:
+            with contextlib.suppress(OSError):
+                self._file.close()
+            self.active_path.unlink(missing_ok=True)
+            raise LogPathError(
+                f"cannot write the log {self.active_path}: {exc.strerror or exc}"
             ) from None
-        self._writer = Writer(
-            self._file, chunk_size=chunk_size_bytes, compression=CompressionType.ZSTD
-        )
-        self._writer.start(profile="", library=f"twip-hil/{__version__}")
-        self.anchor_wall_ns = time.time_ns()
-        self.anchor_clock_s = clock.now()
-        record = {k: v if isinstance(v, str) else json.dumps(v) for k, v in metadata.items()}
-        record.setdefault("clock", "sim" if clock.simulated else "real")
-        record.setdefault("versions", json.dumps(default_versions()))
-        record["anchor_wall_ns"] = str(self.anchor_wall_ns)
-        record["anchor_clock_s"] = repr(float(self.anchor_clock_s))
-        self._writer.add_metadata(RUN_METADATA, record)
-        self._writer.flush()
 
         self._lock = threading.RLock()
         self._owner: int | None = None  # thread inside the writer, for signal-safe close
@@ -126,7 +174,9 @@ class Recorder:
         self._close_pending = False
         self._pending_signal: int | None = None
         self._damaged = False
-        self._failure: OSError | None = None
+        self._failure: str | None = None  # why writing stopped
+        self._failure_pending = False  # found by the flusher: raise it from the next write
+        self._unflushed = 0  # messages not yet handed to the OS
         self._dirty = False
         self._taps: list[TappedPort] = []  # each keeps its chunks until the next write
         self._last_flush_wall_s = time.monotonic()
@@ -185,9 +235,10 @@ class Recorder:
         with self._lock:
             self._owner = threading.get_ident()
             try:
-                if self._failure is not None:
-                    failure, self._failure = self._failure, None
-                    raise failure
+                if self._failure_pending:
+                    self._failure_pending = False
+                    self.dropped_after_close += 1
+                    raise LogWriteError(self.failure)
                 if self._closed or self._damaged:
                     self.dropped_after_close += 1
                     return
@@ -200,6 +251,9 @@ class Recorder:
                         time.monotonic() - self._last_flush_wall_s >= self._flush_interval_s
                     ):
                         self._flush_locked(t)
+                except OSError as error:
+                    self._fail(error)
+                    raise LogWriteError(self.failure) from None
                 except BaseException:
                     self._damaged = True  # the writer may hold half a record: never finish it
                     raise
@@ -214,6 +268,7 @@ class Recorder:
             channel = self._register(schema_for_topic(topic), topic)
         sequence = self._sequence[channel] = self._sequence[channel] + 1
         self._writer.add_message(channel, ns, data, ns, sequence)
+        self._unflushed += 1
         self._dirty = True
         if self._mirror is not None:
             self._mirror(topic, data, ns)
@@ -253,6 +308,7 @@ class Recorder:
         self._writer.flush()
         if self._fsync:
             os.fsync(self._file.fileno())
+        self._unflushed = 0
         self._dirty = False
         self._last_flush_wall_s = time.monotonic()
         self._last_flush_log_s = t_s
@@ -272,8 +328,8 @@ class Recorder:
                     else:
                         self._last_flush_wall_s = time.monotonic()
                 except OSError as error:
-                    self._damaged = True
-                    self._failure = error  # raised by the next write, on the loop's thread
+                    self._fail(error)
+                    self._failure_pending = True  # raised by the next write, on its thread
                     return
                 finally:
                     self._owner = None
@@ -314,11 +370,40 @@ class Recorder:
                 self._writer.finish()
                 self._file.flush()
                 os.fsync(self._file.fileno())
+        except OSError as error:
+            self._fail(error)
         finally:
-            self._file.close()
+            with contextlib.suppress(OSError):  # what it could not write is counted as lost
+                self._file.close()
         if not self._damaged:
-            os.replace(self.active_path, self.path)
+            try:
+                os.replace(self.active_path, self.path)
+            except OSError as error:
+                self._damaged = True
+                gone = "" if self.path.parent.is_dir() else f" ({self.path.parent} was removed)"
+                self._failure = (
+                    f"the log could not be finished as {self.path}: {error.strerror}{gone}"
+                )
+                return
             _fsync_directory(self.path.parent)
+
+    def _fail(self, error: OSError) -> None:
+        """Stop writing for good after ``error``: what the writer still held is lost."""
+        self._damaged = True
+        self._unflushed += sum(1 for tapped in self._taps for _ in tapped.take())
+        self._failure = (
+            f"the log could not be written ({error.strerror or error}): "
+            f"{self.active_path.name} keeps at least the run up to "
+            f"t = {self._last_flush_log_s - self.anchor_clock_s:.3f} s"
+        )
+
+    @property
+    def failure(self) -> str | None:
+        """One line on why the log stopped being written and what was lost, or None."""
+        if self._failure is None:
+            return None
+        lost = self._unflushed + self.dropped_after_close
+        return f"{self._failure}; at most {lost} messages after it lost" if lost else self._failure
 
     @property
     def closed(self) -> bool:

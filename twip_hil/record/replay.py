@@ -280,6 +280,9 @@ def replay_command(
 ) -> int:
     """``twip-hil replay``: 0 done, 1 --verify found a mismatch, 2 unusable input."""
     try:
+        for name, value in (("--start", start_s), ("--end", end_s)):
+            if value is not None and not math.isfinite(value):
+                raise LogError(f"{name} must be a finite number of seconds, got {value!r}")
         if start_s is not None and end_s is not None and start_s >= end_s:
             raise LogError("--start must be before --end")
         window = Window(start_s, end_s)
