@@ -217,6 +217,7 @@ def run(
     ] = None,
 ) -> None:
     from twip_hil.host import config as configuration
+    from twip_hil.host import ports as serial_ports
     from twip_hil.host import run as running
     from twip_hil.host.emulated import EmulatedOptions
 
@@ -246,6 +247,10 @@ def run(
         used = ", ".join(k for k, v in emulated_only.items() if v)
         raise _fail("run", f"{used}: only for the emulated robot (no --port)", 2)
     view = _live_view("run", live)
+    try:
+        serial_ports.check_serial_ports(running.ports_of(cfg))
+    except serial_ports.PortError as exc:
+        raise _fail("run", str(exc), 2) from None
     try:
         result = running.run(
             cfg,
@@ -676,4 +681,22 @@ def _command_line() -> str:
 
 
 def main() -> None:
-    app()
+    """The console script. Output that cannot be written (stdout on a full disk, /dev/full)
+    is one line and exit 2, not a traceback or an error at interpreter exit: every other
+    write of ours (logs, CSV, plots) handles its own errors, so an OSError of this kind
+    reaching here is the output's."""
+    import errno
+    import os
+
+    output_errors = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EIO, errno.EPIPE}
+    try:
+        try:
+            app()
+        finally:
+            sys.stdout.flush()
+    except OSError as exc:
+        if exc.errno not in output_errors:
+            raise
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # nothing more to flush
+        typer.echo(f"twip-hil: cannot write the output: {exc.strerror or exc}", err=True)
+        raise SystemExit(2) from None

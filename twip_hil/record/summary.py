@@ -280,6 +280,8 @@ def render(log: Log, summary: dict[str, Any], window: Window | None = None) -> s
         f"rate {fmt(summary['rate_hz'], '.2f', ' Hz')} achieved of "
         f"{fmt(summary['target_rate_hz'], 'g', ' Hz')} asked",
     )
+    if run.get("dry_run") == "true":
+        row("dry run", "no drive was enabled, no setpoint written")
     row("start", _wall(log.start_ns))
     row("end", _wall(log.end_ns))
     if not window.everything:
