@@ -468,7 +468,7 @@ KILLED_WRITER = textwrap.dedent(
                                "tau_sent_Nm": 1.0, "controller": "hinf", "terms": {}}, t)
         rec.write("/loop", {"cycle": k, "period_us": 1e4, "compute_us": 1.0, "io_us": 1.0,
                             "overrun": False, "missed": 0}, t)
-        print(rec.log_time_ns(t), flush=True)
+        print(rec.log_time_ns(clock.now()), flush=True)  # no message of this cycle is later
         k += 1
         clock.sleep_until(t + 0.01)
     """
@@ -541,3 +541,111 @@ def test_counterfactual_tunings_on_the_recorded_inputs(sim_log, capsys):
     assert replay_command(path, weights="w2r") == 2
     assert replay_command(path, controller="pid") == 2
     assert capsys.readouterr().err.count("\n") == 3
+
+
+# -- damaged logs: the summary section's channels, counts and chunk offsets are used ---------
+
+
+@pytest.fixture(scope="module")
+def long_run_log(tmp_path_factory):
+    """3 s of the emulated robot on the simulated clock: about 15 chunks, serial traffic."""
+    directory = tmp_path_factory.mktemp("long")
+    path = directory / "run.mcap"
+    out = subprocess.run(
+        [*CLI, "run", "--clock", "sim", "--duration", "3", "--log", str(path), "--json"],
+        capture_output=True, text=True, timeout=60, cwd=directory,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    return path
+
+
+def _damaged_copy(path: Path, out: Path, chunk: int, at: int) -> tuple[Path, object]:
+    """Copy ``path`` with one bit flipped ``at`` bytes into its ``chunk``-th chunk record
+    (negative: from the chunk's end)."""
+    chunks = _chunks(path)
+    index = chunks[chunk]
+    data = bytearray(path.read_bytes())
+    data[index.chunk_start_offset + (at if at >= 0 else index.chunk_length + at)] ^= 0x10
+    out.write_bytes(bytes(data))
+    return out, index
+
+
+def test_a_bit_flip_in_the_first_chunk_keeps_every_other_chunk(sim_log, tmp_path, capsys):
+    path, _ = sim_log
+    full = read_log(path)
+    damaged, first = _damaged_copy(path, tmp_path / "first.mcap", 0, -10)
+    assert replay_command(damaged, as_json=True) == 0
+    captured = capsys.readouterr()
+    start_s = (first.message_start_time - full.start_ns) / 1e9
+    end_s = (first.message_end_time - full.start_ns) / 1e9
+    assert f"a damaged chunk skipped ({start_s:.3f}-{end_s:.3f} s)" in captured.err
+    assert "without their channel record" not in captured.err
+    log = read_log(damaged)
+    assert log.start_ns == full.start_ns  # times stay counted from the log start
+    cycles = json.loads(captured.out)["cycles"]
+    assert cycles == log.counts["/loop"] and 0.5 * full.counts["/loop"] < cycles
+    assert sum(log.counts.values()) < sum(full.counts.values())
+    assert recover_command(damaged) == 3
+    err = capsys.readouterr().err
+    assert "without their channel record" not in err and "messages missing" in err
+    recovered = read_log(tmp_path / "first.recovered.mcap")
+    assert recovered.counts == log.counts
+
+
+def test_a_broken_chunk_length_is_jumped_over_to_the_next_indexed_chunk(sim_log, tmp_path, capsys):
+    path, _ = sim_log
+    full = read_log(path)
+    damaged, second = _damaged_copy(path, tmp_path / "length.mcap", 1, 8)  # length's top byte
+    assert replay_command(damaged, as_json=True) == 0
+    err = capsys.readouterr().err
+    assert f"damaged at byte {second.chunk_start_offset}: read on from the next chunk" in err
+    log = read_log(damaged)
+    assert log.end_ns == full.end_ns and sum(log.counts.values()) < sum(full.counts.values())
+    assert recover_command(damaged) == 3
+
+
+def test_a_finished_log_cut_between_chunks_lost_records(sim_log, tmp_path, capsys):
+    path, _ = sim_log
+    chunks = _chunks(path)
+    cut = tmp_path / "cut.mcap"  # no .active: its writer had finished it
+    cut.write_bytes(path.read_bytes()[: chunks[2].chunk_start_offset])
+    assert recover_command(cut) == 3
+    captured = capsys.readouterr()
+    assert "a finished log cut short" in captured.err and "records were dropped" in captured.out
+
+
+def test_verify_reports_a_skipped_chunk_as_damage_not_a_mismatch(long_run_log, tmp_path, capsys):
+    codes = []
+    for chunk in (2, 5):
+        damaged, index = _damaged_copy(long_run_log, tmp_path / f"d{chunk}.mcap", chunk, -100)
+        codes.append(replay_command(damaged, check=True))
+        err = capsys.readouterr().err
+        assert "verify failed" not in err
+        if codes[-1] == 2:
+            assert "verify cannot go past the damage at t = " in err
+    assert replay_command(long_run_log, check=True) == 0
+    assert 2 in codes  # the IMU stream split by a lost chunk no longer decodes as logged
+
+
+def test_a_long_log_is_read_in_bounded_memory(tmp_path):
+    """Reading streams the file: the serial traffic that replay does not keep never sits in
+    memory all at once (the whole file used to be read first)."""
+    import os
+    import tracemalloc
+
+    path = tmp_path / "big.mcap"
+    clock = SimClock()
+    with Recorder(path, clock, {"rate_hz": "100"}) as rec:
+        for k in range(2000):
+            clock.sleep_until(k * 0.01)
+            rec._write_raw("/serial/imu/rx", os.urandom(3000), clock.now())  # incompressible
+            rec.write("/loop", {"cycle": k, "period_us": 1e4, "compute_us": 1.0,
+                                "io_us": 1.0, "overrun": False, "missed": 0})  # fmt: skip
+    size = path.stat().st_size
+    assert size > 5_000_000
+    tracemalloc.start()
+    log = read_log(path, topics=frozenset({"/loop"}))
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert log.counts == {"/serial/imu/rx": 2000, "/loop": 2000}
+    assert peak < size / 4, (peak, size)

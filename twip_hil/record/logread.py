@@ -11,12 +11,14 @@ from __future__ import annotations
 import bisect
 import io
 import json
+import os
+import stat
 import struct
 import sys
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
@@ -24,6 +26,7 @@ from mcap.records import (
     Attachment,
     Channel,
     Chunk,
+    ChunkIndex,
     Header,
     McapRecord,
     Message,
@@ -47,6 +50,10 @@ _DATA_OPCODES = frozenset(
 )
 
 
+MAX_RECORD_BYTES = 256 * 1024 * 1024  # a longer record is a damaged length field
+FOOTER_BYTES = 1 + 8 + 20  # opcode, length, summary_start, summary_offset_start, crc
+
+
 class LogError(Exception):
     """The file cannot be replayed; the message is one line for the user."""
 
@@ -62,56 +69,164 @@ class ScanReport:
     stop: str | None = None  # why reading stopped before the end of the file
     dropped: bool = False  # records carrying messages were lost
     skipped_chunks: list[tuple[int, int]] = field(default_factory=list)  # damaged, log_time span
+    resumed: list[tuple[int, int]] = field(default_factory=list)  # damaged byte spans jumped over
     expected_messages: int | None = None  # the Statistics record's count, when present
+    start_ns: int | None = None  # the Statistics record's earliest log_time, when present
+    named_finished: bool = False  # the file's name says its writer finished it (no .active)
 
     @property
     def lost(self) -> bool:
-        return self.dropped or bool(self.skipped_chunks)
+        return self.dropped or bool(self.skipped_chunks) or bool(self.resumed) or self.cut_finished
+
+    @property
+    def cut_finished(self) -> bool:
+        """A finished log (by its name) that ends before its data section does."""
+        return self.named_finished and not self.finished
+
+    @property
+    def damage_start_ns(self) -> int | None:
+        """The earliest log_time of the records skipped inside the file, if any."""
+        return min((start for start, _ in self.skipped_chunks), default=None)
 
 
 def _stream(body: bytes) -> ReadDataStream:
     return ReadDataStream(io.BytesIO(body))
 
 
-def scan(
-    data: bytes, report: ScanReport, progress: Callable[[int], None] | None = None
-) -> Iterator[McapRecord]:
-    """Yield the file's schema, channel, message, metadata, attachment and statistics records.
+def open_log(path: Path) -> BinaryIO:
+    """``path`` opened for reading if it is a regular file: never a FIFO that would wait for
+    a writer, nor a device that never ends. LogError otherwise."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    except OSError as error:
+        raise LogError(f"cannot read {path}: {error.strerror or error}") from None
+    mode = os.fstat(fd).st_mode
+    if not stat.S_ISREG(mode):
+        os.close(fd)
+        kinds = {stat.S_ISDIR: "a directory", stat.S_ISFIFO: "a FIFO", stat.S_ISCHR: "a device"}
+        kind = next((k for test, k in kinds.items() if test(mode)), "not a file")
+        raise LogError(f"cannot read {path}: {kind}, not a regular file")
+    os.set_blocking(fd, True)
+    return os.fdopen(fd, "rb")
 
-    Stops (setting ``report.stop``) at the first incomplete or invalid record; a chunk that is
-    framed correctly but fails to decompress or to match its CRC is skipped and noted. Raises
-    LogError only when the file is not MCAP at all.
+
+@dataclass
+class Summary:
+    """What a finished log's summary section says: its channels, counts and chunks."""
+
+    records: list[McapRecord]  # schemas and channels
+    statistics: Statistics | None
+    chunks: dict[int, ChunkIndex]  # chunk_start_offset -> index
+
+
+def read_summary(fh: BinaryIO, size: int) -> Summary | None:
+    """The summary section found through the footer at the end of the file, if it is there
+    and reads; None otherwise (an unfinished or cut log)."""
+    if size < len(MAGIC) * 2 + FOOTER_BYTES:
+        return None
+    fh.seek(size - len(MAGIC) - FOOTER_BYTES)
+    tail = fh.read(FOOTER_BYTES + len(MAGIC))
+    if tail[-len(MAGIC) :] != MAGIC or tail[0] != Opcode.FOOTER:
+        return None
+    summary_start = struct.unpack_from("<Q", tail, 9)[0]
+    footer_at = size - len(MAGIC) - FOOTER_BYTES
+    if not len(MAGIC) < summary_start < footer_at:
+        return None
+    summary = Summary([], None, {})
+    fh.seek(summary_start)
+    section = fh.read(footer_at - summary_start)
+    pos = 0
+    while pos + 9 <= len(section):
+        opcode = section[pos]
+        length = struct.unpack_from("<Q", section, pos + 1)[0]
+        body = section[pos + 9 : pos + 9 + length]
+        pos += 9 + length
+        try:
+            if opcode == Opcode.SCHEMA:
+                summary.records.append(Schema.read(_stream(body)))
+            elif opcode == Opcode.CHANNEL:
+                summary.records.append(Channel.read(_stream(body)))
+            elif opcode == Opcode.STATISTICS:
+                summary.statistics = Statistics.read(_stream(body))
+            elif opcode == Opcode.CHUNK_INDEX:
+                index = ChunkIndex.read(_stream(body))
+                summary.chunks[index.chunk_start_offset] = index
+        except Exception:  # a damaged summary record: the data section still counts
+            continue
+    return summary
+
+
+def scan(
+    fh: BinaryIO, report: ScanReport, progress: Callable[[int], None] | None = None
+) -> Iterator[McapRecord]:
+    """Yield the file's schema, channel, message, metadata, attachment and statistics records,
+    reading ``fh`` one record at a time (memory bounded by the largest record).
+
+    The summary section's schemas and channels come first, so that messages whose channel
+    record was in a damaged chunk still have their topic. A chunk that is framed correctly
+    but fails to decompress or to match its CRC is skipped and noted; where the framing
+    itself is broken, reading resumes at the next chunk the summary section indexes, or
+    stops (setting ``report.stop``). Raises LogError only when the file is not MCAP at all.
     """
-    if not data:
+    size = report.size_bytes
+    if not size:
         raise LogError("empty file")
-    if data[: len(MAGIC)] != MAGIC:
+    fh.seek(0)
+    if fh.read(len(MAGIC)) != MAGIC:
         raise LogError("not an MCAP file (no MCAP magic)")
-    size = len(data)
+    summary = read_summary(fh, size)
+    chunk_offsets: list[int] = []
+    chunks: dict[int, ChunkIndex] = {}
+    if summary is not None:
+        if summary.statistics is not None:
+            report.expected_messages = summary.statistics.message_count
+            report.start_ns = summary.statistics.message_start_time
+        chunks = summary.chunks
+        chunk_offsets = sorted(chunks)
     pos = len(MAGIC)
+    summary_yielded = False
     while pos < size:
-        opcode = data[pos]
-        if size - pos < 9:
+        fh.seek(pos)
+        head = fh.read(9)
+        opcode = head[0]
+        if len(head) < 9:
             report.stop = f"the file ends inside a record at byte {pos}"
             report.dropped |= opcode in _DATA_OPCODES and not report.finished
             break
-        length = struct.unpack_from("<Q", data, pos + 1)[0]
+        length = struct.unpack_from("<Q", head, 1)[0]
         end = pos + 9 + length
         if report.header is None and opcode != Opcode.HEADER:
             raise LogError("not a valid MCAP file (no header record)")
-        if opcode == 0 or 0x10 <= opcode < 0x80:
-            report.stop = f"damaged at byte {pos}: no valid record there"
-            report.dropped |= not report.finished
-            break
-        if end > size:
-            report.stop = f"the file ends inside a record at byte {pos}"
-            report.dropped |= opcode in _DATA_OPCODES and not report.finished
-            break
-        body = data[pos + 9 : end]
+        framing, loses = None, False
+        if opcode == 0 or 0x10 <= opcode < 0x80 or length > MAX_RECORD_BYTES:
+            framing, loses = f"damaged at byte {pos}: no valid record there", True
+        elif end > size:
+            framing = f"the file ends inside a record at byte {pos}"
+            loses = opcode in _DATA_OPCODES
+        if framing is not None:
+            resume = next((o for o in chunk_offsets if o > pos), None)
+            if resume is None or report.finished:
+                report.stop = framing
+                report.dropped |= loses and not report.finished
+                break
+            report.resumed.append((pos, resume))
+            report.skipped_chunks.extend(
+                (chunks[o].message_start_time, chunks[o].message_end_time)
+                for o in chunk_offsets
+                if pos <= o < resume
+            )
+            pos = resume
+            continue
+        body = fh.read(length)
         try:
             records = _parse(opcode, body, length, report)
         except Exception:  # any garbage inside a framed record: skip that record
             if opcode == Opcode.CHUNK and length >= 16:
-                report.skipped_chunks.append(struct.unpack_from("<QQ", body))
+                index = chunks.get(pos)
+                span = struct.unpack_from("<QQ", body)
+                if index is not None:
+                    span = (index.message_start_time, index.message_end_time)
+                report.skipped_chunks.append(span)
             else:
                 report.dropped |= opcode in _DATA_OPCODES
             records = []
@@ -119,6 +234,9 @@ def scan(
         report.read_bytes = pos
         if progress is not None:
             progress(pos)
+        if not summary_yielded and report.header is not None:
+            summary_yielded = True
+            yield from summary.records if summary is not None else ()
         yield from records
         if opcode == Opcode.FOOTER:
             break
@@ -136,6 +254,7 @@ def _parse(opcode: int, body: bytes, length: int, report: ScanReport) -> list[Mc
     elif opcode == Opcode.STATISTICS:
         statistics = Statistics.read(_stream(body))
         report.expected_messages = statistics.message_count
+        report.start_ns = statistics.message_start_time
     else:
         reader = {
             Opcode.SCHEMA: Schema.read,
@@ -250,6 +369,15 @@ class Log:
             return decoded
         return [m for m in decoded if window.contains(m[0])]
 
+    @property
+    def damage_start_s(self) -> float | None:
+        """t_s from which records inside the file are missing (skipped damaged chunks, lost
+        channel records), or None: a cut tail is not damage, what precedes it is whole."""
+        if self.orphans:
+            return 0.0
+        start_ns = self.report.damage_start_ns
+        return None if start_ns is None else self.t_s(start_ns)
+
     def notice(self) -> str | None:
         """One line on what could not be read, or None for a complete, finished log."""
         messages = sum(self.counts.values())
@@ -272,16 +400,35 @@ def _spread(places: list[int]) -> list[float]:
 
 
 def loss_notice(
-    name: str, report: ScanReport, orphans: int, messages: int, start_ns: int, end_ns: int
+    name: str,
+    report: ScanReport,
+    orphans: int,
+    messages: int,
+    start_ns: int | None,
+    end_ns: int | None,
 ) -> str | None:
+    """One line on what could not be read, times in seconds from the log start; None for a
+    complete, finished log."""
+    if report.start_ns:
+        start_ns = report.start_ns if start_ns is None else min(start_ns, report.start_ns)
     parts = []
-    if not report.finished:
+    if report.cut_finished:
+        parts.append(
+            f"a finished log cut short (no summary section): the records after byte "
+            f"{report.read_bytes} are lost"
+        )
+    elif not report.finished:
         parts.append("unfinished log (no summary section): read up to the last complete chunk")
     if report.stop:
         unread = report.size_bytes - report.read_bytes
         after = " (in the summary section: no message lost)" if report.finished else ""
         parts.append(f"{report.stop}, {unread} bytes from there unreadable{after}")
+    for damaged_at, resumed_at in report.resumed:
+        parts.append(f"damaged at byte {damaged_at}: read on from the next chunk, {resumed_at}")
     for chunk_start_ns, chunk_end_ns in report.skipped_chunks:
+        if start_ns is None:
+            parts.append("a damaged chunk skipped")
+            continue
         parts.append(
             f"a damaged chunk skipped ({(chunk_start_ns - start_ns) / 1e9:.3f}-"
             f"{(chunk_end_ns - start_ns) / 1e9:.3f} s)"
@@ -289,11 +436,11 @@ def loss_notice(
     if orphans:
         parts.append(f"{orphans} messages without their channel record dropped")
     expected = report.expected_messages
-    if report.finished and expected is not None and messages + orphans < expected:
+    if expected is not None and messages + orphans < expected:
         parts.append(f"{expected - messages - orphans} of {expected} messages missing")
     if not parts:
         return None
-    span_s = (end_ns - start_ns) / 1e9
+    span_s = 0.0 if start_ns is None or end_ns is None else (end_ns - start_ns) / 1e9
     return f"{name}: " + "; ".join(parts) + f"; {messages} messages, {span_s:.3f} s of data"
 
 
@@ -334,6 +481,13 @@ def _progress_bar(size_bytes: int) -> tuple[Callable[[int], None] | None, Callab
     return (lambda pos: bar.update(task, completed=pos)), bar.stop
 
 
+def scan_report(path: Path, fh: BinaryIO) -> ScanReport:
+    """A report to scan ``fh`` (opened from ``path``) with."""
+    return ScanReport(
+        size_bytes=os.fstat(fh.fileno()).st_size, named_finished=not path.name.endswith(".active")
+    )
+
+
 def read_log(path: Path | str, *, topics: frozenset[str] | None = None) -> Log:
     """Read every complete record of ``path``; keep the data of ``topics`` (None: all).
 
@@ -341,11 +495,12 @@ def read_log(path: Path | str, *, topics: frozenset[str] | None = None) -> Log:
     no complete message.
     """
     path = Path(path)
-    try:
-        data = path.read_bytes()
-    except OSError as error:
-        raise LogError(f"cannot read {path}: {error.strerror or error}") from None
-    report = ScanReport(size_bytes=len(data))
+    with open_log(path) as fh:
+        return _read(path, fh, topics)
+
+
+def _read(path: Path, fh: BinaryIO, topics: frozenset[str] | None) -> Log:
+    report = scan_report(path, fh)
     metadata: dict[str, dict[str, str]] = {}
     schemas: dict[int, str] = {}
     channels: dict[int, tuple[str, str]] = {}  # id -> (topic, schema name)
@@ -353,9 +508,9 @@ def read_log(path: Path | str, *, topics: frozenset[str] | None = None) -> Log:
     raw: dict[str, list[tuple[int, int, bytes]]] = {}
     orphans = ordinal = 0
     start_ns, end_ns = None, None
-    progress, done = _progress_bar(len(data))
+    progress, done = _progress_bar(report.size_bytes)
     try:
-        for record in scan(data, report, progress):
+        for record in scan(fh, report, progress):
             if isinstance(record, Message):
                 ordinal += 1
                 channel = channels.get(record.channel_id)
@@ -391,7 +546,7 @@ def read_log(path: Path | str, *, topics: frozenset[str] | None = None) -> Log:
         schema_names={topic: schema for topic, schema in channels.values()},
         times={topic: sorted(ts) for topic, ts in times.items()},
         raw=raw,
-        start_ns=start_ns,
+        start_ns=min(start_ns, report.start_ns or start_ns),
         end_ns=end_ns,
         orphans=orphans,
     )

@@ -11,12 +11,13 @@ import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
+from typing import BinaryIO
 
 from mcap.reader import make_reader
 from mcap.records import Attachment, Channel, Header, Message, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
-from twip_hil.record.logread import LogError, ScanReport, loss_notice, scan
+from twip_hil.record.logread import LogError, ScanReport, loss_notice, open_log, scan, scan_report
 from twip_hil.record.recorder import ACTIVE_SUFFIX, CHUNK_SIZE_BYTES
 
 RECOVERY_METADATA = "twip-hil.recovery"
@@ -53,16 +54,17 @@ def recover(path: Path, out: Path | None = None) -> Recovery:
     output); a Recovery with out=None when nothing could be recovered.
     """
     out = out or default_recovery_path(path)
-    try:
-        data = path.read_bytes()
-    except OSError as error:
-        raise LogError(f"cannot read {path}: {error.strerror or error}") from None
+    with open_log(path) as fh:
+        return _recover(path, fh, out)
+
+
+def _recover(path: Path, fh: BinaryIO, out: Path) -> Recovery:
     if out.exists() or out.resolve() == path.resolve():
         raise LogError(f"{out} exists: choose another output with -o")
     partial = out.with_name(out.name + ".partial")
-    report = ScanReport(size_bytes=len(data))
+    report = scan_report(path, fh)
     try:
-        copied = _copy_records(data, report, partial, path.name)
+        copied = _copy_records(fh, report, partial, path.name)
     except LogError as error:
         partial.unlink(missing_ok=True)
         return Recovery(None, 0, True, f"{path.name}: {error}")
@@ -71,7 +73,7 @@ def recover(path: Path, out: Path | None = None) -> Recovery:
         raise LogError(f"cannot write {partial}: {error.strerror or error}") from None
     counts, orphans, start_ns, end_ns = copied
     messages = sum(counts.values())
-    notice = loss_notice(path.name, report, orphans, messages, start_ns or 0, end_ns or 0)
+    notice = loss_notice(path.name, report, orphans, messages, start_ns, end_ns)
     if messages == 0:
         partial.unlink(missing_ok=True)
         return Recovery(None, 0, True, notice or f"{path.name}: no messages to recover")
@@ -80,7 +82,11 @@ def recover(path: Path, out: Path | None = None) -> Recovery:
     except LogError as error:
         partial.unlink(missing_ok=True)
         return Recovery(None, 0, True, str(error))
-    os.replace(partial, out)
+    try:
+        os.replace(partial, out)
+    except OSError as error:
+        partial.unlink(missing_ok=True)
+        raise LogError(f"cannot write {out}: {error.strerror or error}") from None
     return Recovery(out, messages, _lost(report, orphans, messages), notice, report.finished)
 
 
@@ -90,7 +96,7 @@ def _lost(report: ScanReport, orphans: int, messages: int) -> bool:
 
 
 def _copy_records(
-    data: bytes, report: ScanReport, out: Path, source_name: str
+    fh: BinaryIO, report: ScanReport, out: Path, source_name: str
 ) -> tuple[dict[str, int], int, int | None, int | None]:
     counts: dict[str, int] = {}
     orphans = 0
@@ -98,7 +104,7 @@ def _copy_records(
     end_ns: int | None = None
     schema_ids: dict[int, int] = {}
     channel_ids: dict[int, tuple[int, str]] = {}
-    records = scan(data, report)
+    records = scan(fh, report)
     with out.open("wb") as fh:
         writer = Writer(fh, chunk_size=CHUNK_SIZE_BYTES, compression=CompressionType.ZSTD)
         first = next(records, None)  # reading the first record reads the header

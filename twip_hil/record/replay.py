@@ -278,7 +278,8 @@ def replay_command(
     dpi: int = DEFAULT_DPI,
     size_in: tuple[float, float] = DEFAULT_SIZE_IN,
 ) -> int:
-    """``twip-hil replay``: 0 done, 1 --verify found a mismatch, 2 unusable input."""
+    """``twip-hil replay``: 0 done, 1 --verify found a mismatch, 2 unusable input (or a
+    --verify disagreement past records the damaged file lost)."""
     try:
         for name, value in (("--start", start_s), ("--end", end_s)):
             if value is not None and not math.isfinite(value):
@@ -329,6 +330,14 @@ def replay_command(
             if not verification.checks and verification.mismatch is None:
                 print("verify: nothing to compare (no /control, /imu or drive messages)")
     if verification is not None and verification.mismatch is not None:
-        print(f"twip-hil replay: verify failed: {verification.mismatch.line()}", file=sys.stderr)
+        mismatch, damage_s = verification.mismatch, log.damage_start_s
+        if damage_s is not None and mismatch.t_s >= damage_s:
+            print(
+                f"twip-hil replay: verify cannot go past the damage at t = {damage_s:.3f} s "
+                f"(records missing there): {mismatch.line()}",
+                file=sys.stderr,
+            )
+            return 2
+        print(f"twip-hil replay: verify failed: {mismatch.line()}", file=sys.stderr)
         return 1
     return 0
