@@ -617,7 +617,7 @@ def test_a_finished_log_cut_between_chunks_lost_records(sim_log, tmp_path, capsy
 def test_verify_reports_a_skipped_chunk_as_damage_not_a_mismatch(long_run_log, tmp_path, capsys):
     codes = []
     for chunk in (2, 5):
-        damaged, index = _damaged_copy(long_run_log, tmp_path / f"d{chunk}.mcap", chunk, -100)
+        damaged, _ = _damaged_copy(long_run_log, tmp_path / f"d{chunk}.mcap", chunk, -100)
         codes.append(replay_command(damaged, check=True))
         err = capsys.readouterr().err
         assert "verify failed" not in err
