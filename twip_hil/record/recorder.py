@@ -144,8 +144,10 @@ class Recorder:
         self._flush_interval_s = flush_interval_s
         self._fsync = fsync
         try:
+            # The recorder closes every chunk itself (``_flush_locked``), so it always knows
+            # which messages the OS has: the writer's own size limit is never reached.
             self._writer = Writer(
-                self._file, chunk_size=chunk_size_bytes, compression=CompressionType.ZSTD
+                self._file, chunk_size=sys.maxsize, compression=CompressionType.ZSTD
             )
             self._writer.start(profile="", library=f"twip-hil/{__version__}")
             self.anchor_wall_ns = time.time_ns()
@@ -177,6 +179,8 @@ class Recorder:
         self._failure: str | None = None  # why writing stopped
         self._failure_pending = False  # found by the flusher: raise it from the next write
         self._unflushed = 0  # messages not yet handed to the OS
+        self._chunk_size_bytes = chunk_size_bytes
+        self._chunk_bytes = 0  # message data in the open chunk
         self._dirty = False
         self._taps: list[TappedPort] = []  # each keeps its chunks until the next write
         self._last_flush_wall_s = time.monotonic()
@@ -247,8 +251,10 @@ class Recorder:
                 try:
                     self._write_taps_locked()
                     self._add_ns_locked(topic, data, self.log_time_ns(t))
-                    if t - self._last_flush_log_s >= self._flush_interval_s or (
-                        time.monotonic() - self._last_flush_wall_s >= self._flush_interval_s
+                    if (
+                        self._chunk_bytes >= self._chunk_size_bytes
+                        or t - self._last_flush_log_s >= self._flush_interval_s
+                        or time.monotonic() - self._last_flush_wall_s >= self._flush_interval_s
                     ):
                         self._flush_locked(t)
                 except OSError as error:
@@ -269,6 +275,7 @@ class Recorder:
         sequence = self._sequence[channel] = self._sequence[channel] + 1
         self._writer.add_message(channel, ns, data, ns, sequence)
         self._unflushed += 1
+        self._chunk_bytes += len(data)
         self._dirty = True
         if self._mirror is not None:
             self._mirror(topic, data, ns)
@@ -309,6 +316,7 @@ class Recorder:
         if self._fsync:
             os.fsync(self._file.fileno())
         self._unflushed = 0
+        self._chunk_bytes = 0
         self._dirty = False
         self._last_flush_wall_s = time.monotonic()
         self._last_flush_log_s = t_s
