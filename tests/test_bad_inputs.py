@@ -79,132 +79,286 @@ def _read_only_cwd(d: Path) -> None:
 
 
 RUN_SIM = ("run", "--clock", "sim", "--duration", "0.3")
-PORTS_MISSING = ("--port", "imu=/dev/nope-i", "--port", "left=/dev/nope-l", "--port",
-                 "right=/dev/nope-r")  # fmt: skip
+PORTS_MISSING = (
+    "--port",
+    "imu=/dev/nope-i",
+    "--port",
+    "left=/dev/nope-l",
+    "--port",
+    "right=/dev/nope-r",
+)
 
 ROWS: dict[str, Row] = {
     # -- hangs and bounds
-    "run --rate 1e9": Row(("run", "--rate", "1e9", "--log", "{dir}/x.mcap"), 2,
-                          "command line: [loop] rate_hz must be within 1..1000 Hz", no_log=True),
-    "rate_hz = 1e308": Row(("run", "--config", "{dir}/c.toml", "--log", "{dir}/x.mcap"), 2,
-                           "c.toml: [loop] rate_hz must be within", _write("c.toml",
-                           "[loop]\nrate_hz = 1e308\n"), no_log=True),
-    "run --duration 1e300": Row(("run", "--duration", "1e300", "--log", "{dir}/x.mcap"), 2,
-                                "duration_s must be positive, at most", no_log=True),
-    "run --theta0 1e9": Row((*RUN_SIM, "--theta0", "1e9", "--log", "{dir}/x.mcap"), 2,
-                            "bad --theta0", no_log=True),
-    "run --theta0 nan": Row((*RUN_SIM, "--theta0", "nan", "--log", "{dir}/x.mcap"), 2,
-                            "bad --theta0", no_log=True),
-    "efficiency = 1e-300": Row(("run", "--config", "{dir}/c.toml", "--log", "{dir}/x.mcap"), 2,
-                               "[params] efficiency must be within 0.01..1",
-                               _write("c.toml", "[params]\nefficiency = 1e-300\n"), no_log=True),
+    "run --rate 1e9": Row(
+        ("run", "--rate", "1e9", "--log", "{dir}/x.mcap"),
+        2,
+        "command line: [loop] rate_hz must be within 1..1000 Hz",
+        no_log=True,
+    ),
+    "rate_hz = 1e308": Row(
+        ("run", "--config", "{dir}/c.toml", "--log", "{dir}/x.mcap"),
+        2,
+        "c.toml: [loop] rate_hz must be within",
+        _write("c.toml", "[loop]\nrate_hz = 1e308\n"),
+        no_log=True,
+    ),
+    "run --duration 1e300": Row(
+        ("run", "--duration", "1e300", "--log", "{dir}/x.mcap"),
+        2,
+        "duration_s must be positive, at most",
+        no_log=True,
+    ),
+    "run --theta0 1e9": Row(
+        (*RUN_SIM, "--theta0", "1e9", "--log", "{dir}/x.mcap"), 2, "bad --theta0", no_log=True
+    ),
+    "run --theta0 nan": Row(
+        (*RUN_SIM, "--theta0", "nan", "--log", "{dir}/x.mcap"), 2, "bad --theta0", no_log=True
+    ),
+    "efficiency = 1e-300": Row(
+        ("run", "--config", "{dir}/c.toml", "--log", "{dir}/x.mcap"),
+        2,
+        "[params] efficiency must be within 0.01..1",
+        _write("c.toml", "[params]\nefficiency = 1e-300\n"),
+        no_log=True,
+    ),
     "efficiency asking beyond the drive": Row(
-        ("run", "--config", "{dir}/c.toml", "--log", "{dir}/x.mcap"), 2,
-        "beyond the EPOS 24/5's 10 A", _write("c.toml", "[params]\nefficiency = 0.1\n"),
-        no_log=True),
-    "m = 1e300": Row(("run", "--config", "{dir}/c.toml", "--print-config"), 2,
-                     "[params] m must be positive, at most 1000 kg",
-                     _write("c.toml", "[params]\nm = 1e300\n")),
-    "cycle_timeout_s = 1e300": Row(("run", "--config", "{dir}/c.toml", "--print-config"), 2,
-                                   "cycle_timeout_s must be positive, at most 10 s",
-                                   _write("c.toml", "[drives]\ncycle_timeout_s = 1e300\n")),
-    "imu timeout_s = 1e300": Row(("run", "--config", "{dir}/c.toml", "--print-config"), 2,
-                                 "[imu] timeout_s must be positive, at most 60 s",
-                                 _write("c.toml", "[imu]\ntimeout_s = 1e300\n")),
-    "gamma = 1e300": Row(("run", "--config", "{dir}/c.toml", "--print-config"), 2,
-                         "[weights] gamma must be positive", _write("c.toml",
-                         "[weights]\ngamma = 1e300\n")),
-    "sim --rate 1e9": Row(("sim", "--rate", "1e9", "--log", "{dir}/x.mcap"), 2,
-                          "rate must be within 1..10000 Hz", no_log=True),
-    "sim --duration 1e9": Row(("sim", "--duration", "1e9", "--log", "{dir}/x.mcap"), 2,
-                              "duration must be positive, at most 3600 s", no_log=True),
-    "sim --theta0 nan": Row(("sim", "--theta0", "nan", "--log", "{dir}/x.mcap"), 2,
-                            "theta0 must lie within", no_log=True),
-    "sim --push of 1e300 N m": Row(("sim", "--push", "1:1e300:0.2", "--log", "{dir}/x.mcap"), 2,
-                                   "push torque must be within", no_log=True),
-    "replay --start nan": Row(("replay", "{log}", "--start", "nan"), 2,
-                              "--start must be a finite number"),
-    "replay --end inf": Row(("replay", "{log}", "--end", "inf"), 2,
-                            "--end must be a finite number"),
-    "replay a FIFO": Row(("replay", "{dir}/f.mcap"), 2, "a FIFO, not a regular file",
-                         _fifo("f.mcap"), timeout_s=10),
-    "replay --verify a FIFO": Row(("replay", "--verify", "{dir}/f.mcap"), 2,
-                                  "a FIFO, not a regular file", _fifo("f.mcap"), timeout_s=10),
-    "recover a FIFO": Row(("recover", "{dir}/f.mcap.active"), 2, "a FIFO, not a regular file",
-                          _fifo("f.mcap.active"), timeout_s=10),
-    "replay /dev/zero": Row(("replay", "{dir}/z.mcap"), 2, "a device, not a regular file",
-                            _symlink_to_zero("z.mcap"), timeout_s=10),
-    "replay --verify /dev/zero": Row(("replay", "--verify", "{dir}/z.mcap"), 2,
-                                     "a device, not a regular file", _symlink_to_zero("z.mcap"),
-                                     timeout_s=10),
-    "recover /dev/zero": Row(("recover", "{dir}/z.mcap.active"), 2,
-                             "a device, not a regular file", _symlink_to_zero("z.mcap.active"),
-                             timeout_s=10),
+        ("run", "--config", "{dir}/c.toml", "--log", "{dir}/x.mcap"),
+        2,
+        "beyond the EPOS 24/5's 10 A",
+        _write("c.toml", "[params]\nefficiency = 0.1\n"),
+        no_log=True,
+    ),
+    "m = 1e300": Row(
+        ("run", "--config", "{dir}/c.toml", "--print-config"),
+        2,
+        "[params] m must be positive, at most 1000 kg",
+        _write("c.toml", "[params]\nm = 1e300\n"),
+    ),
+    "cycle_timeout_s = 1e300": Row(
+        ("run", "--config", "{dir}/c.toml", "--print-config"),
+        2,
+        "cycle_timeout_s must be positive, at most 10 s",
+        _write("c.toml", "[drives]\ncycle_timeout_s = 1e300\n"),
+    ),
+    "imu timeout_s = 1e300": Row(
+        ("run", "--config", "{dir}/c.toml", "--print-config"),
+        2,
+        "[imu] timeout_s must be positive, at most 60 s",
+        _write("c.toml", "[imu]\ntimeout_s = 1e300\n"),
+    ),
+    "gamma = 1e300": Row(
+        ("run", "--config", "{dir}/c.toml", "--print-config"),
+        2,
+        "[weights] gamma must be positive",
+        _write("c.toml", "[weights]\ngamma = 1e300\n"),
+    ),
+    "sim --rate 1e9": Row(
+        ("sim", "--rate", "1e9", "--log", "{dir}/x.mcap"),
+        2,
+        "rate must be within 1..10000 Hz",
+        no_log=True,
+    ),
+    "sim --duration 1e9": Row(
+        ("sim", "--duration", "1e9", "--log", "{dir}/x.mcap"),
+        2,
+        "duration must be positive, at most 3600 s",
+        no_log=True,
+    ),
+    "sim --theta0 nan": Row(
+        ("sim", "--theta0", "nan", "--log", "{dir}/x.mcap"),
+        2,
+        "theta0 must lie within",
+        no_log=True,
+    ),
+    "sim --push of 1e300 N m": Row(
+        ("sim", "--push", "1:1e300:0.2", "--log", "{dir}/x.mcap"),
+        2,
+        "push torque must be within",
+        no_log=True,
+    ),
+    "replay --start nan": Row(
+        ("replay", "{log}", "--start", "nan"), 2, "--start must be a finite number"
+    ),
+    "replay --end inf": Row(
+        ("replay", "{log}", "--end", "inf"), 2, "--end must be a finite number"
+    ),
+    "replay a FIFO": Row(
+        ("replay", "{dir}/f.mcap"), 2, "a FIFO, not a regular file", _fifo("f.mcap"), timeout_s=10
+    ),
+    "replay --verify a FIFO": Row(
+        ("replay", "--verify", "{dir}/f.mcap"),
+        2,
+        "a FIFO, not a regular file",
+        _fifo("f.mcap"),
+        timeout_s=10,
+    ),
+    "recover a FIFO": Row(
+        ("recover", "{dir}/f.mcap.active"),
+        2,
+        "a FIFO, not a regular file",
+        _fifo("f.mcap.active"),
+        timeout_s=10,
+    ),
+    "replay /dev/zero": Row(
+        ("replay", "{dir}/z.mcap"),
+        2,
+        "a device, not a regular file",
+        _symlink_to_zero("z.mcap"),
+        timeout_s=10,
+    ),
+    "replay --verify /dev/zero": Row(
+        ("replay", "--verify", "{dir}/z.mcap"),
+        2,
+        "a device, not a regular file",
+        _symlink_to_zero("z.mcap"),
+        timeout_s=10,
+    ),
+    "recover /dev/zero": Row(
+        ("recover", "{dir}/z.mcap.active"),
+        2,
+        "a device, not a regular file",
+        _symlink_to_zero("z.mcap.active"),
+        timeout_s=10,
+    ),
     # -- configuration files and the command line
-    "non-UTF-8 TOML": Row(("run", "--config", "{dir}/c.toml", "--print-config"), 2,
-                          "not UTF-8 text", _write("c.toml", "[imu]\nport = '\xe9'\n".encode(
-                              "latin-1"))),
-    "--rate 0 --print-config": Row(("run", "--rate", "0", "--print-config"), 2,
-                                   "twip-hil run: command line: [loop] rate_hz"),
-    "--port imu= twice": Row(("run", "--port", "imu=/dev/a", "--port", "imu=/dev/b",
-                              "--print-config"), 2, "--port imu= given twice"),
-    "missing --port": Row(("run", *PORTS_MISSING, "--log", "{dir}/x.mcap"), 2,
-                          "--port imu=/dev/nope-i: No such file or directory (serial ports here:",
-                          no_log=True),
-    "non-tty --port": Row(("run", "--port", "imu=/dev/null", "--port", "left=/dev/null",
-                           "--port", "right=/dev/null", "--log", "{dir}/x.mcap"), 2,
-                          "--port imu=/dev/null: not a serial device", no_log=True),
+    "non-UTF-8 TOML": Row(
+        ("run", "--config", "{dir}/c.toml", "--print-config"),
+        2,
+        "not UTF-8 text",
+        _write("c.toml", "[imu]\nport = '\xe9'\n".encode("latin-1")),
+    ),
+    "--rate 0 --print-config": Row(
+        ("run", "--rate", "0", "--print-config"), 2, "twip-hil run: command line: [loop] rate_hz"
+    ),
+    "--port imu= twice": Row(
+        ("run", "--port", "imu=/dev/a", "--port", "imu=/dev/b", "--print-config"),
+        2,
+        "--port imu= given twice",
+    ),
+    "missing --port": Row(
+        ("run", *PORTS_MISSING, "--log", "{dir}/x.mcap"),
+        2,
+        "--port imu=/dev/nope-i: No such file or directory (serial ports here:",
+        no_log=True,
+    ),
+    "non-tty --port": Row(
+        (
+            "run",
+            "--port",
+            "imu=/dev/null",
+            "--port",
+            "left=/dev/null",
+            "--port",
+            "right=/dev/null",
+            "--log",
+            "{dir}/x.mcap",
+        ),
+        2,
+        "--port imu=/dev/null: not a serial device",
+        no_log=True,
+    ),
     # -- where the log goes
-    "--log under a regular file": Row((*RUN_SIM, "--log", "{dir}/file/x.mcap"), 2,
-                                      "is not a directory", _write("file", "x")),
-    "--log in /proc": Row((*RUN_SIM, "--log", "/proc/x.mcap"), 2,
-                          "cannot create the log /proc/x.mcap.active"),
-    "--log in a read-only directory": Row((*RUN_SIM, "--log", "{dir}/ro/x.mcap"), 2,
-                                          "Permission denied", _read_only("ro"),
-                                          unprivileged=True),
-    "default logs/ in a read-only cwd": Row(RUN_SIM, 2, "cannot create the log directory logs",
-                                            _read_only_cwd, unprivileged=True),
-    "sim default logs/ in a read-only cwd": Row(("sim", "--duration", "0.2"), 2,
-                                                "cannot create the log directory logs",
-                                                _read_only_cwd, unprivileged=True),
-    "an existing NAME.mcap.active": Row((*RUN_SIM, "--log", "{dir}/x.mcap"), 2,
-                                        "x.mcap.active exists: an unfinished log",
-                                        _write("x.mcap.active", "x")),
-    "an existing NAME.mcap": Row((*RUN_SIM, "--log", "{dir}/x.mcap"), 2,
-                                 "x.mcap exists: give another --log", _write("x.mcap", "x")),
-    "recover -o into a read-only directory": Row(("recover", "{log}", "-o", "{dir}/ro/x.mcap"), 2,
-                                                 "Permission denied", _read_only("ro"),
-                                                 unprivileged=True),
-    "sim --plot into a missing directory": Row(("sim", "--plot", "{dir}/nowhere/p.png"), 2,
-                                               "no directory", no_log=True),
-    "sim --plot into a read-only directory": Row(("sim", "--plot", "{dir}/ro/p.png"), 2,
-                                                 "is not writable", _read_only("ro"),
-                                                 no_log=True, unprivileged=True),
+    "--log under a regular file": Row(
+        (*RUN_SIM, "--log", "{dir}/file/x.mcap"), 2, "is not a directory", _write("file", "x")
+    ),
+    "--log in /proc": Row(
+        (*RUN_SIM, "--log", "/proc/x.mcap"), 2, "cannot create the log /proc/x.mcap.active"
+    ),
+    "--log in a read-only directory": Row(
+        (*RUN_SIM, "--log", "{dir}/ro/x.mcap"),
+        2,
+        "Permission denied",
+        _read_only("ro"),
+        unprivileged=True,
+    ),
+    "default logs/ in a read-only cwd": Row(
+        RUN_SIM, 2, "cannot create the log directory logs", _read_only_cwd, unprivileged=True
+    ),
+    "sim default logs/ in a read-only cwd": Row(
+        ("sim", "--duration", "0.2"),
+        2,
+        "cannot create the log directory logs",
+        _read_only_cwd,
+        unprivileged=True,
+    ),
+    "an existing NAME.mcap.active": Row(
+        (*RUN_SIM, "--log", "{dir}/x.mcap"),
+        2,
+        "x.mcap.active exists: an unfinished log",
+        _write("x.mcap.active", "x"),
+    ),
+    "an existing NAME.mcap": Row(
+        (*RUN_SIM, "--log", "{dir}/x.mcap"),
+        2,
+        "x.mcap exists: give another --log",
+        _write("x.mcap", "x"),
+    ),
+    "recover -o into a read-only directory": Row(
+        ("recover", "{log}", "-o", "{dir}/ro/x.mcap"),
+        2,
+        "Permission denied",
+        _read_only("ro"),
+        unprivileged=True,
+    ),
+    "sim --plot into a missing directory": Row(
+        ("sim", "--plot", "{dir}/nowhere/p.png"), 2, "no directory", no_log=True
+    ),
+    "sim --plot into a read-only directory": Row(
+        ("sim", "--plot", "{dir}/ro/p.png"),
+        2,
+        "is not writable",
+        _read_only("ro"),
+        no_log=True,
+        unprivileged=True,
+    ),
     # -- a disk that fills up, a directory that goes, an output that cannot be written
-    "disk full mid-sim": Row(("sim", "--duration", "5", "--log", "{dir}/x.mcap"), 1,
-                             "the log could not be written (File too large): x.mcap.active "
-                             "keeps at least the run up to t = ", file_limit=60_000),
-    "disk full mid-run": Row((*RUN_SIM[:-1], "3", "--log", "{dir}/x.mcap"), 1,
-                             "the log could not be written (File too large)",
-                             file_limit=100_000, timeout_s=60),
+    "disk full mid-sim": Row(
+        ("sim", "--duration", "5", "--log", "{dir}/x.mcap"),
+        1,
+        "the log could not be written (File too large): x.mcap.active "
+        "keeps at least the run up to t = ",
+        file_limit=60_000,
+    ),
+    "disk full mid-run": Row(
+        (*RUN_SIM[:-1], "3", "--log", "{dir}/x.mcap"),
+        1,
+        "the log could not be written (File too large)",
+        file_limit=100_000,
+        timeout_s=60,
+    ),
     "log directory removed mid-run": Row(
-        ("run", "--duration", "2.5", "--log", "{dir}/logs/x.mcap"), 1,
-        "the log could not be finished as", _write("logs/keep", ""),
-        during=_remove_dir_after("logs", 1.0), timeout_s=60),
-    "stdout on /dev/full (print-config)": Row(("run", "--print-config"), 2,
-                                              "cannot write the output: No space left on device",
-                                              stdout="/dev/full"),
-    "stdout on /dev/full (replay)": Row(("replay", "{log}"), 2,
-                                        "cannot write the output: No space left on device",
-                                        stdout="/dev/full"),
+        ("run", "--duration", "2.5", "--log", "{dir}/logs/x.mcap"),
+        1,
+        "the log could not be finished as",
+        _write("logs/keep", ""),
+        during=_remove_dir_after("logs", 1.0),
+        timeout_s=60,
+    ),
+    "stdout on /dev/full (print-config)": Row(
+        ("run", "--print-config"),
+        2,
+        "cannot write the output: No space left on device",
+        stdout="/dev/full",
+    ),
+    "stdout on /dev/full (replay)": Row(
+        ("replay", "{log}"),
+        2,
+        "cannot write the output: No space left on device",
+        stdout="/dev/full",
+    ),
 }
 
 
 @pytest.fixture(scope="module")
 def finished_log(tmp_path_factory):
     path = tmp_path_factory.mktemp("finished") / "finished.mcap"
-    out = subprocess.run([*CLI, "sim", "--duration", "0.5", "--log", str(path)],
-                         capture_output=True, text=True, timeout=60)  # fmt: skip
+    out = subprocess.run(
+        [*CLI, "sim", "--duration", "0.5", "--log", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert out.returncode == 0, out.stderr
     return path
 
@@ -238,9 +392,14 @@ def test_bad_input_is_one_line_and_an_exit_status(name, tmp_path, finished_log):
     stdout = open(row.stdout, "w") if row.stdout else subprocess.PIPE  # noqa: SIM115
     started = time.monotonic()
     proc = subprocess.Popen(
-        [*CLI, *args], cwd=directory, stdout=stdout, stderr=subprocess.PIPE, text=True,
-        preexec_fn=_preexec(row), env={**os.environ, **row.env},
-    )  # fmt: skip
+        [*CLI, *args],
+        cwd=directory,
+        stdout=stdout,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=_preexec(row),
+        env={**os.environ, **row.env},
+    )
     if row.during is not None:
         row.during(directory)
     try:
@@ -265,23 +424,32 @@ def test_bad_input_is_one_line_and_an_exit_status(name, tmp_path, finished_log):
 
 def test_printed_config_with_a_newline_in_a_port_path_reads_back(tmp_path):
     port = "imu=/dev/tty\nUSB0"
-    first = subprocess.run([*CLI, "run", "--port", port, "--port", "drives=/dev/x\t\"y\"",
-                            "--print-config"], capture_output=True, text=True, timeout=30)  # fmt: skip
+    args = ["run", "--port", port, "--port", 'drives=/dev/x\t"y"', "--print-config"]
+    first = subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=30)
     assert first.returncode == 0, first.stderr
     path = tmp_path / "c.toml"
     path.write_text(first.stdout)
     assert config.load(path).imu.port == "/dev/tty\nUSB0"
-    again = subprocess.run([*CLI, "run", "--config", str(path), "--print-config"],
-                           capture_output=True, text=True, timeout=30)  # fmt: skip
+    again = subprocess.run(
+        [*CLI, "run", "--config", str(path), "--print-config"],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
     assert again.returncode == 0 and again.stdout == first.stdout
 
 
 def test_concurrent_runs_with_default_log_names_never_collide(tmp_path):
     procs = [
-        subprocess.Popen([*CLI, "sim", "--duration", "0.3", "--theta0", "5"], cwd=tmp_path,
-                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        subprocess.Popen(
+            [*CLI, "sim", "--duration", "0.3", "--theta0", "5"],
+            cwd=tmp_path,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
         for _ in range(4)
-    ]  # fmt: skip
+    ]
     errors = [proc.communicate(timeout=60)[1] for proc in procs]
     assert [proc.returncode for proc in procs] == [0] * 4, errors
     logs = sorted((tmp_path / "logs").iterdir())
@@ -289,10 +457,15 @@ def test_concurrent_runs_with_default_log_names_never_collide(tmp_path):
 
 
 def test_a_dry_run_says_so_in_its_summary(tmp_path):
-    out = subprocess.run([*CLI, *RUN_SIM, "--dry-run", "--log", str(tmp_path / "d.mcap")],
-                         capture_output=True, text=True, timeout=60)  # fmt: skip
+    out = subprocess.run(
+        [*CLI, *RUN_SIM, "--dry-run", "--log", str(tmp_path / "d.mcap")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert out.returncode == 0, out.stderr
     assert "dry run:" in out.stdout and "no drive was enabled" in out.stdout
-    replayed = subprocess.run([*CLI, "replay", str(tmp_path / "d.mcap")],
-                              capture_output=True, text=True, timeout=60)  # fmt: skip
+    replayed = subprocess.run(
+        [*CLI, "replay", str(tmp_path / "d.mcap")], capture_output=True, text=True, timeout=60
+    )
     assert "no drive was enabled" in replayed.stdout
