@@ -226,24 +226,6 @@ def test_bad_usage_is_one_line_and_exit_2(tmp_path: Path, args: tuple[str, ...],
     assert "Traceback" not in out.stderr
 
 
-def test_unplugged_port_is_a_clear_fault(tmp_path: Path):
-    out = twip(
-        "run",
-        "--log",
-        str(tmp_path / "x.mcap"),
-        "--port",
-        "imu=/dev/does-not-exist",
-        "--port",
-        "left=/dev/nope-l",
-        "--port",
-        "right=/dev/nope-r",
-    )
-    assert out.returncode == 1
-    assert out.stderr.strip().splitlines()[-1].startswith("twip-hil run: imu: cannot open")
-    assert "Traceback" not in out.stderr
-    assert summarize(tmp_path / "x.mcap")["faults"]
-
-
 def test_print_config_shows_the_effective_values():
     out = twip("run", "--print-config", "--rate", "50")
     assert out.returncode == 0

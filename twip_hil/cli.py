@@ -52,9 +52,11 @@ def sim(
     ] = None,
     duration: Annotated[
         float | None,
-        typer.Option("--duration", help="Simulated seconds (default: the scenario's)."),
+        typer.Option(
+            "--duration", help="Simulated seconds, at most 3600 (default: the scenario's)."
+        ),
     ] = None,
-    rate: Annotated[float, typer.Option("--rate", help="Controller rate in Hz.")] = 100.0,
+    rate: Annotated[float, typer.Option("--rate", help="Controller rate in Hz, 1..10000.")] = 100.0,
     phi_dot_ref: Annotated[
         float, typer.Option("--phi-dot-ref", help="Wheel angular velocity reference in rad/s.")
     ] = 0.0,
@@ -158,9 +160,12 @@ def run(
             "drives by node id). Repeatable. None at all: the emulated robot.",
         ),
     ] = None,
-    rate: Annotated[float | None, typer.Option("--rate", help="Loop rate in Hz [100].")] = None,
+    rate: Annotated[
+        float | None, typer.Option("--rate", help="Loop rate in Hz, 1..1000 [100].")
+    ] = None,
     duration: Annotated[
-        float | None, typer.Option("--duration", help="Seconds to run (default: until Ctrl-C).")
+        float | None,
+        typer.Option("--duration", help="Seconds to run, up to 1e6 (default: until Ctrl-C)."),
     ] = None,
     log: Annotated[
         Path | None,
@@ -169,11 +174,14 @@ def run(
     config_file: Annotated[
         Path | None,
         typer.Option(
-            "--config", help="TOML file with the sections loop, imu, drives, params, weights."
+            "--config",
+            help="TOML file with the sections loop, imu, drives, params, weights (every "
+            "number's range: README, Configuration).",
         ),
     ] = None,
     theta0: Annotated[
-        float, typer.Option("--theta0", help="Emulated robot only: initial inclination, deg.")
+        float,
+        typer.Option("--theta0", help="Emulated robot only: initial inclination, -100..100 deg."),
     ] = 0.0,
     clock: Annotated[
         str,
