@@ -649,3 +649,27 @@ def test_a_long_log_is_read_in_bounded_memory(tmp_path):
     tracemalloc.stop()
     assert log.counts == {"/serial/imu/rx": 2000, "/loop": 2000}
     assert peak < size / 4, (peak, size)
+
+
+def test_no_single_bit_flip_loses_the_channels_or_hides_a_loss(sim_log, tmp_path, capsys):
+    """Wherever one bit flips, replay still reads every intact chunk (with their topics), and
+    recover either loses nothing or says it lost records."""
+    import random
+
+    path, _ = sim_log
+    data, full = path.read_bytes(), summarize(path)
+    rng = random.Random(9)
+    codes = []
+    for i in range(60):
+        flipped = bytearray(data)
+        flipped[rng.randrange(len(data))] ^= 1 << rng.randrange(8)
+        damaged = tmp_path / f"flip{i}.mcap"
+        damaged.write_bytes(bytes(flipped))
+        assert replay_command(damaged, as_json=True) == 0
+        err = capsys.readouterr().err
+        assert "no messages" not in err and "without their channel record" not in err, err
+        codes.append(recover_command(damaged))
+        capsys.readouterr()
+        if codes[-1] == 0:
+            assert summarize(tmp_path / f"flip{i}.recovered.mcap") == full
+    assert set(codes) <= {0, 3} and 3 in codes
