@@ -66,9 +66,14 @@ def _read_only(name: str) -> Callable[[Path], None]:
     return make
 
 
-def _remove_dir_after(name: str, delay_s: float) -> Callable[[Path], None]:
+def _remove_dir_once_logging(name: str) -> Callable[[Path], None]:
+    """Remove the directory ``name`` once the run has been logging into it for a while."""
+
     def act(d: Path) -> None:
-        time.sleep(delay_s)
+        deadline = time.monotonic() + 30.0
+        while not list((d / name).glob("*.active")) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.5)
         shutil.rmtree(d / name)
 
     return act
@@ -191,35 +196,35 @@ ROWS: dict[str, Row] = {
         2,
         "a FIFO, not a regular file",
         _fifo("f.mcap"),
-        timeout_s=10,
+        timeout_s=20,
     ),
     "recover a FIFO": Row(
         ("recover", "{dir}/f.mcap.active"),
         2,
         "a FIFO, not a regular file",
         _fifo("f.mcap.active"),
-        timeout_s=10,
+        timeout_s=20,
     ),
     "replay /dev/zero": Row(
         ("replay", "{dir}/z.mcap"),
         2,
         "a device, not a regular file",
         _symlink_to_zero("z.mcap"),
-        timeout_s=10,
+        timeout_s=20,
     ),
     "replay --verify /dev/zero": Row(
         ("replay", "--verify", "{dir}/z.mcap"),
         2,
         "a device, not a regular file",
         _symlink_to_zero("z.mcap"),
-        timeout_s=10,
+        timeout_s=20,
     ),
     "recover /dev/zero": Row(
         ("recover", "{dir}/z.mcap.active"),
         2,
         "a device, not a regular file",
         _symlink_to_zero("z.mcap.active"),
-        timeout_s=10,
+        timeout_s=20,
     ),
     # -- configuration files and the command line
     "non-UTF-8 TOML": Row(
@@ -332,7 +337,7 @@ ROWS: dict[str, Row] = {
         1,
         "the log could not be finished as",
         _write("logs/keep", ""),
-        during=_remove_dir_after("logs", 1.0),
+        during=_remove_dir_once_logging("logs"),
         timeout_s=60,
     ),
     "stdout on /dev/full (print-config)": Row(

@@ -36,6 +36,7 @@ from twip_hil.record.schemas import SCHEMAS, schema_for_topic
 from twip_hil.record.taps import TappedPort, encode_chunks
 
 CHUNK_SIZE_BYTES = 64 * 1024
+MESSAGE_RECORD_BYTES = 31  # a Message record beside its data: opcode, length, ids and times
 FLUSH_INTERVAL_S = 1.0
 RUN_METADATA = "twip-hil.run"
 ACTIVE_SUFFIX = ".active"
@@ -180,7 +181,7 @@ class Recorder:
         self._failure_pending = False  # found by the flusher: raise it from the next write
         self._unflushed = 0  # messages not yet handed to the OS
         self._chunk_size_bytes = chunk_size_bytes
-        self._chunk_bytes = 0  # message data in the open chunk
+        self._chunk_bytes = 0  # message records in the open chunk, as the writer counts them
         self._dirty = False
         self._taps: list[TappedPort] = []  # each keeps its chunks until the next write
         self._last_flush_wall_s = time.monotonic()
@@ -275,7 +276,7 @@ class Recorder:
         sequence = self._sequence[channel] = self._sequence[channel] + 1
         self._writer.add_message(channel, ns, data, ns, sequence)
         self._unflushed += 1
-        self._chunk_bytes += len(data)
+        self._chunk_bytes += MESSAGE_RECORD_BYTES + len(data)
         self._dirty = True
         if self._mirror is not None:
             self._mirror(topic, data, ns)
