@@ -673,3 +673,24 @@ def test_no_single_bit_flip_loses_the_channels_or_hides_a_loss(sim_log, tmp_path
         if codes[-1] == 0:
             assert summarize(tmp_path / f"flip{i}.recovered.mcap") == full
     assert set(codes) <= {0, 3} and 3 in codes
+
+
+def test_an_unfinished_log_with_a_damaged_first_chunk_keeps_the_later_topics(tmp_path, capsys):
+    """No summary section repeats the channel records of an unfinished log: the recorder's
+    twip-hil.channels metadata, written outside the chunks, stands in for them."""
+    path = tmp_path / "finished.mcap"
+    simulated_log(path)
+    chunks = _chunks(path)
+    active = tmp_path / "crashed.mcap.active"  # as a crash leaves it: no summary section
+    data = bytearray(path.read_bytes()[: chunks[-1].chunk_start_offset])
+    first = chunks[0]
+    data[first.chunk_start_offset + first.chunk_length - 10] ^= 0x10
+    active.write_bytes(bytes(data))
+    log = read_log(active)
+    assert log.orphans == 0 and log.report.skipped_chunks
+    assert set(log.counts) == {"/control", "/loop", "/plant/truth"}
+    assert recover_command(active) == 3
+    err = capsys.readouterr().err
+    assert "without their channel record" not in err and "a damaged chunk skipped" in err
+    recovered = read_log(tmp_path / "crashed.mcap")
+    assert recovered.counts == log.counts and recovered.notice() is None

@@ -36,7 +36,8 @@ from mcap.records import (
 )
 from mcap.stream_reader import breakup_chunk
 
-from twip_hil.record.recorder import RUN_METADATA
+from twip_hil.record.recorder import CHANNELS_METADATA, RUN_METADATA
+from twip_hil.record.schemas import schema_data
 from twip_hil.record.taps import decode_chunks
 
 MAGIC = b"\x89MCAP0\r\n"
@@ -185,6 +186,7 @@ def scan(
         chunk_offsets = sorted(chunks)
     pos = len(MAGIC)
     summary_yielded = False
+    known: set[tuple[type, int]] = set()  # (Schema or Channel, id) already yielded
     while pos < size:
         fh.seek(pos)
         head = fh.read(9)
@@ -236,10 +238,38 @@ def scan(
             progress(pos)
         if not summary_yielded and report.header is not None:
             summary_yielded = True
-            yield from summary.records if summary is not None else ()
-        yield from records
+            records = (summary.records if summary is not None else []) + records
+        for record in records:
+            if isinstance(record, Metadata) and record.name == CHANNELS_METADATA:
+                yield from _announced(record, known)
+                continue
+            if isinstance(record, Channel | Schema):
+                known.add((type(record), record.id))
+            yield record
         if opcode == Opcode.FOOTER:
             break
+
+
+def _announced(metadata: Metadata, known: set[tuple[type, int]]) -> Iterator[McapRecord]:
+    """The schema and channel records a CHANNELS_METADATA record stands for, of the ids not
+    read yet (their own records were in a chunk that was damaged, or come later)."""
+    for key, value in metadata.metadata.items():
+        try:
+            channel_id, (topic, kind, schema_id) = int(key), json.loads(value)
+            if (Schema, schema_id) not in known:
+                yield Schema(id=schema_id, name=kind, encoding="jsonschema", data=schema_data(kind))
+                known.add((Schema, schema_id))
+            if (Channel, channel_id) not in known:
+                yield Channel(
+                    id=channel_id,
+                    topic=topic,
+                    message_encoding="json",
+                    metadata={},
+                    schema_id=schema_id,
+                )
+                known.add((Channel, channel_id))
+        except (ValueError, TypeError, KeyError):  # a damaged entry: its messages are orphans
+            continue
 
 
 def _parse(opcode: int, body: bytes, length: int, report: ScanReport) -> list[McapRecord]:

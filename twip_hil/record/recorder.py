@@ -32,13 +32,14 @@ from mcap.writer import CompressionType, Writer
 from twip_hil import __version__
 from twip_hil.clock import Clock
 from twip_hil.record.messages import encode_message, event_message
-from twip_hil.record.schemas import SCHEMAS, schema_for_topic
+from twip_hil.record.schemas import schema_data, schema_for_topic
 from twip_hil.record.taps import TappedPort, encode_chunks
 
 CHUNK_SIZE_BYTES = 64 * 1024
 MESSAGE_RECORD_BYTES = 31  # a Message record beside its data: opcode, length, ids and times
 FLUSH_INTERVAL_S = 1.0
 RUN_METADATA = "twip-hil.run"
+CHANNELS_METADATA = "twip-hil.channels"  # channel id -> [topic, schema name, schema id]
 ACTIVE_SUFFIX = ".active"
 FINISH_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 LOG_LEVELS = {"debug": 1, "info": 2, "warning": 3, "warn": 3, "error": 4, "fatal": 5}
@@ -172,6 +173,7 @@ class Recorder:
         self._owner: int | None = None  # thread inside the writer, for signal-safe close
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
+        self._unannounced = False  # channels registered since the last CHANNELS_METADATA
         self._sequence: dict[int, int] = {}
         self._closed = False
         self._close_pending = False
@@ -284,11 +286,26 @@ class Recorder:
     def _register(self, kind: str, topic: str) -> int:
         schema = self._schemas.get(kind)
         if schema is None:
-            data = json.dumps(SCHEMAS[kind], separators=(",", ":")).encode()
-            schema = self._schemas[kind] = self._writer.register_schema(kind, "jsonschema", data)
+            schema = self._schemas[kind] = self._writer.register_schema(
+                kind, "jsonschema", schema_data(kind)
+            )
         channel = self._channels[topic] = self._writer.register_channel(topic, "json", schema)
         self._sequence[channel] = 0
+        self._unannounced = True
         return channel
+
+    def _announce_channels_locked(self) -> None:
+        """A metadata record, outside any chunk, of every channel so far. The channel records
+        live in the chunk that first used them: when that chunk of an unfinished log (no
+        summary section to repeat them) is damaged, this still gives the later messages
+        their topics."""
+        channels = {
+            str(channel): json.dumps([topic, kind, self._schemas[kind]])
+            for topic, channel in self._channels.items()
+            for kind in [schema_for_topic(topic)]
+        }
+        self._writer.add_metadata(CHANNELS_METADATA, channels)
+        self._unannounced = False
 
     def _after_interrupted_write(self) -> None:
         """Act on a close or a signal that arrived while this thread was inside the writer."""
@@ -313,6 +330,8 @@ class Recorder:
 
     def _flush_locked(self, t_s: float) -> None:
         self._write_taps_locked()
+        if self._unannounced:
+            self._announce_channels_locked()
         self._writer.flush()
         if self._fsync:
             os.fsync(self._file.fileno())

@@ -8,6 +8,7 @@ message and out of ``required``, never typed ``["integer", "null"]``.
 
 from __future__ import annotations
 
+import json
 import re
 from typing import Any
 
@@ -199,6 +200,11 @@ def run_topics(roles: list[str], *, truth: bool) -> list[str]:
     ]
     topics += [f"/serial/{role}/{way}" for role in roles for way in ("rx", "tx")]
     return topics + (["/plant/truth"] if truth else [])
+
+
+def schema_data(kind: str) -> bytes:
+    """The jsonschema of ``kind`` as a log holds it."""
+    return json.dumps(SCHEMAS[kind], separators=(",", ":")).encode()
 
 
 def schema_for_topic(topic: str) -> str:
