@@ -188,7 +188,11 @@ def test_run_sim_records_the_contract_topics(tmp_path):
             for c in summary.channels.values()
         }
         assert counts == {"/control": 1200, "/loop": 1200, "/plant/truth": 1200, "/events": 2}
-        (meta,) = list(reader.iter_metadata())
+        metadata = {m.name: m for m in reader.iter_metadata()}
+        assert set(metadata) == {"twip-hil.run", "twip-hil.channels"}
+        meta = metadata["twip-hil.run"]
+        channels = metadata["twip-hil.channels"].metadata
+        assert sorted(json.loads(v)[0] for v in channels.values()) == sorted(counts)
         messages = {}
         events = []
         for _, channel, message in reader.iter_messages():
