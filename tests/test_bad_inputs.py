@@ -4,6 +4,7 @@ what happens while it runs), the exit status, a piece of the line, and a time li
 
 from __future__ import annotations
 
+import json
 import os
 import resource
 import shutil
@@ -470,6 +471,10 @@ def test_a_dry_run_says_so_in_its_summary(tmp_path):
     )
     assert out.returncode == 0, out.stderr
     assert "dry run:" in out.stdout and "no drive was enabled" in out.stdout
+    as_json = subprocess.run(
+        [*CLI, "replay", "--json", str(tmp_path / "d.mcap")], capture_output=True, text=True
+    )
+    assert json.loads(as_json.stdout)["dry_run"] is True
     replayed = subprocess.run(
         [*CLI, "replay", str(tmp_path / "d.mcap")], capture_output=True, text=True, timeout=60
     )

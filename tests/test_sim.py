@@ -350,6 +350,7 @@ def test_sim_command_prints_the_contract_summary(tmp_path):
         "target_rate_hz",
         "host_turn_latency_us",
         "rate_warning",
+        "dry_run",
     }
     assert summary["cycles"] == 1000 and summary["rate_hz"] == pytest.approx(100.0)
     assert summary["target_rate_hz"] == 100.0 and summary["rate_warning"] is None
@@ -357,7 +358,7 @@ def test_sim_command_prints_the_contract_summary(tmp_path):
     assert summary["theta_deg"]["initial"] == pytest.approx(76.0)
     assert 2.0 < summary["settling_time_s"] < 5.0
     assert summary["tau_Nm"]["max_abs"] == 8.0 and summary["tau_Nm"]["saturated_fraction"] > 0
-    assert summary["faults"] == []
+    assert summary["faults"] == [] and summary["dry_run"] is False
     assert log.exists()
 
 

@@ -27,6 +27,8 @@ Run summary (the DESIGN.md contract), derived as follows:
   owes a handshake; from the raw serial timing, null on a simulated clock (no real time).
 - ``rate_warning`` (an addition): null, or one line when the run achieved less than 99 % of
   its target or overran in more than 1 % of its cycles, with the likeliest cause in /loop.
+- ``dry_run`` (an addition): the run read and computed but never enabled a drive nor
+  wrote a setpoint.
 With ``--start``/``--end`` every figure covers only the messages inside the window.
 """
 
@@ -164,6 +166,7 @@ def summary_of(log: Log, window: Window | None = None) -> dict[str, Any]:
         "faults": faults,
         "host_turn_latency_us": host_turn_latency_us(log, window),
         "rate_warning": rate_warning(loop, rate_hz, target_hz, overruns),
+        "dry_run": log.run.get("dry_run") == "true",
     }
 
 
@@ -280,7 +283,7 @@ def render(log: Log, summary: dict[str, Any], window: Window | None = None) -> s
         f"rate {fmt(summary['rate_hz'], '.2f', ' Hz')} achieved of "
         f"{fmt(summary['target_rate_hz'], 'g', ' Hz')} asked",
     )
-    if run.get("dry_run") == "true":
+    if summary["dry_run"]:
         row("dry run", "no drive was enabled, no setpoint written")
     row("start", _wall(log.start_ns))
     row("end", _wall(log.end_ns))
