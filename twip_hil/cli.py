@@ -225,7 +225,7 @@ def run(
     ] = None,
 ) -> None:
     from twip_hil.host import config as configuration
-    from twip_hil.host import ports as serial_ports
+    from twip_hil.host import probe as probing
     from twip_hil.host import run as running
     from twip_hil.host.emulated import EmulatedOptions
 
@@ -256,8 +256,8 @@ def run(
         raise _fail("run", f"{used}: only for the emulated robot (no --port)", 2)
     view = _live_view("run", live)
     try:
-        serial_ports.check_serial_ports(running.ports_of(cfg))
-    except serial_ports.PortError as exc:
+        probing.check_serial_ports(running.ports_of(cfg))
+    except probing.PortError as exc:
         raise _fail("run", str(exc), 2) from None
     try:
         result = running.run(

@@ -22,6 +22,7 @@ first waits for that much quiet on the line.
 
 from __future__ import annotations
 
+import os
 import threading
 import warnings
 from collections.abc import Iterable, Sequence
@@ -93,6 +94,32 @@ def list_serial_ports() -> list[PortInfo]:
             )
         )
     return found
+
+
+class PortError(ValueError):
+    """A ``--port`` that is not a serial device; the message is one line for the user."""
+
+
+def check_serial_ports(ports: dict[str, str]) -> None:
+    """PortError unless every role's path opens as a terminal device (without waiting for
+    carrier, without becoming its controlling terminal), checked before a run starts so that
+    a typo is bad usage, with the serial ports that do exist listed, not a fault."""
+    for role, path in ports.items():
+        problem = _not_a_tty(path)
+        if problem is not None:
+            found = ", ".join(p.device for p in list_serial_ports()) or "none found"
+            raise PortError(f"--port {role}={path}: {problem} (serial ports here: {found})")
+
+
+def _not_a_tty(path: str) -> str | None:
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+    except OSError as exc:
+        return exc.strerror or str(exc)
+    try:
+        return None if os.isatty(fd) else "not a serial device"
+    finally:
+        os.close(fd)
 
 
 # -- what probing finds ----------------------------------------------------------------------

@@ -15,6 +15,7 @@ import os
 import stat
 import struct
 import sys
+import zlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -129,13 +130,15 @@ def read_summary(fh: BinaryIO, size: int) -> Summary | None:
     tail = fh.read(FOOTER_BYTES + len(MAGIC))
     if tail[-len(MAGIC) :] != MAGIC or tail[0] != Opcode.FOOTER:
         return None
-    summary_start = struct.unpack_from("<Q", tail, 9)[0]
+    summary_start, _, summary_crc = struct.unpack_from("<QQI", tail, 9)
     footer_at = size - len(MAGIC) - FOOTER_BYTES
     if not len(MAGIC) < summary_start < footer_at:
         return None
     summary = Summary([], None, {})
     fh.seek(summary_start)
     section = fh.read(footer_at - summary_start)
+    if summary_crc and zlib.crc32(tail[: FOOTER_BYTES - 4], zlib.crc32(section)) != summary_crc:
+        return None  # a damaged summary would mislead more than it helps
     pos = 0
     while pos + 9 <= len(section):
         opcode = section[pos]
