@@ -635,10 +635,12 @@ def test_a_long_log_is_read_in_bounded_memory(tmp_path):
 
     path = tmp_path / "big.mcap"
     clock = SimClock()
+    noise = type("Noise", (), {"read": lambda self, n=1: os.urandom(3000)})()  # incompressible
     with Recorder(path, clock, {"rate_hz": "100"}) as rec:
+        port = rec.tap(noise, "imu")
         for k in range(2000):
             clock.sleep_until(k * 0.01)
-            rec._write_raw("/serial/imu/rx", os.urandom(3000), clock.now())  # incompressible
+            port.read()
             rec.write("/loop", {"cycle": k, "period_us": 1e4, "compute_us": 1.0,
                                 "io_us": 1.0, "overrun": False, "missed": 0})  # fmt: skip
     size = path.stat().st_size
