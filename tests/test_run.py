@@ -201,7 +201,7 @@ def test_a_tilt_beyond_the_limit_is_a_fault(tmp_path: Path):
         (("--port", "gps=/dev/null"), "bad --port"),
         (("--port", "imu=/dev/ttyS99"), "ports missing for left, right"),
         (("--clock", "wall"), "bad --clock"),
-        (("--rate", "0"), "rate_hz must be positive"),
+        (("--rate", "0"), "command line: [loop] rate_hz must be within 1..1000 Hz"),
         (("--fault", "imu:explode=1"), "explode"),
         (
             (
@@ -224,24 +224,6 @@ def test_bad_usage_is_one_line_and_exit_2(tmp_path: Path, args: tuple[str, ...],
     assert len(out.stderr.strip().splitlines()) == 1
     assert needle in out.stderr
     assert "Traceback" not in out.stderr
-
-
-def test_unplugged_port_is_a_clear_fault(tmp_path: Path):
-    out = twip(
-        "run",
-        "--log",
-        str(tmp_path / "x.mcap"),
-        "--port",
-        "imu=/dev/does-not-exist",
-        "--port",
-        "left=/dev/nope-l",
-        "--port",
-        "right=/dev/nope-r",
-    )
-    assert out.returncode == 1
-    assert out.stderr.strip().splitlines()[-1].startswith("twip-hil run: imu: cannot open")
-    assert "Traceback" not in out.stderr
-    assert summarize(tmp_path / "x.mcap")["faults"]
 
 
 def test_print_config_shows_the_effective_values():

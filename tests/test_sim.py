@@ -146,7 +146,8 @@ def test_parse_push(text, push):
         ("5:ten:0.2", "must be numbers"),
         ("-1:2:0.2", "start must be a time"),
         ("1:2:0", "duration must be positive"),
-        ("1:nan:0.2", "torque must be a finite"),
+        ("1:nan:0.2", "torque must be within"),
+        ("1:1e300:0.2", "torque must be within"),
         ("", "expected T:TORQUE:DURATION"),
     ],
 )
@@ -159,6 +160,9 @@ def test_parse_push_rejects_garbage(text, message):
     ("change", "message"),
     [
         ({"rate_hz": 0.0}, "rate must be"),
+        ({"rate_hz": 1e9}, "rate must be within 1..10000 Hz"),
+        ({"duration_s": 1e9}, "duration must be positive, at most 3600 s"),
+        ({"theta0_deg": math.nan}, "theta0 must lie within"),
         ({"duration_s": -1.0}, "duration must be"),
         ({"duration_s": 0.001}, "shorter than one control period"),
         ({"theta0_deg": 120.0}, "theta0 must lie within"),
@@ -184,7 +188,11 @@ def test_run_sim_records_the_contract_topics(tmp_path):
             for c in summary.channels.values()
         }
         assert counts == {"/control": 1200, "/loop": 1200, "/plant/truth": 1200, "/events": 2}
-        (meta,) = list(reader.iter_metadata())
+        metadata = {m.name: m for m in reader.iter_metadata()}
+        assert set(metadata) == {"twip-hil.run", "twip-hil.channels"}
+        meta = metadata["twip-hil.run"]
+        channels = metadata["twip-hil.channels"].metadata
+        assert sorted(json.loads(v)[0] for v in channels.values()) == sorted(counts)
         messages = {}
         events = []
         for _, channel, message in reader.iter_messages():
@@ -342,6 +350,7 @@ def test_sim_command_prints_the_contract_summary(tmp_path):
         "target_rate_hz",
         "host_turn_latency_us",
         "rate_warning",
+        "dry_run",
     }
     assert summary["cycles"] == 1000 and summary["rate_hz"] == pytest.approx(100.0)
     assert summary["target_rate_hz"] == 100.0 and summary["rate_warning"] is None
@@ -349,7 +358,7 @@ def test_sim_command_prints_the_contract_summary(tmp_path):
     assert summary["theta_deg"]["initial"] == pytest.approx(76.0)
     assert 2.0 < summary["settling_time_s"] < 5.0
     assert summary["tau_Nm"]["max_abs"] == 8.0 and summary["tau_Nm"]["saturated_fraction"] > 0
-    assert summary["faults"] == []
+    assert summary["faults"] == [] and summary["dry_run"] is False
     assert log.exists()
 
 
