@@ -315,7 +315,7 @@ def test_sigint_in_the_background_stops_cleanly(tmp_path: Path):
     log = tmp_path / "int.mcap"
     # A shell starting a background job sets SIGINT to ignored; run must still handle it.
     proc = subprocess.Popen(
-        ["sh", "-c", f"exec {' '.join(TWIP)} run --theta0 5 --log {log} &\nwait"],
+        ["sh", "-c", f"trap '' INT; {' '.join(TWIP)} run --theta0 5 --log {log} & wait $!"],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -328,9 +328,16 @@ def test_sigint_in_the_background_stops_cleanly(tmp_path: Path):
     time.sleep(1.5)
     os.killpg(proc.pid, signal.SIGINT)
     _, err = proc.communicate(timeout=20)
-    assert "interrupted by SIGINT" in err
+    # No --duration: it runs "until Ctrl-C", so Ctrl-C is its normal end.
+    assert proc.returncode == 0, err
+    assert "Traceback" not in err
     assert log.exists()
-    assert summarize(log)["cycles"] > 50
+    summary = summarize(log)
+    assert summary["cycles"] > 50
+    assert summary["faults"] == []
+    assert {e["state"] for e in summary["drives_end"].values()} == {"disabled"}
+    events = [m["message"] for _, m in read_log(log).messages("/events")]
+    assert any(m.startswith("run stopped by SIGINT") for m in events), events
 
 
 def test_a_drive_without_the_optional_objects_still_runs(tmp_path: Path):

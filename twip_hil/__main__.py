@@ -1,3 +1,19 @@
-from twip_hil.cli import main
+"""``python -m twip_hil`` and the ``twip-hil`` script.
 
-main()
+Stop signals are caught first, before the command line's heavy imports: a Ctrl-C in the
+first moments of ``twip-hil run`` then ends the run the safe way instead of with a
+traceback (``twip_hil.host.signals``; the other commands get Python's handling back).
+"""
+
+
+def main() -> None:
+    from twip_hil.host import signals
+
+    signals.catch()
+    from twip_hil.cli import main as cli_main
+
+    cli_main()
+
+
+if __name__ == "__main__":
+    main()

@@ -10,6 +10,7 @@ import typer
 
 from fakes import faults as fault_grammar
 from twip_hil import __version__
+from twip_hil.host import signals
 
 app = typer.Typer(
     name="twip-hil",
@@ -29,11 +30,14 @@ def _version(value: bool) -> None:
 
 @app.callback()
 def _root(
+    ctx: typer.Context,
     version: bool = typer.Option(
         False, "--version", callback=_version, is_eager=True, help="Print the version and exit."
     ),
 ) -> None:
     """twip-hil."""
+    if ctx.invoked_subcommand != "run":  # only a run ends safely on a caught stop signal
+        signals.release()
 
 
 def _fail(command: str, message: str, code: int) -> typer.Exit:

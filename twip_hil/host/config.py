@@ -20,6 +20,8 @@ from twip_hil.control.model import TwipParams
 
 EPOS_BAUDS = (9600, 14400, 19200, 38400, 57600, 115200)
 GX1_BAUDS = (9600, 19200, 38400, 57600, 115200)
+MAX_TIMEOUT_S = 10.0  # any wait on a device: longer is a hang, and select() overflows
+MAX_RATE_HZ = 10_000.0  # a hundred times what the wires allow; above it deadlines vanish
 
 
 class ConfigError(ValueError):
@@ -41,6 +43,10 @@ class LoopConfig:
 
     def validate(self) -> None:
         _positive("loop", "rate_hz", self.rate_hz)
+        if self.rate_hz > MAX_RATE_HZ:
+            raise ConfigError(
+                f"[loop] rate_hz must be at most {MAX_RATE_HZ:g}, got {self.rate_hz!r}"
+            )
         if self.duration_s is not None:
             _positive("loop", "duration_s", self.duration_s)
         _positive("loop", "tilt_limit_deg", self.tilt_limit_deg)
@@ -69,7 +75,7 @@ class ImuConfig:
     def validate(self) -> None:
         _choice("imu", "baud", self.baud, GX1_BAUDS)
         _choice("imu", "sign", self.sign, (1, -1))
-        _positive("imu", "timeout_s", self.timeout_s)
+        _timeout("imu", "timeout_s", self.timeout_s)
 
 
 @dataclass(frozen=True)
@@ -78,7 +84,9 @@ class DrivesConfig:
 
     ``timeout_s`` bounds each handshake step while setting up (maxon's 500 ms);
     ``cycle_timeout_s`` bounds it inside the real-time loop, where waiting half a second on
-    a silent drive would leave the other one driving a falling robot. ``frame_timeout_ms`` is
+    a silent drive would leave the other one driving a falling robot. ``shutdown_timeout_s``
+    is how long each request of the final stop (the zero, the disable, the statusword read
+    back) is retried, whatever the loop's timeouts. ``frame_timeout_ms`` is
     written to each line's EPOS (object 0x2005, restored at the end): a drive left mid-frame
     by a lost byte must forget it before the host, having given up, sends its next opcode.
     ``pipeline`` sends each request without waiting for the ready-ack (two handshake turns
@@ -96,6 +104,7 @@ class DrivesConfig:
     retries: int = 2
     timeout_s: float = 0.5
     cycle_timeout_s: float = 0.1
+    shutdown_timeout_s: float = 1.0
     frame_timeout_ms: int = 50
     status_every: int = 10
     pipeline: bool = False
@@ -107,8 +116,9 @@ class DrivesConfig:
         for key in ("left_polarity", "right_polarity"):
             _choice("drives", key, getattr(self, key), (1, -1))
         _choice("drives", "retries", self.retries, range(11))
-        _positive("drives", "timeout_s", self.timeout_s)
-        _positive("drives", "cycle_timeout_s", self.cycle_timeout_s)
+        _timeout("drives", "timeout_s", self.timeout_s)
+        _timeout("drives", "cycle_timeout_s", self.cycle_timeout_s)
+        _timeout("drives", "shutdown_timeout_s", self.shutdown_timeout_s, low_s=0.1)
         _choice("drives", "frame_timeout_ms", self.frame_timeout_ms, range(1, 0x10000))
         if self.frame_timeout_ms / 1000.0 >= self.cycle_timeout_s:
             raise ConfigError(
@@ -273,6 +283,17 @@ def _coerce(where: str, hint: Any, value: Any) -> Any:
 def _positive(section: str, key: str, value: float) -> None:
     if not value > 0:
         raise ConfigError(f"[{section}] {key} must be positive, got {value!r}")
+
+
+def _timeout(section: str, key: str, value: float, low_s: float = 0.0) -> None:
+    """A wait on a device: positive (at least ``low_s``) and at most MAX_TIMEOUT_S."""
+    if not (value > 0 and low_s <= value <= MAX_TIMEOUT_S):
+        span = (
+            f"{low_s:g} to {MAX_TIMEOUT_S:g} s"
+            if low_s
+            else f"positive, at most {MAX_TIMEOUT_S:g} s"
+        )
+        raise ConfigError(f"[{section}] {key} must be {span}, got {value!r}")
 
 
 def _non_negative(section: str, key: str, value: float) -> None:

@@ -9,6 +9,7 @@ Nothing here knows whether the far end is hardware or an emulated device.
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import select
 import time
@@ -32,6 +33,10 @@ class DeviceError(Exception):
 
 class DeviceRefused(DeviceError):
     """The drive answered, with an abort code: the line works, the request does not."""
+
+
+class LineLost(DeviceError):
+    """The port itself failed (a pulled adapter, a closed pty): nothing more passes it."""
 
 
 class Port(Protocol):
@@ -140,8 +145,8 @@ def drain(port: Port, role: str, *, quiet_s: float, limit_s: float) -> None:
 def _read_available(port: Port, role: str) -> bytes:
     try:
         return port.read(READ_CHUNK)
-    except (serial.SerialException, OSError) as exc:
-        raise DeviceError(f"{role}: line lost ({exc})") from None
+    except Exception as exc:  # whatever a port raises, the line is gone
+        raise LineLost(f"{role}: line lost ({exc})") from None
 
 
 def _write(port: Port, data: bytes, role: str) -> None:
@@ -149,8 +154,8 @@ def _write(port: Port, data: bytes, role: str) -> None:
         port.write(data)
     except serial.SerialTimeoutException:
         raise DeviceError(f"{role}: write timed out (line stalled or unplugged)") from None
-    except (serial.SerialException, OSError) as exc:
-        raise DeviceError(f"{role}: line lost ({exc})") from None
+    except Exception as exc:  # whatever a port raises, the line is gone
+        raise LineLost(f"{role}: line lost ({exc})") from None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -366,13 +371,19 @@ class Gx1Imu:
 
 
 class Pending:
-    """One request queued on a line; ``outcome`` is set when it is answered or given up."""
+    """One request queued on a line; ``outcome`` is set when it is answered or given up.
 
-    __slots__ = ("failures", "outcome", "request", "retries")
+    It is tried ``retries + 1`` times, or, with ``budget_s``, again and again until that
+    long has passed since its first try.
+    """
 
-    def __init__(self, request: epos.Request, retries: int) -> None:
+    __slots__ = ("budget_s", "failures", "give_up_s", "outcome", "request", "retries")
+
+    def __init__(self, request: epos.Request, retries: int, budget_s: float | None = None):
         self.request = request
         self.retries = retries
+        self.budget_s = budget_s
+        self.give_up_s = -math.inf  # monotonic time after which no try begins (budget_s)
         self.outcome: epos.Outcome | None = None
         self.failures: list[str] = []
 
@@ -386,7 +397,9 @@ class EposLine:
 
     Runs the queued transactions one after another. A transaction that fails on the line
     (negative ack, rejected frame, bad CRC, timeout) is retried ``retries`` times, then its
-    ``outcome`` is the failure. Each failure is reported through ``on_error``.
+    ``outcome`` is the failure. Each failure is reported through ``on_error``. A port that
+    raises loses the line (``lost`` says why): everything queued fails at once, and the
+    ``on_lost`` callback (the exchange serving the line) stops watching it.
     """
 
     def __init__(
@@ -404,6 +417,8 @@ class EposLine:
         self.pipelined = pipelined
         self.on_error = on_error
         self.errors = 0
+        self.lost: str | None = None
+        self.on_lost: Any = None
         self._queue: deque[Pending] = deque()
         self._current: Pending | None = None
         self._tx: epos.HostTransaction | None = None
@@ -429,8 +444,14 @@ class EposLine:
         if self._tx is not None and self._tx.deadline is not None:
             self._tx.deadline = max(self._tx.deadline, deadline)
 
-    def submit(self, request: epos.Request, retries: int | None = None) -> Pending:
-        pending = Pending(request, self.retries if retries is None else retries)
+    def submit(
+        self, request: epos.Request, retries: int | None = None, *, budget_s: float | None = None
+    ) -> Pending:
+        """Queue ``request``: tried ``retries + 1`` times (default: the line's), or, with
+        ``budget_s``, until that long after its first try."""
+        if budget_s is not None:
+            retries = 0
+        pending = Pending(request, self.retries if retries is None else retries, budget_s)
         self._queue.append(pending)
         return pending
 
@@ -439,14 +460,29 @@ class EposLine:
         self._timeout_s = timeout_s
         if self._current is None and self._queue:
             self._current = self._queue.popleft()
-            self._begin(now)
+            try:
+                self._begin(now)
+            except LineLost as exc:
+                self._lose(exc)
 
     def _begin(self, now: float) -> None:
-        assert self._current is not None
+        pending = self._current
+        assert pending is not None
+        if pending.budget_s is not None and not pending.failures:
+            pending.give_up_s = now + pending.budget_s
         self._tx = epos.HostTransaction(
-            self._current.request, timeout_s=self._timeout_s, pipelined=self.pipelined
+            pending.request, timeout_s=self._timeout_s, pipelined=self.pipelined
         )
         _write(self.port, self._tx.start(now), self.role)
+
+    def receive(self, now: float) -> None:
+        """The port is readable: read what came and advance the transaction with it."""
+        try:
+            data = _read_available(self.port, self.role)
+        except LineLost as exc:
+            self._lose(exc)
+            return
+        self.feed(data, now)
 
     def feed(self, data: bytes, now: float) -> None:
         """Bytes arrived (or, with ``b""``, time passed): advance the transaction."""
@@ -454,10 +490,13 @@ class EposLine:
         if tx is None:
             return  # stray bytes between transactions; the next one resynchronises
         out = tx.receive_data(data, now)
-        if out:
-            _write(self.port, out, self.role)
-        if tx.done:
-            self._settle(tx.outcome, now)
+        try:
+            if out:
+                _write(self.port, out, self.role)
+            if tx.done:
+                self._settle(tx.outcome, now)
+        except LineLost as exc:
+            self._lose(exc)
 
     def _settle(self, outcome: epos.Outcome | None, now: float) -> None:
         pending = self._current
@@ -466,8 +505,8 @@ class EposLine:
             self.errors += 1
             pending.failures.append(str(outcome))
             if self.on_error is not None:
-                self.on_error(self.role, f"{_describe(pending.request)}: {outcome}")
-            if len(pending.failures) <= pending.retries:
+                self.on_error(self.role, f"{describe_request(pending.request)}: {outcome}")
+            if len(pending.failures) <= pending.retries or now < pending.give_up_s:
                 # A late answer to the try given up must not be read as the retry's.
                 drain(self.port, self.role, quiet_s=0.01, limit_s=self._timeout_s)
                 self._begin(time.monotonic())
@@ -486,8 +525,17 @@ class EposLine:
         self._current = None
         self._tx = None
 
+    def _lose(self, exc: LineLost) -> None:
+        first = self.lost is None
+        self.lost = str(exc)
+        if self.busy and self.on_error is not None:
+            self.on_error(self.role, self.lost)
+        self.abandon(self.lost)
+        if first and self.on_lost is not None:
+            self.on_lost(self)
 
-def _describe(request: epos.Request) -> str:
+
+def describe_request(request: epos.Request) -> str:
     entry = epos.OBJECTS.get((getattr(request, "index", -1), getattr(request, "subindex", -1)))
     name = f" {entry.name}" if entry else ""
     kind = type(request).__name__
@@ -514,24 +562,41 @@ class Exchange:
         self.imu_samples: list[gx1.EulerAccelRate] = []
         self._by_fd = {line.fileno(): line for line in lines}
         self._line_fds = list(self._by_fd)
+        for line in lines:
+            line.on_lost = self._forget
+
+    def _forget(self, line: EposLine) -> None:
+        """Stop watching a lost line: a hung-up port stays readable, and would spin select."""
+        self._line_fds = [fd for fd in self._line_fds if self._by_fd[fd] is not line]
 
     def take_imu_samples(self) -> list[gx1.EulerAccelRate]:
         """Samples that came with awaited poll replies since the last call."""
         samples, self.imu_samples = self.imu_samples, []
         return samples
 
-    def run(self, step_timeout_s: float, *, imu_reply_within_s: float | None = None) -> None:
+    def run(
+        self,
+        step_timeout_s: float,
+        *,
+        imu_reply_within_s: float | None = None,
+        within_s: float | None = None,
+    ) -> None:
         """Run every queued transaction to its end, each handshake step bounded by
         ``step_timeout_s`` (real time), each transaction tried ``retries + 1`` times.
 
         ``imu_reply_within_s`` also waits that long at most for the IMU's outstanding poll
         replies (on a simulated clock the answer must come before time moves on).
+        ``within_s`` bounds the whole (default: every step of every try of the longest
+        queue); what is still unsettled then is given up.
         """
         now = time.monotonic()
         imu_end = now + (imu_reply_within_s or 0.0)
-        tries = 1 + max(line.retries for line in self.lines)
-        queued = max(len(line) for line in self.lines)
-        timeout_s = step_timeout_s * 4 * tries * max(queued, 1)
+        if within_s is None:
+            tries = 1 + max(line.retries for line in self.lines)
+            queued = max(len(line) for line in self.lines)
+            timeout_s = step_timeout_s * 4 * tries * max(queued, 1)
+        else:
+            timeout_s = within_s
         end = now + timeout_s
         step_timeout = step_timeout_s
         for line in self.lines:
@@ -564,7 +629,7 @@ class Exchange:
             for fd in readable:
                 line = self._by_fd.get(fd)
                 if line is not None:
-                    line.feed(_read_available(line.port, line.role), now)
+                    line.receive(now)
                 elif imu is not None:
                     self.imu_samples += imu.pump(self._clock.now())
             for line in busy:
@@ -587,14 +652,14 @@ class Exchange:
         if isinstance(outcome, epos.TransactionFailure) or outcome is None:
             tries = len(pending.failures)
             raise DeviceError(
-                f"{line.role}: {_describe(request)} failed after {tries} tries: "
+                f"{line.role}: {describe_request(request)} failed after {tries} tries: "
                 f"{pending.failures[-1] if pending.failures else outcome}"
             )
         if isinstance(outcome, epos.Acknowledged):
             return epos.WriteObjectResponse(0)
         if not outcome.ok:
             raise DeviceRefused(
-                f"{line.role}: {_describe(request)} refused: 0x{outcome.error_code:08X} "
+                f"{line.role}: {describe_request(request)} refused: 0x{outcome.error_code:08X} "
                 f"{epos.abort_message(outcome.error_code)}"
             )
         return outcome
@@ -639,6 +704,8 @@ class EposDrive:
         self.node_id = node_id
         self.timeout_s = timeout_s
         self.enabled = False
+        # The last current setpoint sent, which the drive may hold; None: not known yet.
+        self.setpoint_mA: int | None = None
 
     def _read(self, exchange: Exchange, entry: epos.ObjectEntry) -> int:
         response = exchange.call(self.line, entry.read(self.node_id), self.timeout_s)
@@ -677,6 +744,7 @@ class EposDrive:
                 raise DeviceError(f"{self.role}: {self.fault_reason(exchange)}; reset failed")
         if enable:
             self._write(exchange, epos.CURRENT_SETTING, 0)
+            self.setpoint_mA = 0
             self._write(exchange, epos.MODES_OF_OPERATION, epos.OperationMode.CURRENT)
             self._check_current_mode(exchange)
             self._write(exchange, epos.CONTROLWORD, epos.Controlword.SHUTDOWN)
@@ -720,24 +788,9 @@ class EposDrive:
         write = None
         if current_mA is not None:
             write = line.submit(epos.CURRENT_SETTING.write(current_mA, node))
+            self.setpoint_mA = current_mA
         if read_status:
             return write, None, line.submit(epos.STATUSWORD.read(node)), None
         if read_current:
             return write, None, None, line.submit(epos.CURRENT_ACTUAL.read(node))
         return write, line.submit(epos.VELOCITY_ACTUAL.read(node)), None, None
-
-    def disable(self, exchange: Exchange, timeout_s: float) -> list[str]:
-        """Zero the setpoint, then shut down (power stage off), one try each within
-        ``timeout_s`` per step (a dead line must not hold up the other drive's shutdown).
-        Returns what failed."""
-        problems = []
-        for entry, value in (
-            (epos.CURRENT_SETTING, 0),
-            (epos.CONTROLWORD, epos.Controlword.SHUTDOWN),
-        ):
-            try:
-                exchange.call(self.line, entry.write(value, self.node_id), timeout_s, retries=0)
-            except DeviceError as exc:
-                problems.append(str(exc))
-        self.enabled = False
-        return problems

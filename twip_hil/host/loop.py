@@ -5,8 +5,9 @@ computes the torque, and then, with the two drives served in parallel and the IM
 taken as it comes, writes both current setpoints and reads both velocities back. Deadlines
 are absolute (start + k periods); an overrun skips the missed deadlines rather than bursting.
 
-Whatever ends the run (the duration, a fault, a signal, an exception), ``run`` leaves the
-setpoints at zero and the drives disabled before it returns.
+Whatever ends the run (the duration, a fault, a stop request, an exception), ``run`` leaves
+every drive it can reach at zero current with its power stage off (``shutdown``), and makes
+an unreachable drive part of the fault reason, before it returns.
 """
 
 from __future__ import annotations
@@ -36,15 +37,26 @@ from twip_hil.host.drivers import (
     set_frame_timeout,
 )
 from twip_hil.host.realtime import SlackCollector, cut_timer_slack, realtime_requested
+from twip_hil.host.shutdown import DriveEnd, step_timeout_s, stop_drives
 from twip_hil.host.status import StatusLine
-from twip_hil.record.messages import control_message, loop_message
+from twip_hil.record.messages import (
+    DRIVE_END,
+    control_message,
+    drive_end_message,
+    loop_message,
+)
 
 TILT_HYSTERESIS_DEG = 2.0
 GC_MARGIN_S = 0.002  # collect in the slack only when this much of it is left
+STOP_CHECK_S = 0.05  # a stop request ends a long wait between cycles within this
 
 
 class Fault(Exception):
     """Ends the run with exit status 1; the message is the one-line reason."""
+
+
+class _Stopped(Exception):
+    """A stop was requested while setting up."""
 
 
 # --- the host side of the robot ----------------------------------------------------------------
@@ -88,6 +100,8 @@ class Runner:
         self._polarities = (d.left_polarity, d.right_polarity)
         self._mounting = Mounting(config.imu)
         self._stop_reason: str | None = None
+        self._stop_is_fault = True
+        self.drive_ends: list[DriveEnd] = []
         self._frame_timeouts_ms: dict[EposLine, int] = {}
         self._tilted_since: float | None = None
         self._imu_errors = 0  # bad checksums already reported
@@ -95,10 +109,16 @@ class Runner:
         self.overruns = 0
         self.collector = SlackCollector()
 
-    def request_stop(self, reason: str) -> None:
-        """Ask the loop to end at the next cycle (safe from a signal handler)."""
+    def request_stop(self, reason: str, *, fault: bool = True) -> None:
+        """Ask the run to end at its next step (safe from a signal handler); ``fault=False``
+        makes it the run's normal end (Ctrl-C on a run without a duration)."""
         if self._stop_reason is None:
             self._stop_reason = reason
+            self._stop_is_fault = fault
+
+    def _check_stop(self) -> None:
+        if self._stop_reason is not None:
+            raise _Stopped
 
     # --- the run --------------------------------------------------------------------------
 
@@ -108,6 +128,8 @@ class Runner:
         try:
             self._setup()
             self._loop()
+        except _Stopped:
+            pass
         except Fault as exc:
             reason = str(exc)
         except DeviceError as exc:
@@ -118,11 +140,18 @@ class Runner:
             reason = f"internal error: {type(exc).__name__}: {exc}"
             self.recorder.event("error", "fault", traceback.format_exc())
         finally:
-            self._shutdown()
-        if reason is None and self._stop_reason is not None:
+            self.drive_ends = self._shutdown()
+        if reason is None and self._stop_reason is not None and self._stop_is_fault:
             reason = self._stop_reason
+        unreachable = [end.reason() for end in self.drive_ends if not end.disabled]
+        if unreachable:
+            reason = "; ".join([reason, *unreachable] if reason else unreachable)
         if reason is not None:
             self.recorder.event("error", "fault", reason)
+        elif self._stop_reason is not None:
+            self.recorder.event(
+                "info", "state", f"run {self._stop_reason} after {self.cycles} cycles"
+            )
         else:
             self.recorder.event("info", "state", f"run completed: {self.cycles} cycles")
         if self.status is not None:
@@ -131,6 +160,7 @@ class Runner:
 
     def _setup(self) -> None:
         r, rec = self.robot, self.recorder
+        self._check_stop()
         info = r.imu.setup()
         rec.event(
             "info",
@@ -141,6 +171,7 @@ class Runner:
         )
         d = self.config.drives
         for line in r.exchange.lines:
+            self._check_stop()
             old = set_frame_timeout(r.exchange, line, d.frame_timeout_ms, d.timeout_s)
             if old is not None:
                 self._frame_timeouts_ms[line] = old
@@ -150,6 +181,7 @@ class Runner:
                     f"{line.role}: RS-232 frame timeout {old} -> {d.frame_timeout_ms} ms",
                 )
         for drive in (r.left, r.right):
+            self._check_stop()
             d = drive.setup(r.exchange, enable=not self.dry_run)
             rec.event(
                 "info",
@@ -225,12 +257,13 @@ class Runner:
             r.exchange.run(step_timeout_s, imu_reply_within_s=imu_reply_s)
             io_us = (time.perf_counter() - i0) * 1e6
 
+            if not self.dry_run:  # sent, whatever came of it: the drive may hold it now
+                for drive, current_mA in zip((r.left, r.right), currents, strict=True):
+                    rec.write(f"/drive/{drive.role}/command", {"current_mA": current_mA}, start)
             for i, drive in enumerate((r.left, r.right)):
                 rpm, statusword, current_mA = self._settle(drive, queued[i])
                 if rpm is not None:
                     rpms[i] = rpm
-                if not self.dry_run:
-                    rec.write(f"/drive/{drive.role}/command", {"current_mA": currents[i]}, start)
                 state = _state_message(rpm, current_mA, statusword)
                 rec.write(f"/drive/{drive.role}/state", state, start)
                 if statusword is not None and statusword & epos.StatuswordBit.FAULT:
@@ -282,7 +315,18 @@ class Runner:
                 break
             if clock.now() < deadline - GC_MARGIN_S or collector.overdue:
                 collector.collect()
-            clock.sleep_until(deadline)
+            self._sleep_until(deadline)
+
+    def _sleep_until(self, t_s: float) -> None:
+        """``clock.sleep_until``; a real-time wait longer than STOP_CHECK_S (a slow rate)
+        is taken in slices, so that a stop request ends it within one."""
+        clock = self.clock
+        if not clock.simulated:
+            while self._stop_reason is None and t_s - clock.now() > STOP_CHECK_S:
+                time.sleep(STOP_CHECK_S)
+            if self._stop_reason is not None:
+                return
+        clock.sleep_until(t_s)
 
     def _read_imu(self, now: float) -> tuple[float, float]:
         """Log the samples that came since the last cycle; theta, theta_dot of the newest.
@@ -348,6 +392,8 @@ class Runner:
                 continue
             outcome = pending.outcome
             if outcome is None or isinstance(outcome, epos.TransactionFailure):
+                if drive.line.lost is not None:
+                    raise Fault(drive.line.lost)
                 tries = len(pending.failures)
                 last = pending.failures[-1] if pending.failures else "not answered"
                 raise Fault(f"{drive.role}: line failure after {tries} tries: {last}")
@@ -359,19 +405,48 @@ class Runner:
             values.append(entry.decode(outcome.data) if entry is not None else None)
         return values[1], values[2], values[3]
 
-    def _shutdown(self) -> None:
-        r = self.robot
-        timeout_s = self.config.drives.cycle_timeout_s
-        for drive in (r.left, r.right):
-            if drive.enabled or not self.dry_run:
-                for problem in drive.disable(r.exchange, timeout_s):
-                    self.recorder.event("error", "warning", f"shutdown: {problem}")
+    def _shutdown(self) -> list[DriveEnd]:
+        """Zero and disable both drives, each on its own (``shutdown``); log how each ended;
+        put back the frame timeouts on the lines whose drives answered; stop the IMU."""
+        r, d, rec = self.robot, self.config.drives, self.recorder
+        step_s = step_timeout_s(d.frame_timeout_ms)
+
+        def sent(role: str, message: dict[str, Any]) -> None:
+            rec.write(f"/drive/{role}/command", message)
+
+        drives = (r.left, r.right)
+        ends = stop_drives(
+            r.exchange,
+            drives,
+            budget_s=d.shutdown_timeout_s,
+            step_timeout_s=step_s,
+            write=not self.dry_run,
+            log=sent,
+        )
+        for end in ends:
+            rec.event(
+                "info" if end.disabled else "error",
+                f"{DRIVE_END}{end.role}",
+                drive_end_message(
+                    disabled=end.disabled,
+                    setpoint_mA=end.setpoint_mA,
+                    zeroed=end.zeroed,
+                    statusword=end.statusword,
+                    problem=end.problem,
+                ),
+            )
         for line, ms in self._frame_timeouts_ms.items():
+            answered = all(
+                e.disabled for e, dr in zip(ends, drives, strict=True) if dr.line is line
+            )
+            if line.lost is not None or not answered:
+                continue
             try:
-                restore_frame_timeout(r.exchange, line, ms, timeout_s)
+                restore_frame_timeout(r.exchange, line, ms, step_s)
             except DeviceError as exc:
-                self.recorder.event("error", "warning", f"shutdown: {exc}")
+                rec.event("error", "warning", f"shutdown: {exc}")
         r.imu.close()
+        return ends
 
 
 def _state_message(rpm: int | None, current_mA: int | None, statusword: int | None) -> dict:

@@ -2,7 +2,9 @@
 
 The same code path serves hardware and the emulated robot: it is handed device paths and
 opens them with pyserial either way. Whatever happens, the recorder is finished and the
-drives are left disabled before this returns.
+drives are left disabled before this returns. Stop signals are caught for the whole of it
+(``signals``): SIGINT ends a run without a duration normally (exit 0, it runs "until
+Ctrl-C"); SIGINT on a run with a duration, SIGTERM and SIGHUP end it as a fault.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from typing import Any
 
 from twip_hil.clock import Clock, RealClock, SimClock
 from twip_hil.control.controller import make_controller
-from twip_hil.host import emulated
+from twip_hil.host import emulated, signals
 from twip_hil.host.config import RunConfig
 from twip_hil.host.drivers import DeviceError, EposDrive, EposLine, Exchange, Gx1Imu, open_port
 from twip_hil.host.loop import HostRobot, Runner
@@ -26,8 +28,6 @@ from twip_hil.host.status import StatusLine
 from twip_hil.record.live import LiveView
 from twip_hil.record.recorder import Recorder
 from twip_hil.record.schemas import run_topics
-
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
 
 @dataclass(frozen=True)
@@ -105,19 +105,23 @@ def open_host_robot(
 
 
 @contextlib.contextmanager
-def stop_on_signals(runner: Runner) -> Iterator[None]:
-    """SIGINT/SIGTERM/SIGHUP end the loop at the next cycle (also when SIGINT was ignored,
-    as it is for a process a shell started in the background)."""
+def stop_on_signals(runner: Runner, until_ctrl_c: bool) -> Iterator[None]:
+    """The caught stop signals (also SIGINT when it was ignored, as it is for a process a
+    shell started in the background) end ``runner`` at its next step: SIGINT normally when
+    ``until_ctrl_c``, anything else as a fault."""
 
-    def handler(signum: int, frame: Any) -> None:
-        runner.request_stop(f"interrupted by {signal.Signals(signum).name}")
+    def stop(signum: int) -> None:
+        name = signal.Signals(signum).name
+        if signum == signal.SIGINT and until_ctrl_c:
+            runner.request_stop(f"stopped by {name}", fault=False)
+        else:
+            runner.request_stop(f"interrupted by {name}")
 
-    previous = {sig: signal.signal(sig, handler) for sig in STOP_SIGNALS}
+    signals.listen(stop)
     try:
         yield
     finally:
-        for sig, old in previous.items():
-            signal.signal(sig, old)
+        signals.listen(None)
 
 
 def execute(
@@ -134,6 +138,21 @@ def execute(
 ) -> RunResult:
     """Run the loop against ``ports``, recording to ``log_path`` (and serving every message
     on ``live`` as it is logged)."""
+    with signals.caught():
+        return _execute(config, clock, ports, log_path, metadata, dry_run, truth, warn, live)
+
+
+def _execute(
+    config: RunConfig,
+    clock: Clock,
+    ports: dict[str, str],
+    log_path: Path,
+    metadata: dict[str, Any],
+    dry_run: bool,
+    truth: Callable[[], dict[str, float]] | None,
+    warn: Callable[[str], None] | None,
+    live: LiveView | None,
+) -> RunResult:
     controller = make_controller(config.loop.controller, config.params, config.weights)
     if live is not None:
         live.advertise(run_topics(list(ports), truth=truth is not None))
@@ -156,7 +175,7 @@ def execute(
                 truth=truth,
                 status=StatusLine(),
             )
-            with stop_on_signals(runner):
+            with stop_on_signals(runner, until_ctrl_c=config.loop.duration_s is None):
                 reason = runner.run()
     finally:
         for port in opened:
@@ -199,6 +218,20 @@ def run(
 
     ValueError for an emulated robot that cannot be built as asked.
     """
+    with signals.caught():
+        return _run(config, log_path, command_line, clock, dry_run, emulated_robot, warn, live)
+
+
+def _run(
+    config: RunConfig,
+    log_path: Path,
+    command_line: str,
+    clock: str,
+    dry_run: bool,
+    emulated_robot: emulated.EmulatedOptions | None,
+    warn: Callable[[str], None] | None,
+    live: LiveView | None,
+) -> RunResult:
     ticker = SimClock() if clock == "sim" else RealClock()
     settings = config.to_dict()
     metadata: dict[str, Any] = {

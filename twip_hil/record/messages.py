@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from typing import Any
 
 
@@ -107,7 +108,8 @@ def truth_message(
     }
 
 
-EVENT_CATEGORIES = frozenset({"fault", "state", "warning", "push", "serial_error"})
+EVENT_CATEGORIES = frozenset({"fault", "state", "warning", "push", "serial_error", "drive_end"})
+ROLE_CATEGORIES = frozenset({"serial_error", "drive_end"})  # CATEGORY/<role>, named by the role
 EVENT_SOURCE = "twip-hil"
 
 
@@ -115,7 +117,8 @@ def event_message(
     *, ns: int, level: int, category: str, text: str, file: str, line: int
 ) -> dict[str, Any]:
     """/events, a foxglove.Log: ``name`` is who logged it (Foxglove's node name), twip-hil or,
-    for ``serial_error/<role>``, the role; the message is ``CATEGORY: text``."""
+    for ``serial_error/<role>`` and ``drive_end/<role>``, the role; the message is
+    ``CATEGORY: text``."""
     kind, _, role = category.partition("/")
     return {
         "timestamp": {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000},
@@ -134,7 +137,45 @@ def event_category(message: dict[str, Any]) -> tuple[str, str]:
     kind, sep, rest = text.partition(": ")
     if not sep or kind not in EVENT_CATEGORIES:
         return name, text
-    return (f"serial_error/{name}" if kind == "serial_error" else kind), rest
+    return (f"{kind}/{name}" if kind in ROLE_CATEGORIES else kind), rest
+
+
+# -- how the run's shutdown left each drive: an /events message of category DRIVE_END + role,
+#    in words for a reader, with the state first and the setpoint in mA, for the summary
+
+DRIVE_END = "drive_end/"
+DRIVE_STATES = ("disabled", "unreachable")
+_SETPOINT = re.compile(r"setpoint (-?\d+) mA")
+
+
+def drive_end_message(
+    *,
+    disabled: bool,
+    setpoint_mA: int | None,
+    zeroed: bool,
+    statusword: int | None,
+    problem: str | None,
+) -> str:
+    """The /events message of one drive's end, e.g. "disabled: setpoint 0 mA, statusword
+    0x0121" or "unreachable: last setpoint 9 mA, no statusword (right: line lost ...)"."""
+    state = DRIVE_STATES[0] if disabled else DRIVE_STATES[1]
+    if setpoint_mA is None:
+        setpoint = "setpoint unknown"
+    else:
+        setpoint = f"{'' if zeroed else 'last '}setpoint {setpoint_mA} mA"
+    status = "no statusword" if statusword is None else f"statusword 0x{statusword:04X}"
+    detail = f" ({problem})" if problem and not disabled else ""
+    return f"{state}: {setpoint}, {status}{detail}"
+
+
+def read_drive_end(message: str) -> dict[str, Any]:
+    """``{"state", "setpoint_mA"}`` from a ``drive_end_message`` (setpoint None if unknown)."""
+    state = message.partition(":")[0].strip()
+    found = _SETPOINT.search(message)
+    return {
+        "state": state if state in DRIVE_STATES else DRIVE_STATES[1],
+        "setpoint_mA": int(found.group(1)) if found else None,
+    }
 
 
 def encode_message(message: dict[str, Any]) -> bytes:

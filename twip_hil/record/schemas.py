@@ -74,8 +74,14 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         optional=("velocity_rpm", "current_mA", "statusword"),
     ),
     "twip_hil.DriveCommand": _obj(
-        {"current_mA": _int("current setpoint sent (0x2030)")},
-        "A current setpoint sent to an EPOS drive",
+        {
+            "current_mA": _int("current setpoint sent (0x2030)"),
+            "controlword": _int(
+                "controlword sent with it (0x6040), only by the shutdown: 6, power stage off"
+            ),
+        },
+        "A current setpoint sent to an EPOS drive (the shutdown's: with the controlword)",
+        optional=("controlword",),
     ),
     "twip_hil.Control": _obj(
         {

@@ -27,6 +27,11 @@ Run summary (the DESIGN.md contract), derived as follows:
   owes a handshake; from the raw serial timing, null on a simulated clock (no real time).
 - ``rate_warning`` (an addition): null, or one line when the run achieved less than 99 % of
   its target or overran in more than 1 % of its cycles, with the likeliest cause in /loop.
+- ``drives_end`` (logs of ``run``, whose shutdown writes them): per drive role, from the last
+  /events message of category ``drive_end/<role>``: ``state`` "disabled" (its statusword read back
+  shows the power stage off) or "unreachable"; ``setpoint_mA``, the current setpoint it may
+  hold (0 once the zero was acknowledged; the last one sent for an unreachable drive; null if
+  none was ever known); ``t_s``, when the shutdown settled it.
 With ``--start``/``--end`` every figure covers only the messages inside the window.
 """
 
@@ -42,7 +47,7 @@ from typing import Any
 import numpy as np
 
 from twip_hil.record.logread import Log, Window, read_log
-from twip_hil.record.messages import event_category
+from twip_hil.record.messages import DRIVE_END, event_category, read_drive_end
 
 SETTLED_DEG = 2.0
 DRIVE_ROLES = ("left", "right", "drives")
@@ -132,6 +137,7 @@ def summary_of(log: Log, window: Window | None = None) -> dict[str, Any]:
     channels = {topic: n for topic, n in channels.items() if n}
     serial_errors = dict.fromkeys(sorted(_serial_roles(channels)), 0)
     faults = []
+    drives_end: dict[str, dict[str, Any]] = {}
     for t, m in events:
         name, text = event_category(m)
         if name.startswith("serial_error/"):
@@ -139,9 +145,12 @@ def summary_of(log: Log, window: Window | None = None) -> dict[str, Any]:
             serial_errors[role] = serial_errors.get(role, 0) + 1
         elif name == "fault":
             faults.append({"t_s": _round_s(t), "message": text})
+        elif name.startswith(DRIVE_END):
+            end = read_drive_end(text)
+            drives_end[name.removeprefix(DRIVE_END)] = end | {"t_s": _round_s(t)}
 
     overruns = sum(1 for _, m in loop if m.get("overrun") is True)
-    return {
+    summary = {
         "duration_s": _round_s(duration_s),
         "cycles": cycles,
         "rate_hz": rate_hz,
@@ -165,6 +174,9 @@ def summary_of(log: Log, window: Window | None = None) -> dict[str, Any]:
         "host_turn_latency_us": host_turn_latency_us(log, window),
         "rate_warning": rate_warning(loop, rate_hz, target_hz, overruns),
     }
+    if drives_end:
+        summary["drives_end"] = dict(sorted(drives_end.items()))
+    return summary
 
 
 def host_turn_latency_us(log: Log, window: Window | None = None) -> dict[str, float | None]:
@@ -338,6 +350,15 @@ def render(log: Log, summary: dict[str, Any], window: Window | None = None) -> s
     lines.append(f"  phi_dot     final {fmt(summary['phi_dot_final_rad_s'], '.3f')} rad/s")
     errors = summary["serial_errors"]
     row("serial errors", ", ".join(f"{r} {n}" for r, n in errors.items()) or "no serial ports")
+    ends = summary.get("drives_end", {})
+    if ends:
+        row(
+            "drives end",
+            ", ".join(
+                f"{role} {end['state']} ({fmt(end['setpoint_mA'], 'd', ' mA')})"
+                for role, end in ends.items()
+            ),
+        )
     faults = summary["faults"]
     row("faults", "none" if not faults else str(len(faults)))
     lines.extend(f"  {f['t_s']:10.3f} s  {f['message']}" for f in faults)

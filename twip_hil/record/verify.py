@@ -2,13 +2,14 @@
 
 (a) Every raw serial stream is decoded again with ``protocols`` and compared with the decoded
 topics: /serial/imu through ``gx1.ReplyParser`` against /imu, each drive line through
-``epos.Sniffer`` against /drive/<side>/command and /drive/<side>/state. Each logged message
-must match, in order, a decoded one (the log holds more traffic than it publishes: set-up,
-retries, shut-down): an /imu sample equal in every field to a later 0x31 frame; a setpoint or
-a read-back equal to the last one the drive acknowledged on the line since that topic's
-previous message, in the order recorded (the loop records them after each exchange). Beside a
-transaction the loop reported as failed, a message with no decodable frame is counted as
-unverifiable rather than failed; a decoded value that differs always fails.
+``epos.Sniffer`` against /drive/<side>/command (setpoints, and the shutdown's controlword) and
+/drive/<side>/state. Each logged message must match, in order, a decoded one (the log holds
+more traffic than it publishes: set-up, retries, shut-down): an /imu sample equal in every
+field to a later 0x31 frame; a setpoint or a read-back equal to the last one the drive
+acknowledged on the line since that topic's previous message, in the order recorded (the loop
+and the shutdown record them after each exchange). Beside a transaction the loop reported as
+failed, a message with no decodable frame is counted as unverifiable rather than failed; a
+decoded value that differs always fails.
 (b) The controller is re-run from every logged /control input with the logged parameters and
 weights, and its torque compared bit for bit with the logged ``tau_asked_Nm``.
 """
@@ -210,6 +211,7 @@ class _DriveTraffic:
 
     line: str = ""
     command: set[tuple[int, int]] = field(default_factory=set)
+    controlword: set[tuple[int, int]] = field(default_factory=set)
     velocity: set[tuple[int, int]] = field(default_factory=set)
     statusword: set[tuple[int, int]] = field(default_factory=set)
     current: set[tuple[int, int]] = field(default_factory=set)
@@ -259,6 +261,7 @@ def _drive_traffic(log: Log, role: str, traffic: dict[str, _DriveTraffic]) -> No
         )
     }
     setting = (epos.CURRENT_SETTING.index, epos.CURRENT_SETTING.subindex)
+    control = (epos.CONTROLWORD.index, epos.CONTROLWORD.subindex)
     frame_timeout = (epos.RS232_FRAME_TIMEOUT.index, epos.RS232_FRAME_TIMEOUT.subindex)
     chunks = log.serial(role)
     for stamped in (chunks, _device_clock(chunks)):
@@ -285,10 +288,11 @@ def _drive_traffic(log: Log, role: str, traffic: dict[str, _DriveTraffic]) -> No
                 if side is None:
                     continue
                 drive = traffic.setdefault(side, _DriveTraffic(line=f"/serial/{role}"))
-                if written and key == setting:
-                    value = epos.CURRENT_SETTING.dtype.decode_written(asked.data)
+                if written and key in (setting, control):
+                    entry = epos.CURRENT_SETTING if key == setting else epos.CONTROLWORD
+                    value = entry.dtype.decode_written(asked.data)
                     if value is not None:
-                        drive.command.add((n, value))
+                        (drive.command if key == setting else drive.controlword).add((n, value))
                 elif isinstance(asked, epos.ReadObject) and key in reads:
                     name, entry = reads[key]
                     getattr(drive, name).add((n, entry.decode(response.data)))
@@ -346,7 +350,10 @@ def verify_drives(log: Log) -> tuple[list[str], Mismatch | None]:
         errors = _LineErrors(log, decoded.line)
         checked = unverifiable = 0
         for topic, fields in (
-            (f"/drive/{side}/command", {"current_mA": decoded.command}),
+            (
+                f"/drive/{side}/command",
+                {"current_mA": decoded.command, "controlword": decoded.controlword},
+            ),
             (
                 f"/drive/{side}/state",
                 {
