@@ -65,6 +65,12 @@ def release() -> None:
         signal.raise_signal(pending)
 
 
+def ignore() -> None:
+    """Ignore stop signals from now on (the process is about to exit)."""
+    for sig in STOP_SIGNALS:
+        signal.signal(sig, signal.SIG_IGN)
+
+
 @contextlib.contextmanager
 def caught() -> Iterator[None]:
     """Stop signals caught within the block (released after it, if this caught them)."""
