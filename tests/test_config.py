@@ -51,6 +51,13 @@ def test_command_line_overrides_file(tmp_path: Path):
         ("[drives]\ngateway_port = 'a'\nleft_port = 'b'", "not both"),
         ("[imu]\nport = '/dev/ttyS0'", "ports missing for left, right"),
         ("rate_hz = ", "not valid TOML"),
+        # every wait on a device is bounded: a huge one would overflow select() mid-run
+        ("[drives]\ncycle_timeout_s = 1e300", "cycle_timeout_s must be positive, at most 10 s"),
+        ("[drives]\ntimeout_s = 11", "[drives] timeout_s must be positive, at most 10 s"),
+        ("[drives]\nshutdown_timeout_s = 0.01", "shutdown_timeout_s must be 0.1 to 10 s"),
+        ("[drives]\nshutdown_timeout_s = 1e300", "shutdown_timeout_s must be 0.1 to 10 s"),
+        ("[imu]\ntimeout_s = 1e300", "[imu] timeout_s must be positive, at most 10 s"),
+        ("[loop]\nrate_hz = 1e308", "rate_hz must be at most 10000"),
     ],
 )
 def test_bad_config_names_file_section_and_key(tmp_path: Path, text: str, needle: str):
