@@ -235,6 +235,34 @@ def test_a_port_that_raises_anything_does_not_stop_the_other_drive():
     assert setpoint_mA(robot.right, clock.now()) == 0
 
 
+def test_a_dry_run_stops_only_a_drive_it_finds_enabled():
+    clock = SimClock()
+    robot = emulated.build(
+        emulated.EmulatedOptions(), configuration.RunConfig().params, clock,
+        baud_imu=38400, baud_drives=115200,
+    )  # fmt: skip
+    with robot:
+        ports = [open_port(robot.ports[role], 115200, role) for role in ("left", "right")]
+        try:
+            lines = [
+                EposLine(port, role) for port, role in zip(ports, ("left", "right"), strict=True)
+            ]
+            left, right = (EposDrive(line, line.role, node_id=0) for line in lines)
+            exchange = Exchange(clock, lines)
+            left.setup(exchange, enable=True)  # left on (someone else's run), right off
+            exchange.call(lines[0], epos.CURRENT_SETTING.write(-200, 0), 0.5)
+            right.setup(exchange, enable=False)
+            ends = stop_drives(exchange, (left, right), budget_s=0.5, step_timeout_s=0.1,
+                               write=False)  # fmt: skip
+        finally:
+            for port in ports:
+                port.close()
+    assert [e.state for e in ends] == ["disabled", "disabled"]
+    assert robot.left.state is epos.DriveState.READY_TO_SWITCH_ON
+    assert setpoint_mA(robot.left, clock.now()) == 0
+    assert robot.right.state is epos.DriveState.SWITCH_ON_DISABLED  # no shutdown written to it
+
+
 # --- against `twip-hil emulate` in another process -------------------------------------------
 
 
