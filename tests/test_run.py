@@ -53,14 +53,17 @@ def control_values(log: Path) -> list[tuple[float, float, float, float, float]]:
 
 
 def requests_written(log: Path, role: str) -> list[epos.WriteObject]:
-    """Every WriteObject the host sent on a drive line, decoded from the raw serial tap."""
+    """Every WriteObject the host sent on a drive line, found in the raw serial tap by its
+    valid CRC: a try broken off and sent again (its opcode twice) is found as well."""
     recorded = read_log(log, topics=frozenset({f"/serial/{role}/tx"}))
-    sniffer = epos.Sniffer()
+    sent = b"".join(base64.b64decode(m["data"]) for _, m in recorded.messages(f"/serial/{role}/tx"))
+    size = epos.frame_length(3)
     written = []
-    for _, m in recorded.messages(f"/serial/{role}/tx"):
-        for frame in sniffer.feed_tx(base64.b64decode(m["data"])):
-            if isinstance(frame.message, epos.WriteObject):
-                written.append(frame.message)
+    for i in range(len(sent) - size + 1):
+        raw = sent[i : i + size]
+        if raw[0] == epos.Opcode.WRITE_OBJECT and raw[1] == 3 and epos.crc_residue(raw) == 0:
+            frame = epos.Frame(raw[0], raw[2:-2], int.from_bytes(raw[-2:], "little"), True)
+            written.append(epos.decode_request(frame))
     return written
 
 

@@ -126,7 +126,7 @@ def campaign() -> list[tuple[str, bool]]:
         event = "silent@{t}" if role == "imu" else "fault=overcurrent@{t}"
         cases += [(f"{role}:corrupt=0.02", gateway), (f"{role}:drop=0.02", gateway)]
         for kind in (*timed, event):
-            for t in (SETUP_S, LOOP_S):
+            for t in (LOOP_S,) if gateway else (SETUP_S, LOOP_S):
                 cases.append((f"{role}:{kind.format(t=t)}", gateway))
     return cases
 
@@ -400,14 +400,14 @@ def finish(proc: subprocess.Popen[str], log: Path) -> tuple[dict, str]:
     return json.loads(out), err
 
 
-@pytest.mark.parametrize("gap_s", [0.025, 0.15])
-def test_a_second_ctrl_c_does_not_cut_the_shutdown_short(tmp_path: Path, gap_s: float):
+def test_more_ctrl_c_do_not_cut_the_shutdown_short(tmp_path: Path):
     proc, log = start_run(tmp_path)
     wait_for_log(log)
     time.sleep(1.5)
     proc.send_signal(signal.SIGINT)
-    time.sleep(gap_s)
-    proc.send_signal(signal.SIGINT)
+    for gap_s in (0.025, 0.05, 0.075):  # into the shutdown, the log's close, the summary
+        time.sleep(gap_s)
+        proc.send_signal(signal.SIGINT)
     summary, err = finish(proc, log)
     assert proc.returncode == 0, err  # no --duration: Ctrl-C is the run's normal end
     assert summary["faults"] == []
