@@ -340,7 +340,7 @@ def test_sigint_in_the_background_stops_cleanly(tmp_path: Path):
     assert summary["faults"] == []
     assert {e["state"] for e in summary["drives_end"].values()} == {"disabled"}
     events = [m["message"] for _, m in read_log(log).messages("/events")]
-    assert any(m.startswith("run stopped by SIGINT") for m in events), events
+    assert any(m.startswith("state: run stopped by SIGINT") for m in events), events
 
 
 def test_a_drive_without_the_optional_objects_still_runs(tmp_path: Path):
