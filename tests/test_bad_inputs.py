@@ -150,7 +150,7 @@ ROWS: dict[str, Row] = {
     "imu timeout_s = 1e300": Row(
         ("run", "--config", "{dir}/c.toml", "--print-config"),
         2,
-        "[imu] timeout_s must be positive, at most 60 s",
+        "[imu] timeout_s must be positive, at most 10 s",
         _write("c.toml", "[imu]\ntimeout_s = 1e300\n"),
     ),
     "gamma = 1e300": Row(

@@ -46,7 +46,6 @@ def test_command_line_overrides_file(tmp_path: Path):
         ("[loop]\nrate_hz = 0", "rate_hz must be within 1..1000 Hz"),
         ("[loop]\nrate_hz = 1e308", "rate_hz must be within 1..1000 Hz"),
         ("[drives]\ncycle_timeout_s = 1e300", "cycle_timeout_s must be positive, at most 10 s"),
-        ("[imu]\ntimeout_s = 1e300", "timeout_s must be positive, at most 60 s"),
         ("[params]\nefficiency = 1e-300", "efficiency must be within 0.01..1"),
         ("[params]\nefficiency = 0.1", "beyond the EPOS 24/5's 10 A"),
         ("[params]\nm = 1e300", "[params] m must be positive, at most 1000 kg"),
@@ -60,6 +59,12 @@ def test_command_line_overrides_file(tmp_path: Path):
         ("[drives]\ngateway_port = 'a'\nleft_port = 'b'", "not both"),
         ("[imu]\nport = '/dev/ttyS0'", "ports missing for left, right"),
         ("rate_hz = ", "not valid TOML"),
+        # every wait on a device is bounded: a huge one would overflow select() mid-run
+        ("[drives]\ncycle_timeout_s = 1e300", "cycle_timeout_s must be positive, at most 10 s"),
+        ("[drives]\ntimeout_s = 11", "[drives] timeout_s must be positive, at most 10 s"),
+        ("[drives]\nshutdown_timeout_s = 0.01", "shutdown_timeout_s must be within 0.1..10 s"),
+        ("[drives]\nshutdown_timeout_s = 1e300", "shutdown_timeout_s must be within 0.1..10 s"),
+        ("[imu]\ntimeout_s = 1e300", "[imu] timeout_s must be positive, at most 10 s"),
     ],
 )
 def test_bad_config_names_file_section_and_key(tmp_path: Path, text: str, needle: str):

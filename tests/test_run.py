@@ -53,14 +53,17 @@ def control_values(log: Path) -> list[tuple[float, float, float, float, float]]:
 
 
 def requests_written(log: Path, role: str) -> list[epos.WriteObject]:
-    """Every WriteObject the host sent on a drive line, decoded from the raw serial tap."""
+    """Every WriteObject the host sent on a drive line, found in the raw serial tap by its
+    valid CRC: a try broken off and sent again (its opcode twice) is found as well."""
     recorded = read_log(log, topics=frozenset({f"/serial/{role}/tx"}))
-    sniffer = epos.Sniffer()
+    sent = b"".join(base64.b64decode(m["data"]) for _, m in recorded.messages(f"/serial/{role}/tx"))
+    size = epos.frame_length(3)
     written = []
-    for _, m in recorded.messages(f"/serial/{role}/tx"):
-        for frame in sniffer.feed_tx(base64.b64decode(m["data"])):
-            if isinstance(frame.message, epos.WriteObject):
-                written.append(frame.message)
+    for i in range(len(sent) - size + 1):
+        raw = sent[i : i + size]
+        if raw[0] == epos.Opcode.WRITE_OBJECT and raw[1] == 3 and epos.crc_residue(raw) == 0:
+            frame = epos.Frame(raw[0], raw[2:-2], int.from_bytes(raw[-2:], "little"), True)
+            written.append(epos.decode_request(frame))
     return written
 
 
@@ -297,7 +300,7 @@ def test_sigint_in_the_background_stops_cleanly(tmp_path: Path):
     log = tmp_path / "int.mcap"
     # A shell starting a background job sets SIGINT to ignored; run must still handle it.
     proc = subprocess.Popen(
-        ["sh", "-c", f"exec {' '.join(TWIP)} run --theta0 5 --log {log} &\nwait"],
+        ["sh", "-c", f"trap '' INT; {' '.join(TWIP)} run --theta0 5 --log {log} & wait $!"],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -310,9 +313,16 @@ def test_sigint_in_the_background_stops_cleanly(tmp_path: Path):
     time.sleep(1.5)
     os.killpg(proc.pid, signal.SIGINT)
     _, err = proc.communicate(timeout=20)
-    assert "interrupted by SIGINT" in err
+    # No --duration: it runs "until Ctrl-C", so Ctrl-C is its normal end.
+    assert proc.returncode == 0, err
+    assert "Traceback" not in err
     assert log.exists()
-    assert summarize(log)["cycles"] > 50
+    summary = summarize(log)
+    assert summary["cycles"] > 50
+    assert summary["faults"] == []
+    assert {e["state"] for e in summary["drives_end"].values()} == {"disabled"}
+    events = [m["message"] for _, m in read_log(log).messages("/events")]
+    assert any(m.startswith("state: run stopped by SIGINT") for m in events), events
 
 
 def test_a_drive_without_the_optional_objects_still_runs(tmp_path: Path):

@@ -64,14 +64,15 @@ RANGES: dict[str, dict[str, Range]] = {
     },
     "imu": {
         "offset_deg": Range(-180.0, 180.0, "deg"),
-        "timeout_s": _positive_up_to(60.0, "s"),
+        "timeout_s": _positive_up_to(10.0, "s"),
     },
     "drives": {
         "left_node": Range(0, 127),
         "right_node": Range(0, 127),
         "retries": Range(0, 10),
-        "timeout_s": _positive_up_to(60.0, "s"),
+        "timeout_s": _positive_up_to(10.0, "s"),
         "cycle_timeout_s": _positive_up_to(10.0, "s"),
+        "shutdown_timeout_s": Range(0.1, 10.0, "s"),
         "frame_timeout_ms": Range(1, 0xFFFF, "ms"),
         "status_every": Range(1, 1000, "cycles"),
     },
@@ -143,7 +144,9 @@ class DrivesConfig:
 
     ``timeout_s`` bounds each handshake step while setting up (maxon's 500 ms);
     ``cycle_timeout_s`` bounds it inside the real-time loop, where waiting half a second on
-    a silent drive would leave the other one driving a falling robot. ``frame_timeout_ms`` is
+    a silent drive would leave the other one driving a falling robot. ``shutdown_timeout_s``
+    is how long each request of the final stop (the zero, the disable, the statusword read
+    back) is retried, whatever the loop's timeouts. ``frame_timeout_ms`` is
     written to each line's EPOS (object 0x2005, restored at the end): a drive left mid-frame
     by a lost byte must forget it before the host, having given up, sends its next opcode.
     ``pipeline`` sends each request without waiting for the ready-ack (two handshake turns
@@ -161,6 +164,7 @@ class DrivesConfig:
     retries: int = 2
     timeout_s: float = 0.5
     cycle_timeout_s: float = 0.1
+    shutdown_timeout_s: float = 1.0
     frame_timeout_ms: int = 50
     status_every: int = 10
     pipeline: bool = False
