@@ -265,6 +265,7 @@ def _run(
                 dry_run=dry_run,
                 truth=child.truth,
                 warn=warn,
+                live=live,
             )
     # On the simulated clock the devices step with the loop: one process, deterministic.
     robot = emulated.build(options, config.params, ticker, **bauds)
