@@ -339,8 +339,8 @@ def test_emulate_in_another_process_is_left_disabled(tmp_path: Path, spec: str):
         assert_device_side_disabled(ports, alive)
         assert "Traceback" not in err
         if "hangup" in spec:
+            # The hung-up pty is gone (its number may already serve another process).
             assert status == 1 and "left drive unreachable" in err
-            assert ask_drive(ports["left"]) is None
             assert summary["drives_end"]["left"]["state"] == "unreachable"
         assert all(summary["drives_end"][role]["state"] == "disabled" for role in alive)
     finally:
@@ -428,7 +428,7 @@ def test_ctrl_c_at_the_first_moment_ends_the_run_safely(tmp_path: Path):
 
 
 def test_a_signal_ends_a_slow_loop_at_once_and_sigterm_is_a_fault(tmp_path: Path):
-    proc, log = start_run(tmp_path, "--rate", "0.01")  # a 100 s period
+    proc, log = start_run(tmp_path, "--rate", "1")  # the slowest rate allowed: a 1 s period
     wait_for_log(log)
     time.sleep(1.5)
     proc.send_signal(signal.SIGTERM)

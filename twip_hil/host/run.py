@@ -124,6 +124,7 @@ def stop_on_signals(runner: Runner, until_ctrl_c: bool) -> Iterator[None]:
         signals.listen(None)
 
 
+@signals.caught()
 def execute(
     config: RunConfig,
     clock: Clock,
@@ -137,22 +138,8 @@ def execute(
     live: LiveView | None = None,
 ) -> RunResult:
     """Run the loop against ``ports``, recording to ``log_path`` (None: a default name; and
-    serving every message on ``live`` as it is logged)."""
-    with signals.caught():
-        return _execute(config, clock, ports, log_path, metadata, dry_run, truth, warn, live)
-
-
-def _execute(
-    config: RunConfig,
-    clock: Clock,
-    ports: dict[str, str],
-    log_path: Path | None,
-    metadata: dict[str, Any],
-    dry_run: bool,
-    truth: Callable[[], dict[str, float]] | None,
-    warn: Callable[[str], None] | None,
-    live: LiveView | None,
-) -> RunResult:
+    serving every message on ``live`` as it is logged). Stop signals are caught throughout,
+    so none can cut the shutdown short."""
     controller = make_controller(config.loop.controller, config.params, config.weights)
     if live is not None:
         live.advertise(run_topics(list(ports), truth=truth is not None))
@@ -201,6 +188,7 @@ def warnings_to(recorder: Recorder, echo: Callable[[str], None] | None) -> Itera
         yield
 
 
+@signals.caught()
 def run(
     config: RunConfig,
     log_path: Path | None,
@@ -214,24 +202,10 @@ def run(
 ) -> RunResult:
     """``twip-hil run``: against the configured ports, or (``config.emulated``) the emulated
     robot built from ``emulated_robot``, on the ``real`` or ``sim`` clock; ``live``, if
-    given, serves the run's topics while it runs.
+    given, serves the run's topics while it runs. Stop signals are caught from the start.
 
     ValueError for an emulated robot that cannot be built as asked.
     """
-    with signals.caught():
-        return _run(config, log_path, command_line, clock, dry_run, emulated_robot, warn, live)
-
-
-def _run(
-    config: RunConfig,
-    log_path: Path,
-    command_line: str,
-    clock: str,
-    dry_run: bool,
-    emulated_robot: emulated.EmulatedOptions | None,
-    warn: Callable[[str], None] | None,
-    live: LiveView | None,
-) -> RunResult:
     ticker = SimClock() if clock == "sim" else RealClock()
     settings = config.to_dict()
     metadata: dict[str, Any] = {
