@@ -36,6 +36,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Generator
+from pathlib import Path
 
 import serial
 
@@ -177,6 +178,22 @@ def stop(proc: subprocess.Popen[str]) -> None:
     proc.wait(10)
 
 
+def usage(pid: int) -> tuple[float, int] | None:
+    """CPU seconds and context switches of every thread of process ``pid`` so far (Linux
+    /proc; None elsewhere): what the emulator spends per transaction, and how often its
+    threads sleep and wake, less noisy on a loaded machine than latencies."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        cpu_s = (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        switches = 0
+        for task in os.listdir(f"/proc/{pid}/task"):
+            with open(f"/proc/{pid}/task/{task}/status") as status:
+                switches += sum(int(line.split()[1]) for line in status if "ctxt_switches" in line)
+    except OSError:
+        return None
+    return cpu_s, switches
+
+
 def noise_floor(seconds: float, sleep_s: float = 0.001) -> list[float]:
     """Lateness of each wake-up of a bare sleep loop: what scheduling alone costs here."""
     late_s = []
@@ -220,7 +237,9 @@ def turn_run(seconds: float, faults: list[str], floor_p50_us: float) -> None:
     ]
     clients.append(LineClient(ports["imu"], 38400, imu_exchange()))
     try:
+        before = usage(proc.pid)
         serve_lines(clients, seconds)
+        after = usage(proc.pid)
     finally:
         for c in clients:
             c.close()
@@ -242,6 +261,13 @@ def turn_run(seconds: float, faults: list[str], floor_p50_us: float) -> None:
         f"{wire_ms:.2f} ms of wire time (x{1e3 * statistics.median(rtts) / wire_ms:.2f}), "
         f"{len(rtts) / seconds / 2:.0f} per second per line"
     )
+    if before is not None and after is not None:
+        served = len(rtts) + sum(len(c.turns_s.get("imu reply", ())) for c in clients)
+        print(
+            f"emulator: {1e6 * (after[0] - before[0]) / served:.0f} us of CPU and "
+            f"{(after[1] - before[1]) / served:.1f} context switches per transaction "
+            f"({served} drive transactions and IMU polls)"
+        )
 
 
 def round_trip_run(seconds: float) -> None:
