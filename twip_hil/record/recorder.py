@@ -2,7 +2,8 @@
 
 The log is written as ``NAME.mcap.active`` and renamed to ``NAME.mcap`` once finished, so a
 file without the suffix is always complete. Messages are JSON (jsonschema schemas, one per
-topic kind, registered on first use). The current chunk is closed and handed to the OS at
+topic kind, registered on first use), written by ``mcapwrite`` (the mcap library's file, at a
+fraction of its cost per message). The current chunk is closed and handed to the OS at
 least once a second of wall time and once a second of log time, so a SIGKILL loses at most
 that last second; ``twip-hil recover`` turns the ``.active`` file into a finished log.
 
@@ -27,10 +28,9 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, BinaryIO
 
-from mcap.writer import CompressionType, Writer
-
 from twip_hil import __version__
 from twip_hil.clock import Clock
+from twip_hil.record.mcapwrite import ChunkedWriter
 from twip_hil.record.messages import encode_message, event_message
 from twip_hil.record.schemas import schema_data, schema_for_topic
 from twip_hil.record.taps import TappedPort, encode_chunks
@@ -148,9 +148,7 @@ class Recorder:
         try:
             # The recorder closes every chunk itself (``_flush_locked``), so it always knows
             # which messages the OS has: the writer's own size limit is never reached.
-            self._writer = Writer(
-                self._file, chunk_size=sys.maxsize, compression=CompressionType.ZSTD
-            )
+            self._writer = ChunkedWriter(self._file, chunk_size=sys.maxsize)
             self._writer.start(profile="", library=f"twip-hil/{__version__}")
             self.anchor_wall_ns = time.time_ns()
             self.anchor_clock_s = clock.now()

@@ -1,0 +1,238 @@
+"""A lean MCAP writer for the recorder: the file ``mcap.writer.Writer`` writes (zstd chunks,
+message indexes, the summary with its offsets and CRC), byte for byte, at a fraction of the
+cost per message.
+
+The library's writer builds each message record through a dozen Python calls (a record
+object, a stream write per field, statistics updated per message): about 10 us a message,
+over a hundred microseconds of every control cycle. Here a message is one ``struct`` pack and
+two list appends into the open chunk; the chunk's times, the statistics and the indexes are
+worked out once, when the chunk closes. The rare records (header, schema, channel, metadata,
+chunk, indexes, summary) are written with the library's own record classes.
+"""
+
+from __future__ import annotations
+
+import struct
+import zlib
+from typing import BinaryIO
+
+import zstandard
+from mcap.data_stream import RecordBuilder
+from mcap.opcode import Opcode
+from mcap.records import (
+    Channel,
+    Chunk,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    McapRecord,
+    MessageIndex,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
+
+MAGIC = b"\x89MCAP0\r\n"
+# A message record's head: opcode, record length, channel id, sequence, log and publish time.
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")
+_MESSAGE_FIELDS_BYTES = 22  # the head after opcode and length
+
+
+def _record(record: McapRecord) -> bytes:
+    builder = RecordBuilder()
+    record.write(builder)
+    return builder.end()
+
+
+class ChunkedWriter:
+    """Writes an MCAP file to ``stream`` as ``mcap.writer.Writer`` does with zstd chunks of
+    about ``chunk_size`` bytes and every index; the same methods, the same bytes.
+
+    Not thread-safe: the recorder calls it under its lock.
+    """
+
+    def __init__(self, stream: BinaryIO, *, chunk_size: int) -> None:
+        self._stream = stream
+        self._chunk_size = chunk_size
+        self._compress = zstandard.ZstdCompressor().compress
+        self._parts: list[bytes] = []  # the open chunk's records
+        self._size = 0  # their bytes
+        self._index: dict[int, list[tuple[int, int]]] = {}  # channel -> (log_time, offset)
+        self._schemas: list[Schema] = []
+        self._channels: list[Channel] = []
+        self._chunk_indexes: list[ChunkIndex] = []
+        self._metadata_indexes: list[MetadataIndex] = []
+        self._message_counts: dict[int, int] = {}
+        self._start_ns: int | None = None
+        self._end_ns = 0
+
+    # -- the library's interface ---------------------------------------------------------
+
+    def start(self, profile: str = "", library: str = "") -> None:
+        self._stream.write(MAGIC + _record(Header(profile, library)))
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        """A metadata record outside any chunk (the open chunk stays open)."""
+        offset = self._stream.tell()
+        record = _record(Metadata(name=name, metadata=data))
+        self._stream.write(record)
+        self._metadata_indexes.append(MetadataIndex(offset, len(record), name))
+
+    def register_schema(self, name: str, encoding: str, data: bytes) -> int:
+        schema = Schema(id=len(self._schemas) + 1, name=name, encoding=encoding, data=data)
+        self._schemas.append(schema)
+        self._add_record(_record(schema))
+        return schema.id
+
+    def register_channel(
+        self,
+        topic: str,
+        message_encoding: str,
+        schema_id: int,
+        metadata: dict[str, str] | None = None,
+    ) -> int:
+        channel = Channel(
+            id=len(self._channels) + 1,
+            topic=topic,
+            message_encoding=message_encoding,
+            schema_id=schema_id,
+            metadata=metadata or {},
+        )
+        self._channels.append(channel)
+        self._add_record(_record(channel))
+        return channel.id
+
+    def add_message(
+        self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0
+    ) -> None:
+        """The hot path: the record goes into the open chunk as it will be written."""
+        index = self._index.get(channel_id)
+        if index is None:
+            index = self._index[channel_id] = []
+        size = self._size
+        index.append((log_time, size))
+        parts = self._parts
+        parts.append(
+            _MESSAGE_HEAD.pack(
+                Opcode.MESSAGE,
+                _MESSAGE_FIELDS_BYTES + len(data),
+                channel_id,
+                sequence,
+                log_time,
+                publish_time,
+            )
+        )
+        parts.append(data)
+        self._size = size = size + 9 + _MESSAGE_FIELDS_BYTES + len(data)
+        if size > self._chunk_size:
+            self._close_chunk()
+
+    def flush(self) -> None:
+        """Close the open chunk (if it holds a message) and hand the file's bytes to the OS."""
+        self._close_chunk()
+        self._stream.flush()
+
+    def finish(self) -> None:
+        """Close the chunk, end the data section, write the summary and the footer."""
+        self._close_chunk()
+        stream = self._stream
+        stream.write(_record(DataEnd(0)))
+        summary_start = stream.tell()
+        summary = bytearray()
+        offsets: list[SummaryOffset] = []
+
+        def group(opcode: int, records: list[McapRecord]) -> None:
+            start = len(summary)
+            for record in records:
+                summary.extend(_record(record))
+            offsets.append(SummaryOffset(opcode, summary_start + start, len(summary) - start))
+
+        group(Opcode.SCHEMA, list(self._schemas))
+        group(Opcode.CHANNEL, list(self._channels))
+        group(Opcode.STATISTICS, [self._statistics()])
+        group(Opcode.CHUNK_INDEX, list(self._chunk_indexes))
+        group(Opcode.ATTACHMENT_INDEX, [])
+        group(Opcode.METADATA_INDEX, list(self._metadata_indexes))
+        summary_offset_start = summary_start + len(summary)
+        for offset in offsets:
+            summary.extend(_record(offset))
+        footer_start = struct.pack(
+            "<BQQQ", Opcode.FOOTER, 8 + 8 + 4, summary_start, summary_offset_start
+        )
+        crc = zlib.crc32(footer_start, zlib.crc32(summary))
+        stream.write(bytes(summary))
+        stream.write(_record(Footer(summary_start, summary_offset_start, crc)))
+        stream.write(MAGIC)
+
+    # -- chunks ----------------------------------------------------------------------------
+
+    def _add_record(self, record: bytes) -> None:
+        self._parts.append(record)
+        self._size += len(record)
+        if self._size > self._chunk_size:
+            self._close_chunk()
+
+    def _close_chunk(self) -> None:
+        index = self._index
+        if not index:
+            return  # no message: schemas and channels wait for the chunk of their first
+        records = b"".join(self._parts)
+        start_ns = min(min(t for t, _ in entries) for entries in index.values())
+        end_ns = max(max(t for t, _ in entries) for entries in index.values())
+        compressed = self._compress(records)
+        chunk = _record(
+            Chunk(
+                compression="zstd",
+                data=compressed,
+                message_start_time=start_ns,
+                message_end_time=end_ns,
+                uncompressed_crc=zlib.crc32(records),
+                uncompressed_size=len(records),
+            )
+        )
+        stream = self._stream
+        chunk_offset = stream.tell()
+        stream.write(chunk)
+        index_offset = chunk_offset + len(chunk)
+        index_offsets: dict[int, int] = {}
+        indexes = bytearray()
+        counts = self._message_counts
+        for channel_id, entries in index.items():
+            index_offsets[channel_id] = index_offset + len(indexes)
+            indexes.extend(_record(MessageIndex(channel_id, entries)))
+            counts[channel_id] = counts.get(channel_id, 0) + len(entries)
+        stream.write(bytes(indexes))
+        self._chunk_indexes.append(
+            ChunkIndex(
+                message_start_time=start_ns,
+                message_end_time=end_ns,
+                chunk_start_offset=chunk_offset,
+                chunk_length=len(chunk),
+                message_index_offsets=index_offsets,
+                message_index_length=len(indexes),
+                compression="zstd",
+                compressed_size=len(compressed),
+                uncompressed_size=len(records),
+            )
+        )
+        self._start_ns = start_ns if self._start_ns is None else min(self._start_ns, start_ns)
+        self._end_ns = max(self._end_ns, end_ns)
+        self._parts = []
+        self._size = 0
+        self._index = {}
+
+    def _statistics(self) -> Statistics:
+        return Statistics(
+            message_count=sum(self._message_counts.values()),
+            schema_count=len(self._schemas),
+            channel_count=len(self._channels),
+            attachment_count=0,
+            metadata_count=len(self._metadata_indexes),
+            chunk_count=len(self._chunk_indexes),
+            message_start_time=self._start_ns or 0,
+            message_end_time=self._end_ns,
+            channel_message_counts=dict(self._message_counts),
+        )
