@@ -731,13 +731,15 @@ class Sniffer:
     host's response acks from its next request even when a host pipelines. The device stream
     is ``ready-ack end-ack [0x00 frame]``, decoded against the request it answers. With times
     given, a partial frame older than ``frame_timeout_s`` is dropped, as the device would.
-    Never raises; bytes that fit nowhere are counted in ``skipped_tx`` / ``skipped_rx``.
+    Never raises; bytes that fit nowhere are counted in ``skipped_tx`` / ``skipped_rx``, partial
+    frames dropped as too old in ``stale_drops``.
     """
 
     def __init__(self, *, frame_timeout_s: float = DEFAULT_FRAME_TIMEOUT_S) -> None:
         self.frame_timeout_s = frame_timeout_s
         self.skipped_tx = 0
         self.skipped_rx = 0
+        self.stale_drops = 0
         self._tx = bytearray()  # partial request frame
         self._tx_t: float | None = None
         self._host_acks_due = 0  # host acks of the current response still to come
@@ -751,13 +753,20 @@ class Sniffer:
         tx = self._tx
         if tx and self._stale(self._tx_t, t_s):
             tx.clear()
-        for byte in data:
+        pos, n = 0, len(data)
+        while pos < n:
             if tx:
-                tx.append(byte)
-                if len(tx) == frame_length(tx[1]):
+                # The rest of the frame in one slice: a frame's bytes are never acks.
+                need = (frame_length(tx[1]) if len(tx) >= 2 else 2) - len(tx)
+                tx += data[pos : pos + need]
+                pos += need
+                if len(tx) >= 2 and len(tx) == frame_length(tx[1]):
                     out.append(self._request_done(bytes(tx), t_s))
                     tx.clear()
-            elif byte in (ACK, NAK):
+                continue
+            byte = data[pos]
+            pos += 1
+            if byte in (ACK, NAK):
                 if self._host_acks_due:
                     self._host_acks_due = 0 if byte == NAK else self._host_acks_due - 1
                 else:
@@ -774,14 +783,20 @@ class Sniffer:
         out: list[SniffedFrame] = []
         if self._rx_expect is _RxExpect.FRAME and self._stale(self._rx_t, t_s):
             self._rx_expect = None
-        for byte in data:
+        pos, n = 0, len(data)
+        while pos < n:
             expect = self._rx_expect
             if expect is _RxExpect.FRAME:
                 rx = self._rx
-                rx.append(byte)
+                need = (frame_length(rx[1]) if len(rx) >= 2 else 2) - len(rx)
+                rx += data[pos : pos + need]
+                pos += need
                 if len(rx) >= 2 and len(rx) == frame_length(rx[1]):
                     out.append(self._response_done(bytes(rx), t_s))
-            elif expect is _RxExpect.READY_ACK and byte in (ACK, NAK):
+                continue
+            byte = data[pos]
+            pos += 1
+            if expect is _RxExpect.READY_ACK and byte in (ACK, NAK):
                 self._rx_expect = _RxExpect.END_ACK
                 if byte == NAK:
                     self._rx_expect = None
@@ -803,7 +818,9 @@ class Sniffer:
         return out
 
     def _stale(self, started_t: float | None, t_s: float | None) -> bool:
-        return started_t is not None and t_s is not None and t_s - started_t > self.frame_timeout_s
+        stale = started_t is not None and t_s is not None and t_s - started_t > self.frame_timeout_s
+        self.stale_drops += stale
+        return stale
 
     def _request_done(self, raw: bytes, t_s: float | None) -> SniffedFrame:
         frame = parse_frame(raw)

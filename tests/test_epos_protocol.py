@@ -761,6 +761,7 @@ def test_sniffer_drops_stale_partial_frames():
     assert sniffer.feed_tx(b"\x10\x01\x41", t_s=0.0) == []
     frames = sniffer.feed_tx(ReadObject(0x6041, 0, 0).encode(), t_s=1.0)
     assert [f.message for f in frames] == [ReadObject(0x6041, 0, 0)]
+    assert sniffer.stale_drops == 1
 
 
 @given(st.lists(st.tuples(st.booleans(), st.binary(max_size=30)), max_size=30))

@@ -17,6 +17,7 @@ weights, and its torque compared bit for bit with the logged ``tau_asked_Nm``.
 from __future__ import annotations
 
 import contextlib
+import itertools
 import json
 import math
 import struct
@@ -250,7 +251,26 @@ def _device_clock(
 
 def _drive_traffic(log: Log, role: str, traffic: dict[str, _DriveTraffic]) -> None:
     """Add the acknowledged setpoints and read-backs on the line ``role`` to ``traffic``:
-    what ``epos.Sniffer`` decodes with the host's clock or the drive's."""
+    what ``epos.Sniffer`` decodes with the host's clock or the drive's.
+
+    The clocks matter only where a partial frame grows too old on one of them: the drive's
+    clock never runs ahead of the host's, so when the host's clock runs forward and its decode
+    dropped no partial frame, the drive's would decode the same frames and is not run.
+    """
+    chunks = log.serial(role)
+    stale_drops = _sniff(log, role, chunks, traffic)
+    monotonic = all(a[2] <= b[2] for a, b in itertools.pairwise(chunks))
+    if stale_drops or not monotonic:
+        _sniff(log, role, _device_clock(chunks), traffic)
+
+
+def _sniff(
+    log: Log,
+    role: str,
+    chunks: list[tuple[int, str, float, bytes]],
+    traffic: dict[str, _DriveTraffic],
+) -> int:
+    """One decode of the line's ``chunks`` into ``traffic``; returns the sniffer's stale drops."""
     side_of = _drive_sides(log, role)
     reads = {
         (e.index, e.subindex): (name, e)
@@ -263,39 +283,41 @@ def _drive_traffic(log: Log, role: str, traffic: dict[str, _DriveTraffic]) -> No
     setting = (epos.CURRENT_SETTING.index, epos.CURRENT_SETTING.subindex)
     control = (epos.CONTROLWORD.index, epos.CONTROLWORD.subindex)
     frame_timeout = (epos.RS232_FRAME_TIMEOUT.index, epos.RS232_FRAME_TIMEOUT.subindex)
-    chunks = log.serial(role)
-    for stamped in (chunks, _device_clock(chunks)):
-        sniffer = epos.Sniffer()
-        request = None
-        for n, direction, t, data in stamped:
-            frames = sniffer.feed_tx(data, t) if direction == "tx" else sniffer.feed_rx(data, t)
-            for frame in frames:
-                if frame.direction == "tx":
-                    request = frame.message
-                    continue
-                response, asked, request = frame.message, request, None
-                if response is None or not getattr(response, "ok", False) or asked is None:
-                    continue
-                key = (getattr(asked, "index", None), getattr(asked, "subindex", None))
-                written = isinstance(asked, epos.WriteObject)
-                if written and key == frame_timeout and asked.node_id == 0:
-                    # the drive on this port drops partial frames after this long: so does
-                    # the sniffer
-                    ms = epos.RS232_FRAME_TIMEOUT.dtype.decode_written(asked.data)
-                    if ms:
-                        sniffer.frame_timeout_s = ms / 1000.0
-                side = side_of(getattr(asked, "node_id", -1))
-                if side is None:
-                    continue
-                drive = traffic.setdefault(side, _DriveTraffic(line=f"/serial/{role}"))
-                if written and key in (setting, control):
-                    entry = epos.CURRENT_SETTING if key == setting else epos.CONTROLWORD
-                    value = entry.dtype.decode_written(asked.data)
-                    if value is not None:
-                        (drive.command if key == setting else drive.controlword).add((n, value))
-                elif isinstance(asked, epos.ReadObject) and key in reads:
-                    name, entry = reads[key]
-                    getattr(drive, name).add((n, entry.decode(response.data)))
+    sniffer = epos.Sniffer()
+    feed_tx, feed_rx = sniffer.feed_tx, sniffer.feed_rx
+    request = None
+    for n, direction, t, data in chunks:
+        frames = feed_tx(data, t) if direction == "tx" else feed_rx(data, t)
+        for frame in frames:
+            if frame.direction == "tx":
+                request = frame.message
+                continue
+            response, asked, request = frame.message, request, None
+            if response is None or not getattr(response, "ok", False) or asked is None:
+                continue
+            key = (getattr(asked, "index", None), getattr(asked, "subindex", None))
+            written = isinstance(asked, epos.WriteObject)
+            if written and key == frame_timeout and asked.node_id == 0:
+                # the drive on this port drops partial frames after this long: so does
+                # the sniffer
+                ms = epos.RS232_FRAME_TIMEOUT.dtype.decode_written(asked.data)
+                if ms:
+                    sniffer.frame_timeout_s = ms / 1000.0
+            side = side_of(getattr(asked, "node_id", -1))
+            if side is None:
+                continue
+            drive = traffic.get(side)
+            if drive is None:
+                drive = traffic[side] = _DriveTraffic(line=f"/serial/{role}")
+            if written and key in (setting, control):
+                entry = epos.CURRENT_SETTING if key == setting else epos.CONTROLWORD
+                value = entry.dtype.decode_written(asked.data)
+                if value is not None:
+                    (drive.command if key == setting else drive.controlword).add((n, value))
+            elif key in reads and isinstance(asked, epos.ReadObject):
+                name, entry = reads[key]
+                getattr(drive, name).add((n, entry.decode(response.data)))
+    return sniffer.stale_drops
 
 
 class _Cursor:
