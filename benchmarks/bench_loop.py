@@ -53,9 +53,9 @@ def emulator() -> tuple[subprocess.Popen[str], dict[str, str]]:
 
 @contextmanager
 def logging_cost() -> Iterator[list[float]]:
-    """Thread CPU seconds spent in the recorder's write and event (the taps only append)."""
+    """Thread CPU seconds spent in the recorder's writes and events (the taps only append)."""
     spent = [0.0]
-    originals = {name: getattr(Recorder, name) for name in ("write", "event")}
+    originals = {name: getattr(Recorder, name) for name in ("write", "write_all", "event")}
 
     def timed(method: Any) -> Any:
         def wrapper(*args: Any, **kwargs: Any) -> Any:

@@ -31,11 +31,12 @@ class RealClock:
 
     simulated = False
 
+    # The monotonic clock itself, not a method around it: the taps and drivers read the clock
+    # at every chunk of a handshake.
+    now = staticmethod(time.monotonic)
+
     def __init__(self, spin_s: float = 0.0) -> None:
         self._spin_s = spin_s
-
-    def now(self) -> float:
-        return time.monotonic()
 
     def sleep_until(self, t_s: float) -> None:
         remaining = t_s - time.monotonic()

@@ -222,6 +222,9 @@ class Runner:
         d = self.config.drives
         step_timeout_s = d.timeout_s if clock.simulated else d.cycle_timeout_s
 
+        drive_topics = [
+            (f"/drive/{d.role}/command", f"/drive/{d.role}/state") for d in (r.left, r.right)
+        ]
         rpms = self._initial_rpms()
         phi_dot = wheel_speed_rad_s((rpms[0], rpms[1]), params, self._polarities)
         t0 = clock.now()
@@ -257,17 +260,22 @@ class Runner:
             r.exchange.run(step_timeout_s, imu_reply_within_s=imu_reply_s)
             io_us = (time.perf_counter() - i0) * 1e6
 
+            messages: list[tuple[str, dict[str, Any]]] = []  # this cycle's, written at once
             if not self.dry_run:  # sent, whatever came of it: the drive may hold it now
-                for drive, current_mA in zip((r.left, r.right), currents, strict=True):
-                    rec.write(f"/drive/{drive.role}/command", {"current_mA": current_mA}, start)
-            for i, drive in enumerate((r.left, r.right)):
-                rpm, statusword, current_mA = self._settle(drive, queued[i])
-                if rpm is not None:
-                    rpms[i] = rpm
-                state = _state_message(rpm, current_mA, statusword)
-                rec.write(f"/drive/{drive.role}/state", state, start)
-                if statusword is not None and statusword & epos.StatuswordBit.FAULT:
-                    raise Fault(f"{drive.role}: {drive.fault_reason(r.exchange)}")
+                for (command_topic, _), current_mA in zip(drive_topics, currents, strict=True):
+                    messages.append((command_topic, {"current_mA": current_mA}))
+            try:
+                for i, drive in enumerate((r.left, r.right)):
+                    rpm, statusword, current_mA = self._settle(drive, queued[i])
+                    if rpm is not None:
+                        rpms[i] = rpm
+                    state = _state_message(rpm, current_mA, statusword)
+                    messages.append((drive_topics[i][1], state))
+                    if statusword is not None and statusword & epos.StatuswordBit.FAULT:
+                        raise Fault(f"{drive.role}: {drive.fault_reason(r.exchange)}")
+            except Fault:
+                rec.write_all(messages, start)  # what the cycle holds so far
+                raise
             control = control_message(
                 theta_rad=theta,
                 theta_dot_rad_s=theta_dot,
@@ -278,9 +286,9 @@ class Runner:
                 controller=self.controller.name,
                 terms=terms,
             )
-            rec.write("/control", control, start)
+            messages.append(("/control", control))
             if self.truth is not None:
-                rec.write("/plant/truth", self.truth(), start)
+                messages.append(("/plant/truth", self.truth()))
             phi_dot = wheel_speed_rad_s((rpms[0], rpms[1]), params, self._polarities)
 
             done = clock.now()
@@ -303,7 +311,8 @@ class Runner:
                 cpu_us=(time.thread_time() - cpu0) * 1e6,
                 gc_in_cycle=collector.in_cycle - gc_before,
             )
-            rec.write("/loop", timing, start)
+            messages.append(("/loop", timing))
+            rec.write_all(messages, start)
             self.cycles += 1
             previous_start = start
             if self.status is not None:
@@ -334,8 +343,9 @@ class Runner:
         Raises ``Fault`` if the newest is older than ``stale_periods`` periods.
         """
         r, rec = self.robot, self.recorder
-        for sample in r.exchange.take_imu_samples() + r.imu.pump(now):
-            rec.write("/imu", _imu_message(sample), now)
+        samples = r.exchange.take_imu_samples() + r.imu.pump(now)
+        if samples:
+            rec.write_all([("/imu", _imu_message(sample)) for sample in samples], now)
         if r.imu.bad_checksums > self._imu_errors:
             n, self._imu_errors = r.imu.bad_checksums - self._imu_errors, r.imu.bad_checksums
             rec.event("warning", "serial_error/imu", f"{n} frame(s) with a bad checksum", now)

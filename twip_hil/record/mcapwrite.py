@@ -27,7 +27,6 @@ from mcap.records import (
     Footer,
     Header,
     McapRecord,
-    MessageIndex,
     Metadata,
     MetadataIndex,
     Schema,
@@ -39,6 +38,15 @@ MAGIC = b"\x89MCAP0\r\n"
 # A message record's head: opcode, record length, channel id, sequence, log and publish time.
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")
 _MESSAGE_FIELDS_BYTES = 22  # the head after opcode and length
+
+
+def _message_index(channel_id: int, entries: list[tuple[int, int]]) -> bytes:
+    """A Message Index record (what ``mcap.records.MessageIndex`` writes, in one pack)."""
+    body = 16 * len(entries)
+    flat = [value for entry in entries for value in entry]
+    return struct.pack(
+        f"<BQHI{2 * len(entries)}Q", Opcode.MESSAGE_INDEX, 6 + body, channel_id, body, *flat
+    )
 
 
 def _record(record: McapRecord) -> bytes:
@@ -202,7 +210,7 @@ class ChunkedWriter:
         counts = self._message_counts
         for channel_id, entries in index.items():
             index_offsets[channel_id] = index_offset + len(indexes)
-            indexes.extend(_record(MessageIndex(channel_id, entries)))
+            indexes.extend(_message_index(channel_id, entries))
             counts[channel_id] = counts.get(channel_id, 0) + len(entries)
         stream.write(bytes(indexes))
         self._chunk_indexes.append(

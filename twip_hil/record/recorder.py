@@ -199,7 +199,14 @@ class Recorder:
 
     def write(self, topic: str, message: dict[str, Any], t_s: float | None = None) -> None:
         """Log ``message`` on ``topic`` at ``t_s`` (default: now on the injected clock)."""
-        self._write_encoded(topic, encode_message(message), t_s)
+        self._write_encoded([(topic, encode_message(message))], t_s)
+
+    def write_all(
+        self, messages: list[tuple[str, dict[str, Any]]], t_s: float | None = None
+    ) -> None:
+        """Log each (topic, message) at ``t_s``, in order: one take of the lock for a cycle's
+        messages."""
+        self._write_encoded([(topic, encode_message(m)) for topic, m in messages], t_s)
 
     def event(self, level: str, category: str, message: str, t_s: float | None = None) -> None:
         """Log a foxglove.Log on /events (``messages.event_message``: the category, e.g.
@@ -214,7 +221,7 @@ class Recorder:
             file=Path(caller.f_code.co_filename).name,
             line=caller.f_lineno,
         )
-        self._write_encoded("/events", encode_message(log), t)
+        self._write_encoded([("/events", encode_message(log))], t)
 
     def tap(self, port: Any, role: str) -> TappedPort:
         """Wrap a pyserial-like port so every chunk read or written is logged raw.
@@ -235,23 +242,26 @@ class Recorder:
                 ns, data = encode_chunks(chunks, self.log_time_ns)
                 self._add_ns_locked(topic, data, ns)
 
-    def _write_encoded(self, topic: str, data: bytes, t_s: float | None) -> None:
+    def _write_encoded(self, encoded: list[tuple[str, bytes]], t_s: float | None) -> None:
         t = self._clock.now() if t_s is None else t_s
         with self._lock:
             self._owner = threading.get_ident()
             try:
                 if self._failure_pending:
                     self._failure_pending = False
-                    self.dropped_after_close += 1
+                    self.dropped_after_close += len(encoded)
                     raise LogWriteError(self.failure)
                 if self._closed or self._damaged:
-                    self.dropped_after_close += 1
+                    self.dropped_after_close += len(encoded)
                     return
-                if topic not in self._channels:
-                    schema_for_topic(topic)  # a foreign topic is refused before any write
+                for topic, _ in encoded:
+                    if topic not in self._channels:
+                        schema_for_topic(topic)  # a foreign topic is refused before any write
                 try:
                     self._write_taps_locked()
-                    self._add_ns_locked(topic, data, self.log_time_ns(t))
+                    ns = self.log_time_ns(t)
+                    for topic, data in encoded:
+                        self._add_ns_locked(topic, data, ns)
                     if (
                         self._chunk_bytes >= self._chunk_size_bytes
                         or t - self._last_flush_log_s >= self._flush_interval_s

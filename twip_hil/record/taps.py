@@ -11,6 +11,7 @@ one per chunk, every byte and its time kept.
 from __future__ import annotations
 
 import base64
+import itertools
 from collections.abc import Callable, Iterator
 from typing import Any
 
@@ -37,7 +38,7 @@ class TappedPort:
         object.__setattr__(self, "tx_topic", f"/serial/{role}/tx")
         object.__setattr__(self, "_rx", [])
         object.__setattr__(self, "_tx", [])
-        object.__setattr__(self, "_seq", 0)
+        object.__setattr__(self, "_next_seq", itertools.count().__next__)
         schema_for_topic(self.rx_topic)  # reject a bad role now, not on the first byte
 
     def read(self, size: int = 1) -> bytes:
@@ -60,16 +61,12 @@ class TappedPort:
         else:
             chunk = bytes(data if written is None else memoryview(data)[:written])
         if chunk:
-            seq = self._seq
-            object.__setattr__(self, "_seq", seq + 1)
-            self._tx.append((chunk, t, seq))
+            self._tx.append((chunk, t, self._next_seq()))
         return written
 
     def _logged_rx(self, data: bytes, t: float) -> bytes:
         if data:
-            seq = self._seq
-            object.__setattr__(self, "_seq", seq + 1)
-            self._rx.append((bytes(data), t, seq))
+            self._rx.append((bytes(data), t, self._next_seq()))
         return data
 
     def take(self) -> Iterator[tuple[str, list[Chunk]]]:
@@ -122,24 +119,15 @@ def encode_chunks(chunks: list[Chunk], log_time_ns: Callable[[float], int]) -> t
     by hand: base64 and integers need no JSON escaping.
     """
     first_ns = log_time_ns(chunks[0][1])
-    sizes, offsets, seqs = [], [], []
-    for data, t, seq in chunks:
-        sizes.append(str(len(data)))
-        offsets.append(str(log_time_ns(t) - first_ns))
-        seqs.append(str(seq))
-    data = base64.b64encode(b"".join(c[0] for c in chunks))
-    return first_ns, b"".join(
-        (
-            b'{"data":"',
-            data,
-            b'","chunk_bytes":[',
-            ",".join(sizes).encode(),
-            b'],"chunk_offset_ns":[',
-            ",".join(offsets).encode(),
-            b'],"chunk_seq":[',
-            ",".join(seqs).encode(),
-            b"]}",
-        )
+    sizes = ",".join([str(len(data)) for data, _, _ in chunks])
+    offsets = ",".join([str(log_time_ns(t) - first_ns) for _, t, _ in chunks])
+    seqs = ",".join([str(seq) for _, _, seq in chunks])
+    data = base64.b64encode(b"".join([data for data, _, _ in chunks]))
+    return first_ns, b'{"data":"%b","chunk_bytes":[%b],"chunk_offset_ns":[%b],"chunk_seq":[%b]}' % (
+        data,
+        sizes.encode(),
+        offsets.encode(),
+        seqs.encode(),
     )
 
 
