@@ -601,17 +601,20 @@ class Exchange:
         step_timeout = step_timeout_s
         for line in self.lines:
             line.start(now, step_timeout)
-        imu = self.imu
+        imu, lines, by_fd = self.imu, self.lines, self._by_fd
         while True:
+            # One pass over the lines a turn: which are busy, and the earliest deadline.
             waiting_imu = imu is not None and imu.polls_outstanding > 0 and now < imu_end
-            busy = [line for line in self.lines if line.busy]
+            wake = imu_end if waiting_imu and imu_end < end else end
+            busy = []
+            for line in lines:
+                if line.busy:
+                    busy.append(line)
+                    deadline = line.deadline
+                    if deadline is not None and deadline < wake:
+                        wake = deadline
             if not busy and not waiting_imu:
                 return
-            wake = imu_end if waiting_imu and imu_end < end else end
-            for line in busy:
-                deadline = line.deadline
-                if deadline is not None and deadline < wake:
-                    wake = deadline
             fds = [*self._line_fds, imu.fileno()] if waiting_imu else self._line_fds
             readable = _wait_readable(fds, wake - time.monotonic())
             now = time.monotonic()
@@ -627,7 +630,7 @@ class Exchange:
                         line.postpone(now + STALL_GRACE_S)
                     continue
             for fd in readable:
-                line = self._by_fd.get(fd)
+                line = by_fd.get(fd)
                 if line is not None:
                     line.receive(now)
                 elif imu is not None:
