@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import bisect
 import io
+import itertools
 import json
 import os
 import stat
@@ -18,6 +19,7 @@ import sys
 import zlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from operator import itemgetter
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -315,6 +317,9 @@ class Log:
     orphans: int = 0  # messages whose channel record was lost
     undecodable: int = 0
     _decoded: dict[str, list[tuple[float, Any]]] = field(default_factory=dict, repr=False)
+    _serial: dict[str, list[tuple[float, str, float, bytes]]] = field(
+        default_factory=dict, repr=False
+    )
 
     @property
     def run(self) -> dict[str, str]:
@@ -352,8 +357,15 @@ class Log:
         ``place`` orders the chunks among the file's other messages (as their n-th in the
         file): a chunk comes after every message before the one that holds it, and before
         every later message that is not a tap. Chunks of one message share its n-th place and
-        are told apart by fractions below the next.
+        are told apart by fractions below the next. Decoded once a role (the summary and
+        --verify both walk it): the same list each call, not to be changed.
         """
+        cached = self._serial.get(role)
+        if cached is None:
+            cached = self._serial[role] = self._decode_serial(role)
+        return cached
+
+    def _decode_serial(self, role: str) -> list[tuple[float, str, float, bytes]]:
         chunks = []  # (index on the line, n-th message in the file, direction, t ns, bytes)
         for direction in ("tx", "rx"):
             for t_ns, n, data in self.raw.get(f"/serial/{role}/{direction}", ()):
@@ -365,15 +377,13 @@ class Log:
                     continue
                 for chunk_ns, seq, chunk in decoded:
                     chunks.append((n if seq is None else seq, n, direction, chunk_ns, chunk))
-        chunks.sort(key=lambda c: (c[0], c[1]))
-        places, place = [], 0
-        for _, n, _, _, _ in chunks:
-            place = max(place, n)  # never before a chunk earlier on the line
-            places.append(place)
-        spread = _spread(places)
+        chunks.sort(key=itemgetter(0, 1))
+        # never before a chunk earlier on the line (every n-th is 1 or more)
+        spread = _spread(list(itertools.accumulate((c[1] for c in chunks), max)))
+        start_ns = self.start_ns
         return [
-            (spread[i], direction, self.t_s(t_ns), chunk)
-            for i, (_, _, direction, t_ns, chunk) in enumerate(chunks)
+            (place, direction, (t_ns - start_ns) / 1e9, chunk)
+            for place, (_, _, direction, t_ns, chunk) in zip(spread, chunks, strict=True)
         ]
 
     @property
@@ -422,13 +432,9 @@ class Log:
 def _spread(places: list[int]) -> list[float]:
     """Equal places made distinct, in order, each run of them kept below the next integer."""
     out: list[float] = []
-    i = 0
-    while i < len(places):
-        j = i
-        while j < len(places) and places[j] == places[i]:
-            j += 1
-        out.extend(places[i] + (k - i) / (j - i) for k in range(i, j))
-        i = j
+    for place, run in itertools.groupby(places):
+        count = len(list(run))
+        out.extend([place + k / count for k in range(count)])
     return out
 
 

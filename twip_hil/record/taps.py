@@ -144,8 +144,8 @@ def decode_chunks(message: dict[str, Any], log_time_ns: int) -> list[tuple[int, 
     offsets, seqs = message["chunk_offset_ns"], message["chunk_seq"]
     if not (len(sizes) == len(offsets) == len(seqs)) or sum(sizes) != len(data):
         raise ValueError("chunk lists disagree with the data")
-    out, pos = [], 0
-    for size, offset, seq in zip(sizes, offsets, seqs, strict=True):
-        out.append((log_time_ns + offset, seq, data[pos : pos + size]))
-        pos += size
-    return out
+    ends = itertools.accumulate(sizes)
+    return [
+        (log_time_ns + offset, seq, data[end - size : end])
+        for size, offset, seq, end in zip(sizes, offsets, seqs, ends, strict=True)
+    ]
