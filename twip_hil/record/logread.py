@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any, BinaryIO
 
 from mcap.data_stream import ReadDataStream
+from mcap.exceptions import EndOfFile
 from mcap.opcode import Opcode
 from mcap.records import (
     Attachment,
@@ -37,7 +38,7 @@ from mcap.records import (
     Schema,
     Statistics,
 )
-from mcap.stream_reader import breakup_chunk
+from mcap.stream_reader import get_chunk_data_stream
 
 from twip_hil.record.recorder import CHANNELS_METADATA, RUN_METADATA
 from twip_hil.record.schemas import schema_data
@@ -95,6 +96,43 @@ class ScanReport:
 
 def _stream(body: bytes) -> ReadDataStream:
     return ReadDataStream(io.BytesIO(body))
+
+
+_RECORD_HEAD = struct.Struct("<BQ")  # opcode, length
+_MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+
+
+def _chunk_records(chunk: Chunk) -> list[McapRecord]:
+    """The channel, schema and message records of a chunk, its CRC checked, read as mcap's
+    ``breakup_chunk`` reads them but each message in one struct call: a log is almost all
+    messages. Raises on a record that does not fit."""
+    stream, size = get_chunk_data_stream(chunk, validate_crc=True)
+    data = stream.read(size)
+    records: list[McapRecord] = []
+    pos = 0
+    while pos < size:
+        opcode, length = _RECORD_HEAD.unpack_from(data, pos)
+        pos += 9
+        if opcode == Opcode.MESSAGE:
+            channel_id, sequence, log_time, publish_time = _MESSAGE_HEAD.unpack_from(data, pos)
+            payload = data[pos + 22 : pos + length]
+            if length < 22 or (length > 22 and not payload):
+                raise EndOfFile()
+            records.append(
+                Message(
+                    channel_id=channel_id,
+                    log_time=log_time,
+                    data=payload,
+                    publish_time=publish_time,
+                    sequence=sequence,
+                )
+            )
+        elif opcode == Opcode.CHANNEL:
+            records.append(Channel.read(_stream(data[pos : pos + length])))
+        elif opcode == Opcode.SCHEMA:
+            records.append(Schema.read(_stream(data[pos : pos + length])))
+        pos += length
+    return records
 
 
 def open_log(path: Path) -> BinaryIO:
@@ -279,7 +317,7 @@ def _announced(metadata: Metadata, known: set[tuple[type, int]]) -> Iterator[Mca
 
 def _parse(opcode: int, body: bytes, length: int, report: ScanReport) -> list[McapRecord]:
     if opcode == Opcode.CHUNK:
-        return breakup_chunk(Chunk.read(_stream(body)), validate_crc=True)
+        return _chunk_records(Chunk.read(_stream(body)))
     if opcode == Opcode.MESSAGE:
         return [Message.read(_stream(body), length)]
     if opcode == Opcode.HEADER:
