@@ -209,12 +209,17 @@ class RaisingPort:
         pass
 
 
-def test_a_port_that_raises_anything_does_not_stop_the_other_drive():
-    clock = SimClock()
-    robot = emulated.build(
+def default_robot(clock: SimClock):
+    """The emulated robot as ``run`` builds it by default, at its default bauds."""
+    return emulated.build(
         emulated.EmulatedOptions(), configuration.RunConfig().params, clock,
         baud_imu=38400, baud_drives=115200,
     )  # fmt: skip
+
+
+def test_a_port_that_raises_anything_does_not_stop_the_other_drive():
+    clock = SimClock()
+    robot = default_robot(clock)
     with robot:
         good = open_port(robot.ports["right"], 115200, "right")
         bad_fd = os.open(os.devnull, os.O_RDONLY)
@@ -237,10 +242,7 @@ def test_a_port_that_raises_anything_does_not_stop_the_other_drive():
 
 def test_a_dry_run_stops_only_a_drive_it_finds_enabled():
     clock = SimClock()
-    robot = emulated.build(
-        emulated.EmulatedOptions(), configuration.RunConfig().params, clock,
-        baud_imu=38400, baud_drives=115200,
-    )  # fmt: skip
+    robot = default_robot(clock)
     with robot:
         ports = [open_port(robot.ports[role], 115200, role) for role in ("left", "right")]
         try:
