@@ -189,10 +189,10 @@ def main(argv: list[str] | None = None) -> None:
         viewer(*args.viewer)
         return
     print("the live view's cost to the loop vs the emulated robot, real time")
-    floor_hz, floor_overruns = noise_floor(args.rate, args.seconds)
+    floor = noise_floor(args.rate, args.seconds)
     print(
-        f"noise floor, a bare {args.rate:g} Hz sleep loop: {floor_hz:.1f} Hz achieved, "
-        f"{100 * floor_overruns:.1f}% overruns"
+        f"noise floor, a bare {args.rate:g} Hz sleep loop: {floor['hz']:.1f} Hz achieved, "
+        f"{100 * floor['overruns']:.1f}% overruns"
     )
     for mode, label in ((None, "no viewer"), ("read", "reading viewer"), ("hang", "hung viewer")):
         print(f"hand-over of one /control message, {label}: {hand_over_us(mode):.1f} us median")
