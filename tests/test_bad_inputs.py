@@ -95,6 +95,14 @@ PORTS_MISSING = (
 )
 
 ROWS: dict[str, Row] = {
+    # -- the command line's own parsing: one line, not a block
+    "run --rate abc": Row(("run", "--rate", "abc"), 2, "twip-hil run: Invalid value for '--rate'"),
+    "run --no-such-option": Row(("run", "--no-such-option"), 2, "No such option"),
+    "replay without a log": Row(("replay",), 2, "twip-hil replay: Missing argument"),
+    "no such command": Row(("bogus",), 2, "No such command 'bogus'"),
+    "emulate --baud-drives 12345": Row(
+        ("emulate", "--baud-drives", "12345"), 2, "bad --baud-drives 12345: the device runs at"
+    ),
     # -- hangs and bounds
     "run --rate 1e9": Row(
         ("run", "--rate", "1e9", "--log", "{dir}/x.mcap"),

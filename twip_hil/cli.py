@@ -474,9 +474,11 @@ def emulate(
     theta0: Annotated[
         float, typer.Option("--theta0", help="Initial inclination in degrees, + forward.")
     ] = 0.0,
-    baud_imu: Annotated[int, typer.Option("--baud-imu", min=1, help="IMU line rate.")] = 38400,
+    baud_imu: Annotated[
+        int, typer.Option("--baud-imu", help="IMU line rate: 9600 to 115200.")
+    ] = 38400,
     baud_drives: Annotated[
-        int, typer.Option("--baud-drives", min=1, help="Drive line rate.")
+        int, typer.Option("--baud-drives", help="Drive line rate: 9600 to 115200.")
     ] = 115200,
     gateway: Annotated[
         bool,
@@ -497,6 +499,15 @@ def emulate(
     import threading
 
     from twip_hil.host import emulated
+    from twip_hil.host.config import EPOS_BAUDS, GX1_BAUDS
+
+    for option, baud, bauds in (
+        ("--baud-imu", baud_imu, GX1_BAUDS),
+        ("--baud-drives", baud_drives, EPOS_BAUDS),
+    ):
+        if baud not in bauds:
+            choices = ", ".join(map(str, bauds))
+            raise _fail("emulate", f"bad {option} {baud}: the device runs at {choices}", 2)
 
     def ready(ports: dict[str, str]) -> None:
         typer.echo(json.dumps(ports))
@@ -703,7 +714,7 @@ def main() -> None:
     output_errors = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EIO, errno.EPIPE}
     try:
         try:
-            app()
+            code = _invoke()
         finally:
             sys.stdout.flush()
     except OSError as exc:
@@ -712,3 +723,27 @@ def main() -> None:
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # nothing more to flush
         typer.echo(f"twip-hil: cannot write the output: {exc.strerror or exc}", err=True)
         raise SystemExit(2) from None
+    raise SystemExit(code)
+
+
+def _invoke() -> int:
+    """The typer app, with its usage errors (``--rate abc``, an unknown option) as one line on
+    stderr and exit 2, like every other bad input, instead of a boxed block. typer carries
+    its own copy of click, so its usage errors are known by their shape (a message and an
+    exit status), not by a class imported from click."""
+    try:
+        code = app(prog_name="twip-hil", standalone_mode=False)
+    except typer.Abort:
+        typer.echo("twip-hil: aborted", err=True)
+        return 1
+    except Exception as exc:
+        if not (hasattr(exc, "format_message") and isinstance(getattr(exc, "exit_code", 0), int)):
+            raise
+        if type(exc).__name__ == "NoArgsIsHelpError":
+            exc.show()  # the help, as ``twip-hil`` alone has always printed
+            return exc.exit_code
+        ctx = getattr(exc, "ctx", None)
+        where = ctx.command_path if ctx is not None else "twip-hil"
+        typer.echo(f"{where}: {exc.format_message()} (see {where} --help)", err=True)
+        return exc.exit_code
+    return code if isinstance(code, int) else 0
