@@ -281,10 +281,13 @@ def sweep(rates: list[float], seconds: float, workdir: Path, pipeline: bool) -> 
             + (f"  fault: {r['fault']}" if r["fault"] else "")
         )
         wire = r["drive_wire_limit_hz"]
+    # Two bounds, both printed: the drive line's bytes per cycle at its baud (what the issue
+    # calls wire-limited), and the IMU's own sample rate, above which a cycle reuses a sample.
     print(
         "highest rate sustained (>= 99 % achieved, < 1 % overruns): "
         + (f"{sustained:g} Hz" if sustained else "none of those tried")
-        + f", {(sustained or 0) / min(wire, IMU_FRAME_RATE_HZ):.2f} x the wire-limited rate"
+        + f", {(sustained or 0) / wire:.2f} x the drive line's wire-limited rate ({wire:.0f} Hz)"
+        + f", {(sustained or 0) / IMU_FRAME_RATE_HZ:.2f} x the IMU's sample rate"
     )
     return sustained
 
@@ -292,7 +295,7 @@ def sweep(rates: list[float], seconds: float, workdir: Path, pipeline: bool) -> 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=3.0, help="each rate of the sweep")
-    parser.add_argument("--rates", default="100,125,150,175,200,225")
+    parser.add_argument("--rates", default="100,125,150,160,175,185,200")
     parser.add_argument(
         "--main-seconds", type=float, default=60.0, help="the 100 Hz run the host figures use"
     )

@@ -8,9 +8,9 @@ from typing import Annotated
 
 import typer
 
-from fakes import faults as fault_grammar
 from twip_hil import __version__
 from twip_hil.host import signals
+from twip_hil.host.emulated import FAULT_GRAMMAR
 
 app = typer.Typer(
     name="twip-hil",
@@ -466,7 +466,7 @@ SIGTERM or --duration. The robot is held at --theta0 until a drive is first
 enabled, as a hand lets go once the motors are live. Exit status: 0 stopped,
 1 a device or the plant failed, 2 bad usage or input.
 
---fault SPEC, repeatable. {fault_grammar.__doc__.partition(chr(10) * 2)[2]}"""
+--fault SPEC, repeatable. {FAULT_GRAMMAR}"""
 
 
 @app.command(help=EMULATE_HELP)
