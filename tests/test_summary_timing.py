@@ -75,3 +75,28 @@ def test_an_on_time_run_has_no_warning_and_a_simulated_clock_no_turn_latency(tmp
     summary = summarize(tmp_path / "ok.mcap")
     assert summary["rate_hz"] == pytest.approx(100.0) and summary["rate_warning"] is None
     assert summary["host_turn_latency_us"] == {"p50": None, "p99": None, "max": None}
+
+
+def test_outlier_overruns_are_put_down_to_what_set_each_episode_off(tmp_path):
+    """A run whose usual cycle fits: the overruns come from stalls, not from the rate."""
+    path = tmp_path / "stalls.mcap"
+    clock = SimClock()
+    stalls = {10: {"io_us": 15000.0}, 11: {"late_us": 5000.0}, 50: {"late_us": 3000.0}}
+    with Recorder(path, clock, {"rate_hz": "100", "clock": "real"}) as rec:
+        for k in range(100):
+            clock.sleep_until(k * 0.01)
+            stall = stalls.get(k, {})
+            message = _loop(
+                k,
+                io_us=stall.get("io_us", 3000.0),
+                overrun=bool(stall),
+                late_us=stall.get("late_us", 0.0),
+            )
+            rec.write("/loop", message, k * 0.01)
+    warning = summarize(path)["rate_warning"]
+    assert warning.startswith("3 of 100 cycles overran (3.0 %): the usual cycle fits")
+    assert "serial I/O p50 3.00 ms of the 10.00 ms period" in warning
+    assert "2 episode(s)" in warning
+    assert "1 began with serial I/O of up to 15.0 ms" in warning
+    assert "1 with a cycle that woke up to 3.0 ms late" in warning
+    assert "serial I/O takes" not in warning  # the rate is not to blame

@@ -39,7 +39,6 @@ With ``--start``/``--end`` every figure covers only the messages inside the wind
 
 from __future__ import annotations
 
-import itertools
 import json
 import math
 from datetime import UTC, datetime
@@ -60,6 +59,8 @@ SUMMARY_TOPICS = frozenset(
 RATE_SHORTFALL = 0.99  # below this fraction of the target rate, the run says why
 OVERRUN_LIMIT = 0.01  # above this fraction of overrunning cycles, too
 LATE_WAKE_US = 1000.0  # a cycle that starts this late after an on-time one: a machine stall
+USUAL_SHARE = 0.8  # a median I/O or CPU time this share of the period: the rate is too high
+LONG_IO = 1.5  # a cycle's serial I/O this many times the median: a stall set off its overrun
 
 
 # -- summary ---------------------------------------------------------------------------------
@@ -205,8 +206,14 @@ def rate_warning(
     loop: list[tuple[float, Any]], rate_hz: float | None, target_hz: float | None, overruns: int
 ) -> str | None:
     """One line when the run fell short of its rate or overran too often, with the likeliest
-    cause in the /loop timing: the serial I/O longer than the period, the host's own CPU
-    time, or the machine stalling the loop (cycles that woke late after an on-time one)."""
+    cause in the /loop timing.
+
+    A cycle's usual (median) serial I/O or CPU time that fills most of the period is a rate
+    too high for the wire, the devices or the host. Otherwise the overrunning cycles are
+    outliers, and each is put down to what made it long: it woke late after an on-time cycle
+    (the machine stalled the loop), or its serial I/O took twice the usual or more (the
+    machine or the devices stalled the exchange).
+    """
     cycles = len(loop)
     if not cycles or not target_hz or rate_hz is None:
         return None
@@ -217,33 +224,65 @@ def rate_warning(
     period_us = 1e6 / target_hz
     io = _percentiles([m.get("io_us") for _, m in loop])["p50"] or 0.0
     cpu = _percentiles([m.get("cpu_us") for _, m in loop])["p50"] or 0.0
-    stalls = [
-        m["wake_late_us"]
-        for (_, before), (_, m) in itertools.pairwise(loop)
-        if before.get("overrun") is False
-        and _finite([m.get("wake_late_us")])
-        and m["wake_late_us"] > LATE_WAKE_US
-    ]
     what = []
     if short:
         what.append(f"achieved {rate_hz:.1f} Hz of {target_hz:g} Hz")
     if overran:
         what.append(f"{overruns} of {cycles} cycles overran ({100 * overruns / cycles:.1f} %)")
-    causes = [
-        (
-            io / period_us,
-            f"serial I/O takes {io / 1000:.2f} ms of the {period_us / 1000:.2f} ms "
-            "period (the wire or the devices are too slow for this rate)",
-        ),
-        (cpu / period_us, f"the host's own CPU time is {cpu / 1000:.2f} ms a cycle"),
-        (
-            len(stalls) / cycles * 10,
-            f"the machine stalled the loop: {len(stalls)} cycles woke more than "
-            f"{LATE_WAKE_US / 1000:g} ms late (up to {max(stalls, default=0) / 1000:.1f} ms)",
-        ),
-    ]
-    share, cause = max(causes, key=lambda c: c[0])
-    return "; ".join(what) + (f": likeliest cause, {cause}" if share > 0 else "")
+    if io >= USUAL_SHARE * period_us or cpu >= USUAL_SHARE * period_us:
+        if io >= cpu:
+            cause = (
+                f"serial I/O takes {io / 1000:.2f} ms of the {period_us / 1000:.2f} ms "
+                "period (the wire or the devices are too slow for this rate)"
+            )
+        else:
+            cause = f"the host's own CPU time is {cpu / 1000:.2f} ms a cycle"
+        return "; ".join(what) + f": likeliest cause, {cause}"
+    return "; ".join(what) + f": {_outliers(loop, io, period_us)}"
+
+
+def _outliers(loop: list[tuple[float, Any]], io_p50_us: float, period_us: float) -> str:
+    """What set off the overruns of a run whose usual cycle fits its period: each episode
+    (overrunning cycles in a row; the cycles after the first start late because it ended
+    late) is put down to its first cycle, which woke late (the machine stalled the loop
+    before it), or waited half as long again as usual on serial I/O or longer (the machine
+    or the devices stalled the exchange), or neither."""
+    woke_late, long_io, other = [], [], 0
+    previous_overran = False
+    for _, m in loop:
+        overran = bool(m.get("overrun"))
+        if overran and not previous_overran:
+            late, io = m.get("wake_late_us"), m.get("io_us")
+            if _finite([late]) and late > LATE_WAKE_US:
+                woke_late.append(late)
+            elif _finite([io]) and io >= LONG_IO * io_p50_us:
+                long_io.append(io)
+            else:
+                other += 1
+        previous_overran = overran
+    episodes = len(woke_late) + len(long_io) + other
+    text = (
+        f"the usual cycle fits (serial I/O p50 {io_p50_us / 1000:.2f} ms of the "
+        f"{period_us / 1000:.2f} ms period), the overruns come in {episodes} episode(s)"
+    )
+    causes = sorted(
+        [
+            (
+                len(long_io),
+                f"{len(long_io)} began with serial I/O of up to "
+                f"{max(long_io, default=0) / 1000:.1f} ms (the machine or the devices stalled)",
+            ),
+            (
+                len(woke_late),
+                f"{len(woke_late)} with a cycle that woke up to "
+                f"{max(woke_late, default=0) / 1000:.1f} ms late (the machine stalled the loop)",
+            ),
+            (other, f"{other} with neither"),
+        ],
+        key=lambda c: c[0],
+        reverse=True,
+    )
+    return text + ": " + ", ".join(c for n, c in causes if n)
 
 
 def report(path: Path | str, *, as_json: bool) -> str:
