@@ -78,9 +78,10 @@ def logging_cost() -> Iterator[list[float]]:
 
 @contextmanager
 def loop_phase_cpu() -> Iterator[list[float]]:
-    """Process CPU seconds (every thread, user and system) spent in the loop phase alone:
-    ``Runner._loop``, set-up and shutdown excluded."""
-    spent = [0.0]
+    """Process CPU seconds spent in the loop phase alone (``Runner._loop``, set-up and
+    shutdown excluded), every thread: [user + system, user, system]. User time is the
+    interpreter's, system time the kernel's on the process's behalf (the serial calls)."""
+    spent = [0.0, 0.0, 0.0]
     original = Runner._loop
 
     def timed(runner: Runner) -> None:
@@ -89,7 +90,10 @@ def loop_phase_cpu() -> Iterator[list[float]]:
             original(runner)
         finally:
             t1 = os.times()
-            spent[0] += (t1.user - t0.user) + (t1.system - t0.system)
+            user, system = t1.user - t0.user, t1.system - t0.system
+            spent[0] += user + system
+            spent[1] += user
+            spent[2] += system
 
     Runner._loop = timed  # type: ignore[method-assign]
     try:
@@ -182,6 +186,8 @@ def trial(
         "bytes_per_cycle": per_cycle,
         "drive_wire_limit_hz": config.drives.baud / BITS_PER_BYTE / per_cycle,
         "process_cpu_us": 1e6 * loop_s[0] / cycles,
+        "user_cpu_us": 1e6 * loop_s[1] / cycles,
+        "system_cpu_us": 1e6 * loop_s[2] / cycles,
         "loop_cpu_us": statistics.median(m["cpu_us"] for m in loop) if loop else float("nan"),
         "logging_us": 1e6 * logging_s[0] / cycles,
         "messages": sum(recorded.counts.values()) / cycles,
@@ -323,7 +329,8 @@ def main(argv: list[str] | None = None) -> None:
             f"{s['cycles']} cycles" + (f", fault: {r['fault']}" if r["fault"] else "")
         )
         print(
-            f"host CPU per cycle in the loop phase: {r['process_cpu_us']:.0f} us (the process), "
+            f"host CPU per cycle in the loop phase: {r['process_cpu_us']:.0f} us (the process: "
+            f"{r['user_cpu_us']:.0f} us user, {r['system_cpu_us']:.0f} us system), "
             f"{r['loop_cpu_us']:.0f} us (the loop's thread, median of /loop cpu_us)"
         )
         print(
