@@ -56,7 +56,6 @@ CURRENT_LAG_S = 0.001  # current loop: first-order lag of the actual current to 
 HARDWARE_VERSION_EPOS_24_5 = 0x6210
 SAVE_SIGNATURE = 0x65766173  # "save" to 0x1010-01
 LOAD_SIGNATURE = 0x64616F6C  # "load" to 0x1011-01
-_POLL_S = 0.02  # the service thread notices stop() at least this often
 _HISTORY_DEPTH = 5  # 0x1003-01..05
 
 
@@ -374,9 +373,10 @@ class EmulatedEposPort:
     """The drives reachable on one RS-232 line; node id 0 means the first (the port's own).
 
     ``handle(data, now)`` is the whole device logic without threads or waiting; ``start()``
-    runs it on a service thread reading ``line``. Its answers start on the wire once the host's
-    bytes have arrived (``Line.arrived_s``): acks and response go out in one paced write, as
-    fast as the wire allows, unless the addressed drive's ``respond_s`` holds the response.
+    serves ``line`` with it on the line's reactor. Its answers start on the wire once the
+    host's bytes have arrived (``Line.arrived_s``): acks and response go out in one paced
+    send, as fast as the wire allows, unless the addressed drive's ``respond_s`` holds the
+    response.
     """
 
     def __init__(self, line: Line, drives: dict[int, EposDrive], clock: Clock) -> None:
@@ -387,9 +387,8 @@ class EmulatedEposPort:
         self._own = next(iter(self._drives.values()))
         self._clock = clock
         self._device = DeviceConnection(frame_timeout_s=self._own.frame_timeout_s)
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self.error: BaseException | None = None  # what ended the service thread, if anything
+        self._serving = False
+        self.error: BaseException | None = None  # what ended the service, if anything
 
     def handle(self, data: bytes, now: float) -> bytes:
         """Feed bytes from the host; return every byte the drive sends back, at once."""
@@ -398,48 +397,42 @@ class EmulatedEposPort:
         return bytes(out)
 
     def start(self) -> None:
-        if self._thread is not None:
+        if self._serving:
             return
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._run, name="twip-epos", daemon=True)
-        self._thread.start()
+        self._serving = True
+        self._line.serve(self._on_bytes)
 
     def stop(self) -> None:
-        """Stop serving (within about 20 ms); idempotent. The line stays open."""
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join()
-            self._thread = None
+        """Stop serving; idempotent. The line stays open."""
+        self._serving = False
+        self._line.unserve()
 
-    def _run(self) -> None:
+    def _on_bytes(self, data: bytes) -> None:
+        """The host's bytes, on the reactor's thread: answer what they complete."""
         line, clock = self._line, self._clock
+        start_s = line.arrived_s  # the earliest start on the wire of what ``out`` holds
         out = bytearray()
-        start_s = 0.0  # the earliest start on the wire of what ``out`` holds
+        slower = not clock.simulated  # a drive's respond_s is real time
 
         def respond_time(delay_s: float) -> float:
             """A slower drive sends what it has acked so far, then takes ``delay_s``."""
             nonlocal start_s
-            if delay_s > 0.0:
-                line.write(bytes(out), start_s)
+            if delay_s > 0.0 and slower:
+                start_s = line.send(bytes(out), start_s) + delay_s
                 out.clear()
-                line.wait_s(delay_s)
-                start_s = time.monotonic()
             return max(start_s, time.monotonic())
 
         # The handshake and its frame timeout (0x2005) run on real time: they are about the
         # wire, and a simulated clock stands still while the host waits for an answer. The
         # drive itself (its current, the plant it reads) follows the injected clock.
         try:
-            while not self._stop.is_set():
-                data = line.read(_POLL_S)
-                start_s = line.arrived_s if data else time.monotonic()
-                out += self._device.receive_data(data, max(start_s, time.monotonic()))
-                self._serve(out, respond_time, clock.now)
-                if out:
-                    line.write(bytes(out), start_s)
-                    out.clear()
+            out += self._device.receive_data(data, max(start_s, time.monotonic()))
+            self._serve(out, respond_time, clock.now)
+            if out:
+                line.send(bytes(out), start_s)
         except OSError as exc:  # the line went away under us
             self.error = exc
+            self.stop()
 
     def _serve(
         self,

@@ -33,11 +33,13 @@ from __future__ import annotations
 import math
 import random
 import threading
+import time
 from collections.abc import Mapping
 from dataclasses import dataclass
 
 from fakes.faults import DeviceFaults
 from fakes.ports import Line
+from fakes.reactor import Timer
 from fakes.world import Clock, World
 from protocols import gx1
 from protocols.gx1 import Command, EepromAddress, GainScales
@@ -49,7 +51,6 @@ MODEL_NUMBER = 1  # read at EEPROM 234; clients only check that it is positive
 EARTH_FIELD_GAUSS = (0.2, 0.0, 0.45)  # north, east, down: a mid-latitude field
 _SAMPLES_KEPT = 256  # cycles of samples remembered (catch-up on a simulated clock)
 _SIM_POLL_S = 0.001  # real seconds between looks at a simulated clock
-_MAX_WAIT_S = 0.05  # a waiting device notices stop() at least this often
 
 
 def baud_code_guess(baud: int) -> int:
@@ -103,8 +104,8 @@ class _Sample:
 
 
 class EmulatedGx1:
-    """The IMU. ``start()`` serves ``line`` from a thread; ``handle`` and ``poll`` are the
-    device logic, usable without threads: bytes from the host in, bytes to the host out."""
+    """The IMU. ``start()`` serves ``line`` on the line's reactor; ``handle`` and ``poll`` are
+    the device logic, usable without it: bytes from the host in, bytes to the host out."""
 
     def __init__(
         self,
@@ -174,9 +175,8 @@ class EmulatedGx1:
 
         self._sim_now_s = self._t0_s
         self._running = False
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self.error: BaseException | None = None  # what ended the service thread, if anything
+        self._poll_timer: Timer | None = None
+        self.error: BaseException | None = None  # what ended the service, if anything
 
     # --- public state ------------------------------------------------------------------------
 
@@ -197,51 +197,77 @@ class EmulatedGx1:
         """Index of the latest internal cycle at or before ``t_s``."""
         return max(0, math.floor((t_s - self._t0_s) / self.cycle_s + 1e-9))
 
-    # --- service thread ----------------------------------------------------------------------
+    # --- service on the line's reactor ------------------------------------------------------
 
     def start(self) -> None:
         if self._running:
             return
         self._running = True
-        self._stop.clear()
         if self._clock.simulated:
             self._sim_now_s = self._clock.now()
             self._sample(self.cycle_at(self._sim_now_s))
             self._clock.subscribe(self._on_advance)
-        self._thread = threading.Thread(target=self._serve, name="twip-gx1", daemon=True)
-        self._thread.start()
+        self._line.serve(self._on_bytes)
+        self._schedule_poll()
 
     def stop(self) -> None:
-        """Stop serving and join the thread; idempotent."""
+        """Stop serving; idempotent. Once it returns, nothing more is sent."""
         self._running = False
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join()
-            self._thread = None
+        self._line.unserve()
+        if self._poll_timer is not None:
+            self._line.reactor.cancel(self._poll_timer)
 
     def _now(self) -> float:
         return self._sim_now_s if self._clock.simulated else self._clock.now()
 
-    def _serve(self) -> None:
-        line = self._line
+    def _schedule_poll(self) -> None:
+        """Look again when ``poll`` has something due and the line has sent what it had (a
+        late device then skips the cycles it missed); on a simulated clock, every
+        ``_SIM_POLL_S`` while something is due."""
+        if self._poll_timer is not None:
+            self._poll_timer.cancel()
+            self._poll_timer = None
+        due_s = self.next_due_s()
+        if not self._running or due_s == math.inf:
+            return
+        if self._clock.simulated:
+            at_s = time.monotonic() + _SIM_POLL_S
+        else:
+            at_s = max(time.monotonic() + due_s - self._now(), self._line.wire_free_s)
+        self._poll_timer = self._line.reactor.call_at(at_s, self._on_poll)
+
+    def _on_poll(self) -> None:
+        self._poll_timer = None
+        if not self._running:
+            return
         try:
-            while not self._stop.is_set():
-                out = self.poll(self._now())
-                if out:
-                    line.write(out)
-                if self._clock.simulated:
-                    timeout_s = _SIM_POLL_S
-                else:
-                    timeout_s = min(_MAX_WAIT_S, max(0.0, self.next_due_s() - self._now()))
-                data = line.read(timeout_s)
-                if data and not self._stop.is_set():
-                    out = self.handle(data, self._now())
-                    if out:  # once the command has arrived, and a slow device has thought
-                        line.wait_s(self._respond_s)
-                        line.write(out, line.arrived_s)
+            out = self.poll(self._now())
+            if out:
+                self._line.send(out)
         except Exception as exc:  # a broken line ends the device; the owner reads .error
-            self.error = exc
-            self._running = False
+            self._fail(exc)
+            return
+        self._schedule_poll()
+
+    def _on_bytes(self, data: bytes) -> None:
+        if not self._running:
+            return
+        try:
+            out = self.handle(data, self._now())
+            if out:  # once the command has arrived, and a slow device has thought
+                start_s = self._line.arrived_s
+                if self._respond_s > 0.0 and not self._clock.simulated:
+                    start_s = max(start_s, time.monotonic() + self._respond_s)
+                self._line.send(out, start_s)
+        except Exception as exc:  # a broken line ends the device; the owner reads .error
+            self._fail(exc)
+            return
+        self._schedule_poll()
+
+    def _fail(self, exc: Exception) -> None:
+        self.error = exc
+        self._running = False
+        self._line.unserve()
 
     def _on_advance(self, t_s: float) -> None:
         """Simulated clock: sample the plant at every cycle the clock has just passed."""

@@ -4,19 +4,23 @@ The host opens ``slave_path`` with pyserial exactly as it would open a USB adapt
 delivers bytes instantly, so bytes to the host are paced at the line rate (10 bits per byte,
 8N1), in chunks of about a millisecond of wire time, each released only once its last byte
 would have left a real UART: the host never sees them faster than the wire allows. Timing bugs
-then show against the fakes, not first on the hardware. The device's own thread sleeps until
-each chunk is due and hands it to the host itself (one timed wake-up, no hand-over between
-threads), so a fast device answers within a scheduler wake-up of the wire time. Bytes from the
-host reach the pty at once; ``arrived_s`` says when the last ones read would have arrived on
-a real wire, and a device answers them with ``write(reply, start_s=line.arrived_s)``.
+then show against the fakes, not first on the hardware.
+
+A line is served by a ``fakes.reactor.Reactor`` (its own, or one shared by every line of the
+robot): ``serve(on_bytes)`` hands the host's bytes to the device on the reactor's thread as
+they come, and ``send(reply, start_s)`` queues the reply's chunks, which the reactor releases
+when each is due, so a fast device answers within a scheduler wake-up of the wire time. Bytes
+from the host reach the pty at once; ``arrived_s`` says when the last ones read would have
+arrived on a real wire, and a device answers them with ``send(reply, start_s=line.arrived_s)``.
+A device with a thread of its own may use the blocking ``read`` and ``write`` instead.
 
 Faults (``fakes.faults.LineFaults``) are applied here, with a seeded RNG, at times measured on
 the injected clock from ``epoch_s`` (the robot's start):
 
 - corruption and drop act per byte on both directions;
-- latency delays bytes to the host without lowering the throughput (a transmitter thread
-  then holds them in flight; real-time clock only: a simulated clock has no real time to
-  wait, like ``wait_s``);
+- latency delays bytes to the host without lowering the throughput (the reactor holds them
+  in flight; real-time clock only: a simulated clock has no real time to wait, like
+  ``wait_s``);
 - during a stall and after a disconnect every byte either way is lost (the device's writes
   still take their wire time), so the host sees silence on a port that stays open;
 - a hang-up releases the pty: the host's next read raises ``serial.SerialException`` ("device
@@ -42,20 +46,23 @@ import termios
 import threading
 import time
 import tty
+from collections.abc import Callable
 
 from fakes.faults import LineFaults
+from fakes.reactor import Reactor, Timer
 from fakes.world import Clock
 
 BITS_PER_BYTE = 10  # start bit, 8 data bits, stop bit
 _CHUNK_WIRE_S = 0.001  # bytes to the host are released in chunks of about this much wire time
-_SELECT_SLICE_S = 0.05  # a blocked read notices close() and hang-ups at least this often
+_SELECT_SLICE_S = 0.05  # a blocked read, or a served line, notices hang-ups at least this often
 _READ_SIZE = 4096
 
 
 class Line:
     """A pty pair with baud pacing and fault injection; the device reads and writes the master.
 
-    ``close()`` must come after the device has stopped using the line.
+    Without ``reactor`` the line makes its own (started when first needed, stopped by
+    ``close()``). ``close()`` must come after the device has stopped using the line.
     """
 
     def __init__(
@@ -67,6 +74,7 @@ class Line:
         faults: LineFaults | None = None,
         seed: int = 0,
         epoch_s: float | None = None,
+        reactor: Reactor | None = None,
     ) -> None:
         if baud <= 0:
             raise ValueError(f"baud must be positive, got {baud}")
@@ -97,55 +105,53 @@ class Line:
         self._spare_slave = slave  # held open: a client may close and reopen without EIO
         self.slave_path = os.ttyname(slave)
 
+        self.reactor = reactor or Reactor("twip-line")
+        self._own_reactor = reactor is None
+        # Never held while calling the reactor: its thread takes this lock inside its own.
         self._lock = threading.Lock()
-        self._tx_ready = threading.Condition(self._lock)
+        self._released = threading.Condition(self._lock)  # chunks handed to the host
+        self._writers_waiting = 0  # blocking writes waiting for their chunks to be released
         self._closed_event = threading.Event()
         self._closed = False
         self._hung_up = False
         self._wire_free_s = 0.0  # monotonic time at which the transmitter is next idle
         self.arrived_s = 0.0  # when the bytes last read would have arrived on a real wire
         self._pending: collections.deque[tuple[float, bytes]] = collections.deque()
-        self._tx_thread: threading.Thread | None = None
-        if pace and self.faults.latency_s > 0.0:  # bytes stay in flight while the device runs
-            self._tx_thread = threading.Thread(target=self._transmit, name="twip-line", daemon=True)
-            self._tx_thread.start()
+        self._release_armed = False  # a reactor call is due for the first pending chunk
+        self._on_bytes: Callable[[bytes], None] | None = None
+        self._hangup_watch: Timer | None = None
 
-    def read(self, timeout_s: float) -> bytes:
-        """Bytes from the host (faults applied); b"" if none came within ``timeout_s``."""
-        deadline = time.monotonic() + max(0.0, timeout_s)
-        while True:
-            remaining = deadline - time.monotonic()
-            t_s = self._fault_time()
-            self._hang_up_if_due(t_s)
-            if self._closed:
-                time.sleep(max(0.0, remaining))  # a device still polling must not spin
-                return b""
-            if self._hung_up:
-                self._closed_event.wait(max(0.0, remaining))
-                return b""
-            readable, _, _ = select.select(
-                [self._master], [], [], max(0.0, min(remaining, _SELECT_SLICE_S))
-            )
-            if readable:
-                data = self._read_master()
-                if data:  # the host's UART sends the bytes from now on, one after another
-                    self.arrived_s = time.monotonic() + len(data) * self._byte_s
-                if data and self.faults.silenced(self._fault_time()):
-                    self.dropped += len(data)
-                    data = b""
-                data = self._mangle(data, self._rx_rng)
-                if data:
-                    return data
-            if remaining <= 0.0:
-                return b""
+    @property
+    def wire_free_s(self) -> float:
+        """When (time.monotonic) the bytes sent so far have all left the wire."""
+        return self._wire_free_s
 
-    def write(self, data: bytes, start_s: float | None = None) -> None:
-        """Send to the host, its first byte starting on the wire no earlier than ``start_s``
-        (monotonic; a reply cannot start before its request has arrived, see ``arrived_s``).
-        Paced: returns once the bytes are through the wire, with the host (or, with added
-        latency, still in flight)."""
-        if not data:
+    def serve(self, on_bytes: Callable[[bytes], None]) -> None:
+        """From now on, hand the host's bytes (faults applied) to ``on_bytes`` on the
+        reactor's thread as they come."""
+        if self._closed or self._hung_up:
             return
+        self._on_bytes = on_bytes
+        self.reactor.add_reader(self._master, self._on_readable)
+        if self.faults.hangup_at_s is not None:
+            self._watch_hangup()
+        self._start_own_reactor()
+
+    def unserve(self) -> None:
+        """Stop handing bytes over; once it returns, ``on_bytes`` is not running."""
+        self._on_bytes = None
+        self.reactor.remove_reader(self._master)
+        if self._hangup_watch is not None:
+            self._hangup_watch.cancel()
+
+    def send(self, data: bytes, start_s: float | None = None) -> float:
+        """Queue bytes for the host, the first starting on the wire no earlier than
+        ``start_s`` (monotonic; a reply cannot start before its request has arrived, see
+        ``arrived_s``); each chunk reaches the host when its last byte has left the wire (with
+        added latency, that much later). Returns when the last byte leaves the wire: now
+        for no bytes, or on a line that is not paced (its bytes are with the host at once)."""
+        if not data:
+            return time.monotonic()
         t_s = self._fault_time()
         self._hang_up_if_due(t_s)
         if self.faults.silenced(t_s):
@@ -156,31 +162,60 @@ class Line:
         if not self._pace:
             with self._lock:
                 self._deliver(self._mangle(payload, self._tx_rng))
-            return
+            return time.monotonic()
         with self._lock:
             if self._closed or self._hung_up:
-                return
+                return time.monotonic()
             begin_s = max(time.monotonic(), self._wire_free_s, start_s or 0.0)
             self._wire_free_s = wire_free_s = begin_s + len(data) * self._byte_s
             latency_s = self.faults.latency_s
-            chunks = []
+            pending = self._pending
             for first in range(0, len(data), self._chunk_bytes):
                 chunk = self._mangle(payload[first : first + self._chunk_bytes], self._tx_rng)
                 last = min(first + self._chunk_bytes, len(data))
-                chunks.append((begin_s + last * self._byte_s + latency_s, chunk))
-            if self._tx_thread is not None:  # delayed: the transmitter delivers them later
-                self._pending.extend(chunks)
-                self._tx_ready.notify_all()
-        if self._tx_thread is not None:
-            self._closed_event.wait(max(0.0, wire_free_s - time.monotonic()))  # in flight
+                pending.append((begin_s + last * self._byte_s + latency_s, chunk))
+            arm = not self._release_armed
+            self._release_armed = True
+            first_due_s = pending[0][0]
+        if arm:
+            self.reactor.call_at(first_due_s, self._release)
+            self._start_own_reactor()
+        return wire_free_s
+
+    def read(self, timeout_s: float) -> bytes:
+        """Blocking: bytes from the host (faults applied); b"" if none came within
+        ``timeout_s``. For a device with a thread of its own, not for a served line."""
+        deadline = time.monotonic() + max(0.0, timeout_s)
+        while True:
+            remaining = deadline - time.monotonic()
+            self._hang_up_if_due(self._fault_time())
+            if self._closed:
+                time.sleep(max(0.0, remaining))  # a device still polling must not spin
+                return b""
+            if self._hung_up:
+                self._closed_event.wait(max(0.0, remaining))
+                return b""
+            readable, _, _ = select.select(
+                [self._master], [], [], max(0.0, min(remaining, _SELECT_SLICE_S))
+            )
+            if readable and (data := self._receive()):
+                return data
+            if remaining <= 0.0:
+                return b""
+
+    def write(self, data: bytes, start_s: float | None = None) -> None:
+        """Blocking ``send``: returns once the bytes are with the host (with added latency,
+        once they are through the wire, still in flight)."""
+        wire_free_s = self.send(data, start_s)
+        if self.faults.latency_s > 0.0:  # in flight once through the wire
+            self._closed_event.wait(max(0.0, wire_free_s - time.monotonic()))
             return
-        # Delivered from the writer's own thread: one timed wake-up per chunk, no hand-over.
-        for due_s, chunk in chunks:
-            delay_s = due_s - time.monotonic()
-            if delay_s > 0.0 and self._closed_event.wait(delay_s):
-                return
-            with self._lock:
-                self._deliver(chunk)
+        with self._released:
+            self._writers_waiting += 1
+            self._released.wait_for(
+                lambda: self._closed or not self._pending or self._pending[0][0] > wire_free_s
+            )
+            self._writers_waiting -= 1
 
     def wait_s(self, seconds: float) -> None:
         """Device latency: a real sleep, or nothing on a simulated clock."""
@@ -194,9 +229,11 @@ class Line:
                 return
             self._closed = True
             self._closed_event.set()
-            self._tx_ready.notify_all()
-        if self._tx_thread is not None and self._tx_thread is not threading.current_thread():
-            self._tx_thread.join()
+            self._pending.clear()
+            self._released.notify_all()
+        self.unserve()
+        if self._own_reactor:
+            self.reactor.stop()
         with self._lock:
             os.close(self._master)
             if not self._hung_up:
@@ -207,6 +244,48 @@ class Line:
 
     def __exit__(self, *exc_info: object) -> None:
         self.close()
+
+    def _start_own_reactor(self) -> None:
+        if self._own_reactor:
+            self.reactor.start()
+
+    def _on_readable(self) -> None:
+        self._hang_up_if_due(self._fault_time())
+        data = self._receive() if not self._hung_up else b""
+        on_bytes = self._on_bytes
+        if data and on_bytes is not None:
+            on_bytes(data)
+
+    def _receive(self) -> bytes:
+        """What the host has written (faults applied), without waiting."""
+        data = self._read_master()
+        if data:  # the host's UART sends the bytes from now on, one after another
+            self.arrived_s = time.monotonic() + len(data) * self._byte_s
+            if self.faults.silenced(self._fault_time()):
+                self.dropped += len(data)
+                return b""
+        return self._mangle(data, self._rx_rng)
+
+    def _release(self) -> None:
+        """Reactor call: hand the host every chunk now due, and ask again for the next."""
+        now_s = time.monotonic()
+        with self._lock:
+            pending = self._pending
+            while pending and pending[0][0] <= now_s:
+                self._deliver(pending.popleft()[1])
+            next_due_s = pending[0][0] if pending else None
+            self._release_armed = next_due_s is not None
+            if self._writers_waiting:
+                self._released.notify_all()
+        if next_due_s is not None:
+            self.reactor.call_at(next_due_s, self._release)
+
+    def _watch_hangup(self) -> None:
+        """Reactor call while served: a hang-up comes on time even on a silent line."""
+        self._hang_up_if_due(self._fault_time())
+        if not (self._hung_up or self._closed or self._on_bytes is None):
+            due_s = time.monotonic() + _SELECT_SLICE_S
+            self._hangup_watch = self.reactor.call_at(due_s, self._watch_hangup)
 
     def _fault_time(self) -> float:
         return self._clock.now() - self._epoch_s
@@ -220,13 +299,14 @@ class Line:
                 return
             self._hung_up = True
             self._pending.clear()
-            self._tx_ready.notify_all()
+            self._released.notify_all()
             # Point the master's fd number at /dev/null rather than closing it, so a read
             # blocked in select() elsewhere never meets a reused descriptor.
             null = os.open(os.devnull, os.O_RDWR)
             os.dup2(null, self._master)
             os.close(null)
             os.close(self._spare_slave)
+        self.reactor.remove_reader(self._master)  # /dev/null is always readable
 
     def _read_master(self) -> bytes:
         try:
@@ -274,17 +354,3 @@ class Line:
         except OSError:  # EAGAIN: the host's buffer is full
             written = 0
         self.overflowed += len(chunk) - written
-
-    def _transmit(self) -> None:
-        with self._tx_ready:
-            while not self._closed:
-                if not self._pending:
-                    self._tx_ready.wait()
-                    continue
-                due_s, chunk = self._pending[0]
-                delay_s = due_s - time.monotonic()
-                if delay_s > 0.0:
-                    self._tx_ready.wait(delay_s)
-                    continue
-                self._pending.popleft()
-                self._deliver(chunk)

@@ -1,4 +1,6 @@
-"""The emulated robot: the plant, an IMU and two drives, each device on its own pty line.
+"""The emulated robot: the plant, an IMU and two drives, each device on its own pty line,
+all served by one reactor thread (``fakes.reactor``): the plant's steps, the paced bytes and
+every device's answers, with nothing to hand over between threads on the way to a reply.
 
 Separate lines by default (``imu``, ``left``, ``right``), as on the vehicle; with ``gateway``
 one line (``drives``) reaches both drives by node id, the left drive being the gateway.
@@ -20,6 +22,7 @@ from fakes.epos import EmulatedEposPort, EposDrive
 from fakes.faults import FaultSpec, LineFaults, overlay
 from fakes.gx1 import EmulatedGx1
 from fakes.ports import Line
+from fakes.reactor import Reactor
 from fakes.world import Clock, Stepper, World
 from protocols.epos import DriveState
 
@@ -49,7 +52,8 @@ class EmulatedRobot:
     ) -> None:
         specs = _by_role(faults, gateway)
         self.epoch_s = clock.now()
-        self.world = World(step, clock, (0.0, float(theta0_rad), 0.0, 0.0))
+        self.reactor = Reactor("twip-robot")
+        self.world = World(step, clock, (0.0, float(theta0_rad), 0.0, 0.0), reactor=self.reactor)
         self.lines: dict[str, Line] = {}
         self._started = self._stopped = False
         try:
@@ -78,6 +82,7 @@ class EmulatedRobot:
                 faults=faults,
                 seed=seed * 16 + len(self.lines),
                 epoch_s=self.epoch_s,
+                reactor=self.reactor,
             )
             return self.lines[role]
 
@@ -129,8 +134,8 @@ class EmulatedRobot:
 
     @property
     def error(self) -> BaseException | None:
-        """What stopped the plant or a device's service thread, if anything."""
-        for part in (self.world, self.imu, *self.drive_ports):
+        """What stopped the plant, a device or their reactor, if anything."""
+        for part in (self.reactor, self.world, self.imu, *self.drive_ports):
             if part.error is not None:
                 return part.error
         return None
@@ -145,9 +150,10 @@ class EmulatedRobot:
         self.world.start()
         for port in self.drive_ports:
             port.start()
+        self.reactor.start()
 
     def stop(self) -> None:
-        """Stop the devices, then the plant, then release the ptys; idempotent."""
+        """Stop the devices, then the plant, then the reactor and release the ptys; idempotent."""
         if self._stopped:
             return
         self._stopped = True
@@ -167,6 +173,7 @@ class EmulatedRobot:
         self.stop()
 
     def _close_lines(self) -> None:
+        self.reactor.stop()
         for line in self.lines.values():
             line.close()
 

@@ -2,8 +2,9 @@
 
 The emulated devices read the plant's true state through ``snapshot()`` and act on it as
 actuators (the drives), so every device sees one consistent world. With a real clock the world
-runs its own thread and catches up when late; with a simulated clock it advances synchronously
-whenever the clock does, which makes runs deterministic.
+steps as timed calls of a ``fakes.reactor.Reactor`` (the one serving the devices, or its own),
+one at each step's end, and catches up when late; with a simulated clock it advances
+synchronously whenever the clock does, which makes runs deterministic.
 
 A world can be held still, as a hand holds the robot at its initial inclination until the
 motors are live: time runs and the actuators are called, but the state stays put until a
@@ -18,16 +19,19 @@ from __future__ import annotations
 
 import math
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
+
+from fakes.reactor import Reactor, Timer
 
 State = tuple[float, float, float, float]  # (phi_rad, theta_rad, phi_dot_rad_s, theta_dot_rad_s)
 Stepper = Callable[[State, float, float, float], State]  # (state, tau_Nm, tau_push_Nm, dt_s)
 
 GROUND_THETA_RAD = math.radians(100.0)
 MAX_LAG_S = 0.5  # a real-time world further behind than this skips ahead instead of catching up
-_WAKE_S = 0.001
+_CATCH_UP_STEPS = 10  # steps per timed call when late: the devices' turns come in between
 
 
 class Clock(Protocol):
@@ -57,7 +61,13 @@ class Actuator(Protocol):
 
 class World:
     def __init__(
-        self, step: Stepper, clock: Clock, initial_state: State, *, step_s: float = 0.001
+        self,
+        step: Stepper,
+        clock: Clock,
+        initial_state: State,
+        *,
+        step_s: float = 0.001,
+        reactor: Reactor | None = None,
     ) -> None:
         if not step_s > 0.0:
             raise ValueError(f"step_s must be positive, got {step_s}")
@@ -73,11 +83,12 @@ class World:
         self._release: Callable[[], bool] | None = None  # set while held
         self._lock = threading.Lock()
         self._running = False
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self.skips = 0  # times the real-time thread fell more than MAX_LAG_S behind
+        self._shared_reactor = reactor
+        self._reactor: Reactor | None = None  # serving the real-time steps while running
+        self._timer: Timer | None = None
+        self.skips = 0  # times the real-time world fell more than MAX_LAG_S behind
         self.skipped_s = 0.0
-        self.error: BaseException | None = None  # what ended the real-time thread, if anything
+        self.error: BaseException | None = None  # what ended the real-time stepping, if anything
 
     @property
     def step_s(self) -> float:
@@ -136,7 +147,8 @@ class World:
             self._steps = n
 
     def start(self) -> None:
-        """Run: subscribe to a simulated clock, or start the real-time thread."""
+        """Run: subscribe to a simulated clock, or step on the reactor (started here if the
+        world's own)."""
         if self._running:
             return
         self._running = True
@@ -145,17 +157,21 @@ class World:
             self._clock.subscribe(self._on_advance)
             return
         self._skip_to(self._clock.now())  # time before start is not lateness
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._run, name="twip-world", daemon=True)
-        self._thread.start()
+        self._reactor = self._shared_reactor or Reactor("twip-world")
+        self._schedule_step()
+        if self._shared_reactor is None:
+            self._reactor.start()
 
     def stop(self) -> None:
         """Stop integrating; idempotent. The plant state stays readable."""
         self._running = False
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join()
-            self._thread = None
+        reactor, self._reactor = self._reactor, None
+        if reactor is None:
+            return
+        if self._timer is not None:
+            reactor.cancel(self._timer)  # waits for a step under way
+        if reactor is not self._shared_reactor:
+            reactor.stop()
 
     def _on_advance(self, t_s: float) -> None:
         if self._running:
@@ -180,14 +196,24 @@ class World:
             )
             return missed * self._step_s
 
-    def _run(self) -> None:
+    def _schedule_step(self) -> None:
+        """The next timed call: at the end of the step under way, or at once when late."""
+        if self._reactor is None:
+            return
+        wait_s = self._snap.t_s + self._step_s - self._clock.now()
+        self._timer = self._reactor.call_at(time.monotonic() + max(0.0, wait_s), self._on_step)
+
+    def _on_step(self) -> None:
+        if not self._running:
+            return
         try:
-            while not self._stop.wait(_WAKE_S):
-                now = self._clock.now()
-                if now - self._snap.t_s > MAX_LAG_S:
-                    self.skips += 1
-                    self.skipped_s += self._skip_to(now - self._step_s)
-                self.advance_to(now)
+            now = self._clock.now()
+            if now - self._snap.t_s > MAX_LAG_S:
+                self.skips += 1
+                self.skipped_s += self._skip_to(now - self._step_s)
+            self.advance_to(min(now, self._snap.t_s + _CATCH_UP_STEPS * self._step_s))
         except Exception as exc:  # a stepper failure ends the plant; the owner reads .error
             self.error = exc
             self._running = False
+            return
+        self._schedule_step()

@@ -100,7 +100,7 @@ def _truth(s: Snapshot) -> dict[str, float]:
 class RobotProcess:
     """The emulated robot on the real clock, served by a process of its own.
 
-    In the host's process the devices' threads would share its interpreter, and every paced
+    In the host's process the devices' thread would share its interpreter, and every paced
     byte and handshake turn would wait for the loop (or the loop for them). The child builds
     the robot, hands back its ports, and answers each ``truth()`` with the plant's state over
     a pipe; it ignores the terminal's signals (the host must still be able to disable the
@@ -177,10 +177,12 @@ def _serve_child(
 
 
 def serve_promptly() -> None:
-    """The emulated devices are threads of this process and pace bytes in ~0.1 ms steps:
-    hand them the interpreter within 0.5 ms (not the default 5 ms), and on Linux cut the
-    timer slack of this and every thread started after it from 50 us to 1 us, or each
-    paced byte and handshake turn overshoots by that much (about 10 % of a transaction)."""
+    """The emulated devices are served by one thread of this process (``fakes.reactor``)
+    that paces bytes in ~0.1 ms steps: hand it the interpreter within 0.5 ms (not the
+    default 5 ms) when another thread holds it (the loop on a simulated clock, the truth
+    requests), and on Linux cut the timer slack of this and every thread started after it
+    from 50 us to 1 us, or each paced byte and handshake turn overshoots by that much
+    (about 10 % of a transaction)."""
     sys.setswitchinterval(0.0005)
     cut_timer_slack()
 
