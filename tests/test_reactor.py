@@ -1,0 +1,101 @@
+"""The reactor that serves the emulated robot: timed calls in order, readers before timers,
+cancelling, and a failing callback kept rather than lost."""
+
+import os
+import threading
+import time
+
+import pytest
+
+from fakes.reactor import Reactor
+
+pytestmark = pytest.mark.timeout(20)
+
+
+@pytest.fixture
+def reactor():
+    r = Reactor()
+    yield r
+    r.stop()
+
+
+def wait_for(event: threading.Event) -> None:
+    assert event.wait(5.0)
+
+
+def test_timed_calls_run_in_due_order_and_equal_times_in_the_order_asked(reactor):
+    calls, done = [], threading.Event()
+    at_s = time.monotonic() + 0.02
+    reactor.call_at(at_s + 0.01, lambda: (calls.append("late"), done.set()))
+    reactor.call_at(at_s, lambda: calls.append("first"))
+    reactor.call_at(at_s, lambda: calls.append("second"))
+    reactor.start()
+    wait_for(done)
+    assert calls == ["first", "second", "late"]
+
+
+def test_a_readable_fd_is_served_before_the_timed_calls_then_due(reactor):
+    r, w = os.pipe()
+    calls, done = [], threading.Event()
+    try:
+        reactor.add_reader(r, lambda: calls.append(os.read(r, 16)))
+        os.write(w, b"x")
+        reactor.call_at(time.monotonic(), lambda: (calls.append("timer"), done.set()))
+        reactor.start()
+        wait_for(done)
+        assert calls == [b"x", "timer"]
+    finally:
+        reactor.stop()
+        os.close(r)
+        os.close(w)
+
+
+def test_a_cancelled_call_never_runs(reactor):
+    calls, done = [], threading.Event()
+    at_s = time.monotonic() + 0.01
+    timer = reactor.call_at(at_s, lambda: calls.append("cancelled"))
+    reactor.call_at(at_s + 0.01, done.set)
+    reactor.start()
+    reactor.cancel(timer)
+    wait_for(done)
+    assert calls == []
+
+
+def test_cancel_from_another_thread_waits_for_the_callback_running(reactor):
+    entered, finished = threading.Event(), []
+
+    def slow() -> None:
+        entered.set()
+        time.sleep(0.05)
+        finished.append(True)
+
+    timer = reactor.call_at(time.monotonic(), slow)
+    reactor.start()
+    wait_for(entered)
+    reactor.cancel(timer)
+    assert finished == [True]
+
+
+def test_a_failing_callback_ends_the_loop_and_is_kept(reactor):
+    after = []
+    reactor.call_at(time.monotonic(), lambda: 1 / 0)
+    reactor.call_at(time.monotonic() + 0.01, lambda: after.append(True))
+    reactor.start()
+    deadline_s = time.monotonic() + 5.0
+    while reactor.error is None and time.monotonic() < deadline_s:
+        time.sleep(0.001)
+    assert isinstance(reactor.error, ZeroDivisionError)
+    time.sleep(0.03)
+    assert after == []
+
+
+def test_stop_is_idempotent_and_a_stopped_reactor_takes_no_start():
+    reactor = Reactor()
+    reactor.start()
+    reactor.stop()
+    reactor.stop()
+    reactor.start()
+    ran = []
+    reactor.call_at(time.monotonic(), lambda: ran.append(True))
+    time.sleep(0.02)
+    assert ran == []
