@@ -21,6 +21,7 @@ loop of this process, measured first with the emulator's timer slack.
     python -m benchmarks emulator                        # 10 s of turns
     python -m benchmarks.bench_emulator --seconds 60     # a 60 s run
     python -m benchmarks.bench_emulator --fault left:respond=2ms
+    python -m benchmarks.bench_emulator --realtime          # the devices at SCHED_FIFO
 """
 
 from __future__ import annotations
@@ -225,8 +226,8 @@ def print_row(name: str, values_s: list[float], floor_p50_us: float) -> None:
     )
 
 
-def turn_run(seconds: float, faults: list[str], floor_p50_us: float) -> None:
-    args = [a for f in faults for a in ("--fault", f)]
+def turn_run(seconds: float, faults: list[str], floor_p50_us: float, realtime: bool) -> None:
+    args = [a for f in faults for a in ("--fault", f)] + (["--realtime"] if realtime else [])
     proc, ports = emulator(*args)
     starts_s: dict[str, list[float]] = {"left": [], "right": []}
     clients = [
@@ -270,8 +271,8 @@ def turn_run(seconds: float, faults: list[str], floor_p50_us: float) -> None:
         )
 
 
-def round_trip_run(seconds: float) -> None:
-    proc, ports = emulator("--baud-drives", "38400")
+def round_trip_run(seconds: float, realtime: bool) -> None:
+    proc, ports = emulator("--baud-drives", "38400", *(["--realtime"] if realtime else []))
     starts_s: list[float] = []
     client = LineClient(ports["left"], 38400, epos_exchange((READ_VELOCITY,), starts_s))
     try:
@@ -294,6 +295,9 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=10.0, help="of device turns [10]")
     parser.add_argument("--fault", action="append", default=[], help="passed to emulate")
+    parser.add_argument(
+        "--realtime", action="store_true", help="emulate --realtime (the devices at SCHED_FIFO)"
+    )
     args = parser.parse_args(argv)
     serve_promptly()  # the timer slack the emulator runs with, for a comparable noise floor
     floor_s = noise_floor(max(1.0, args.seconds / 5))
@@ -303,8 +307,8 @@ def main(argv: list[str] | None = None) -> None:
         f"noise floor, lateness of a bare 1 ms sleep: p50 {p50:.0f} us, p99 {p99:.0f} us, "
         f"max {top:.0f} us"
     )
-    turn_run(args.seconds, args.fault, p50)
-    round_trip_run(max(1.0, args.seconds / 2))
+    turn_run(args.seconds, args.fault, p50, args.realtime)
+    round_trip_run(max(1.0, args.seconds / 2), args.realtime)
 
 
 if __name__ == "__main__":

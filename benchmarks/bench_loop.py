@@ -43,9 +43,13 @@ IMU_FRAME_RATE_HZ = 1 / 0.0065536  # one 0x31 frame per calculation cycle at the
 SUSTAINED = (0.99, 0.01)  # achieved fraction of the target, overrun fraction
 
 
-def emulator() -> tuple[subprocess.Popen[str], dict[str, str]]:
+def emulator(realtime: bool = False) -> tuple[subprocess.Popen[str], dict[str, str]]:
+    """``twip-hil emulate`` in its own process (with ``--realtime`` where the loop is too,
+    as ``run`` starts its emulated robot under ``[loop] realtime``)."""
     proc = subprocess.Popen(
-        [sys.executable, "-m", "twip_hil", "emulate"], stdout=subprocess.PIPE, text=True
+        [sys.executable, "-m", "twip_hil", "emulate", *(["--realtime"] if realtime else [])],
+        stdout=subprocess.PIPE,
+        text=True,
     )
     assert proc.stdout is not None
     return proc, json.loads(proc.stdout.readline())
@@ -136,7 +140,7 @@ def trial(
     realtime: bool = False,
     warn: list[str] | None = None,
 ) -> dict[str, Any]:
-    proc, ports = emulator()
+    proc, ports = emulator(realtime)
     try:
         config = configuration.load(
             None,

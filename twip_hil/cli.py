@@ -493,6 +493,14 @@ def emulate(
         typer.Option("--duration", min=0.0, help="Seconds to serve (default: until a signal)."),
     ] = None,
     seed: Annotated[int, typer.Option("--seed", help="Seed of the IMU noise and line faults.")] = 0,
+    realtime: Annotated[
+        bool,
+        typer.Option(
+            "--realtime",
+            help="Serve the devices at SCHED_FIFO with memory locked, as [loop] realtime "
+            "asks for the loop (warns in one line where the system refuses).",
+        ),
+    ] = False,
 ) -> None:
     import json
     import signal
@@ -523,6 +531,12 @@ def emulate(
             duration_s=duration,
             stop=stop,
             on_ready=ready,
+            realtime=realtime,
+            on_refused=lambda refused: typer.echo(
+                f"twip-hil emulate: warning: --realtime: the system refused {', '.join(refused)}; "
+                "the devices run without them",
+                err=True,
+            ),
         )
     except ValueError as exc:
         raise _fail("emulate", str(exc), 2) from None

@@ -16,7 +16,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import astuple, dataclass, field
 from typing import Any
 
@@ -25,7 +25,7 @@ from fakes.robot import EmulatedRobot
 from fakes.world import Snapshot
 from twip_hil.clock import Clock, RealClock
 from twip_hil.control.model import TwipParams, rk4_step
-from twip_hil.host.realtime import cut_timer_slack
+from twip_hil.host.realtime import DEVICES_FIFO_PRIORITY, cut_timer_slack, realtime_requested
 from twip_hil.record.messages import truth_message
 
 THETA0_LIMIT_DEG = 100.0  # beyond it the pendulum lies on the ground
@@ -110,13 +110,19 @@ class RobotProcess:
     START_TIMEOUT_S = 10.0
 
     def __init__(
-        self, options: EmulatedOptions, params: TwipParams, *, baud_imu: int, baud_drives: int
+        self,
+        options: EmulatedOptions,
+        params: TwipParams,
+        *,
+        baud_imu: int,
+        baud_drives: int,
+        realtime: bool = False,
     ) -> None:
         context = multiprocessing.get_context("fork")  # the ptys and the pipe, nothing else
         self._conn, child = context.Pipe()
         self._process = context.Process(
             target=_serve_child,
-            args=(options, params, baud_imu, baud_drives, child),
+            args=(options, params, baud_imu, baud_drives, realtime, child),
             name="twip-hil-emulated-robot",
             daemon=True,
         )
@@ -129,7 +135,9 @@ class RobotProcess:
         if isinstance(reply, BaseException):
             self.stop()
             raise reply
-        self.ports: dict[str, str] = reply  # type: ignore[assignment]
+        self.ports: dict[str, str]
+        self.refused: list[str]  # the real-time requests the system refused the devices
+        self.ports, self.refused = reply  # type: ignore[misc]
 
     def truth(self) -> dict[str, float]:
         """A /plant/truth message of the emulated plant's state, now."""
@@ -153,7 +161,12 @@ class RobotProcess:
 
 
 def _serve_child(
-    options: EmulatedOptions, params: TwipParams, baud_imu: int, baud_drives: int, conn: Any
+    options: EmulatedOptions,
+    params: TwipParams,
+    baud_imu: int,
+    baud_drives: int,
+    realtime: bool,
+    conn: Any,
 ) -> None:
     for signum in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(signum, signal.SIG_IGN)
@@ -163,9 +176,9 @@ def _serve_child(
         conn.send(exc)
         return
     serve_promptly()
-    with robot:
+    with devices_realtime(realtime) as refused, robot:
         gc.freeze()  # the heap forked from the host too: a full collection would walk it all
-        conn.send(robot.ports)
+        conn.send((robot.ports, refused))
         while True:
             try:
                 request = conn.recv_bytes()
@@ -187,6 +200,20 @@ def serve_promptly() -> None:
     cut_timer_slack()
 
 
+@contextlib.contextmanager
+def devices_realtime(requested: bool) -> Iterator[list[str]]:
+    """With ``requested``: the devices' thread, started inside the block, at SCHED_FIFO just
+    below the loop's priority, with memory locked (not pinned: the loop takes the last
+    CPU). A real device answers whatever the host machine is doing; at normal priority
+    every busy process on the machine delays the emulated one's turns. Yields the
+    requests the system refused (none if not requested)."""
+    if not requested:
+        yield []
+        return
+    with realtime_requested(DEVICES_FIFO_PRIORITY, pin=False) as refused:
+        yield refused
+
+
 def serve(
     options: EmulatedOptions,
     *,
@@ -195,17 +222,22 @@ def serve(
     duration_s: float | None,
     stop: threading.Event,
     on_ready: Callable[[dict[str, str]], None],
+    realtime: bool = False,
+    on_refused: Callable[[list[str]], None] = lambda refused: None,
 ) -> BaseException | None:
     """``twip-hil emulate``: serve the robot in real time until ``stop`` is set or
-    ``duration_s`` has passed; ``on_ready`` gets the ports once they exist. Returns what
-    stopped a device or the plant, if anything did.
+    ``duration_s`` has passed; ``on_ready`` gets the ports once they exist, ``on_refused``
+    the real-time requests (``realtime``) the system refused, if any. Returns what stopped
+    a device or the plant, if anything did.
 
     ValueError for bad options, OSError if the ports cannot be made.
     """
     robot = build(options, TwipParams(), RealClock(), baud_imu=baud_imu, baud_drives=baud_drives)
     serve_promptly()
-    with robot:
+    with devices_realtime(realtime) as refused, robot:
         gc.freeze()  # a full collection walks only what is made from now on: no 10 ms pause
+        if refused:
+            on_refused(refused)
         on_ready(robot.ports)
         end_s = math.inf if duration_s is None else time.monotonic() + duration_s
         while robot.error is None and not stop.wait(min(0.2, end_s - time.monotonic())):

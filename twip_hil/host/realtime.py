@@ -15,6 +15,7 @@ import sys
 from collections.abc import Callable, Iterator
 
 FIFO_PRIORITY = 50  # above every normal thread, below the kernel's own real-time threads
+DEVICES_FIFO_PRIORITY = FIFO_PRIORITY - 1  # the emulated devices: above normal, below the loop
 MCL_CURRENT, MCL_FUTURE = 1, 2
 PR_SET_TIMERSLACK = 29
 TIMER_SLACK_NS = 1000
@@ -30,10 +31,11 @@ def cut_timer_slack() -> None:
 
 
 @contextlib.contextmanager
-def realtime_requested(priority: int = FIFO_PRIORITY) -> Iterator[list[str]]:
-    """Within the block: SCHED_FIFO at ``priority`` for this thread, all memory locked, and
-    this thread pinned to the last CPU it may use. Yields one phrase per request refused;
-    what was granted is undone on the way out (a test's process must not stay real-time)."""
+def realtime_requested(priority: int = FIFO_PRIORITY, *, pin: bool = True) -> Iterator[list[str]]:
+    """Within the block: SCHED_FIFO at ``priority`` for this thread (and the threads it starts
+    inside), all memory locked, and, with ``pin``, this thread pinned to the last CPU it may
+    use. Yields one phrase per request refused; what was granted is undone on the way out (a
+    test's process must not stay real-time)."""
     refused: list[str] = []
     undo: list[Callable[[], object]] = []
     try:
@@ -50,9 +52,10 @@ def realtime_requested(priority: int = FIFO_PRIORITY) -> Iterator[list[str]]:
     except (OSError, AttributeError) as exc:
         refused.append(f"mlockall ({_why(exc)})")
     try:
-        cpus = os.sched_getaffinity(0)
-        os.sched_setaffinity(0, {max(cpus)})
-        undo.append(lambda: os.sched_setaffinity(0, cpus))
+        if pin:
+            cpus = os.sched_getaffinity(0)
+            os.sched_setaffinity(0, {max(cpus)})
+            undo.append(lambda: os.sched_setaffinity(0, cpus))
     except (OSError, AttributeError, ValueError) as exc:
         refused.append(f"CPU affinity ({_why(exc)})")
     try:

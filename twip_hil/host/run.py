@@ -136,10 +136,12 @@ def execute(
     truth: Callable[[], dict[str, float]] | None = None,
     warn: Callable[[str], None] | None = None,
     live: LiveView | None = None,
+    early_warnings: list[str] | None = None,
 ) -> RunResult:
     """Run the loop against ``ports``, recording to ``log_path`` (None: a default name; and
-    serving every message on ``live`` as it is logged). Stop signals are caught throughout,
-    so none can cut the shutdown short."""
+    serving every message on ``live`` as it is logged). ``early_warnings`` came before the
+    log existed (from the emulated robot's start): they are logged and shown like the
+    devices' own. Stop signals are caught throughout, so none can cut the shutdown short."""
     controller = make_controller(config.loop.controller, config.params, config.weights)
     if live is not None:
         live.advertise(run_topics(list(ports), truth=truth is not None))
@@ -147,6 +149,8 @@ def execute(
     opened: list[Any] = []
     try:
         with warnings_to(recorder, warn):
+            for message in early_warnings or ():
+                warnings.warn(message, stacklevel=1)
             try:
                 robot = open_host_robot(config, clock, recorder, ports, opened)
             except DeviceError as exc:
@@ -228,8 +232,19 @@ def run(
     metadata["emulated_robot"] = options.to_metadata()
     bauds = {"baud_imu": config.imu.baud, "baud_drives": config.drives.baud}
     if not ticker.simulated:
-        with emulated.RobotProcess(options, config.params, **bauds) as child:
+        # [loop] realtime asks for the emulated devices too: they stand for hardware, which
+        # answers whatever else the machine is doing.
+        realtime = config.loop.realtime
+        with emulated.RobotProcess(options, config.params, **bauds, realtime=realtime) as child:
             metadata["ports"] = child.ports
+            refused = (
+                [
+                    f"[loop] realtime: the system refused the emulated devices "
+                    f"{', '.join(child.refused)}; they run without them"
+                ]
+                if child.refused
+                else []
+            )
             return execute(
                 config,
                 ticker,
@@ -240,6 +255,7 @@ def run(
                 truth=child.truth,
                 warn=warn,
                 live=live,
+                early_warnings=refused,
             )
     # On the simulated clock the devices step with the loop: one process, deterministic.
     robot = emulated.build(options, config.params, ticker, **bauds)
