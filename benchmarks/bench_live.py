@@ -1,7 +1,10 @@
 """What the live view costs the control loop: the loop against the emulated robot in real time
 with the live view off, on with no viewer, on with a viewer that reads everything, and on with
-a viewer that has hung (subscribed, then never reads again); and the hand-over of one message
-to the server, timed alone.
+a viewer that has hung (subscribed, then never reads again); and the hand-over of one
+write's batch of messages to the server, timed alone.
+
+The CPU per cycle is the host process's (the loop's, the recorder's and the hand-over's);
+the server's, in its own process at idle priority, is given beside it.
 
 Each viewer is a separate process speaking the Foxglove WebSocket protocol over a raw socket
 (below), so it takes nothing from this process. Rounds alternate the order of the variants;
@@ -128,9 +131,11 @@ def trial(variant: str, rate_hz: float, seconds: float, workdir: Path) -> dict[s
             },
         )
         log = workdir / f"live-{variant.replace(' ', '-')}-{time.monotonic_ns()}.mcap"
+        server_cpu0_s = _cpu_s(view.pid) if view is not None else 0.0  # after its start-up
         cpu0 = time.process_time()
         result = execute(config, RealClock(), ports, log, {"rate_hz": rate_hz}, live=view)
         cpu_s = time.process_time() - cpu0
+        server_cpu_s = _cpu_s(view.pid) - server_cpu0_s if view is not None else 0.0
     finally:
         for v in viewers:
             v.kill()
@@ -146,15 +151,28 @@ def trial(variant: str, rate_hz: float, seconds: float, workdir: Path) -> dict[s
         "overrun_pct": 100 * s["overruns"] / cycles if cycles else 100.0,
         "p99_us": s["period_us"]["p99"],
         "cpu_us": 1e6 * cpu_s / cycles if cycles else float("nan"),
+        "server_cpu_us": 1e6 * server_cpu_s / cycles if cycles else float("nan"),
         "fault": bool(result.reason),
     }
 
 
-def hand_over_us(mode: str | None, n: int = 20000) -> float:
-    """Median time of one ``LiveView.publish`` of a /control-sized message."""
+def _cpu_s(pid: int) -> float:
+    """CPU time of process ``pid`` so far, summed over its threads (to the nanosecond, where
+    /proc/PID/stat counts clock ticks)."""
+    tasks = Path(f"/proc/{pid}/task")
+    return sum(int((t / "schedstat").read_text().split()[0]) for t in tasks.iterdir()) / 1e9
+
+
+def hand_over_us(mode: str | None, n: int = 2000) -> tuple[float, float]:
+    """Median and mean time of one ``LiveView.publish`` of a cycle's end: the drives' commands
+    and states, /control and /loop (what the recorder hands over in one write), at 1 kHz. The
+    median is a call that only queues; the mean includes the sends among them."""
     view = LiveView("127.0.0.1", 0)
-    data = json.dumps({"theta_rad": 0.1, "terms": {f"k{i}": 1.0 for i in range(14)}}).encode()
-    view.publish("/control", data, 1)
+    control = json.dumps({"theta_rad": 0.1, "terms": {f"k{i}": 1.0 for i in range(14)}})
+    batch = [(f"/drive/{side}/{kind}", b'{"current_mA":12.5}', 1)
+             for side in ("left", "right") for kind in ("command", "state")]  # fmt: skip
+    batch += [("/control", control.encode(), 1), ("/loop", control.encode(), 1)]
+    view.publish(batch)
     viewer_proc = None
     if mode is not None:
         viewer_proc = subprocess.Popen(
@@ -166,16 +184,17 @@ def hand_over_us(mode: str | None, n: int = 20000) -> float:
         time.sleep(0.3)  # subscribed
     times = []
     try:
-        for k in range(n):
+        for _ in range(n):
             t0 = time.perf_counter_ns()
-            view.publish("/control", data, k + 2)
+            view.publish(batch)
             times.append(time.perf_counter_ns() - t0)
+            time.sleep(0.001)  # at a loop's pace, not faster than the server drains
     finally:
         if viewer_proc is not None:
             viewer_proc.kill()
             viewer_proc.wait()
         view.close()
-    return statistics.median(times) / 1000
+    return statistics.median(times) / 1000, statistics.fmean(times) / 1000
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -195,7 +214,11 @@ def main(argv: list[str] | None = None) -> None:
         f"{100 * floor['overruns']:.1f}% overruns"
     )
     for mode, label in ((None, "no viewer"), ("read", "reading viewer"), ("hang", "hung viewer")):
-        print(f"hand-over of one /control message, {label}: {hand_over_us(mode):.1f} us median")
+        median_us, mean_us = hand_over_us(mode)
+        print(
+            f"hand-over of one write's 6 messages, {label}: "
+            f"{median_us:.1f} us median, {mean_us:.1f} us mean"
+        )
     results: dict[str, list[dict[str, float]]] = {v: [] for v in VARIANTS}
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(args.rounds):
@@ -205,7 +228,7 @@ def main(argv: list[str] | None = None) -> None:
     print(
         f"{args.rounds} rounds of {args.seconds:g} s at {args.rate:g} Hz, medians:\n"
         f"{'live view':>15} {'achieved Hz':>12} {'overruns':>9} {'p99 us':>8} "
-        f"{'CPU us/cycle':>13} {'faults':>7}"
+        f"{'CPU us/cycle':>13} {'server CPU':>11} {'faults':>7}"
     )
     for variant, runs in results.items():
 
@@ -214,7 +237,8 @@ def main(argv: list[str] | None = None) -> None:
 
         print(
             f"{variant:>15} {med('achieved_hz'):12.1f} {med('overrun_pct'):8.1f}% "
-            f"{med('p99_us'):8.0f} {med('cpu_us'):13.0f} {sum(r['fault'] for r in runs):7d}"
+            f"{med('p99_us'):8.0f} {med('cpu_us'):13.0f} {med('server_cpu_us'):11.0f} "
+            f"{sum(r['fault'] for r in runs):7d}"
         )
 
 

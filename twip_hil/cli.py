@@ -279,6 +279,7 @@ def run(
     finally:
         if view is not None:
             view.close()
+            _report_live("run", view)
     summary, rate_warning, unreadable = _summary(result.log_path, json_out)
     if summary:
         typer.echo(summary)
@@ -301,6 +302,19 @@ def _live_view(command: str, address: str | None):
         raise _fail(command, str(exc), 2) from None
     typer.echo(f"twip-hil {command}: live view on {view.url} (Foxglove: open connection)", err=True)
     return view
+
+
+def _report_live(command: str, view) -> None:
+    """One line on stderr if the live view could not serve every message (the log has them)."""
+    lost = []
+    if view.dropped:
+        lost.append(f"{view.dropped} dropped as its server fell behind")
+    if view.errors:
+        lost.append(f"{view.errors} lost as its server had ended")
+    if lost:
+        typer.echo(
+            f"twip-hil {command}: live view: {', '.join(lost)} (all are in the log)", err=True
+        )
 
 
 def _play_live(log: Path, address: str, speed: float) -> None:

@@ -124,8 +124,9 @@ class Recorder:
     anchors (and ``clock``/``versions`` when absent) are added here. LogPathError when the
     log cannot be created. A write that fails (a full disk) raises LogWriteError once; from
     then on messages are counted as lost, and ``failure`` says what the file keeps.
-    ``mirror(topic, data, log_time_ns)`` is handed every message written, under the writer's
-    lock: it must return at once (``LiveView.publish`` does).
+    ``mirror(messages)`` is handed every message written, as (topic, data, log_time_ns), in
+    one batch a write (or flush), under the writer's lock: it must return at once
+    (``LiveView.publish`` does).
     """
 
     def __init__(
@@ -137,10 +138,11 @@ class Recorder:
         chunk_size_bytes: int = CHUNK_SIZE_BYTES,
         flush_interval_s: float = FLUSH_INTERVAL_S,
         fsync: bool = False,
-        mirror: Callable[[str, bytes, int], None] | None = None,
+        mirror: Callable[[list[tuple[str, bytes, int]]], None] | None = None,
     ) -> None:
         self.path, self._file = create_log_file(None if path is None else Path(path))
         self._mirror = mirror  # also gets every message as written (the live view)
+        self._mirrored: list[tuple[str, bytes, int]] = []  # this write's, for the mirror
         self.active_path = active_path_for(self.path)
         self._clock = clock
         self._flush_interval_s = flush_interval_s
@@ -268,6 +270,7 @@ class Recorder:
                         or time.monotonic() - self._last_flush_wall_s >= self._flush_interval_s
                     ):
                         self._flush_locked(t)
+                    self._mirror_locked()
                 except OSError as error:
                     self._fail(error)
                     raise LogWriteError(self.failure) from None
@@ -289,7 +292,13 @@ class Recorder:
         self._chunk_bytes += MESSAGE_RECORD_BYTES + len(data)
         self._dirty = True
         if self._mirror is not None:
-            self._mirror(topic, data, ns)
+            self._mirrored.append((topic, data, ns))
+
+    def _mirror_locked(self) -> None:
+        """Hand the messages written since the last hand-over to the mirror, as one batch."""
+        if self._mirrored:
+            batch, self._mirrored = self._mirrored, []
+            self._mirror(batch)
 
     def _register(self, kind: str, topic: str) -> int:
         schema = self._schemas.get(kind)
@@ -340,6 +349,7 @@ class Recorder:
         self._write_taps_locked()
         if self._unannounced:
             self._announce_channels_locked()
+        self._mirror_locked()
         self._writer.flush()
         if self._fsync:
             os.fsync(self._file.fileno())
@@ -403,6 +413,7 @@ class Recorder:
         try:
             if not self._damaged:
                 self._write_taps_locked()
+                self._mirror_locked()
                 self._writer.finish()
                 self._file.flush()
                 os.fsync(self._file.fileno())
