@@ -15,6 +15,7 @@ host shuts the pair or closes its end (exit, SIGKILL), or when its parent proces
 from __future__ import annotations
 
 import contextlib
+import importlib
 import json
 import logging
 import marshal
@@ -23,9 +24,6 @@ import signal
 import socket
 import sys
 from typing import Any
-
-# At start-up, not on the first message: the import (numpy with it) takes a CPU-heavy while.
-from twip_hil.record.schemas import SCHEMAS, schema_for_topic
 
 ADVERTISE = b"A"  # payload: [topic, ...]
 MESSAGES = b"M"  # payload: [(topic, json bytes, log_time_ns), ...]
@@ -51,7 +49,9 @@ def lower_priority() -> str:
 
 def serve(sock: socket.socket, host: str, port: int, parent_pid: int) -> int:
     """Serve until the host goes; returns the exit status (1 if the server never started)."""
-    lower_priority()  # before the SDK starts its threads: they inherit it
+    lower_priority()  # first: every thread started from here on (the SDK's, numpy's) inherits it
+    # Now, not on the first message: this import (numpy with it) takes a CPU-heavy while.
+    importlib.import_module("twip_hil.record.schemas")
     try:
         import foxglove
     except ImportError:
@@ -88,6 +88,8 @@ class _Channels(dict):
         self._foxglove, self._context = foxglove, context
 
     def __missing__(self, topic: str) -> Any:
+        from twip_hil.record.schemas import SCHEMAS, schema_for_topic
+
         kind = schema_for_topic(topic)
         schema = self._foxglove.Schema(
             name=kind,
