@@ -87,7 +87,8 @@ def test_no_foxglove_sdk_is_one_line(monkeypatch):
     )
     with pytest.raises(LiveUnavailable) as caught:
         LiveView("127.0.0.1", 0)
-    assert str(caught.value) == f"the live view needs foxglove-sdk: {live.INSTALL_HINT}"
+    assert str(caught.value) == liveserver.NO_SDK
+    assert "pip install 'twip-hil[live]'" in liveserver.NO_SDK
 
 
 def test_a_server_that_cannot_import_the_sdk_says_so(tmp_path, monkeypatch):
@@ -95,9 +96,9 @@ def test_a_server_that_cannot_import_the_sdk_says_so(tmp_path, monkeypatch):
     (tmp_path / "foxglove").mkdir()
     (tmp_path / "foxglove" / "__init__.py").write_text("raise ImportError('broken')\n")
     monkeypatch.setenv("PYTHONPATH", str(tmp_path))
-    with pytest.raises(LiveUnavailable, match="needs foxglove-sdk") as caught:
+    with pytest.raises(LiveUnavailable) as caught:
         LiveView("127.0.0.1", 0)
-    assert "\n" not in str(caught.value)
+    assert str(caught.value) == liveserver.NO_SDK
 
 
 def test_the_server_runs_at_the_lowest_priority():

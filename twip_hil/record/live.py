@@ -35,7 +35,6 @@ from twip_hil.record.schemas import schema_for_topic
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8765
-INSTALL_HINT = "pip install 'twip-hil[live]'"
 SEND_INTERVAL_S = 0.03  # a viewer's frame or two; the server wakes ~33 times a second
 BATCH_MESSAGES = 512  # or sooner: a burst stays a datagram the socket can take whole
 SEND_BUFFER_BYTES = 1 << 20  # batches the server may fall behind by before they are dropped
@@ -75,7 +74,7 @@ class LiveView:
 
     def __init__(self, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT):
         if importlib.util.find_spec("foxglove") is None:
-            raise LiveUnavailable(f"the live view needs foxglove-sdk: {INSTALL_HINT}")
+            raise LiveUnavailable(liveserver.NO_SDK)
         self._sock, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         with contextlib.suppress(OSError):
             self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER_BYTES)

@@ -31,6 +31,7 @@ LISTENING = b"P"  # child -> host: the port, as decimal text
 FAILED = b"E"  # child -> host: one line on why it cannot serve
 MAX_DATAGRAM_BYTES = 1 << 20  # a batch larger than this is dropped by the host
 PARENT_CHECK_S = 1.0  # how often an idle server looks whether its parent still lives
+NO_SDK = "the live view needs foxglove-sdk: pip install 'twip-hil[live]'"
 BACKLOG_MESSAGES = 1024  # per viewer; beyond it the SDK drops that viewer's oldest
 
 
@@ -55,7 +56,7 @@ def serve(sock: socket.socket, host: str, port: int, parent_pid: int) -> int:
     try:
         import foxglove
     except ImportError:
-        sock.send(FAILED + b"the live view needs foxglove-sdk: pip install 'twip-hil[live]'")
+        sock.send(FAILED + NO_SDK.encode())
         return 1
     # The SDK logs a viewer that closes its tab as an error: not the run's business.
     logging.getLogger("foxglove").setLevel(logging.CRITICAL)
