@@ -240,6 +240,9 @@ def main(argv: list[str] | None = None) -> None:
             f"{med('p99_us'):8.0f} {med('cpu_us'):13.0f} {med('server_cpu_us'):11.0f} "
             f"{sum(r['fault'] for r in runs):7d}"
         )
+    print("each round's overruns (%), the spread the machine's load gives:")
+    for variant, runs in results.items():
+        print(f"{variant:>15} " + " ".join(f"{r['overrun_pct']:5.1f}" for r in runs))
 
 
 if __name__ == "__main__":

@@ -75,17 +75,20 @@ class LiveView:
     def __init__(self, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT):
         if importlib.util.find_spec("foxglove") is None:
             raise LiveUnavailable(liveserver.NO_SDK)
-        self._sock, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
-        with contextlib.suppress(OSError):
-            self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER_BYTES)
-        with theirs:
-            self._process = subprocess.Popen(
-                [sys.executable, "-m", liveserver.__name__, str(theirs.fileno()), host,
-                 str(port), str(os.getpid())],
-                pass_fds=(theirs.fileno(),),
-                stdin=subprocess.DEVNULL,
-                stdout=subprocess.DEVNULL,
-            )  # fmt: skip
+        try:
+            self._sock, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+            with contextlib.suppress(OSError):
+                self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER_BYTES)
+            with theirs:
+                self._process = subprocess.Popen(
+                    [sys.executable, "-m", liveserver.__name__, str(theirs.fileno()), host,
+                     str(port), str(os.getpid())],
+                    pass_fds=(theirs.fileno(),),
+                    stdin=subprocess.DEVNULL,
+                    stdout=subprocess.DEVNULL,
+                )  # fmt: skip
+        except OSError as exc:  # no SOCK_SEQPACKET (not Linux), no process to be had
+            raise LiveUnavailable(f"cannot start the live view's server: {exc}") from None
         self._closed = False
         self._pending: list[Message] = []
         self._due_s = 0.0  # when the pending messages go
