@@ -25,7 +25,7 @@ import struct
 from binascii import crc_hqx
 from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import ClassVar, TypeVar
 
 ACK = 0x4F  # 'O'
 NAK = 0x46  # 'F'
@@ -705,6 +705,9 @@ class DeviceConnection:
 
 # --- passive decoding of recorded traffic ---------------------------------------------------
 
+_ACKS = frozenset({ACK, NAK})
+T = TypeVar("T")  # what a caller tags each chunk with
+
 
 @dataclass(frozen=True, slots=True)
 class SniffedFrame:
@@ -730,10 +733,17 @@ class Sniffer:
     The host stream is ``opcode frame [ack ack]``; acks are never opcodes, so they tell the
     host's response acks from its next request even when a host pipelines. The device stream
     is ``ready-ack end-ack [0x00 frame]``, decoded against the request it answers. With times
-    given, a partial frame older than ``frame_timeout_s`` is dropped, as the device would.
-    Never raises; bytes that fit nowhere are counted in ``skipped_tx`` / ``skipped_rx``, partial
-    frames dropped as too old in ``stale_drops``.
+    given, a partial frame older than ``frame_timeout_s`` is dropped, as the device would; an
+    acknowledged write of the RS232 frame timeout (0x2005, node 0) sets it from then on, as
+    it does the drive's. Never raises; bytes that fit nowhere are counted in ``skipped_tx`` /
+    ``skipped_rx``, partial frames dropped as too old in ``stale_drops``.
+
+    ``feed`` takes a whole recorded line at once (a log holds ~10^5 chunks a line): its state
+    lives in locals across chunks, a chunk that holds just a whole frame is cut in one slice,
+    and a frame seen before is not parsed again. ``feed_tx`` / ``feed_rx`` are one chunk of it.
     """
+
+    CACHE_FRAMES = 4096  # decoded frames kept: a control loop repeats a few hundred
 
     def __init__(self, *, frame_timeout_s: float = DEFAULT_FRAME_TIMEOUT_S) -> None:
         self.frame_timeout_s = frame_timeout_s
@@ -747,74 +757,103 @@ class Sniffer:
         self._rx_expect: _RxExpect | None = None
         self._rx = bytearray()  # partial response frame
         self._rx_t: float | None = None
+        self._requests: dict[bytes, tuple[Frame, Request | None]] = {}
+        self._responses: dict[tuple[type, bytes], tuple[Frame, Response | None]] = {}
 
     def feed_tx(self, data: bytes, t_s: float | None = None) -> list[SniffedFrame]:
-        out: list[SniffedFrame] = []
-        tx = self._tx
-        if tx and self._stale(self._tx_t, t_s):
-            tx.clear()
-        pos, n = 0, len(data)
-        while pos < n:
-            if tx:
-                # The rest of the frame in one slice: a frame's bytes are never acks.
-                need = (frame_length(tx[1]) if len(tx) >= 2 else 2) - len(tx)
-                tx += data[pos : pos + need]
-                pos += need
-                if len(tx) >= 2 and len(tx) == frame_length(tx[1]):
-                    out.append(self._request_done(bytes(tx), t_s))
-                    tx.clear()
-                continue
-            byte = data[pos]
-            pos += 1
-            if byte in (ACK, NAK):
-                if self._host_acks_due:
-                    self._host_acks_due = 0 if byte == NAK else self._host_acks_due - 1
-                else:
-                    self.skipped_tx += 1
-            else:  # an opcode: a new transaction
-                tx.append(byte)
-                self._tx_t = t_s
-                self._host_acks_due = 0
-                self._request = None
-                self._rx_expect = _RxExpect.READY_ACK
-        return out
+        """Host bytes: the frames they complete."""
+        return [frame for _, frame in self.feed(((None, "tx", t_s, data),))]
 
     def feed_rx(self, data: bytes, t_s: float | None = None) -> list[SniffedFrame]:
-        out: list[SniffedFrame] = []
-        if self._rx_expect is _RxExpect.FRAME and self._stale(self._rx_t, t_s):
-            self._rx_expect = None
-        pos, n = 0, len(data)
-        while pos < n:
-            expect = self._rx_expect
-            if expect is _RxExpect.FRAME:
-                rx = self._rx
-                need = (frame_length(rx[1]) if len(rx) >= 2 else 2) - len(rx)
-                rx += data[pos : pos + need]
-                pos += need
-                if len(rx) >= 2 and len(rx) == frame_length(rx[1]):
-                    out.append(self._response_done(bytes(rx), t_s))
+        """Device bytes: the frames they complete."""
+        return [frame for _, frame in self.feed(((None, "rx", t_s, data),))]
+
+    def feed(
+        self, chunks: Iterable[tuple[T, str, float | None, bytes]]
+    ) -> list[tuple[T, SniffedFrame]]:
+        """``(tag, "tx" or "rx", t_s, data)`` chunks in line order: each frame they complete,
+        with the tag of the chunk that completed it."""
+        out: list[tuple[T, SniffedFrame]] = []
+        tx, rx = self._tx, self._rx
+        tx_t, rx_t = self._tx_t, self._rx_t
+        acks_due, request, expect = self._host_acks_due, self._request, self._rx_expect
+        ready, end, opcode_next, frame_next = (
+            _RxExpect.READY_ACK,
+            _RxExpect.END_ACK,
+            _RxExpect.OPCODE,
+            _RxExpect.FRAME,
+        )
+        for tag, direction, t_s, data in chunks:
+            n = len(data)
+            if direction == "tx":
+                if tx and self._stale(tx_t, t_s):
+                    tx.clear()
+                pos = 0
+                if not tx and n >= 6 and data[0] not in _ACKS and n == 2 * data[1] + 6:
+                    # the fast path: just a whole request frame
+                    frame, request = self._request_frame(data)
+                    acks_due = 2 if request is not None and request.expects_response else 0
+                    expect, tx_t = ready, t_s
+                    out.append((tag, SniffedFrame("tx", frame, request, t_s)))
+                    continue
+                while pos < n:
+                    if tx:
+                        # The rest of the frame in one slice: a frame's bytes are never acks.
+                        need = (2 * tx[1] + 6 if len(tx) >= 2 else 2) - len(tx)
+                        tx += data[pos : pos + need]
+                        pos += need
+                        if len(tx) >= 2 and len(tx) == 2 * tx[1] + 6:
+                            frame, request = self._request_frame(bytes(tx))
+                            acks_due = 2 if request is not None and request.expects_response else 0
+                            out.append((tag, SniffedFrame("tx", frame, request, t_s)))
+                            tx.clear()
+                        continue
+                    byte = data[pos]
+                    pos += 1
+                    if byte in _ACKS:
+                        if acks_due:
+                            acks_due = 0 if byte == NAK else acks_due - 1
+                        else:
+                            self.skipped_tx += 1
+                    else:  # an opcode: a new transaction
+                        tx.append(byte)
+                        tx_t, acks_due, request, expect = t_s, 0, None, ready
                 continue
-            byte = data[pos]
-            pos += 1
-            if expect is _RxExpect.READY_ACK and byte in (ACK, NAK):
-                self._rx_expect = _RxExpect.END_ACK
-                if byte == NAK:
-                    self._rx_expect = None
-                    if len(self._tx) == 1:
-                        self._tx.clear()  # the host will not send the rest of this frame
-            elif expect is _RxExpect.END_ACK and byte in (ACK, NAK):
-                request = self._request
-                if byte == ACK and request is not None and request.expects_response:
-                    self._rx_expect = _RxExpect.OPCODE
+            if expect is frame_next and self._stale(rx_t, t_s):
+                expect = None
+            pos = 0
+            while pos < n:
+                if expect is frame_next:
+                    need = (2 * rx[1] + 6 if len(rx) >= 2 else 2) - len(rx)
+                    rx += data[pos : pos + need]
+                    pos += need
+                    if len(rx) >= 2 and len(rx) == 2 * rx[1] + 6:
+                        frame, response = self._response_frame(request, bytes(rx))
+                        out.append((tag, SniffedFrame("rx", frame, response, t_s)))
+                        if response is not None and response.ok:
+                            self._frame_timeout_written(request)
+                        expect, request = None, None
+                    continue
+                byte = data[pos]
+                pos += 1
+                if expect is ready and byte in _ACKS:
+                    expect = end
+                    if byte == NAK:
+                        expect = None
+                        if len(tx) == 1:
+                            tx.clear()  # the host will not send the rest of this frame
+                elif expect is end and byte in _ACKS:
+                    if byte == ACK and request is not None and request.expects_response:
+                        expect = opcode_next
+                    else:
+                        expect, acks_due = None, 0
+                elif expect is opcode_next and byte == RESPONSE_OPCODE:
+                    rx[:] = data[pos - 1 : pos]
+                    rx_t, expect = t_s, frame_next
                 else:
-                    self._rx_expect = None
-                    self._host_acks_due = 0
-            elif expect is _RxExpect.OPCODE and byte == RESPONSE_OPCODE:
-                self._rx = bytearray((byte,))
-                self._rx_t = t_s
-                self._rx_expect = _RxExpect.FRAME
-            else:
-                self.skipped_rx += 1
+                    self.skipped_rx += 1
+        self._tx_t, self._rx_t = tx_t, rx_t
+        self._host_acks_due, self._request, self._rx_expect = acks_due, request, expect
         return out
 
     def _stale(self, started_t: float | None, t_s: float | None) -> bool:
@@ -822,21 +861,44 @@ class Sniffer:
         self.stale_drops += stale
         return stale
 
-    def _request_done(self, raw: bytes, t_s: float | None) -> SniffedFrame:
-        frame = parse_frame(raw)
-        assert frame is not None  # the length was just checked
-        request = decode_request(frame) if frame.crc_ok else None
-        self._request = request
-        self._host_acks_due = 2 if request is not None and request.expects_response else 0
-        return SniffedFrame("tx", frame, request, t_s)
+    def _request_frame(self, raw: bytes | bytearray) -> tuple[Frame, Request | None]:
+        """A whole request frame's bytes, parsed and decoded (None when the CRC is bad)."""
+        raw = bytes(raw)
+        cached = self._requests.get(raw)
+        if cached is None:
+            frame = parse_frame(raw)
+            assert frame is not None  # the length was checked
+            cached = (frame, decode_request(frame) if frame.crc_ok else None)
+            if len(self._requests) >= self.CACHE_FRAMES:
+                self._requests.clear()
+            self._requests[raw] = cached
+        return cached
 
-    def _response_done(self, raw: bytes, t_s: float | None) -> SniffedFrame:
-        self._rx_expect = None
-        frame = parse_frame(raw)
-        assert frame is not None  # the length was just checked
-        request, self._request = self._request, None
-        message = request.decode_response(frame) if frame.crc_ok and request else None
-        return SniffedFrame("rx", frame, message, t_s)
+    def _response_frame(self, request: Request | None, raw: bytes) -> tuple[Frame, Response | None]:
+        """A whole response frame's bytes, parsed and decoded against ``request``."""
+        key = (type(request), raw)
+        cached = self._responses.get(key)
+        if cached is None:
+            frame = parse_frame(raw)
+            assert frame is not None  # the length was checked
+            message = request.decode_response(frame) if frame.crc_ok and request else None
+            cached = (frame, message)
+            if len(self._responses) >= self.CACHE_FRAMES:
+                self._responses.clear()
+            self._responses[key] = cached
+        return cached
+
+    def _frame_timeout_written(self, request: Request | None) -> None:
+        """After an acknowledged request: a write of this drive's RS232 frame timeout."""
+        if (
+            isinstance(request, WriteObject)
+            and request.node_id == 0
+            and request.index == RS232_FRAME_TIMEOUT.index
+            and request.subindex == RS232_FRAME_TIMEOUT.subindex
+        ):
+            ms = RS232_FRAME_TIMEOUT.dtype.decode_written(request.data)
+            if ms:
+                self.frame_timeout_s = ms / 1000.0
 
 
 class _RxExpect(enum.Enum):

@@ -3,6 +3,7 @@ example) and against itself: the host and device state machines wired together i
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Callable
 
 import pytest
@@ -762,6 +763,146 @@ def test_sniffer_drops_stale_partial_frames():
     frames = sniffer.feed_tx(ReadObject(0x6041, 0, 0).encode(), t_s=1.0)
     assert [f.message for f in frames] == [ReadObject(0x6041, 0, 0)]
     assert sniffer.stale_drops == 1
+
+
+def handshake(request: bytes, response: bytes | None) -> list[tuple[str, bytes]]:
+    """One transaction as a host's reads and writes chunk it: opcode, ready-ack, the rest,
+    end-ack (and the response opcode), then the response and the host's two acks."""
+    chunks = [("tx", request[:1]), ("rx", b"O"), ("tx", request[1:])]
+    if response is None:
+        return [*chunks, ("rx", b"O")]
+    return [*chunks, ("rx", b"O" + response[:1]), ("tx", b"O"), ("rx", response[1:]), ("tx", b"O")]
+
+
+# Every worked example as a recorded line would hold it, the same frames again (a control loop
+# repeats them), and a pipelining host's whole frames in one chunk.
+SPEC_LINE = (
+    [
+        c
+        for _, _, wire, request in WORKED_REQUESTS
+        for c in handshake(
+            bytes.fromhex(wire),
+            None if not request.expects_response else answer(request).encode(),
+        )
+    ]
+    + [
+        c
+        for _, _, wire, asked, _ in WORKED_RESPONSES * 2
+        for c in handshake(asked.encode(), bytes.fromhex(wire))
+    ]
+    + [
+        ("tx", ReadObject(0x6041, 0, 0).encode() + b"O"),
+        ("rx", b"OO" + answer(ReadObject(0, 0, 0)).encode()),
+        ("tx", b"O"),
+        ("tx", epos.CURRENT_SETTING.write(-500, 1).encode()),
+        ("rx", b"OO"),
+        ("rx", WriteObjectResponse(0).encode()),
+        ("tx", b"OO"),
+        ("tx", SendNMTService(0, 1).encode()),
+        ("rx", b"O"),
+        ("rx", b"O"),
+    ]
+)
+
+
+def sniffed_per_byte(chunks: list[tuple[str, float, bytes]]) -> tuple[list, tuple]:
+    """The per-byte path: every byte fed alone, at its chunk's time; frames tagged with the
+    chunk whose byte completed them."""
+    sniffer = Sniffer()
+    frames = []
+    for tag, (direction, t_s, data) in enumerate(chunks):
+        feed = sniffer.feed_tx if direction == "tx" else sniffer.feed_rx
+        for i in range(len(data)):
+            frames += [(tag, f) for f in feed(data[i : i + 1], t_s)]
+        if not data:
+            frames += [(tag, f) for f in feed(data, t_s)]
+    return frames, (sniffer.skipped_tx, sniffer.skipped_rx, sniffer.stale_drops)
+
+
+def sniffed_whole(chunks: list[tuple[str, float, bytes]]) -> tuple[list, tuple]:
+    """The line at once through ``feed``, whole-frame chunks on its fast path."""
+    sniffer = Sniffer()
+    frames = sniffer.feed((tag, d, t, data) for tag, (d, t, data) in enumerate(chunks))
+    return frames, (sniffer.skipped_tx, sniffer.skipped_rx, sniffer.stale_drops)
+
+
+def test_sniffer_decodes_the_spec_frames_on_a_line():
+    chunks = [(d, 0.0, data) for d, data in SPEC_LINE]
+    frames, counts = sniffed_whole(chunks)
+    requests = [f.message for _, f in frames if f.direction == "tx"]
+    responses = [f.message for _, f in frames if f.direction == "rx"]
+    assert requests[: len(WORKED_REQUESTS)] == [r[3] for r in WORKED_REQUESTS]
+    first = sum(r[3].expects_response for r in WORKED_REQUESTS)
+    worked = [r[4] for r in WORKED_RESPONSES] * 2
+    assert responses[first : first + len(worked)] == worked
+    assert responses[-2:] == [answer(ReadObject(0, 0, 0)), WriteObjectResponse(0)]
+    assert requests[-3:] == [
+        ReadObject(0x6041, 0, 0),
+        epos.CURRENT_SETTING.write(-500, 1),
+        SendNMTService(0, 1),
+    ]
+    assert all(f.crc_ok for _, f in frames) and counts == (0, 0, 0)
+    assert (frames, counts) == sniffed_per_byte(chunks)
+
+
+def test_sniffer_decodes_a_response_by_the_request_it_answers():
+    """The same response bytes after a read and after an unknown command: a seen frame is
+    not decoded as what it meant last time."""
+    response = answer(ReadObject(0, 0, 0)).encode()
+    line = handshake(ReadObject(0x6041, 0, 0).encode(), response)
+    line += handshake(RawRequest(0x55, b"\x00\x00").encode(), response)
+    frames, _ = sniffed_whole([(d, 0.0, data) for d, data in line])
+    assert [f.message for _, f in frames if f.direction == "rx"] == [
+        answer(ReadObject(0, 0, 0)),
+        RawResponse(0, (0x12345678).to_bytes(4, "little")),
+    ]
+
+
+def test_sniffer_follows_the_drive_frame_timeout_the_host_writes():
+    line = handshake(
+        epos.RS232_FRAME_TIMEOUT.write(50, 0).encode(), WriteObjectResponse(0).encode()
+    )
+    request = ReadObject(0x6041, 0, 0).encode()
+    chunks = [(d, 0.0, data) for d, data in line]
+    chunks += [("tx", 1.0, request[:3]), ("tx", 1.1, request[3:])]  # 100 ms apart
+    sniffer = Sniffer()
+    frames = sniffer.feed((None, d, t, data) for d, t, data in chunks)
+    assert sniffer.frame_timeout_s == 0.05 and sniffer.stale_drops == 1
+    assert len(frames) == 2  # the write and its response; the read's start was dropped
+
+
+@st.composite
+def damaged_lines(draw):
+    """SPEC_LINE with bytes flipped, dropped or inserted, cut short, re-split anywhere, and
+    times that sometimes leave a partial frame too old."""
+    line = [(d, bytearray(data)) for d, data in SPEC_LINE]
+    for _ in range(draw(st.integers(0, 4))):
+        k = draw(st.integers(0, len(line) - 1))
+        data = line[k][1]
+        if not data:
+            continue
+        i = draw(st.integers(0, len(data) - 1))
+        match draw(st.sampled_from(["flip", "drop", "garbage"])):
+            case "flip":
+                data[i] ^= 1 << draw(st.integers(0, 7))
+            case "drop":
+                del data[i]
+            case "garbage":
+                data[i:i] = draw(st.binary(min_size=1, max_size=6))
+    line = line[: draw(st.integers(1, len(line)))]
+    chunks, t_s = [], 0.0
+    for direction, data in line:
+        cuts = sorted(draw(st.lists(st.integers(0, len(data)), max_size=3)))
+        for a, b in itertools.pairwise([0, *cuts, len(data)]):
+            t_s += draw(st.sampled_from([0.0, 0.001, 0.6]))
+            chunks.append((direction, t_s, bytes(data[a:b])))
+    return chunks
+
+
+@given(damaged_lines())
+@settings(max_examples=300)
+def test_sniffer_feed_equals_the_per_byte_path(chunks):
+    assert sniffed_whole(chunks) == sniffed_per_byte(chunks)
 
 
 @given(st.lists(st.tuples(st.booleans(), st.binary(max_size=30)), max_size=30))

@@ -282,41 +282,30 @@ def _sniff(
     }
     setting = (epos.CURRENT_SETTING.index, epos.CURRENT_SETTING.subindex)
     control = (epos.CONTROLWORD.index, epos.CONTROLWORD.subindex)
-    frame_timeout = (epos.RS232_FRAME_TIMEOUT.index, epos.RS232_FRAME_TIMEOUT.subindex)
-    sniffer = epos.Sniffer()
-    feed_tx, feed_rx = sniffer.feed_tx, sniffer.feed_rx
+    sniffer = epos.Sniffer()  # it follows the drive's frame timeout where the host sets it
     request = None
-    for n, direction, t, data in chunks:
-        frames = feed_tx(data, t) if direction == "tx" else feed_rx(data, t)
-        for frame in frames:
-            if frame.direction == "tx":
-                request = frame.message
-                continue
-            response, asked, request = frame.message, request, None
-            if response is None or not getattr(response, "ok", False) or asked is None:
-                continue
-            key = (getattr(asked, "index", None), getattr(asked, "subindex", None))
-            written = isinstance(asked, epos.WriteObject)
-            if written and key == frame_timeout and asked.node_id == 0:
-                # the drive on this port drops partial frames after this long: so does
-                # the sniffer
-                ms = epos.RS232_FRAME_TIMEOUT.dtype.decode_written(asked.data)
-                if ms:
-                    sniffer.frame_timeout_s = ms / 1000.0
-            side = side_of(getattr(asked, "node_id", -1))
-            if side is None:
-                continue
-            drive = traffic.get(side)
-            if drive is None:
-                drive = traffic[side] = _DriveTraffic(line=f"/serial/{role}")
-            if written and key in (setting, control):
-                entry = epos.CURRENT_SETTING if key == setting else epos.CONTROLWORD
-                value = entry.dtype.decode_written(asked.data)
-                if value is not None:
-                    (drive.command if key == setting else drive.controlword).add((n, value))
-            elif key in reads and isinstance(asked, epos.ReadObject):
-                name, entry = reads[key]
-                getattr(drive, name).add((n, entry.decode(response.data)))
+    for n, frame in sniffer.feed(chunks):
+        if frame.direction == "tx":
+            request = frame.message
+            continue
+        response, asked, request = frame.message, request, None
+        if response is None or not getattr(response, "ok", False) or asked is None:
+            continue
+        side = side_of(getattr(asked, "node_id", -1))
+        if side is None:
+            continue
+        drive = traffic.get(side)
+        if drive is None:
+            drive = traffic[side] = _DriveTraffic(line=f"/serial/{role}")
+        key = (getattr(asked, "index", None), getattr(asked, "subindex", None))
+        if isinstance(asked, epos.WriteObject) and key in (setting, control):
+            entry = epos.CURRENT_SETTING if key == setting else epos.CONTROLWORD
+            value = entry.dtype.decode_written(asked.data)
+            if value is not None:
+                (drive.command if key == setting else drive.controlword).add((n, value))
+        elif key in reads and isinstance(asked, epos.ReadObject):
+            name, entry = reads[key]
+            getattr(drive, name).add((n, entry.decode(response.data)))
     return sniffer.stale_drops
 
 
