@@ -8,18 +8,21 @@ from the log start, the earliest message's log_time.
 
 from __future__ import annotations
 
+import binascii
 import bisect
 import io
 import itertools
 import json
 import os
+import re
 import stat
 import struct
 import sys
 import zlib
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
-from operator import itemgetter
+from itertools import repeat
+from operator import add, itemgetter, sub, truediv
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -404,9 +407,14 @@ class Log:
         return cached
 
     def _decode_serial(self, role: str) -> list[tuple[float, str, float, bytes]]:
-        chunks = []  # (index on the line, n-th message in the file, direction, t ns, bytes)
+        rows = []  # (index on the line, n-th message in the file, direction, t ns, bytes)
         for direction in ("tx", "rx"):
-            for t_ns, n, data in self.raw.get(f"/serial/{role}/{direction}", ()):
+            messages = self.raw.get(f"/serial/{role}/{direction}", [])
+            batched = _batched_chunks(messages, direction)
+            if batched is not None:
+                rows += batched
+                continue
+            for t_ns, n, data in messages:
                 try:
                     message = json.loads(data)
                     decoded = decode_chunks(message, t_ns)
@@ -414,15 +422,14 @@ class Log:
                     self.undecodable += 1
                     continue
                 for chunk_ns, seq, chunk in decoded:
-                    chunks.append((n if seq is None else seq, n, direction, chunk_ns, chunk))
-        chunks.sort(key=itemgetter(0, 1))
+                    rows.append((n if seq is None else seq, n, direction, chunk_ns, chunk))
+        rows.sort(key=itemgetter(0, 1))
         # never before a chunk earlier on the line (every n-th is 1 or more)
-        spread = _spread(list(itertools.accumulate((c[1] for c in chunks), max)))
-        start_ns = self.start_ns
-        return [
-            (place, direction, (t_ns - start_ns) / 1e9, chunk)
-            for place, (_, _, direction, t_ns, chunk) in zip(spread, chunks, strict=True)
-        ]
+        spread = _spread(list(itertools.accumulate(map(itemgetter(1), rows), max)))
+        t_s = map(truediv, map(sub, map(itemgetter(3), rows), repeat(self.start_ns)), repeat(1e9))
+        return list(
+            zip(spread, map(itemgetter(2), rows), t_s, map(itemgetter(4), rows), strict=True)
+        )
 
     @property
     def span_s(self) -> float:
@@ -465,6 +472,59 @@ class Log:
         return loss_notice(
             self.path.name, self.report, self.orphans, messages, self.start_ns, self.end_ns
         )
+
+
+# A /serial message laid out as taps.encode_chunks writes it. The lists' numbers are read as
+# JSON, and the base64 strictly, as json.loads and decode_chunks would read them.
+_BATCHED = re.compile(
+    rb'\{"data":"([A-Za-z0-9+/=]*)","chunk_bytes":\[([0-9,]*)\],"chunk_offset_ns":\[([0-9,-]*)\],'
+    rb'"chunk_seq":\[([0-9,]*)\]\}'
+)
+
+
+def _batched_chunks(
+    messages: list[tuple[int, int, bytes]], direction: str
+) -> list[tuple[int, int, str, int, bytes]] | None:
+    """(index on the line, n-th message, direction, t ns, bytes) of every chunk of a /serial
+    topic's messages, or None unless each is as ``encode_chunks`` writes it and adds up.
+
+    What ``json.loads`` and ``decode_chunks`` make of them, a topic at a time: a run logs
+    ~10^5 of them, and a column at a time the work is in C, not in a loop a message.
+    """
+    matches = list(map(_BATCHED.fullmatch, map(itemgetter(2), messages)))
+    if None in matches:
+        return None
+    if not matches:
+        return []
+    b64s, sizes_s, offsets_s, seqs_s = zip(*map(re.Match.groups, matches), strict=True)
+    counts = [s.count(b",") + 1 for s in sizes_s]
+    if counts != [s.count(b",") + 1 for s in offsets_s] or counts != [
+        s.count(b",") + 1 for s in seqs_s
+    ]:
+        return None
+    try:
+        datas = [binascii.a2b_base64(b, strict_mode=True) for b in b64s]
+        sizes, offsets, seqs = (
+            json.loads(b"[%b]" % b",".join(c)) for c in (sizes_s, offsets_s, seqs_s)
+        )
+    except ValueError:  # binascii.Error is one; an empty list or a number JSON refuses
+        return None
+    if not len(sizes) == len(offsets) == len(seqs) == sum(counts):
+        return None
+    ends = list(itertools.accumulate(sizes))
+    message_ends = [ends[k - 1] for k in itertools.accumulate(counts)]
+    if message_ends != list(itertools.accumulate(map(len, datas))):
+        return None  # a message whose chunk sizes do not add up to its data
+    data = b"".join(datas)
+    chunks = map(data.__getitem__, map(slice, [0, *ends[:-1]], ends))
+    t_ns = map(add, _each_chunk(map(itemgetter(0), messages), counts), offsets)
+    n = _each_chunk(map(itemgetter(1), messages), counts)
+    return list(zip(seqs, n, repeat(direction), t_ns, chunks, strict=False))  # repeat: endless
+
+
+def _each_chunk(values: Iterable[int], counts: list[int]) -> Iterator[int]:
+    """Each message's value once for each of its chunks."""
+    return itertools.chain.from_iterable(map(repeat, values, counts))
 
 
 def _spread(places: list[int]) -> list[float]:

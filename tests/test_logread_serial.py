@@ -1,0 +1,116 @@
+"""A port's serial chunks read back from its /serial messages: the topic-at-a-time path for
+messages as the taps write them gives exactly what the message-at-a-time JSON path gives,
+and any message it does not recognise sends the whole topic down that path."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from twip_hil.record import logread
+from twip_hil.record.logread import Log, ScanReport
+from twip_hil.record.taps import encode_chunks
+
+START_NS = 1_000_000_000
+
+
+def line_log(messages: dict[str, list[tuple[int, int, bytes]]]) -> Log:
+    return Log(
+        path=Path("line.mcap"),
+        report=ScanReport(size_bytes=0),
+        metadata={},
+        schema_names={},
+        times={},
+        raw=messages,
+        start_ns=START_NS,
+        end_ns=START_NS,
+    )
+
+
+def both_paths(messages, monkeypatch) -> tuple[tuple, tuple]:
+    """(chunks, undecodable) read with the topic-at-a-time path allowed, and without it."""
+    fast = line_log(messages)
+    fast_result = (fast.serial("left"), fast.undecodable)
+    with monkeypatch.context() as patch:
+        patch.setattr(logread, "_batched_chunks", lambda messages, direction: None)
+        slow = line_log(messages)
+        slow_result = (slow.serial("left"), slow.undecodable)
+    return fast_result, slow_result
+
+
+chunks = st.tuples(st.binary(min_size=1, max_size=12), st.integers(0, 10**7))
+
+
+@st.composite
+def tap_messages(draw):
+    """Both directions of a line, as the recorder logs them: each message a batch of chunks,
+    their places on the line interleaved."""
+    seq, n = 0, 0
+    messages: dict[str, list[tuple[int, int, bytes]]] = {
+        "/serial/left/tx": [],
+        "/serial/left/rx": [],
+    }
+    for _ in range(draw(st.integers(1, 6))):
+        for direction in draw(st.permutations(["tx", "rx"])):
+            batch = []
+            for data, offset_ns in draw(st.lists(chunks, min_size=1, max_size=5)):
+                batch.append((data, (START_NS + offset_ns) / 1e9, seq))
+                seq += draw(st.integers(1, 2))
+            n += 1
+            t_ns, body = encode_chunks(batch, lambda t: round(t * 1e9))
+            messages[f"/serial/left/{direction}"].append((t_ns, n, body))
+    return messages
+
+
+MANGLES = [
+    lambda b: b.replace(b'"chunk_bytes":[', b'"chunk_bytes":[0'),  # a leading zero
+    lambda b: b.replace(b"],", b"], ", 1),  # JSON still, laid out otherwise
+    lambda b: b.replace(b'"chunk_seq":[', b'"chunk_seq":[1,'),  # lists of unequal lengths
+    lambda b: b.replace(b'"chunk_bytes":[', b'"chunk_bytes":[1,'),
+    lambda b: b.replace(b'"chunk_offset_ns":[', b'"chunk_offset_ns":[-'),  # a negative offset
+    lambda b: b.replace(b'"chunk_seq":[', b'"chunk_seq":[-'),  # a number no tap writes
+    lambda b: b.replace(b'"data":"', b'"data":"A'),  # base64 cut wrong
+    lambda b: b.replace(b'"data":"', b'"data":"===='),
+    lambda b: b.replace(b",", b",,", 1),
+    lambda b: b[:-1],  # cut short
+    lambda b: b.replace(b'"chunk_bytes"', b'"chunk_sizes"'),
+]
+
+
+@given(tap_messages())
+@settings(max_examples=60)
+def test_tap_messages_read_the_same_either_way(messages):
+    with pytest.MonkeyPatch.context() as monkeypatch:
+        fast, slow = both_paths(messages, monkeypatch)
+    assert fast == slow and fast[1] == 0
+    assert logread._batched_chunks(messages["/serial/left/tx"], "tx") is not None
+
+
+@given(tap_messages(), st.data())
+@settings(max_examples=200)
+def test_a_mangled_tap_message_reads_the_same_either_way(messages, data):
+    topic = data.draw(st.sampled_from(sorted(messages)))
+    k = data.draw(st.integers(0, len(messages[topic]) - 1))
+    t_ns, n, body = messages[topic][k]
+    mangle = data.draw(st.sampled_from(MANGLES))
+    messages[topic][k] = (t_ns, n, mangle(body))
+    with pytest.MonkeyPatch.context() as monkeypatch:
+        fast, slow = both_paths(messages, monkeypatch)
+    assert fast == slow
+
+
+def test_a_message_whose_sizes_miss_its_data_is_undecodable():
+    t_ns, body = encode_chunks([(b"abc", 1.0, 0), (b"de", 1.0, 1)], lambda t: round(t * 1e9))
+    body = body.replace(b'"chunk_bytes":[3,2]', b'"chunk_bytes":[3,3]')
+    log = line_log({"/serial/left/tx": [(t_ns, 1, body)]})
+    assert log.serial("left") == [] and log.undecodable == 1
+    assert logread._batched_chunks([(t_ns, 1, body)], "tx") is None
+
+
+def test_a_topic_of_one_empty_batch_reads_the_same_either_way(monkeypatch):
+    empty = b'{"data":"","chunk_bytes":[],"chunk_offset_ns":[],"chunk_seq":[]}'
+    fast, slow = both_paths({"/serial/left/rx": [(START_NS, 1, empty)]}, monkeypatch)
+    assert fast == slow == ([], 0)
