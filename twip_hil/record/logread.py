@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import binascii
 import bisect
+import contextlib
+import gc
 import io
 import itertools
 import json
@@ -60,6 +62,20 @@ _DATA_OPCODES = frozenset(
 
 MAX_RECORD_BYTES = 256 * 1024 * 1024  # a longer record is a damaged length field
 FOOTER_BYTES = 1 + 8 + 20  # opcode, length, summary_start, summary_offset_start, crc
+
+
+@contextlib.contextmanager
+def collector_paused() -> Iterator[None]:
+    """Python's cycle collector off while a log is decoded (also as a decorator): its records
+    make no cycles, and a collection every few hundred new objects walks all those decoded
+    before it again, a sixth of a --verify."""
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if enabled:
+            gc.enable()
 
 
 class LogError(Exception):
@@ -380,6 +396,7 @@ class Log:
             hi = bisect.bisect_left(times, self.start_ns + window.end_s * 1e9)
         return [self.t_s(t) for t in times[lo:hi]]
 
+    @collector_paused()
     def ordered(self, topic: str) -> list[tuple[int, float, dict[str, Any]]]:
         """(n-th message in the file, t_s, decoded JSON) of a kept topic, in file order."""
         out = []
@@ -392,6 +409,7 @@ class Log:
                 out.append((n, self.t_s(t_ns), message))
         return out
 
+    @collector_paused()
     def serial(self, role: str) -> list[tuple[float, str, float, bytes]]:
         """(place, "tx"/"rx", t_s, bytes) of each chunk of a port's traffic, in line order.
 
@@ -438,6 +456,7 @@ class Log:
     def t_s(self, log_time_ns: int) -> float:
         return (log_time_ns - self.start_ns) / 1e9
 
+    @collector_paused()
     def messages(self, topic: str, window: Window | None = None) -> list[tuple[float, Any]]:
         """(t_s, decoded JSON) of a kept topic, in time order, inside ``window``."""
         decoded = self._decoded.get(topic)
@@ -625,6 +644,7 @@ def scan_report(path: Path, fh: BinaryIO) -> ScanReport:
     )
 
 
+@collector_paused()
 def read_log(path: Path | str, *, topics: frozenset[str] | None = None) -> Log:
     """Read every complete record of ``path``; keep the data of ``topics`` (None: all).
 

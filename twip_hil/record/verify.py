@@ -28,7 +28,7 @@ from typing import Any
 from protocols import epos, gx1
 from twip_hil.control.controller import HInfWeights, make_controller
 from twip_hil.control.model import TwipParams
-from twip_hil.record.logread import Log, LogError
+from twip_hil.record.logread import Log, LogError, collector_paused
 from twip_hil.record.messages import event_category
 
 
@@ -183,14 +183,51 @@ def _imu_frames(log: Log) -> list[dict[str, Any]]:
     return frames
 
 
+_IMU_FIELDS = frozenset(
+    ("roll_rad", "pitch_rad", "yaw_rad", "accel_mps2", "rate_rad_s", "timer_ticks")
+)
+_IMU_FLOATS = struct.Struct("<9d")
+
+
+def _imu_numbers(sample: dict[str, Any]) -> tuple[Any, ...]:
+    accel, rate = sample["accel_mps2"], sample["rate_rad_s"]
+    return (sample["roll_rad"], sample["pitch_rad"], sample["yaw_rad"], *accel, *rate)
+
+
+def _imu_key(sample: Any) -> tuple[bytes, int] | None:
+    """An /imu sample laid out as a decoded frame is, as (its nine floats' bits, its timer):
+    for a frame of finite floats, equal keys are what ``_same`` means, in one C call instead
+    of eleven of it. None for any other layout, which only ``_same`` can judge."""
+    if type(sample) is not dict or sample.keys() != _IMU_FIELDS:
+        return None
+    accel, rate, ticks = sample["accel_mps2"], sample["rate_rad_s"], sample["timer_ticks"]
+    if type(accel) is not list or type(rate) is not list or type(ticks) is not int:
+        return None
+    if len(accel) != 3 or len(rate) != 3:
+        return None
+    try:
+        return _IMU_FLOATS.pack(*_imu_numbers(sample)), ticks
+    except (TypeError, struct.error, OverflowError):
+        return None
+
+
 def verify_imu(log: Log) -> tuple[list[str], Mismatch | None]:
     samples = log.messages("/imu")
     if not samples or not log.raw.get("/serial/imu/rx"):
         return [], None
     frames = _imu_frames(log)
+    keys = [_imu_key(f) if all(map(math.isfinite, _imu_numbers(f))) else None for f in frames]
     next_frame = 0
     for t, logged in samples:
-        match = next((i for i in range(next_frame, len(frames)) if _same(logged, frames[i])), None)
+        key = _imu_key(logged)
+        match = next(
+            (
+                i
+                for i in range(next_frame, len(frames))
+                if (key == keys[i] if key and keys[i] else _same(logged, frames[i]))
+            ),
+            None,
+        )
         if match is None:
             ticks = logged.get("timer_ticks")
             later = frames[next_frame:]
@@ -400,6 +437,7 @@ def verify_drives(log: Log) -> tuple[list[str], Mismatch | None]:
     return lines, None
 
 
+@collector_paused()
 def verify(log: Log) -> Verification:
     """Every check --verify runs, stopping at the first mismatch."""
     result = Verification()
