@@ -78,6 +78,18 @@ def collector_paused() -> Iterator[None]:
             gc.enable()
 
 
+_JSON = json.JSONDecoder()
+
+
+def message_json(data: bytes) -> Any:
+    """``json.loads`` of a message's data, its UTF-8 read straight: json.loads's detection
+    of the encoding (a third of its time on a short message) only for data that refuses."""
+    try:
+        return _JSON.decode(data.decode())
+    except ValueError:  # UnicodeDecodeError too: a BOM, UTF-16, or no JSON at all
+        return json.loads(data)
+
+
 class LogError(Exception):
     """The file cannot be replayed; the message is one line for the user."""
 
@@ -402,7 +414,7 @@ class Log:
         out = []
         for t_ns, n, data in self.raw.get(topic, ()):
             try:
-                message = json.loads(data)
+                message = message_json(data)
             except ValueError:
                 continue
             if isinstance(message, dict):
@@ -434,7 +446,7 @@ class Log:
                 continue
             for t_ns, n, data in messages:
                 try:
-                    message = json.loads(data)
+                    message = message_json(data)
                     decoded = decode_chunks(message, t_ns)
                 except (ValueError, KeyError, TypeError, AttributeError):
                     self.undecodable += 1
@@ -464,7 +476,7 @@ class Log:
             decoded = []
             for log_time_ns, _, data in sorted(self.raw.get(topic, ())):
                 try:
-                    message = json.loads(data)
+                    message = message_json(data)
                 except ValueError:
                     message = None
                 if isinstance(message, dict):
