@@ -133,13 +133,20 @@ _RECORD_HEAD = struct.Struct("<BQ")  # opcode, length
 _MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
 
 
-def _chunk_records(chunk: Chunk) -> list[McapRecord]:
+class MessageRows(list[tuple[int, int, bytes]]):
+    """A run of a chunk's message records as (channel id, log_time, data) rows: what
+    ``read_log`` keeps of a message, without a record object for each of ~10^5."""
+
+
+def _chunk_records(chunk: Chunk, rows: bool = False) -> list[McapRecord | MessageRows]:
     """The channel, schema and message records of a chunk, its CRC checked, read as mcap's
     ``breakup_chunk`` reads them but each message in one struct call: a log is almost all
-    messages. Raises on a record that does not fit."""
+    messages; with ``rows``, each run of messages as MessageRows. Raises on a record that
+    does not fit."""
     stream, size = get_chunk_data_stream(chunk, validate_crc=True)
     data = stream.read(size)
-    records: list[McapRecord] = []
+    records: list[McapRecord | MessageRows] = []
+    run = None
     pos = 0
     while pos < size:
         opcode, length = _RECORD_HEAD.unpack_from(data, pos)
@@ -149,19 +156,27 @@ def _chunk_records(chunk: Chunk) -> list[McapRecord]:
             payload = data[pos + 22 : pos + length]
             if length < 22 or (length > 22 and not payload):
                 raise EndOfFile()
-            records.append(
-                Message(
-                    channel_id=channel_id,
-                    log_time=log_time,
-                    data=payload,
-                    publish_time=publish_time,
-                    sequence=sequence,
+            if not rows:
+                records.append(
+                    Message(
+                        channel_id=channel_id,
+                        log_time=log_time,
+                        data=payload,
+                        publish_time=publish_time,
+                        sequence=sequence,
+                    )
                 )
-            )
+            elif run is None:
+                run = MessageRows([(channel_id, log_time, payload)])
+                records.append(run)
+            else:
+                run.append((channel_id, log_time, payload))
         elif opcode == Opcode.CHANNEL:
             records.append(Channel.read(_stream(data[pos : pos + length])))
+            run = None
         elif opcode == Opcode.SCHEMA:
             records.append(Schema.read(_stream(data[pos : pos + length])))
+            run = None
         pos += length
     return records
 
@@ -232,10 +247,15 @@ def read_summary(fh: BinaryIO, size: int) -> Summary | None:
 
 
 def scan(
-    fh: BinaryIO, report: ScanReport, progress: Callable[[int], None] | None = None
-) -> Iterator[McapRecord]:
+    fh: BinaryIO,
+    report: ScanReport,
+    progress: Callable[[int], None] | None = None,
+    *,
+    message_rows: bool = False,
+) -> Iterator[McapRecord | MessageRows]:
     """Yield the file's schema, channel, message, metadata, attachment and statistics records,
-    reading ``fh`` one record at a time (memory bounded by the largest record).
+    reading ``fh`` one record at a time (memory bounded by the largest record); with
+    ``message_rows``, a chunk's messages as MessageRows.
 
     The summary section's schemas and channels come first, so that messages whose channel
     record was in a damaged chunk still have their topic. A chunk that is framed correctly
@@ -295,7 +315,7 @@ def scan(
             continue
         body = fh.read(length)
         try:
-            records = _parse(opcode, body, length, report)
+            records = _parse(opcode, body, length, report, message_rows)
         except Exception:  # any garbage inside a framed record: skip that record
             if opcode == Opcode.CHUNK and length >= 16:
                 index = chunks.get(pos)
@@ -346,9 +366,11 @@ def _announced(metadata: Metadata, known: set[tuple[type, int]]) -> Iterator[Mca
             continue
 
 
-def _parse(opcode: int, body: bytes, length: int, report: ScanReport) -> list[McapRecord]:
+def _parse(
+    opcode: int, body: bytes, length: int, report: ScanReport, rows: bool
+) -> list[McapRecord | MessageRows]:
     if opcode == Opcode.CHUNK:
-        return _chunk_records(Chunk.read(_stream(body)))
+        return _chunk_records(Chunk.read(_stream(body)), rows)
     if opcode == Opcode.MESSAGE:
         return [Message.read(_stream(body), length)]
     if opcode == Opcode.HEADER:
@@ -675,28 +697,43 @@ def _read(path: Path, fh: BinaryIO, topics: frozenset[str] | None) -> Log:
     channels: dict[int, tuple[str, str]] = {}  # id -> (topic, schema name)
     times: dict[str, list[int]] = {}
     raw: dict[str, list[tuple[int, int, bytes]]] = {}
+    sinks: dict[int, tuple[list[int], list[tuple[int, int, bytes]] | None]] = {}  # by channel
     orphans = ordinal = 0
     start_ns, end_ns = None, None
     progress, done = _progress_bar(report.size_bytes)
     try:
-        for record in scan(fh, report, progress):
-            if isinstance(record, Message):
-                ordinal += 1
-                channel = channels.get(record.channel_id)
-                if channel is None:
-                    orphans += 1
-                    continue
-                topic = channel[0]
-                times.setdefault(topic, []).append(record.log_time)
-                if topics is None or topic in topics:
-                    raw.setdefault(topic, []).append((record.log_time, ordinal, record.data))
-                t = record.log_time
-                if start_ns is None or t < start_ns:
-                    start_ns = t
-                if end_ns is None or t > end_ns:
-                    end_ns = t
+        for record in scan(fh, report, progress, message_rows=True):
+            if isinstance(record, MessageRows | Message):
+                rows = (
+                    record
+                    if type(record) is MessageRows
+                    else [(record.channel_id, record.log_time, record.data)]
+                )
+                for channel_id, t, data in rows:
+                    ordinal += 1
+                    sink = sinks.get(channel_id)
+                    if sink is None:
+                        channel = channels.get(channel_id)
+                        if channel is None:
+                            orphans += 1
+                            continue
+                        topic = channel[0]
+                        sink = sinks[channel_id] = (
+                            times.setdefault(topic, []),
+                            raw.setdefault(topic, [])
+                            if topics is None or topic in topics
+                            else None,
+                        )
+                    sink[0].append(t)
+                    if sink[1] is not None:
+                        sink[1].append((t, ordinal, data))
+                    if start_ns is None or t < start_ns:
+                        start_ns = t
+                    if end_ns is None or t > end_ns:
+                        end_ns = t
             elif isinstance(record, Channel):
                 channels[record.id] = (record.topic, schemas.get(record.schema_id, ""))
+                sinks.pop(record.id, None)
             elif isinstance(record, Schema):
                 schemas[record.id] = record.name
             elif isinstance(record, Metadata):
