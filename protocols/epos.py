@@ -799,10 +799,11 @@ class Sniffer:
                 while pos < n:
                     if tx:
                         # The rest of the frame in one slice: a frame's bytes are never acks.
-                        need = (2 * tx[1] + 6 if len(tx) >= 2 else 2) - len(tx)
-                        tx += data[pos : pos + need]
-                        pos += need
-                        if len(tx) >= 2 and len(tx) == 2 * tx[1] + 6:
+                        have = len(tx)
+                        total = 2 * (tx[1] if have >= 2 else data[pos]) + 6
+                        tx += data[pos : pos + total - have]
+                        pos += total - have
+                        if len(tx) == total:
                             frame, request = self._request_frame(bytes(tx))
                             acks_due = 2 if request is not None and request.expects_response else 0
                             out.append((tag, SniffedFrame("tx", frame, request, t_s)))
@@ -824,10 +825,11 @@ class Sniffer:
             pos = 0
             while pos < n:
                 if expect is frame_next:
-                    need = (2 * rx[1] + 6 if len(rx) >= 2 else 2) - len(rx)
-                    rx += data[pos : pos + need]
-                    pos += need
-                    if len(rx) >= 2 and len(rx) == 2 * rx[1] + 6:
+                    have = len(rx)
+                    total = 2 * (rx[1] if have >= 2 else data[pos]) + 6
+                    rx += data[pos : pos + total - have]
+                    pos += total - have
+                    if len(rx) == total:
                         frame, response = self._response_frame(request, bytes(rx))
                         out.append((tag, SniffedFrame("rx", frame, response, t_s)))
                         if response is not None and response.ok:

@@ -20,6 +20,7 @@ import contextlib
 import itertools
 import json
 import math
+import operator
 import struct
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -296,7 +297,8 @@ def _drive_traffic(log: Log, role: str, traffic: dict[str, _DriveTraffic]) -> No
     """
     chunks = log.serial(role)
     stale_drops = _sniff(log, role, chunks, traffic)
-    monotonic = all(a[2] <= b[2] for a, b in itertools.pairwise(chunks))
+    times = [c[2] for c in chunks]
+    monotonic = all(map(operator.le, times, itertools.islice(times, 1, None)))
     if stale_drops or not monotonic:
         _sniff(log, role, _device_clock(chunks), traffic)
 
