@@ -23,7 +23,7 @@ from __future__ import annotations
 import enum
 import struct
 from binascii import crc_hqx
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import ClassVar, TypeVar
 
@@ -783,8 +783,45 @@ class Sniffer:
             _RxExpect.OPCODE,
             _RxExpect.FRAME,
         )
-        for tag, direction, t_s, data in chunks:
+        chunks = chunks if isinstance(chunks, Sequence) else list(chunks)
+        count, i = len(chunks), 0
+        while i < count:
+            tag, direction, t_s, data = chunks[i]
+            i += 1
             n = len(data)
+            if n == 1 and direction == "tx" and not tx and i + 6 <= count and data[0] not in _ACKS:
+                # the fast path: a whole transaction, chunked as a host reads and writes it
+                # (opcode, ready-ack, the rest, end-ack and 0x00, ack, the response, ack)
+                (_, d1, _, b1), (tag2, d2, t2, b2), (_, d3, t3, b3) = chunks[i : i + 3]
+                (_, d4, _, b4), (tag5, d5, t5, b5), (_, d6, _, b6) = chunks[i + 3 : i + 6]
+                if (
+                    b1 == b"O"
+                    and d1 == "rx"
+                    and d2 == "tx"
+                    and b2
+                    and len(b2) == 2 * b2[0] + 5
+                    and b3 == b"O\x00"
+                    and d3 == "rx"
+                    and b4 == b"O"
+                    and d4 == "tx"
+                    and d5 == "rx"
+                    and b5
+                    and len(b5) == 2 * b5[0] + 5
+                    and b6 == b"O"
+                    and d6 == "tx"
+                    and (t_s is None or t2 is None or t2 - t_s <= self.frame_timeout_s)
+                    and (t3 is None or t5 is None or t5 - t3 <= self.frame_timeout_s)
+                ):
+                    frame, asked = self._request_frame(data + b2)
+                    if asked is not None and asked.expects_response:
+                        out.append((tag2, SniffedFrame("tx", frame, asked, t2)))
+                        frame, response = self._response_frame(asked, b"\x00" + b5)
+                        out.append((tag5, SniffedFrame("rx", frame, response, t5)))
+                        if response is not None and response.ok:
+                            self._frame_timeout_written(asked)
+                        tx_t, rx_t, acks_due, request, expect = t_s, t3, 0, None, None
+                        i += 6
+                        continue
             if direction == "tx":
                 if tx and self._stale(tx_t, t_s):
                     tx.clear()

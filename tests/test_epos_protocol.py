@@ -871,6 +871,27 @@ def test_sniffer_follows_the_drive_frame_timeout_the_host_writes():
     assert len(frames) == 2  # the write and its response; the read's start was dropped
 
 
+def test_sniffer_feed_declines_a_transaction_it_cannot_take_whole():
+    """Each way a recorded transaction can fall off the usual shape: a chunk in the other
+    direction, a NAK for any chunk, a pause that makes a partial frame too old, a stray ack
+    after it, a command that has no response answered anyway."""
+    read = handshake(ReadObject(0x6041, 0, 0).encode(), answer(ReadObject(0, 0, 0)).encode())
+    nmt = handshake(SendNMTService(0, 1).encode(), WriteObjectResponse(0).encode())
+    lines = []
+    for k in range(len(read)):
+        turned = list(read)
+        turned[k] = ("rx" if read[k][0] == "tx" else "tx", read[k][1])
+        lines.append([(d, 0.0, data) for d, data in turned + read])
+        lines.append([(d, 0.6 * (j >= k), data) for j, (d, data) in enumerate(read + read)])
+        refused = list(read)
+        refused[k] = (read[k][0], b"F")
+        lines.append([(d, 0.0, data) for d, data in refused + read])
+    lines.append([(d, 0.0, data) for d, data in [*read, ("tx", b"O"), *read]])
+    lines.append([(d, 0.0, data) for d, data in nmt + read])
+    for chunks in lines:
+        assert sniffed_whole(chunks) == sniffed_per_byte(chunks)
+
+
 @st.composite
 def damaged_lines(draw):
     """SPEC_LINE with bytes flipped, dropped or inserted, cut short, re-split anywhere, and
@@ -882,7 +903,9 @@ def damaged_lines(draw):
         if not data:
             continue
         i = draw(st.integers(0, len(data) - 1))
-        match draw(st.sampled_from(["flip", "drop", "garbage"])):
+        match draw(st.sampled_from(["flip", "drop", "garbage", "turn"])):
+            case "turn":  # a chunk logged as the other direction's
+                line[k] = ("rx" if line[k][0] == "tx" else "tx", data)
             case "flip":
                 data[i] ^= 1 << draw(st.integers(0, 7))
             case "drop":
