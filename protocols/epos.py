@@ -739,8 +739,10 @@ class Sniffer:
     ``skipped_rx``, partial frames dropped as too old in ``stale_drops``.
 
     ``feed`` takes a whole recorded line at once (a log holds ~10^5 chunks a line): its state
-    lives in locals across chunks, a chunk that holds just a whole frame is cut in one slice,
-    and a frame seen before is not parsed again. ``feed_tx`` / ``feed_rx`` are one chunk of it.
+    lives in locals across chunks, a transaction chunked as a host's reads and writes chunk it
+    is taken in one step, a chunk that holds just a whole frame in one slice, and a frame seen
+    before is not parsed again; anything else goes byte by byte, with the same result.
+    ``feed_tx`` / ``feed_rx`` are one chunk of it.
     """
 
     CACHE_FRAMES = 4096  # decoded frames kept: a control loop repeats a few hundred
