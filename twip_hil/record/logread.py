@@ -8,18 +8,23 @@ from the log start, the earliest message's log_time.
 
 from __future__ import annotations
 
+import binascii
 import bisect
+import contextlib
+import gc
 import io
 import itertools
 import json
 import os
+import re
 import stat
 import struct
 import sys
 import zlib
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
-from operator import itemgetter
+from itertools import repeat
+from operator import add, itemgetter, sub, truediv
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -57,6 +62,32 @@ _DATA_OPCODES = frozenset(
 
 MAX_RECORD_BYTES = 256 * 1024 * 1024  # a longer record is a damaged length field
 FOOTER_BYTES = 1 + 8 + 20  # opcode, length, summary_start, summary_offset_start, crc
+
+
+@contextlib.contextmanager
+def collector_paused() -> Iterator[None]:
+    """Python's cycle collector off while a log is decoded (also as a decorator): its records
+    make no cycles, and a collection every few hundred new objects walks all those decoded
+    before it again, a sixth of a --verify."""
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if enabled:
+            gc.enable()
+
+
+_JSON = json.JSONDecoder()
+
+
+def message_json(data: bytes) -> Any:
+    """``json.loads`` of a message's data, its UTF-8 read straight: json.loads's detection
+    of the encoding (a third of its time on a short message) only for data that refuses."""
+    try:
+        return _JSON.decode(data.decode())
+    except ValueError:  # UnicodeDecodeError too: a BOM, UTF-16, or no JSON at all
+        return json.loads(data)
 
 
 class LogError(Exception):
@@ -102,13 +133,20 @@ _RECORD_HEAD = struct.Struct("<BQ")  # opcode, length
 _MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
 
 
-def _chunk_records(chunk: Chunk) -> list[McapRecord]:
+class MessageRows(list[tuple[int, int, bytes]]):
+    """A run of a chunk's message records as (channel id, log_time, data) rows: what
+    ``read_log`` keeps of a message, without a record object for each of ~10^5."""
+
+
+def _chunk_records(chunk: Chunk, rows: bool = False) -> list[McapRecord | MessageRows]:
     """The channel, schema and message records of a chunk, its CRC checked, read as mcap's
     ``breakup_chunk`` reads them but each message in one struct call: a log is almost all
-    messages. Raises on a record that does not fit."""
+    messages; with ``rows``, each run of messages as MessageRows. Raises on a record that
+    does not fit."""
     stream, size = get_chunk_data_stream(chunk, validate_crc=True)
     data = stream.read(size)
-    records: list[McapRecord] = []
+    records: list[McapRecord | MessageRows] = []
+    run = None
     pos = 0
     while pos < size:
         opcode, length = _RECORD_HEAD.unpack_from(data, pos)
@@ -118,19 +156,27 @@ def _chunk_records(chunk: Chunk) -> list[McapRecord]:
             payload = data[pos + 22 : pos + length]
             if length < 22 or (length > 22 and not payload):
                 raise EndOfFile()
-            records.append(
-                Message(
-                    channel_id=channel_id,
-                    log_time=log_time,
-                    data=payload,
-                    publish_time=publish_time,
-                    sequence=sequence,
+            if not rows:
+                records.append(
+                    Message(
+                        channel_id=channel_id,
+                        log_time=log_time,
+                        data=payload,
+                        publish_time=publish_time,
+                        sequence=sequence,
+                    )
                 )
-            )
+            elif run is None:
+                run = MessageRows([(channel_id, log_time, payload)])
+                records.append(run)
+            else:
+                run.append((channel_id, log_time, payload))
         elif opcode == Opcode.CHANNEL:
             records.append(Channel.read(_stream(data[pos : pos + length])))
+            run = None
         elif opcode == Opcode.SCHEMA:
             records.append(Schema.read(_stream(data[pos : pos + length])))
+            run = None
         pos += length
     return records
 
@@ -201,10 +247,15 @@ def read_summary(fh: BinaryIO, size: int) -> Summary | None:
 
 
 def scan(
-    fh: BinaryIO, report: ScanReport, progress: Callable[[int], None] | None = None
-) -> Iterator[McapRecord]:
+    fh: BinaryIO,
+    report: ScanReport,
+    progress: Callable[[int], None] | None = None,
+    *,
+    message_rows: bool = False,
+) -> Iterator[McapRecord | MessageRows]:
     """Yield the file's schema, channel, message, metadata, attachment and statistics records,
-    reading ``fh`` one record at a time (memory bounded by the largest record).
+    reading ``fh`` one record at a time (memory bounded by the largest record); with
+    ``message_rows``, a chunk's messages as MessageRows.
 
     The summary section's schemas and channels come first, so that messages whose channel
     record was in a damaged chunk still have their topic. A chunk that is framed correctly
@@ -264,7 +315,7 @@ def scan(
             continue
         body = fh.read(length)
         try:
-            records = _parse(opcode, body, length, report)
+            records = _parse(opcode, body, length, report, message_rows)
         except Exception:  # any garbage inside a framed record: skip that record
             if opcode == Opcode.CHUNK and length >= 16:
                 index = chunks.get(pos)
@@ -315,9 +366,11 @@ def _announced(metadata: Metadata, known: set[tuple[type, int]]) -> Iterator[Mca
             continue
 
 
-def _parse(opcode: int, body: bytes, length: int, report: ScanReport) -> list[McapRecord]:
+def _parse(
+    opcode: int, body: bytes, length: int, report: ScanReport, rows: bool
+) -> list[McapRecord | MessageRows]:
     if opcode == Opcode.CHUNK:
-        return _chunk_records(Chunk.read(_stream(body)))
+        return _chunk_records(Chunk.read(_stream(body)), rows)
     if opcode == Opcode.MESSAGE:
         return [Message.read(_stream(body), length)]
     if opcode == Opcode.HEADER:
@@ -377,18 +430,20 @@ class Log:
             hi = bisect.bisect_left(times, self.start_ns + window.end_s * 1e9)
         return [self.t_s(t) for t in times[lo:hi]]
 
+    @collector_paused()
     def ordered(self, topic: str) -> list[tuple[int, float, dict[str, Any]]]:
         """(n-th message in the file, t_s, decoded JSON) of a kept topic, in file order."""
         out = []
         for t_ns, n, data in self.raw.get(topic, ()):
             try:
-                message = json.loads(data)
+                message = message_json(data)
             except ValueError:
                 continue
             if isinstance(message, dict):
                 out.append((n, self.t_s(t_ns), message))
         return out
 
+    @collector_paused()
     def serial(self, role: str) -> list[tuple[float, str, float, bytes]]:
         """(place, "tx"/"rx", t_s, bytes) of each chunk of a port's traffic, in line order.
 
@@ -404,25 +459,29 @@ class Log:
         return cached
 
     def _decode_serial(self, role: str) -> list[tuple[float, str, float, bytes]]:
-        chunks = []  # (index on the line, n-th message in the file, direction, t ns, bytes)
+        rows = []  # (index on the line, n-th message in the file, direction, t ns, bytes)
         for direction in ("tx", "rx"):
-            for t_ns, n, data in self.raw.get(f"/serial/{role}/{direction}", ()):
+            messages = self.raw.get(f"/serial/{role}/{direction}", [])
+            batched = _batched_chunks(messages, direction)
+            if batched is not None:
+                rows += batched
+                continue
+            for t_ns, n, data in messages:
                 try:
-                    message = json.loads(data)
+                    message = message_json(data)
                     decoded = decode_chunks(message, t_ns)
                 except (ValueError, KeyError, TypeError, AttributeError):
                     self.undecodable += 1
                     continue
                 for chunk_ns, seq, chunk in decoded:
-                    chunks.append((n if seq is None else seq, n, direction, chunk_ns, chunk))
-        chunks.sort(key=itemgetter(0, 1))
+                    rows.append((n if seq is None else seq, n, direction, chunk_ns, chunk))
+        rows.sort(key=itemgetter(0, 1))
         # never before a chunk earlier on the line (every n-th is 1 or more)
-        spread = _spread(list(itertools.accumulate((c[1] for c in chunks), max)))
-        start_ns = self.start_ns
-        return [
-            (place, direction, (t_ns - start_ns) / 1e9, chunk)
-            for place, (_, _, direction, t_ns, chunk) in zip(spread, chunks, strict=True)
-        ]
+        spread = _spread(list(itertools.accumulate(map(itemgetter(1), rows), max)))
+        t_s = map(truediv, map(sub, map(itemgetter(3), rows), repeat(self.start_ns)), repeat(1e9))
+        return list(
+            zip(spread, map(itemgetter(2), rows), t_s, map(itemgetter(4), rows), strict=True)
+        )
 
     @property
     def span_s(self) -> float:
@@ -431,6 +490,7 @@ class Log:
     def t_s(self, log_time_ns: int) -> float:
         return (log_time_ns - self.start_ns) / 1e9
 
+    @collector_paused()
     def messages(self, topic: str, window: Window | None = None) -> list[tuple[float, Any]]:
         """(t_s, decoded JSON) of a kept topic, in time order, inside ``window``."""
         decoded = self._decoded.get(topic)
@@ -438,7 +498,7 @@ class Log:
             decoded = []
             for log_time_ns, _, data in sorted(self.raw.get(topic, ())):
                 try:
-                    message = json.loads(data)
+                    message = message_json(data)
                 except ValueError:
                     message = None
                 if isinstance(message, dict):
@@ -465,6 +525,59 @@ class Log:
         return loss_notice(
             self.path.name, self.report, self.orphans, messages, self.start_ns, self.end_ns
         )
+
+
+# A /serial message laid out as taps.encode_chunks writes it. The lists' numbers are read as
+# JSON, and the base64 strictly, as json.loads and decode_chunks would read them.
+_BATCHED = re.compile(
+    rb'\{"data":"([A-Za-z0-9+/=]*)","chunk_bytes":\[([0-9,]*)\],"chunk_offset_ns":\[([0-9,-]*)\],'
+    rb'"chunk_seq":\[([0-9,]*)\]\}'
+)
+
+
+def _batched_chunks(
+    messages: list[tuple[int, int, bytes]], direction: str
+) -> list[tuple[int, int, str, int, bytes]] | None:
+    """(index on the line, n-th message, direction, t ns, bytes) of every chunk of a /serial
+    topic's messages, or None unless each is as ``encode_chunks`` writes it and adds up.
+
+    What ``json.loads`` and ``decode_chunks`` make of them, a topic at a time: a run logs
+    ~10^5 of them, and a column at a time the work is in C, not in a loop a message.
+    """
+    matches = list(map(_BATCHED.fullmatch, map(itemgetter(2), messages)))
+    if None in matches:
+        return None
+    if not matches:
+        return []
+    b64s, sizes_s, offsets_s, seqs_s = zip(*map(re.Match.groups, matches), strict=True)
+    counts = [s.count(b",") + 1 for s in sizes_s]
+    if counts != [s.count(b",") + 1 for s in offsets_s] or counts != [
+        s.count(b",") + 1 for s in seqs_s
+    ]:
+        return None
+    try:
+        datas = [binascii.a2b_base64(b, strict_mode=True) for b in b64s]
+        sizes, offsets, seqs = (
+            json.loads(b"[%b]" % b",".join(c)) for c in (sizes_s, offsets_s, seqs_s)
+        )
+    except ValueError:  # binascii.Error is one; an empty list or a number JSON refuses
+        return None
+    if not len(sizes) == len(offsets) == len(seqs) == sum(counts):
+        return None
+    ends = list(itertools.accumulate(sizes))
+    message_ends = [ends[k - 1] for k in itertools.accumulate(counts)]
+    if message_ends != list(itertools.accumulate(map(len, datas))):
+        return None  # a message whose chunk sizes do not add up to its data
+    data = b"".join(datas)
+    chunks = map(data.__getitem__, map(slice, [0, *ends[:-1]], ends))
+    t_ns = map(add, _each_chunk(map(itemgetter(0), messages), counts), offsets)
+    n = _each_chunk(map(itemgetter(1), messages), counts)
+    return list(zip(seqs, n, repeat(direction), t_ns, chunks, strict=False))  # repeat: endless
+
+
+def _each_chunk(values: Iterable[int], counts: list[int]) -> Iterator[int]:
+    """Each message's value once for each of its chunks."""
+    return itertools.chain.from_iterable(map(repeat, values, counts))
 
 
 def _spread(places: list[int]) -> list[float]:
@@ -565,6 +678,7 @@ def scan_report(path: Path, fh: BinaryIO) -> ScanReport:
     )
 
 
+@collector_paused()
 def read_log(path: Path | str, *, topics: frozenset[str] | None = None) -> Log:
     """Read every complete record of ``path``; keep the data of ``topics`` (None: all).
 
@@ -583,28 +697,43 @@ def _read(path: Path, fh: BinaryIO, topics: frozenset[str] | None) -> Log:
     channels: dict[int, tuple[str, str]] = {}  # id -> (topic, schema name)
     times: dict[str, list[int]] = {}
     raw: dict[str, list[tuple[int, int, bytes]]] = {}
+    sinks: dict[int, tuple[list[int], list[tuple[int, int, bytes]] | None]] = {}  # by channel
     orphans = ordinal = 0
     start_ns, end_ns = None, None
     progress, done = _progress_bar(report.size_bytes)
     try:
-        for record in scan(fh, report, progress):
-            if isinstance(record, Message):
-                ordinal += 1
-                channel = channels.get(record.channel_id)
-                if channel is None:
-                    orphans += 1
-                    continue
-                topic = channel[0]
-                times.setdefault(topic, []).append(record.log_time)
-                if topics is None or topic in topics:
-                    raw.setdefault(topic, []).append((record.log_time, ordinal, record.data))
-                t = record.log_time
-                if start_ns is None or t < start_ns:
-                    start_ns = t
-                if end_ns is None or t > end_ns:
-                    end_ns = t
+        for record in scan(fh, report, progress, message_rows=True):
+            if isinstance(record, MessageRows | Message):
+                rows = (
+                    record
+                    if type(record) is MessageRows
+                    else [(record.channel_id, record.log_time, record.data)]
+                )
+                for channel_id, t, data in rows:
+                    ordinal += 1
+                    sink = sinks.get(channel_id)
+                    if sink is None:
+                        channel = channels.get(channel_id)
+                        if channel is None:
+                            orphans += 1
+                            continue
+                        topic = channel[0]
+                        sink = sinks[channel_id] = (
+                            times.setdefault(topic, []),
+                            raw.setdefault(topic, [])
+                            if topics is None or topic in topics
+                            else None,
+                        )
+                    sink[0].append(t)
+                    if sink[1] is not None:
+                        sink[1].append((t, ordinal, data))
+                    if start_ns is None or t < start_ns:
+                        start_ns = t
+                    if end_ns is None or t > end_ns:
+                        end_ns = t
             elif isinstance(record, Channel):
                 channels[record.id] = (record.topic, schemas.get(record.schema_id, ""))
+                sinks.pop(record.id, None)
             elif isinstance(record, Schema):
                 schemas[record.id] = record.name
             elif isinstance(record, Metadata):

@@ -20,6 +20,7 @@ import contextlib
 import itertools
 import json
 import math
+import operator
 import struct
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -28,7 +29,7 @@ from typing import Any
 from protocols import epos, gx1
 from twip_hil.control.controller import HInfWeights, make_controller
 from twip_hil.control.model import TwipParams
-from twip_hil.record.logread import Log, LogError
+from twip_hil.record.logread import Log, LogError, collector_paused
 from twip_hil.record.messages import event_category
 
 
@@ -183,14 +184,51 @@ def _imu_frames(log: Log) -> list[dict[str, Any]]:
     return frames
 
 
+_IMU_FIELDS = frozenset(
+    ("roll_rad", "pitch_rad", "yaw_rad", "accel_mps2", "rate_rad_s", "timer_ticks")
+)
+_IMU_FLOATS = struct.Struct("<9d")
+
+
+def _imu_numbers(sample: dict[str, Any]) -> tuple[Any, ...]:
+    accel, rate = sample["accel_mps2"], sample["rate_rad_s"]
+    return (sample["roll_rad"], sample["pitch_rad"], sample["yaw_rad"], *accel, *rate)
+
+
+def _imu_key(sample: Any) -> tuple[bytes, int] | None:
+    """An /imu sample laid out as a decoded frame is, as (its nine floats' bits, its timer):
+    for a frame of finite floats, equal keys are what ``_same`` means, in one C call instead
+    of eleven of it. None for any other layout, which only ``_same`` can judge."""
+    if type(sample) is not dict or sample.keys() != _IMU_FIELDS:
+        return None
+    accel, rate, ticks = sample["accel_mps2"], sample["rate_rad_s"], sample["timer_ticks"]
+    if type(accel) is not list or type(rate) is not list or type(ticks) is not int:
+        return None
+    if len(accel) != 3 or len(rate) != 3:
+        return None
+    try:
+        return _IMU_FLOATS.pack(*_imu_numbers(sample)), ticks
+    except (TypeError, struct.error, OverflowError):
+        return None
+
+
 def verify_imu(log: Log) -> tuple[list[str], Mismatch | None]:
     samples = log.messages("/imu")
     if not samples or not log.raw.get("/serial/imu/rx"):
         return [], None
     frames = _imu_frames(log)
+    keys = [_imu_key(f) if all(map(math.isfinite, _imu_numbers(f))) else None for f in frames]
     next_frame = 0
     for t, logged in samples:
-        match = next((i for i in range(next_frame, len(frames)) if _same(logged, frames[i])), None)
+        key = _imu_key(logged)
+        match = next(
+            (
+                i
+                for i in range(next_frame, len(frames))
+                if (key == keys[i] if key and keys[i] else _same(logged, frames[i]))
+            ),
+            None,
+        )
         if match is None:
             ticks = logged.get("timer_ticks")
             later = frames[next_frame:]
@@ -259,7 +297,8 @@ def _drive_traffic(log: Log, role: str, traffic: dict[str, _DriveTraffic]) -> No
     """
     chunks = log.serial(role)
     stale_drops = _sniff(log, role, chunks, traffic)
-    monotonic = all(a[2] <= b[2] for a, b in itertools.pairwise(chunks))
+    times = [c[2] for c in chunks]
+    monotonic = all(map(operator.le, times, itertools.islice(times, 1, None)))
     if stale_drops or not monotonic:
         _sniff(log, role, _device_clock(chunks), traffic)
 
@@ -282,41 +321,30 @@ def _sniff(
     }
     setting = (epos.CURRENT_SETTING.index, epos.CURRENT_SETTING.subindex)
     control = (epos.CONTROLWORD.index, epos.CONTROLWORD.subindex)
-    frame_timeout = (epos.RS232_FRAME_TIMEOUT.index, epos.RS232_FRAME_TIMEOUT.subindex)
-    sniffer = epos.Sniffer()
-    feed_tx, feed_rx = sniffer.feed_tx, sniffer.feed_rx
+    sniffer = epos.Sniffer()  # it follows the drive's frame timeout where the host sets it
     request = None
-    for n, direction, t, data in chunks:
-        frames = feed_tx(data, t) if direction == "tx" else feed_rx(data, t)
-        for frame in frames:
-            if frame.direction == "tx":
-                request = frame.message
-                continue
-            response, asked, request = frame.message, request, None
-            if response is None or not getattr(response, "ok", False) or asked is None:
-                continue
-            key = (getattr(asked, "index", None), getattr(asked, "subindex", None))
-            written = isinstance(asked, epos.WriteObject)
-            if written and key == frame_timeout and asked.node_id == 0:
-                # the drive on this port drops partial frames after this long: so does
-                # the sniffer
-                ms = epos.RS232_FRAME_TIMEOUT.dtype.decode_written(asked.data)
-                if ms:
-                    sniffer.frame_timeout_s = ms / 1000.0
-            side = side_of(getattr(asked, "node_id", -1))
-            if side is None:
-                continue
-            drive = traffic.get(side)
-            if drive is None:
-                drive = traffic[side] = _DriveTraffic(line=f"/serial/{role}")
-            if written and key in (setting, control):
-                entry = epos.CURRENT_SETTING if key == setting else epos.CONTROLWORD
-                value = entry.dtype.decode_written(asked.data)
-                if value is not None:
-                    (drive.command if key == setting else drive.controlword).add((n, value))
-            elif key in reads and isinstance(asked, epos.ReadObject):
-                name, entry = reads[key]
-                getattr(drive, name).add((n, entry.decode(response.data)))
+    for n, frame in sniffer.feed(chunks):
+        if frame.direction == "tx":
+            request = frame.message
+            continue
+        response, asked, request = frame.message, request, None
+        if response is None or not getattr(response, "ok", False) or asked is None:
+            continue
+        side = side_of(getattr(asked, "node_id", -1))
+        if side is None:
+            continue
+        drive = traffic.get(side)
+        if drive is None:
+            drive = traffic[side] = _DriveTraffic(line=f"/serial/{role}")
+        key = (getattr(asked, "index", None), getattr(asked, "subindex", None))
+        if isinstance(asked, epos.WriteObject) and key in (setting, control):
+            entry = epos.CURRENT_SETTING if key == setting else epos.CONTROLWORD
+            value = entry.dtype.decode_written(asked.data)
+            if value is not None:
+                (drive.command if key == setting else drive.controlword).add((n, value))
+        elif key in reads and isinstance(asked, epos.ReadObject):
+            name, entry = reads[key]
+            getattr(drive, name).add((n, entry.decode(response.data)))
     return sniffer.stale_drops
 
 
@@ -411,6 +439,7 @@ def verify_drives(log: Log) -> tuple[list[str], Mismatch | None]:
     return lines, None
 
 
+@collector_paused()
 def verify(log: Log) -> Verification:
     """Every check --verify runs, stopping at the first mismatch."""
     result = Verification()
