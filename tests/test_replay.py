@@ -696,3 +696,20 @@ def test_an_unfinished_log_with_a_damaged_first_chunk_keeps_the_later_topics(tmp
     assert "without their channel record" not in err and "a damaged chunk skipped" in err
     recovered = read_log(tmp_path / "crashed.mcap")
     assert recovered.counts == log.counts and recovered.notice() is None
+
+
+def test_verify_passes_a_run_whose_line_drops_bytes(tmp_path):
+    """A lost byte leaves a partial frame that holds the drive, and the passive decode, for
+    the frame timeout: the messages nothing decodes beside the reported errors are counted,
+    every decoded one still checked."""
+    log = tmp_path / "drops.mcap"
+    run = cli(
+        "run", "--clock", "sim", "--duration", "8", "--fault", "left:drop=0.002",
+        "--log", str(log), "--json",
+    )  # fmt: skip
+    assert run.returncode == 0, run.stderr
+    assert json.loads(run.stdout)["serial_errors"]["left"] > 0  # the fault did bite
+    checked = cli("replay", str(log), "--verify")
+    assert checked.returncode == 0, checked.stderr
+    assert "beside reported line errors undecodable" in checked.stdout
+    assert "/drive/right: " in checked.stdout and "/control: " in checked.stdout

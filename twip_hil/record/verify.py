@@ -365,26 +365,41 @@ class _Cursor:
 
 
 class _LineErrors:
-    """Where the loop reported a failed transaction on a line (n-th message of the event)."""
+    """Where and when the loop reported a failed transaction on a line.
+
+    After one, the passive decode may pair nothing for a while: a partial frame left by a
+    lost byte holds the sniffer, as it holds the drive, for the drive's frame timeout, and
+    the late answer the host drained before its retry can swallow the next request's frames.
+    ``recent`` covers that frame timeout and two periods after the error.
+    """
 
     def __init__(self, log: Log, line: str) -> None:
         role = line.removeprefix("/serial/")
         self.at = [
-            n
-            for n, _, m in log.ordered("/events")
+            (n, t)
+            for n, t, m in log.ordered("/events")
             if event_category(m)[0] == f"serial_error/{role}"
         ]
+        try:
+            config = json.loads(log.run.get("config", "{}"))
+            frame_timeout_s = float(config.get("drives", {}).get("frame_timeout_ms", 50)) / 1e3
+            period_s = 1.0 / float(config.get("loop", {}).get("rate_hz", 100.0))
+        except (ValueError, TypeError, AttributeError, ZeroDivisionError):
+            frame_timeout_s, period_s = 0.05, 0.01
+        self.window_s = frame_timeout_s + 2 * period_s
 
-    def between(self, after: int, before: int) -> bool:
-        return any(after < n < before for n in self.at)
+    def recent(self, before: int, t_s: float) -> bool:
+        """A failure reported before the ``before``-th message, within the window of ``t_s``."""
+        return any(n < before and t_s - t <= self.window_s for n, t in self.at)
 
 
 def verify_drives(log: Log) -> tuple[list[str], Mismatch | None]:
     """Each setpoint and read-back against the EPOS traffic on its line.
 
-    Next to a transaction the loop reported as failed (a serial_error event), a retry may
-    leave the passive decode no frame it can pair: such a message, with nothing decoded, is
-    counted as unverifiable instead of failing; a decoded value that differs always fails.
+    Shortly after a transaction the loop reported as failed (a serial_error event), the
+    passive decode may find no frame it can pair (``_LineErrors``): such a message, with
+    nothing decoded, is counted as unverifiable instead of failing; a decoded value that
+    differs always fails.
     """
     roles = sorted(
         {t.split("/")[2] for t in log.raw if t.startswith("/serial/")} & {"left", "right", "drives"}
@@ -414,20 +429,18 @@ def verify_drives(log: Log) -> tuple[list[str], Mismatch | None]:
             ),
         ):
             cursors = {name: _Cursor(values) for name, values in fields.items()}
-            previous = -1
             for n, t, m in log.ordered(topic):
                 for name, cursor in cursors.items():
                     value, logged = cursor.take(n), m.get(name)
                     if logged is None:
                         continue  # not read this cycle
-                    if value is None and errors.between(previous, n):
+                    if value is None and errors.recent(n, t):
                         unverifiable += 1
                     elif value != logged:
                         what = f"{name} vs {decoded.line or 'the line'}"
                         return [], Mismatch(topic, t, what, logged, value, "decoded")
                     else:
                         checked += 1
-                previous = n
         if checked or unverifiable:
             note = (
                 f"; {unverifiable} beside reported line errors undecodable" if unverifiable else ""
