@@ -19,8 +19,7 @@ the injected clock from ``epoch_s`` (the robot's start):
 
 - corruption and drop act per byte on both directions;
 - latency delays bytes to the host without lowering the throughput (the reactor holds them
-  in flight; real-time clock only: a simulated clock has no real time to wait, like
-  ``wait_s``);
+  in flight; real-time clock only: a simulated clock has no real time to wait);
 - during a stall and after a disconnect every byte either way is lost (the device's writes
   still take their wire time), so the host sees silence on a port that stays open;
 - a hang-up releases the pty: the host's next read raises ``serial.SerialException`` ("device
@@ -216,11 +215,6 @@ class Line:
                 lambda: self._closed or not self._pending or self._pending[0][0] > wire_free_s
             )
             self._writers_waiting -= 1
-
-    def wait_s(self, seconds: float) -> None:
-        """Device latency: a real sleep, or nothing on a simulated clock."""
-        if seconds > 0.0 and not self._clock.simulated:
-            self._closed_event.wait(seconds)
 
     def close(self) -> None:
         """Release the pty; idempotent."""

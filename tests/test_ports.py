@@ -228,17 +228,6 @@ def test_close_is_idempotent_and_a_closed_line_is_inert():
     assert not os.path.exists(path)
 
 
-def test_wait_s_sleeps_only_on_a_real_clock():
-    with Line(baud=38400, clock=SimClock(), pace=False) as sim_line:
-        start = time.monotonic()
-        sim_line.wait_s(5.0)
-        assert time.monotonic() - start < 1.0
-    with Line(baud=38400, clock=RealClock()) as real_line:
-        start = time.monotonic()
-        real_line.wait_s(0.03)
-        assert time.monotonic() - start >= 0.03
-
-
 def test_a_host_at_the_wrong_speed_gets_garbage_both_ways():
     with (
         Line(baud=38400, clock=RealClock(), pace=False, seed=3) as line,
