@@ -801,14 +801,14 @@ class Sniffer:
                     and d1 == "rx"
                     and d2 == "tx"
                     and b2
-                    and len(b2) == 2 * b2[0] + 5
+                    and len(b2) == frame_length(b2[0]) - 1
                     and b3 == b"O\x00"
                     and d3 == "rx"
                     and b4 == b"O"
                     and d4 == "tx"
                     and d5 == "rx"
                     and b5
-                    and len(b5) == 2 * b5[0] + 5
+                    and len(b5) == frame_length(b5[0]) - 1
                     and b6 == b"O"
                     and d6 == "tx"
                     and (t_s is None or t2 is None or t2 - t_s <= self.frame_timeout_s)
@@ -828,7 +828,7 @@ class Sniffer:
                 if tx and self._stale(tx_t, t_s):
                     tx.clear()
                 pos = 0
-                if not tx and n >= 6 and data[0] not in _ACKS and n == 2 * data[1] + 6:
+                if not tx and n >= 6 and data[0] not in _ACKS and n == frame_length(data[1]):
                     # the fast path: just a whole request frame
                     frame, request = self._request_frame(data)
                     acks_due = 2 if request is not None and request.expects_response else 0
@@ -839,7 +839,7 @@ class Sniffer:
                     if tx:
                         # The rest of the frame in one slice: a frame's bytes are never acks.
                         have = len(tx)
-                        total = 2 * (tx[1] if have >= 2 else data[pos]) + 6
+                        total = frame_length(tx[1] if have >= 2 else data[pos])
                         tx += data[pos : pos + total - have]
                         pos += total - have
                         if len(tx) == total:
@@ -865,7 +865,7 @@ class Sniffer:
             while pos < n:
                 if expect is frame_next:
                     have = len(rx)
-                    total = 2 * (rx[1] if have >= 2 else data[pos]) + 6
+                    total = frame_length(rx[1] if have >= 2 else data[pos])
                     rx += data[pos : pos + total - have]
                     pos += total - have
                     if len(rx) == total:

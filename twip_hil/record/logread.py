@@ -8,7 +8,6 @@ from the log start, the earliest message's log_time.
 
 from __future__ import annotations
 
-import binascii
 import bisect
 import contextlib
 import gc
@@ -16,15 +15,14 @@ import io
 import itertools
 import json
 import os
-import re
 import stat
 import struct
 import sys
 import zlib
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from itertools import repeat
-from operator import add, itemgetter, sub, truediv
+from operator import itemgetter, sub, truediv
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -47,7 +45,7 @@ from mcap.stream_reader import get_chunk_data_stream
 
 from twip_hil.record.recorder import CHANNELS_METADATA, RUN_METADATA
 from twip_hil.record.schemas import schema_data
-from twip_hil.record.taps import decode_chunks
+from twip_hil.record.taps import decode_chunks, decode_topic_chunks
 
 MAGIC = b"\x89MCAP0\r\n"
 PROGRESS_MIN_BYTES = 8 * 1024 * 1024
@@ -462,7 +460,7 @@ class Log:
         rows = []  # (index on the line, n-th message in the file, direction, t ns, bytes)
         for direction in ("tx", "rx"):
             messages = self.raw.get(f"/serial/{role}/{direction}", [])
-            batched = _batched_chunks(messages, direction)
+            batched = decode_topic_chunks(messages, direction)
             if batched is not None:
                 rows += batched
                 continue
@@ -525,59 +523,6 @@ class Log:
         return loss_notice(
             self.path.name, self.report, self.orphans, messages, self.start_ns, self.end_ns
         )
-
-
-# A /serial message laid out as taps.encode_chunks writes it. The lists' numbers are read as
-# JSON, and the base64 strictly, as json.loads and decode_chunks would read them.
-_BATCHED = re.compile(
-    rb'\{"data":"([A-Za-z0-9+/=]*)","chunk_bytes":\[([0-9,]*)\],"chunk_offset_ns":\[([0-9,-]*)\],'
-    rb'"chunk_seq":\[([0-9,]*)\]\}'
-)
-
-
-def _batched_chunks(
-    messages: list[tuple[int, int, bytes]], direction: str
-) -> list[tuple[int, int, str, int, bytes]] | None:
-    """(index on the line, n-th message, direction, t ns, bytes) of every chunk of a /serial
-    topic's messages, or None unless each is as ``encode_chunks`` writes it and adds up.
-
-    What ``json.loads`` and ``decode_chunks`` make of them, a topic at a time: a run logs
-    ~10^5 of them, and a column at a time the work is in C, not in a loop a message.
-    """
-    matches = list(map(_BATCHED.fullmatch, map(itemgetter(2), messages)))
-    if None in matches:
-        return None
-    if not matches:
-        return []
-    b64s, sizes_s, offsets_s, seqs_s = zip(*map(re.Match.groups, matches), strict=True)
-    counts = [s.count(b",") + 1 for s in sizes_s]
-    if counts != [s.count(b",") + 1 for s in offsets_s] or counts != [
-        s.count(b",") + 1 for s in seqs_s
-    ]:
-        return None
-    try:
-        datas = [binascii.a2b_base64(b, strict_mode=True) for b in b64s]
-        sizes, offsets, seqs = (
-            json.loads(b"[%b]" % b",".join(c)) for c in (sizes_s, offsets_s, seqs_s)
-        )
-    except ValueError:  # binascii.Error is one; an empty list or a number JSON refuses
-        return None
-    if not len(sizes) == len(offsets) == len(seqs) == sum(counts):
-        return None
-    ends = list(itertools.accumulate(sizes))
-    message_ends = [ends[k - 1] for k in itertools.accumulate(counts)]
-    if message_ends != list(itertools.accumulate(map(len, datas))):
-        return None  # a message whose chunk sizes do not add up to its data
-    data = b"".join(datas)
-    chunks = map(data.__getitem__, map(slice, [0, *ends[:-1]], ends))
-    t_ns = map(add, _each_chunk(map(itemgetter(0), messages), counts), offsets)
-    n = _each_chunk(map(itemgetter(1), messages), counts)
-    return list(zip(seqs, n, repeat(direction), t_ns, chunks, strict=False))  # repeat: endless
-
-
-def _each_chunk(values: Iterable[int], counts: list[int]) -> Iterator[int]:
-    """Each message's value once for each of its chunks."""
-    return itertools.chain.from_iterable(map(repeat, values, counts))
 
 
 def _spread(places: list[int]) -> list[float]:

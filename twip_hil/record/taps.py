@@ -11,8 +11,13 @@ one per chunk, every byte and its time kept.
 from __future__ import annotations
 
 import base64
+import binascii
 import itertools
-from collections.abc import Callable, Iterator
+import json
+import re
+from collections.abc import Callable, Iterable, Iterator
+from itertools import repeat
+from operator import add, itemgetter
 from typing import Any
 
 from twip_hil.clock import Clock
@@ -149,3 +154,56 @@ def decode_chunks(message: dict[str, Any], log_time_ns: int) -> list[tuple[int, 
         (log_time_ns + offset, seq, data[end - size : end])
         for size, offset, seq, end in zip(sizes, offsets, seqs, ends, strict=True)
     ]
+
+
+# A /serial message laid out as encode_chunks writes it. The lists' numbers are read as
+# JSON, and the base64 strictly, as json.loads and decode_chunks would read them.
+_BATCHED = re.compile(
+    rb'\{"data":"([A-Za-z0-9+/=]*)","chunk_bytes":\[([0-9,]*)\],"chunk_offset_ns":\[([0-9,-]*)\],'
+    rb'"chunk_seq":\[([0-9,]*)\]\}'
+)
+
+
+def decode_topic_chunks(
+    messages: list[tuple[int, int, bytes]], direction: str
+) -> list[tuple[int, int, str, int, bytes]] | None:
+    """(index on the line, n-th message, direction, t ns, bytes) of every chunk of a /serial
+    topic's messages, or None unless each is as ``encode_chunks`` writes it and adds up.
+
+    What ``json.loads`` and ``decode_chunks`` make of them, a topic at a time: a run logs
+    ~10^5 of them, and a column at a time the work is in C, not in a loop a message.
+    """
+    matches = list(map(_BATCHED.fullmatch, map(itemgetter(2), messages)))
+    if None in matches:
+        return None
+    if not matches:
+        return []
+    b64s, sizes_s, offsets_s, seqs_s = zip(*map(re.Match.groups, matches), strict=True)
+    counts = [s.count(b",") + 1 for s in sizes_s]
+    if counts != [s.count(b",") + 1 for s in offsets_s] or counts != [
+        s.count(b",") + 1 for s in seqs_s
+    ]:
+        return None
+    try:
+        datas = [binascii.a2b_base64(b, strict_mode=True) for b in b64s]
+        sizes, offsets, seqs = (
+            json.loads(b"[%b]" % b",".join(c)) for c in (sizes_s, offsets_s, seqs_s)
+        )
+    except ValueError:  # binascii.Error is one; an empty list or a number JSON refuses
+        return None
+    if not len(sizes) == len(offsets) == len(seqs) == sum(counts):
+        return None
+    ends = list(itertools.accumulate(sizes))
+    message_ends = [ends[k - 1] for k in itertools.accumulate(counts)]
+    if message_ends != list(itertools.accumulate(map(len, datas))):
+        return None  # a message whose chunk sizes do not add up to its data
+    data = b"".join(datas)
+    chunks = map(data.__getitem__, map(slice, [0, *ends[:-1]], ends))
+    t_ns = map(add, _each_chunk(map(itemgetter(0), messages), counts), offsets)
+    n = _each_chunk(map(itemgetter(1), messages), counts)
+    return list(zip(seqs, n, repeat(direction), t_ns, chunks, strict=False))  # repeat: endless
+
+
+def _each_chunk(values: Iterable[int], counts: list[int]) -> Iterator[int]:
+    """Each message's value once for each of its chunks."""
+    return itertools.chain.from_iterable(map(repeat, values, counts))
