@@ -76,16 +76,21 @@ def collector_paused() -> Iterator[None]:
             gc.enable()
 
 
-_JSON = json.JSONDecoder()
+_SCAN = json.JSONDecoder().scan_once  # one JSON value from an index: (value, end)
 
 
 def message_json(data: bytes) -> Any:
-    """``json.loads`` of a message's data, its UTF-8 read straight: json.loads's detection
-    of the encoding (a third of its time on a short message) only for data that refuses."""
+    """``json.loads`` of a message's data, its UTF-8 read straight and scanned as one value:
+    json.loads's detection of the encoding and its whitespace matches (half its time on a
+    short message) only for data that does not fill the message with one value at once."""
     try:
-        return _JSON.decode(data.decode())
-    except ValueError:  # UnicodeDecodeError too: a BOM, UTF-16, or no JSON at all
-        return json.loads(data)
+        text = data.decode()
+        value, end = _SCAN(text, 0)
+        if end == len(text):
+            return value
+    except (ValueError, StopIteration):  # UnicodeDecodeError too: a BOM, UTF-16, no JSON
+        pass
+    return json.loads(data)
 
 
 class LogError(Exception):
@@ -644,7 +649,6 @@ def _read(path: Path, fh: BinaryIO, topics: frozenset[str] | None) -> Log:
     raw: dict[str, list[tuple[int, int, bytes]]] = {}
     sinks: dict[int, tuple[list[int], list[tuple[int, int, bytes]] | None]] = {}  # by channel
     orphans = ordinal = 0
-    start_ns, end_ns = None, None
     progress, done = _progress_bar(report.size_bytes)
     try:
         for record in scan(fh, report, progress, message_rows=True):
@@ -654,8 +658,9 @@ def _read(path: Path, fh: BinaryIO, topics: frozenset[str] | None) -> Log:
                     if type(record) is MessageRows
                     else [(record.channel_id, record.log_time, record.data)]
                 )
-                for channel_id, t, data in rows:
-                    ordinal += 1
+                first = ordinal + 1
+                ordinal += len(rows)
+                for n, (channel_id, t, data) in enumerate(rows, first):
                     sink = sinks.get(channel_id)
                     if sink is None:
                         channel = channels.get(channel_id)
@@ -671,11 +676,7 @@ def _read(path: Path, fh: BinaryIO, topics: frozenset[str] | None) -> Log:
                         )
                     sink[0].append(t)
                     if sink[1] is not None:
-                        sink[1].append((t, ordinal, data))
-                    if start_ns is None or t < start_ns:
-                        start_ns = t
-                    if end_ns is None or t > end_ns:
-                        end_ns = t
+                        sink[1].append((t, n, data))
             elif isinstance(record, Channel):
                 channels[record.id] = (record.topic, schemas.get(record.schema_id, ""))
                 sinks.pop(record.id, None)
@@ -685,6 +686,9 @@ def _read(path: Path, fh: BinaryIO, topics: frozenset[str] | None) -> Log:
                 metadata.setdefault(record.name, dict(record.metadata))
     finally:
         done()
+    times = {topic: sorted(ts) for topic, ts in times.items() if ts}
+    start_ns = min((ts[0] for ts in times.values()), default=None)
+    end_ns = max((ts[-1] for ts in times.values()), default=None)
     if start_ns is None or end_ns is None:
         what = "an unfinished log with no complete chunk" if not report.finished else "no messages"
         raise LogError(f"{path.name}: {what}: nothing to replay")
@@ -695,7 +699,7 @@ def _read(path: Path, fh: BinaryIO, topics: frozenset[str] | None) -> Log:
         report=report,
         metadata=metadata,
         schema_names={topic: schema for topic, schema in channels.values()},
-        times={topic: sorted(ts) for topic, ts in times.items()},
+        times=times,
         raw=raw,
         start_ns=min(start_ns, report.start_ns or start_ns),
         end_ns=end_ns,
