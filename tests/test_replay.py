@@ -236,6 +236,29 @@ def test_verify_catches_an_altered_decoded_topic(
     assert len(err) == 1 and f"verify failed: {topic} at t = " in err[0] and expected in err[0]
 
 
+def test_verify_reports_the_same_first_mismatch_on_one_core_or_several(
+    run_logs, tmp_path, monkeypatch
+):
+    """The IMU, drive and controller checks run in forked processes: the report, and the
+    first mismatch in the order IMU, drives, controller, do not depend on it."""
+    from twip_hil.record import forked
+    from twip_hil.record.verify import verify
+
+    torque = tmp_path / "torque.mcap"
+    rewrite(run_logs[0], torque, "/control", 20, lambda m: m.update(tau_asked_Nm=0.5))
+    both = tmp_path / "both.mcap"
+    rewrite(torque, both, "/drive/left/command", 30, lambda m: m.update(current_mA=12345))
+    results = {}
+    for cores in (1, 3):
+        monkeypatch.setattr(forked, "usable_cores", lambda cores=cores: cores)
+        results[cores] = [verify(read_log(p)) for p in (run_logs[0], torque, both)]
+    assert results[1] == results[3]
+    whole, one, two = results[3]
+    assert whole.mismatch is None and len(whole.checks) == 4
+    assert one.mismatch.topic == "/control"
+    assert two.mismatch.topic == "/drive/left/command" and two.mismatch.logged == 12345
+
+
 class ScriptedPort:
     """The host end of an EPOS line whose answers the test hands out."""
 

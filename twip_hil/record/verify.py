@@ -16,6 +16,7 @@ weights, and its torque compared bit for bit with the logged ``tau_asked_Nm``.
 
 from __future__ import annotations
 
+import bisect
 import contextlib
 import itertools
 import json
@@ -29,6 +30,7 @@ from typing import Any
 from protocols import epos, gx1
 from twip_hil.control.controller import HInfWeights, make_controller
 from twip_hil.control.model import TwipParams
+from twip_hil.record import forked
 from twip_hil.record.logread import Log, LogError, collector_paused
 from twip_hil.record.messages import event_category
 
@@ -287,20 +289,22 @@ def _device_clock(
     return stamped
 
 
-def _drive_traffic(log: Log, role: str, traffic: dict[str, _DriveTraffic]) -> None:
-    """Add the acknowledged setpoints and read-backs on the line ``role`` to ``traffic``:
-    what ``epos.Sniffer`` decodes with the host's clock or the drive's.
+def line_traffic(log: Log, role: str) -> dict[str, _DriveTraffic]:
+    """The acknowledged setpoints and read-backs on the line ``role``, by drive side: what
+    ``epos.Sniffer`` decodes with the host's clock or the drive's.
 
     The clocks matter only where a partial frame grows too old on one of them: the drive's
     clock never runs ahead of the host's, so when the host's clock runs forward and its decode
     dropped no partial frame, the drive's would decode the same frames and is not run.
     """
+    traffic: dict[str, _DriveTraffic] = {}
     chunks = log.serial(role)
     stale_drops = _sniff(log, role, chunks, traffic)
     times = [c[2] for c in chunks]
     monotonic = all(map(operator.le, times, itertools.islice(times, 1, None)))
     if stale_drops or not monotonic:
         _sniff(log, role, _device_clock(chunks), traffic)
+    return traffic
 
 
 def _sniff(
@@ -354,14 +358,15 @@ class _Cursor:
 
     def __init__(self, values: set[tuple[int, int]]) -> None:
         self.values = sorted(values)
+        self.places = [n for n, _ in self.values]
         self.i = 0
 
     def take(self, before: int) -> int | None:
-        value = None
-        while self.i < len(self.values) and self.values[self.i][0] < before:
-            value = self.values[self.i][1]
-            self.i += 1
-        return value
+        end = bisect.bisect_left(self.places, before, self.i)
+        if end == self.i:
+            return None
+        self.i = end
+        return self.values[end - 1][1]
 
 
 class _LineErrors:
@@ -393,71 +398,125 @@ class _LineErrors:
         return any(n < before and t_s - t <= self.window_s for n, t in self.at)
 
 
-def verify_drives(log: Log) -> tuple[list[str], Mismatch | None]:
-    """Each setpoint and read-back against the EPOS traffic on its line.
+def drive_roles(log: Log) -> list[str]:
+    """The drive lines whose raw traffic the log holds."""
+    return sorted(
+        {t.split("/")[2] for t in log.raw if t.startswith("/serial/")} & {"left", "right", "drives"}
+    )
+
+
+SideCheck = tuple[str | None, Mismatch | None]  # a drive side's line of the report, or why not
+
+
+def line_checks(log: Log, role: str) -> dict[str, SideCheck]:
+    """``check_side`` of each drive side decoded on the line ``role`` (``line_traffic``)."""
+    return {side: check_side(log, side, found) for side, found in line_traffic(log, role).items()}
+
+
+def check_side(log: Log, side: str, decoded: _DriveTraffic) -> SideCheck:
+    """The side's /drive/<side>/command and /state against the values ``decoded`` on its line.
 
     Shortly after a transaction the loop reported as failed (a serial_error event), the
     passive decode may find no frame it can pair (``_LineErrors``): such a message, with
     nothing decoded, is counted as unverifiable instead of failing; a decoded value that
     differs always fails.
     """
-    roles = sorted(
-        {t.split("/")[2] for t in log.raw if t.startswith("/serial/")} & {"left", "right", "drives"}
-    )
+    errors = _LineErrors(log, decoded.line)
+    checked = unverifiable = 0
+    for topic, fields in (
+        (
+            f"/drive/{side}/command",
+            {"current_mA": decoded.command, "controlword": decoded.controlword},
+        ),
+        (
+            f"/drive/{side}/state",
+            {
+                "velocity_rpm": decoded.velocity,
+                "statusword": decoded.statusword,
+                "current_mA": decoded.current,
+            },
+        ),
+    ):
+        cursors = {name: _Cursor(values) for name, values in fields.items()}
+        for n, t, m in log.ordered(topic):
+            for name, cursor in cursors.items():
+                value, logged = cursor.take(n), m.get(name)
+                if logged is None:
+                    continue  # not read this cycle
+                if value is None and errors.recent(n, t):
+                    unverifiable += 1
+                elif value != logged:
+                    what = f"{name} vs {decoded.line or 'the line'}"
+                    return None, Mismatch(topic, t, what, logged, value, "decoded")
+                else:
+                    checked += 1
+    if not (checked or unverifiable):
+        return None, None
+    note = f"; {unverifiable} beside reported line errors undecodable" if unverifiable else ""
+    return (
+        f"/drive/{side}: {checked} setpoints, velocities and statuswords equal to the "
+        f"EPOS frames decoded from {decoded.line or 'no line'}{note}"
+    ), None
+
+
+def verify_drives(
+    log: Log, per_line: list[dict[str, SideCheck]] | None = None
+) -> tuple[list[str], Mismatch | None]:
+    """Each setpoint and read-back against the EPOS traffic on its line: ``line_checks`` of
+    each of ``drive_roles``, run here unless given. A side found on two lines (a gateway
+    beside a line of its own) is checked against both lines' values together."""
+    roles = drive_roles(log)
+    if per_line is None:
+        per_line = [line_checks(log, role) for role in roles]
     if not roles:
         return [], None
-    traffic: dict[str, _DriveTraffic] = {}
-    for role in roles:
-        _drive_traffic(log, role, traffic)
     lines = []
     for side in ("left", "right"):
-        decoded = traffic.get(side, _DriveTraffic())
-        errors = _LineErrors(log, decoded.line)
-        checked = unverifiable = 0
-        for topic, fields in (
-            (
-                f"/drive/{side}/command",
-                {"current_mA": decoded.command, "controlword": decoded.controlword},
-            ),
-            (
-                f"/drive/{side}/state",
-                {
-                    "velocity_rpm": decoded.velocity,
-                    "statusword": decoded.statusword,
-                    "current_mA": decoded.current,
-                },
-            ),
-        ):
-            cursors = {name: _Cursor(values) for name, values in fields.items()}
-            for n, t, m in log.ordered(topic):
-                for name, cursor in cursors.items():
-                    value, logged = cursor.take(n), m.get(name)
-                    if logged is None:
-                        continue  # not read this cycle
-                    if value is None and errors.recent(n, t):
-                        unverifiable += 1
-                    elif value != logged:
-                        what = f"{name} vs {decoded.line or 'the line'}"
-                        return [], Mismatch(topic, t, what, logged, value, "decoded")
-                    else:
-                        checked += 1
-        if checked or unverifiable:
-            note = (
-                f"; {unverifiable} beside reported line errors undecodable" if unverifiable else ""
-            )
-            lines.append(
-                f"/drive/{side}: {checked} setpoints, velocities and statuswords equal to the "
-                f"EPOS frames decoded from {decoded.line or 'no line'}{note}"
-            )
+        found = [checks[side] for checks in per_line if side in checks]
+        if len(found) == 1:
+            line, mismatch = found[0]
+        else:
+            merged = _DriveTraffic()
+            for role in roles:
+                decoded = line_traffic(log, role).get(side)
+                if decoded is not None:
+                    merged.line = merged.line or decoded.line
+                    for name in ("command", "controlword", "velocity", "statusword", "current"):
+                        getattr(merged, name).update(getattr(decoded, name))
+            line, mismatch = check_side(log, side, merged)
+        if mismatch is not None:
+            return [], mismatch
+        if line is not None:
+            lines.append(line)
     return lines, None
 
 
 @collector_paused()
 def verify(log: Log) -> Verification:
-    """Every check --verify runs, stopping at the first mismatch."""
+    """Every check --verify runs; the first mismatch in the order IMU, drives, controller.
+
+    The IMU's check, each drive line's and the controller's run on as many cores as there
+    are (``forked``): they share only the log, and a 60 s run's log is ~10^5 frames.
+    """
+    roles = drive_roles(log)
+    raw = log.raw
+
+    def size(*topics: str) -> int:
+        return sum(len(raw.get(topic, ())) for topic in topics)
+
+    jobs: list[Callable[[], Any]] = [lambda: verify_imu(log), lambda: verify_controller(log)]
+    costs = [size("/serial/imu/rx", "/imu"), size("/control")]
+    for role in roles:
+        jobs.append(lambda role=role: line_checks(log, role))
+        costs.append(2 * size(f"/serial/{role}/rx", f"/serial/{role}/tx"))
+    imu, controller, *per_line = forked.run_jobs(jobs, costs)
     result = Verification()
-    for check in (verify_imu, verify_drives, verify_controller):
-        lines, mismatch = check(log)
+    for check in (
+        imu.get,
+        lambda: verify_drives(log, [checks.get() for checks in per_line]),
+        controller.get,
+    ):
+        lines, mismatch = check()
         result.checks.extend(lines)
         if mismatch is not None:
             result.mismatch = mismatch
