@@ -41,10 +41,9 @@ from pathlib import Path
 
 import serial
 
-from protocols import epos, gx1
+from protocols import BITS_PER_BYTE, epos, gx1
 from twip_hil.host.emulated import serve_promptly
 
-BITS_PER_BYTE = 10
 ACK = ord("O")
 OUTLIER_S = 0.005  # a fast device never takes this long for a turn
 NO_ANSWER_S = 1.0  # a line silent this long has stopped answering: the benchmark fails

@@ -41,10 +41,9 @@ from fakes.faults import DeviceFaults
 from fakes.ports import Line
 from fakes.reactor import Timer
 from fakes.world import Clock, World
-from protocols import gx1
+from protocols import BITS_PER_BYTE, gx1
 from protocols.gx1 import Command, EepromAddress, GainScales
 
-BITS_PER_BYTE = 10
 FIRMWARE_NUMBER = 3105  # shown as 3.1.05; unit-specific values, chosen for the emulator
 SERIAL_NUMBER = 1234
 MODEL_NUMBER = 1  # read at EEPROM 234; clients only check that it is positive

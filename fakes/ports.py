@@ -50,8 +50,8 @@ from collections.abc import Callable
 from fakes.faults import LineFaults
 from fakes.reactor import Reactor, Timer
 from fakes.world import Clock
+from protocols import BITS_PER_BYTE
 
-BITS_PER_BYTE = 10  # start bit, 8 data bits, stop bit
 _CHUNK_WIRE_S = 0.001  # bytes to the host are released in chunks of about this much wire time
 _SELECT_SLICE_S = 0.05  # a blocked read, or a served line, notices hang-ups at least this often
 _READ_SIZE = 4096
