@@ -29,6 +29,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+from protocols import BITS_PER_BYTE
 from twip_hil.clock import RealClock
 from twip_hil.host import config as configuration
 from twip_hil.host.loop import Runner
@@ -38,7 +39,6 @@ from twip_hil.record.recorder import Recorder
 from twip_hil.record.summary import summarize
 from twip_hil.record.verify import verify
 
-BITS_PER_BYTE = 10
 IMU_FRAME_RATE_HZ = 1 / 0.0065536  # one 0x31 frame per calculation cycle at the defaults
 SUSTAINED = (0.99, 0.01)  # achieved fraction of the target, overrun fraction
 
@@ -59,7 +59,8 @@ def emulator(realtime: bool = False) -> tuple[subprocess.Popen[str], dict[str, s
 def logging_cost() -> Iterator[list[float]]:
     """Thread CPU seconds spent in the recorder's writes and events (the taps only append)."""
     spent = [0.0]
-    originals = {name: getattr(Recorder, name) for name in ("write", "write_all", "event")}
+    names = ("write", "write_all", "hold", "write_held", "event")
+    originals = {name: getattr(Recorder, name) for name in names}
 
     def timed(method: Any) -> Any:
         def wrapper(*args: Any, **kwargs: Any) -> Any:

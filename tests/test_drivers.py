@@ -108,3 +108,40 @@ def test_a_slow_drive_while_this_process_runs_still_times_out(line):
     exchange = Exchange(RealClock(), [epos_line])
     with pytest.raises(DeviceError, match="timeout waiting for the ready-ack"):
         exchange.call(epos_line, epos.VELOCITY_ACTUAL.read(0), timeout_s=0.1)
+
+
+def test_idle_runs_once_in_the_silence_a_written_request_guarantees():
+    """At 115200 the request's 11 bytes after its opcode take 0.95 ms on the wire: the
+    exchange's idle() runs there, once, with the ready-ack already answered and the end-ack
+    still to come; a line of unknown baud promises no silence and idle() waits."""
+    host, device = socket.socketpair()
+    slow_first_answer(device, delay_s=0.0)
+    seen = []
+    try:
+        line = EposLine(SocketPort(host), "left", retries=0, baud=115200)
+        sent = []
+        real_write = line.port.write
+
+        def write(data: bytes) -> int:
+            sent.append(data)
+            return real_write(data)
+
+        line.port.write = write
+        pending = line.submit(epos.VELOCITY_ACTUAL.read(0))
+
+        def idle() -> None:
+            seen.append(([len(d) for d in sent], line.quiet_until - time.monotonic()))
+
+        Exchange(RealClock(), [line]).run(0.1, idle=idle)
+        assert epos.VELOCITY_ACTUAL.decode(pending.outcome.data) == 1234
+        ((written, ahead_s),) = seen
+        assert written == [1, len(epos.VELOCITY_ACTUAL.read(0).encode()) - 1]
+        assert drivers.IDLE_MIN_S <= ahead_s <= 12 * 10 / 115200
+
+        unknown = EposLine(SocketPort(host), "left", retries=0)
+        unknown.submit(epos.VELOCITY_ACTUAL.read(0))
+        Exchange(RealClock(), [unknown]).run(0.1, idle=lambda: seen.append("unknown"))
+        assert "unknown" not in seen
+    finally:
+        host.close()
+        device.close()

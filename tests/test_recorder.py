@@ -266,6 +266,73 @@ def test_the_tap_passes_everything_else_through(tmp_path):
     assert read_log(tmp_path / "x.mcap").counts == {"/serial/left/tx": 1}
 
 
+def _held_or_not(path: Path, hold: bool) -> list:
+    """A cycle as the loop logs it, with ``hold`` and ``write_held`` or with ``write_all``
+    at the same moments: chunks before and after the cycle's messages, then an event."""
+    clock = SimClock()
+    with Recorder(path, clock, {}) as rec:
+        port = rec.tap(FakePort([b"O", b"O\x00", b"late"]), "left")
+        port.write(b"\x10")
+        port.read()
+        cycle = [("/drive/left/state", MESSAGES["/drive/left/state"]), ("/loop", MESSAGES["/loop"])]
+        if hold:
+            rec.hold(cycle, 0.01)
+        else:
+            rec.write_all(cycle, 0.01)
+        clock.sleep_until(0.015)
+        port.write(b"\x01\x6c")  # the next cycle's, while the held batch waits
+        if hold:
+            rec.write_held()
+        port.read()
+        rec.hold([("/imu", MESSAGES["/imu"])], 0.02) if hold else rec.write_all(
+            [("/imu", MESSAGES["/imu"])], 0.02
+        )
+        rec.event("warning", "serial_error/left", "bad CRC", 0.02)  # writes the held first
+    with path.open("rb") as fh:  # in file order
+        messages = list(make_reader(fh).iter_messages(log_time_order=False))
+    start_ns = messages[0][2].log_time  # each recorder has its own wall-clock anchor
+    return [
+        (c.topic, m.log_time - start_ns, m.data if c.topic != "/events" else b"")
+        for _, c, m in messages
+    ]
+
+
+def test_held_messages_land_where_write_all_would_have_put_them(tmp_path):
+    held = _held_or_not(tmp_path / "held.mcap", True)
+    assert held == _held_or_not(tmp_path / "now.mcap", False)
+    assert [topic for topic, _, _ in held] == [
+        "/serial/left/tx",
+        "/serial/left/rx",
+        "/drive/left/state",
+        "/loop",
+        "/serial/left/tx",
+        "/serial/left/rx",
+        "/imu",
+        "/events",
+    ]
+
+
+def test_a_held_batch_is_written_by_the_close(tmp_path):
+    rec = Recorder(tmp_path / "x.mcap", SimClock(), {})
+    rec.hold([("/control", MESSAGES["/control"])], 0.0)
+    rec.close()
+    assert read_log(tmp_path / "x.mcap").counts == {"/control": 1}
+
+
+def test_an_unencodable_held_message_is_dropped_its_error_raised_the_log_finished(tmp_path):
+    rec = Recorder(tmp_path / "x.mcap", SimClock(), {})
+    rec.write("/control", MESSAGES["/control"], 0.0)
+    with pytest.raises(ValueError, match="foreign"):
+        rec.hold([("/foreign", {})], 0.0)  # refused at once, as write_all refuses it
+    rec.hold([("/loop", {**MESSAGES["/loop"], "cpu_us": object()})], 0.01)
+    with pytest.raises(TypeError, match="cannot log a object"):
+        rec.write_held()
+    rec.write_held()  # raised once; the log goes on
+    rec.write("/control", MESSAGES["/control"], 0.02)
+    assert rec.close() == tmp_path / "x.mcap"
+    assert read_log(tmp_path / "x.mcap").counts == {"/control": 2}
+
+
 def test_unflushed_data_reaches_the_file_within_a_second_of_log_time(tmp_path):
     clock = SimClock()
     rec = Recorder(tmp_path / "x.mcap", clock, {"rate_hz": "100"})

@@ -15,15 +15,17 @@ import select
 import time
 import warnings
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
 import serial
 
-from protocols import epos, gx1
+from protocols import BITS_PER_BYTE, epos, gx1
 from twip_hil.clock import Clock
 
 READ_CHUNK = 4096
+IDLE_MIN_S = 0.0005  # silence ahead on every line that an exchange's idle() may use
 STALL_GRACE_S = 0.02  # waking this much later than planned means this process was stalled
 
 
@@ -410,11 +412,16 @@ class EposLine:
         retries: int = 2,
         on_error: Any = None,
         pipelined: bool = False,
+        baud: int | None = None,
     ):
         self.port = port
         self.role = role
         self.retries = retries
         self.pipelined = pipelined
+        self._byte_s = BITS_PER_BYTE / baud if baud else 0.0
+        # (time.monotonic) no answer to the bytes last written can be in before then: they
+        # take their wire time, and so does the first byte back. 0: unknown baud.
+        self.quiet_until = 0.0
         self.on_error = on_error
         self.errors = 0
         self.lost: str | None = None
@@ -473,7 +480,11 @@ class EposLine:
         self._tx = epos.HostTransaction(
             pending.request, timeout_s=self._timeout_s, pipelined=self.pipelined
         )
-        _write(self.port, self._tx.start(now), self.role)
+        self._send(self._tx.start(now), now)
+
+    def _send(self, data: bytes, now: float) -> None:
+        _write(self.port, data, self.role)
+        self.quiet_until = now + (len(data) + 1) * self._byte_s
 
     def receive(self, now: float) -> None:
         """The port is readable: read what came and advance the transaction with it."""
@@ -492,7 +503,7 @@ class EposLine:
         out = tx.receive_data(data, now)
         try:
             if out:
-                _write(self.port, out, self.role)
+                self._send(out, now)
             if tx.done:
                 self._settle(tx.outcome, now)
         except LineLost as exc:
@@ -580,6 +591,7 @@ class Exchange:
         *,
         imu_reply_within_s: float | None = None,
         within_s: float | None = None,
+        idle: Callable[[], None] | None = None,
     ) -> None:
         """Run every queued transaction to its end, each handshake step bounded by
         ``step_timeout_s`` (real time), each transaction tried ``retries + 1`` times.
@@ -587,7 +599,9 @@ class Exchange:
         ``imu_reply_within_s`` also waits that long at most for the IMU's outstanding poll
         replies (on a simulated clock the answer must come before time moves on).
         ``within_s`` bounds the whole (default: every step of every try of the longest
-        queue); what is still unsettled then is given up.
+        queue); what is still unsettled then is given up. ``idle()`` is called once, the
+        first time every busy line has IDLE_MIN_S of silence ahead (``quiet_until``): work
+        done there costs the cycle nothing, where after the exchange it would lengthen it.
         """
         now = time.monotonic()
         imu_end = now + (imu_reply_within_s or 0.0)
@@ -615,6 +629,9 @@ class Exchange:
                         wake = deadline
             if not busy and not waiting_imu:
                 return
+            if idle is not None and busy and min(ln.quiet_until for ln in busy) - now >= IDLE_MIN_S:
+                idle()
+                idle = None
             fds = [*self._line_fds, imu.fileno()] if waiting_imu else self._line_fds
             readable = _wait_readable(fds, wake - time.monotonic())
             now = time.monotonic()

@@ -221,6 +221,9 @@ class Runner:
         # machine's stall is never taken for a dead drive. Real time: the short in-loop bound.
         d = self.config.drives
         step_timeout_s = d.timeout_s if clock.simulated else d.cycle_timeout_s
+        # A cycle's log is written while the next one waits on the wire (``Recorder.hold``):
+        # not in the time between the last answer and the next deadline, which is the rate's.
+        held_writer = None if clock.simulated else rec.write_held
 
         drive_topics = [
             (f"/drive/{d.role}/command", f"/drive/{d.role}/state") for d in (r.left, r.right)
@@ -257,8 +260,9 @@ class Runner:
             if poll_mode:
                 r.imu.poll(start, give_up_s=0.5 * period)  # one cycle unanswered: lost
             i0 = time.perf_counter()
-            r.exchange.run(step_timeout_s, imu_reply_within_s=imu_reply_s)
+            r.exchange.run(step_timeout_s, imu_reply_within_s=imu_reply_s, idle=held_writer)
             io_us = (time.perf_counter() - i0) * 1e6
+            rec.write_held()  # if the lines gave it no silence to be written in
 
             messages: list[tuple[str, dict[str, Any]]] = []  # this cycle's, written at once
             if not self.dry_run:  # sent, whatever came of it: the drive may hold it now
@@ -312,7 +316,7 @@ class Runner:
                 gc_in_cycle=collector.in_cycle - gc_before,
             )
             messages.append(("/loop", timing))
-            rec.write_all(messages, start)
+            rec.hold(messages, start)  # written in the next exchange's silence
             self.cycles += 1
             previous_start = start
             if self.status is not None:
@@ -345,7 +349,7 @@ class Runner:
         r, rec = self.robot, self.recorder
         samples = r.exchange.take_imu_samples() + r.imu.pump(now)
         if samples:
-            rec.write_all([("/imu", _imu_message(sample)) for sample in samples], now)
+            rec.hold([("/imu", _imu_message(sample)) for sample in samples], now)
         if r.imu.bad_checksums > self._imu_errors:
             n, self._imu_errors = r.imu.bad_checksums - self._imu_errors, r.imu.bad_checksums
             rec.event("warning", "serial_error/imu", f"{n} frame(s) with a bad checksum", now)

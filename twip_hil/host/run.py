@@ -83,6 +83,7 @@ def open_host_robot(
             retries=d.retries,
             on_error=serial_error,
             pipelined=d.pipeline,
+            baud=d.baud,
         )
         lines = [gateway]
         left = EposDrive(gateway, "left", node_id=d.left_node, timeout_s=d.timeout_s)
@@ -96,6 +97,7 @@ def open_host_robot(
                 retries=d.retries,
                 on_error=serial_error,
                 pipelined=d.pipeline,
+                baud=d.baud,
             )
             for role in ("left", "right")
         ]

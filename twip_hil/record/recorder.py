@@ -33,7 +33,7 @@ from twip_hil.clock import Clock
 from twip_hil.record.mcapwrite import ChunkedWriter
 from twip_hil.record.messages import encode_message, event_message
 from twip_hil.record.schemas import schema_data, schema_for_topic
-from twip_hil.record.taps import TappedPort, encode_chunks
+from twip_hil.record.taps import Chunk, TappedPort, encode_chunks
 
 CHUNK_SIZE_BYTES = 64 * 1024
 MESSAGE_RECORD_BYTES = 31  # a Message record beside its data: opcode, length, ids and times
@@ -186,6 +186,9 @@ class Recorder:
         self._chunk_bytes = 0  # message records in the open chunk, as the writer counts them
         self._dirty = False
         self._taps: list[TappedPort] = []  # each keeps its chunks until the next write
+        # Held batches (``hold``): the taps' chunks taken, the messages, their time.
+        self._held: list[tuple[list[tuple[str, list[Chunk]]], list[tuple[str, Any]], float]] = []
+        self._unencodable: Exception | None = None  # from a held message: for the next write
         self._last_flush_wall_s = time.monotonic()
         self._last_flush_log_s = self.anchor_clock_s
         self.dropped_after_close = 0
@@ -209,6 +212,44 @@ class Recorder:
         """Log each (topic, message) at ``t_s``, in order: one take of the lock for a cycle's
         messages."""
         self._write_encoded([(topic, encode_message(m)) for topic, m in messages], t_s)
+
+    def hold(self, messages: list[tuple[str, dict[str, Any]]], t_s: float | None = None) -> None:
+        """``write_all`` in two steps, for a loop whose cycle has no time to spare: the taps'
+        chunks so far are taken now, and they and ``messages`` (not to be changed from now)
+        are encoded and written by ``write_held``, called where the wire guarantees silence,
+        or first by any write, flush or close. The file is as ``write_all`` now would make
+        it. A message that cannot be encoded is dropped with its batch, and the error
+        raised by that ``write_held`` or the next ``hold`` (never by the shutdown's writes,
+        which must not fail for it)."""
+        t = self._clock.now() if t_s is None else t_s
+        for topic, _ in messages:
+            if topic not in self._channels:
+                schema_for_topic(topic)  # a foreign topic is refused now, as by write_all
+        with self._lock:
+            self._owner = threading.get_ident()
+            try:
+                self._raise_unencodable()
+                if self._closed or self._damaged:
+                    self.dropped_after_close += len(messages)
+                    return
+                taken = [b for tapped in self._taps if tapped.pending for b in tapped.take()]
+                self._held.append((taken, messages, t))
+            finally:
+                self._owner = None
+        if self._close_pending or self._pending_signal is not None:
+            self._after_interrupted_write()
+
+    def write_held(self) -> None:
+        """Write what ``hold`` kept (nothing if it is written already); the chunks the taps
+        took since wait for the next write."""
+        if self._held:
+            self._write_encoded([], None, taps=False)
+        self._raise_unencodable()
+
+    def _raise_unencodable(self) -> None:
+        error, self._unencodable = self._unencodable, None
+        if error is not None:
+            raise error
 
     def event(self, level: str, category: str, message: str, t_s: float | None = None) -> None:
         """Log a foxglove.Log on /events (``messages.event_message``: the category, e.g.
@@ -237,6 +278,7 @@ class Recorder:
         return tapped
 
     def _write_taps_locked(self) -> None:
+        self._write_held_locked()
         for tapped in self._taps:
             if not tapped.pending:
                 continue
@@ -244,7 +286,26 @@ class Recorder:
                 ns, data = encode_chunks(chunks, self.log_time_ns)
                 self._add_ns_locked(topic, data, ns)
 
-    def _write_encoded(self, encoded: list[tuple[str, bytes]], t_s: float | None) -> None:
+    def _write_held_locked(self) -> None:
+        """Each held batch, in the order held: its chunks, then its messages."""
+        held, self._held = self._held, []
+        for taken, messages, t in held:
+            try:
+                encoded = [(topic, encode_message(m)) for topic, m in messages]
+            except (TypeError, ValueError) as error:  # a bug's message: not half a batch
+                self.dropped_after_close += len(taken) + len(messages)
+                self._unencodable = error
+                continue
+            for topic, chunks in taken:
+                ns, data = encode_chunks(chunks, self.log_time_ns)
+                self._add_ns_locked(topic, data, ns)
+            ns = self.log_time_ns(t)
+            for topic, data in encoded:
+                self._add_ns_locked(topic, data, ns)
+
+    def _write_encoded(
+        self, encoded: list[tuple[str, bytes]], t_s: float | None, *, taps: bool = True
+    ) -> None:
         t = self._clock.now() if t_s is None else t_s
         with self._lock:
             self._owner = threading.get_ident()
@@ -260,7 +321,10 @@ class Recorder:
                     if topic not in self._channels:
                         schema_for_topic(topic)  # a foreign topic is refused before any write
                 try:
-                    self._write_taps_locked()
+                    if taps:
+                        self._write_taps_locked()
+                    else:
+                        self._write_held_locked()
                     ns = self.log_time_ns(t)
                     for topic, data in encoded:
                         self._add_ns_locked(topic, data, ns)
@@ -369,7 +433,7 @@ class Recorder:
                     return
                 self._owner = threading.get_ident()
                 try:
-                    if self._dirty or any(tapped.pending for tapped in self._taps):
+                    if self._dirty or self._held or any(t.pending for t in self._taps):
                         self._flush_locked(self._clock.now())
                     else:
                         self._last_flush_wall_s = time.monotonic()
@@ -438,6 +502,8 @@ class Recorder:
         """Stop writing for good after ``error``: what the writer still held is lost."""
         self._damaged = True
         self._unflushed += sum(1 for tapped in self._taps for _ in tapped.take())
+        held, self._held = self._held, []
+        self._unflushed += sum(len(taken) + len(messages) for taken, messages, _ in held)
         self._failure = (
             f"the log could not be written ({error.strerror or error}): "
             f"{self.active_path.name} keeps at least the run up to "
