@@ -57,15 +57,16 @@ def _record(record: McapRecord) -> bytes:
 
 class ChunkedWriter:
     """Writes an MCAP file to ``stream`` as ``mcap.writer.Writer`` does with zstd chunks of
-    about ``chunk_size`` bytes and every index; the same methods, the same bytes.
+    about ``chunk_size`` bytes and every index; the same methods, the same bytes (at the
+    library's zstd level, 3; any level reads the same).
 
     Not thread-safe: the recorder calls it under its lock.
     """
 
-    def __init__(self, stream: BinaryIO, *, chunk_size: int) -> None:
+    def __init__(self, stream: BinaryIO, *, chunk_size: int, zstd_level: int = 3) -> None:
         self._stream = stream
         self._chunk_size = chunk_size
-        self._compress = zstandard.ZstdCompressor().compress
+        self._compress = zstandard.ZstdCompressor(level=zstd_level).compress
         self._parts: list[bytes] = []  # the open chunk's records
         self._size = 0  # their bytes
         self._index: dict[int, list[tuple[int, int]]] = {}  # channel -> (log_time, offset)

@@ -35,9 +35,12 @@ from twip_hil.record.messages import encode_message, event_message
 from twip_hil.record.schemas import schema_data, schema_for_topic
 from twip_hil.record.taps import Chunk, TappedPort, encode_chunks
 
-CHUNK_SIZE_BYTES = 64 * 1024
+CHUNK_SIZE_BYTES = 16 * 1024
 MESSAGE_RECORD_BYTES = 31  # a Message record beside its data: opcode, length, ids and times
 FLUSH_INTERVAL_S = 1.0
+# A chunk closes inside a control cycle's exchange: at 16 KiB and zstd level 1 it takes 0.4 ms
+# there (64 KiB at level 3: 1.3 ms), for a log a fifth larger (3.4 to 1, not 4.0, on a run's).
+ZSTD_LEVEL = 1
 RUN_METADATA = "twip-hil.run"
 CHANNELS_METADATA = "twip-hil.channels"  # channel id -> [topic, schema name, schema id]
 ACTIVE_SUFFIX = ".active"
@@ -150,7 +153,7 @@ class Recorder:
         try:
             # The recorder closes every chunk itself (``_flush_locked``), so it always knows
             # which messages the OS has: the writer's own size limit is never reached.
-            self._writer = ChunkedWriter(self._file, chunk_size=sys.maxsize)
+            self._writer = ChunkedWriter(self._file, chunk_size=sys.maxsize, zstd_level=ZSTD_LEVEL)
             self._writer.start(profile="", library=f"twip-hil/{__version__}")
             self.anchor_wall_ns = time.time_ns()
             self.anchor_clock_s = clock.now()
