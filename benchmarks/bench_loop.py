@@ -194,6 +194,8 @@ def trial(
         "user_cpu_us": 1e6 * loop_s[1] / cycles,
         "system_cpu_us": 1e6 * loop_s[2] / cycles,
         "loop_cpu_us": statistics.median(m["cpu_us"] for m in loop) if loop else float("nan"),
+        "io_p50_us": statistics.median(m["io_us"] for m in loop) if loop else float("nan"),
+        "wire_us": 1e6 * per_cycle * BITS_PER_BYTE / config.drives.baud,
         "logging_us": 1e6 * logging_s[0] / cycles,
         "messages": sum(recorded.counts.values()) / cycles,
         "gc_in_cycles": sum(m["gc_in_cycle"] for m in loop),
@@ -274,7 +276,7 @@ def sweep(rates: list[float], seconds: float, workdir: Path, pipeline: bool) -> 
     print(f"-- EPOS transactions with {handshake}")
     print(
         f"{'rate Hz':>8} {'achieved':>9} {'overruns':>9} {'p99 us':>8} {'B/cycle':>8} "
-        f"{'drive wire Hz':>14} {'CPU us/cycle':>13}"
+        f"{'drive wire Hz':>14} {'CPU us/cycle':>13} {'I/O p50 us':>11} {'of it wire':>11}"
     )
     sustained = None
     for rate in rates:
@@ -288,7 +290,8 @@ def sweep(rates: list[float], seconds: float, workdir: Path, pipeline: bool) -> 
         print(
             f"{rate:8.0f} {r['achieved_hz']:9.1f} {100 * r['overrun_fraction']:8.1f}% "
             f"{r['period_p99_us']:8.0f} {r['bytes_per_cycle']:8.1f} "
-            f"{r['drive_wire_limit_hz']:14.1f} {r['process_cpu_us']:13.0f}"
+            f"{r['drive_wire_limit_hz']:14.1f} {r['process_cpu_us']:13.0f} "
+            f"{r['io_p50_us']:11.0f} {r['wire_us']:11.0f}"
             + (f"  fault: {r['fault']}" if r["fault"] else "")
         )
         wire = r["drive_wire_limit_hz"]
