@@ -100,3 +100,15 @@ def test_outlier_overruns_are_put_down_to_what_set_each_episode_off(tmp_path):
     assert "1 began with serial I/O of up to 15.0 ms" in warning
     assert "1 with a cycle that woke up to 3.0 ms late" in warning
     assert "serial I/O takes" not in warning  # the rate is not to blame
+
+
+def test_a_run_of_a_few_cycles_names_no_cause(tmp_path):
+    """A line failure ended the run in its second cycle, the first slow with retries."""
+    path = tmp_path / "short.mcap"
+    clock = SimClock()
+    with Recorder(path, clock, {"rate_hz": "100", "clock": "real"}) as rec:
+        for k, io_us in enumerate((18590.0, 5200.0)):
+            clock.sleep_until(k * 0.01)
+            rec.write("/loop", _loop(k, io_us=io_us, overrun=k == 0), k * 0.01)
+    warning = summarize(path)["rate_warning"]
+    assert warning == "1 of 2 cycles overran (50.0 %): too few cycles (2) to tell why"

@@ -61,6 +61,7 @@ OVERRUN_LIMIT = 0.01  # above this fraction of overrunning cycles, too
 LATE_WAKE_US = 1000.0  # a cycle that starts this late after an on-time one: a machine stall
 USUAL_SHARE = 0.8  # a median I/O or CPU time this share of the period: the rate is too high
 LONG_IO = 1.5  # a cycle's serial I/O this many times the median: a stall set off its overrun
+CAUSE_MIN_CYCLES = 20  # fewer cycles have no usual one to judge a cause by
 
 
 # -- summary ---------------------------------------------------------------------------------
@@ -208,7 +209,9 @@ def rate_warning(
     """One line when the run fell short of its rate or overran too often, with the likeliest
     cause in the /loop timing.
 
-    A cycle's usual (median) serial I/O or CPU time that fills most of the period is a rate
+    Below CAUSE_MIN_CYCLES cycles no cause is named: a run that a fault ended in its first
+    cycles, which were its retries, has no usual cycle. A cycle's usual (median) serial I/O
+    or CPU time that fills most of the period is a rate
     too high for the wire, the devices or the host. Otherwise the overrunning cycles are
     outliers, and each is put down to what made it long: it woke late after an on-time cycle
     (the machine stalled the loop), or its serial I/O took twice the usual or more (the
@@ -229,6 +232,8 @@ def rate_warning(
         what.append(f"achieved {rate_hz:.1f} Hz of {target_hz:g} Hz")
     if overran:
         what.append(f"{overruns} of {cycles} cycles overran ({100 * overruns / cycles:.1f} %)")
+    if cycles < CAUSE_MIN_CYCLES:  # a run cut short by a fault: its few cycles say nothing
+        return "; ".join(what) + f": too few cycles ({cycles}) to tell why"
     if io >= USUAL_SHARE * period_us or cpu >= USUAL_SHARE * period_us:
         if io >= cpu:
             cause = (
