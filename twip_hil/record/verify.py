@@ -475,6 +475,8 @@ def verify_drives(
         found = [checks[side] for checks in per_line if side in checks]
         if len(found) == 1:
             line, mismatch = found[0]
+        elif not found:  # no line carries it: its messages, if any, have nothing to match
+            line, mismatch = check_side(log, side, _DriveTraffic())
         else:
             merged = _DriveTraffic()
             for role in roles:
