@@ -8,8 +8,9 @@ least once a second of wall time and once a second of log time, so a SIGKILL los
 that last second; ``twip-hil recover`` turns the ``.active`` file into a finished log.
 
 Writes come from the loop thread and possibly reader threads: one lock guards the MCAP
-writer, JSON encoding happens before taking it. ``close`` may be called from any thread or
-from a signal handler, any number of times.
+writer, JSON encoding happens before taking it, but for the loop's held batches (``hold``),
+encoded when written, in the next exchange's silence on the wire. ``close`` may be called
+from any thread or from a signal handler, any number of times.
 """
 
 from __future__ import annotations
