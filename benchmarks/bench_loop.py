@@ -34,6 +34,7 @@ from twip_hil.clock import RealClock
 from twip_hil.host import config as configuration
 from twip_hil.host.loop import Runner
 from twip_hil.host.run import execute
+from twip_hil.record import forked
 from twip_hil.record.logread import read_log
 from twip_hil.record.recorder import Recorder
 from twip_hil.record.summary import summarize
@@ -260,12 +261,19 @@ def turn_floor_us(turns: int = 1000, answer_s: float = 0.0003) -> float:
         os.close(slave)
 
 
-def verify_speed(log: Path) -> tuple[float, float]:
-    """(seconds of run per second of ``replay --verify``, the run's seconds)."""
-    t0 = time.perf_counter()
-    recorded = read_log(log)
-    result = verify(recorded)
-    spent = time.perf_counter() - t0
+def verify_speed(log: Path, *, one_core: bool = False) -> tuple[float, float]:
+    """(seconds of run per second of ``replay --verify``, the run's seconds); ``one_core``:
+    with its checks run one after another, as on a machine of one core."""
+    usable_cores = forked.usable_cores
+    if one_core:
+        forked.usable_cores = lambda: 1
+    try:
+        t0 = time.perf_counter()
+        recorded = read_log(log)
+        result = verify(recorded)
+        spent = time.perf_counter() - t0
+    finally:
+        forked.usable_cores = usable_cores
     if result.mismatch is not None:
         raise SystemExit(f"verify found a mismatch: {result.mismatch.line()}")
     return recorded.span_s / spent, recorded.span_s
@@ -350,7 +358,11 @@ def main(argv: list[str] | None = None) -> None:
             f"cycle; garbage collections inside a cycle: {r['gc_in_cycles']}"
         )
         speed, span_s = verify_speed(r["log"])
-        print(f"replay --verify of the {span_s:.0f} s log: {speed:.1f} x real time")
+        serial_speed, _ = verify_speed(r["log"], one_core=True)
+        print(
+            f"replay --verify of the {span_s:.0f} s log: {speed:.1f} x real time on "
+            f"{forked.usable_cores()} cores ({serial_speed:.1f} x with its checks on one)"
+        )
         rt_seconds = min(args.main_seconds, 10.0)
         warned: list[str] = []
         rt = trial(100.0, rt_seconds, Path(tmp), pipeline=False, realtime=True, warn=warned)
