@@ -58,6 +58,12 @@ _DATA_OPCODES = frozenset(
 )
 
 
+# Records that only index others: a log is read from start to end, so they are skipped (a
+# 60 s run's log has some ten thousand message indexes, one per channel and chunk).
+_INDEX_OPCODES = frozenset(
+    {Opcode.MESSAGE_INDEX, Opcode.CHUNK_INDEX, Opcode.ATTACHMENT_INDEX, Opcode.METADATA_INDEX}
+    | {Opcode.SUMMARY_OFFSET}
+)
 MAX_RECORD_BYTES = 256 * 1024 * 1024  # a longer record is a damaged length field
 FOOTER_BYTES = 1 + 8 + 20  # opcode, length, summary_start, summary_offset_start, crc
 
@@ -315,6 +321,10 @@ def scan(
                 if pos <= o < resume
             )
             pos = resume
+            continue
+        if opcode in _INDEX_OPCODES:  # nothing read from them: not even their bytes
+            pos = end
+            report.read_bytes = pos
             continue
         body = fh.read(length)
         try:
