@@ -297,7 +297,6 @@ class Recorder:
             try:
                 encoded = [(topic, encode_message(m)) for topic, m in messages]
             except (TypeError, ValueError) as error:  # a bug's message: not half a batch
-                self.dropped_after_close += len(taken) + len(messages)
                 self._unencodable = error
                 continue
             for topic, chunks in taken:
