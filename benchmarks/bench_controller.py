@@ -2,7 +2,7 @@
 
 The H-infinity law runs in scalar Python because a cycle's arithmetic is a few dozen flops on
 2x2 matrices: the same evaluation with small numpy arrays (below) is timed beside it to show
-what array overhead would cost. Run: ``python benchmarks/bench_controller.py``.
+what array overhead would cost. Run: ``python -m benchmarks controller``.
 """
 
 from __future__ import annotations

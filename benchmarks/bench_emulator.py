@@ -41,6 +41,7 @@ from pathlib import Path
 
 import serial
 
+from benchmarks import handoff
 from protocols import BITS_PER_BYTE, epos, gx1
 from twip_hil.host.emulated import serve_promptly
 
@@ -306,6 +307,7 @@ def main(argv: list[str] | None = None) -> None:
         f"noise floor, lateness of a bare 1 ms sleep: p50 {p50:.0f} us, p99 {p99:.0f} us, "
         f"max {top:.0f} us"
     )
+    print(handoff.describe(handoff.round_trips_us()))
     turn_run(args.seconds, args.fault, p50, args.realtime)
     round_trip_run(max(1.0, args.seconds / 2), args.realtime)
 

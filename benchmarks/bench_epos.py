@@ -3,7 +3,7 @@
 The hot path is the control loop reading 0x606C (and writing 0x2030) each cycle: at 115200 a
 transaction's 24 bytes take 2.08 ms of wire time, so anything well under that per transaction
 is fast enough. Figures are per second of one core, medians over repeats.
-Run: ``python benchmarks/bench_epos.py``.
+Run: ``python -m benchmarks epos``.
 """
 
 from __future__ import annotations

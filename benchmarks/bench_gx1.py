@@ -2,7 +2,7 @@
 
 The hot path is the host decoding a continuous 0x31 stream (at most 167 frames/s at 38400 and
 501 at 115200 on the wire), so everything here is in frames (or bytes) per second of one core.
-Run: ``python benchmarks/bench_gx1.py``.
+Run: ``python -m benchmarks gx1``.
 """
 
 from __future__ import annotations

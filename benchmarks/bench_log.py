@@ -11,7 +11,7 @@
 2. Replay speed as a multiple of real time: the summary and ``--verify`` on a 10-minute log
    from ``twip-hil sim --duration 600``, and on an emulated-robot run (``twip-hil run --clock
    sim``), whose verify also re-decodes every serial byte.
-Run: ``python -m benchmarks log`` (or ``python benchmarks/bench_log.py``).
+Run: ``python -m benchmarks log`` (or ``python -m benchmarks.bench_log``).
 """
 
 from __future__ import annotations

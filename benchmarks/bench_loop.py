@@ -5,8 +5,8 @@ sustained beside the rate the wires allow, and how fast ``replay --verify`` read
 The emulated robot runs in its own process (``twip-hil emulate``), so the CPU time measured
 here is the host side alone: drivers, codecs, controller and recorder.
 
-    python -m benchmarks loop    (or: python benchmarks/bench_loop.py [--seconds S]
-                                  [--rates 100,150,...] [--main-seconds S])
+    python -m benchmarks loop    (or: python -m benchmarks.bench_loop [--seconds S]
+                                     [--rates 100,150,...] [--main-seconds S])
 """
 
 from __future__ import annotations
@@ -15,7 +15,6 @@ import argparse
 import base64
 import json
 import os
-import pty
 import select
 import signal
 import statistics
@@ -23,16 +22,17 @@ import subprocess
 import sys
 import tempfile
 import time
-import tty
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+from benchmarks import handoff
 from protocols import BITS_PER_BYTE
 from twip_hil.clock import RealClock
 from twip_hil.host import config as configuration
 from twip_hil.host.loop import Runner
+from twip_hil.host.realtime import cut_timer_slack
 from twip_hil.host.run import execute
 from twip_hil.record import forked
 from twip_hil.record.logread import read_log
@@ -237,28 +237,14 @@ def turn_floor_us(turns: int = 1000, answer_s: float = 0.0003) -> float:
     select until another process echoes it ``answer_s`` later (the wire's time), the read.
     What the kernel alone charges a turn on this machine, now; a cycle of the documented
     handshake has 16 turns (two transactions of four, on each of two lines), pipelined 8."""
-    master, slave = pty.openpty()
-    tty.setraw(master)
-    tty.setraw(slave)
-    pid = os.fork()
-    if pid == 0:  # the echoing device
-        while (data := os.read(master, 64)) != b"q":
-            time.sleep(answer_s)
-            os.write(master, data)
-        os._exit(0)
-    os.set_blocking(slave, False)
-    try:
+    with handoff.pty_echo(answer_s) as port:
+        os.set_blocking(port, False)
         cpu0 = time.thread_time()
         for _ in range(turns):
-            os.write(slave, b"x")
-            select.select([slave], [], [], 1.0)
-            os.read(slave, 64)
+            os.write(port, b"x")
+            select.select([port], [], [], 1.0)
+            os.read(port, 64)
         return 1e6 * (time.thread_time() - cpu0) / turns
-    finally:
-        os.write(slave, b"q")
-        os.waitpid(pid, 0)
-        os.close(master)
-        os.close(slave)
 
 
 def verify_speed(log: Path, *, one_core: bool = False) -> tuple[float, float]:
@@ -324,12 +310,14 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     rates = [float(r) for r in args.rates.split(",")]
     print("control loop vs the emulated robot (emulate in its own process), real time")
+    cut_timer_slack()  # as the loop's thread runs, for a comparable noise floor
     floor = noise_floor(100.0, min(args.seconds * 3, 10.0))
     print(
         f"noise floor, a bare 100 Hz sleep loop without I/O: {floor['hz']:.1f} Hz achieved, "
         f"{100 * floor['overruns']:.1f}% overruns, wakes late p50 {floor['late_p50_us']:.0f} us "
         f"p99 {floor['late_p99_us']:.0f} us"
     )
+    print(handoff.describe(handoff.round_trips_us()))
     floor_turn_us = turn_floor_us()
     print(
         f"system-call floor of a handshake turn (pty write, select, read; no Python): "
