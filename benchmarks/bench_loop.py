@@ -12,7 +12,6 @@ here is the host side alone: drivers, codecs, controller and recorder.
 from __future__ import annotations
 
 import argparse
-import base64
 import json
 import os
 import select
@@ -37,7 +36,7 @@ from twip_hil.host.run import execute
 from twip_hil.record import forked
 from twip_hil.record.logread import read_log
 from twip_hil.record.recorder import Recorder
-from twip_hil.record.summary import summarize
+from twip_hil.record.summary import drive_line_bytes_per_cycle, summarize
 from twip_hil.record.verify import verify
 
 IMU_FRAME_RATE_HZ = 1 / 0.0065536  # one 0x31 frame per calculation cycle at the defaults
@@ -108,19 +107,6 @@ def loop_phase_cpu() -> Iterator[list[float]]:
         Runner._loop = original  # type: ignore[method-assign]
 
 
-def bytes_per_cycle(log: Path, cycles: int) -> float:
-    """Bytes both ways on the busier drive line per control cycle, from the raw taps."""
-    recorded = read_log(log)
-    return max(
-        sum(
-            len(base64.b64decode(m["data"]))
-            for direction in ("rx", "tx")
-            for _, m in recorded.messages(f"/serial/{role}/{direction}")
-        )
-        for role in ("left", "right")
-    ) / max(cycles, 1)
-
-
 def run_metadata(config: configuration.RunConfig) -> dict[str, Any]:
     """What ``twip-hil run`` records of its configuration, so ``verify`` can re-run the law."""
     settings = config.to_dict()
@@ -182,7 +168,7 @@ def trial(
     recorded = read_log(result.log_path, topics=frozenset({"/loop"}))
     loop = [m for _, m in recorded.messages("/loop")]
     cycles = summary["cycles"] or 1
-    per_cycle = bytes_per_cycle(result.log_path, cycles)
+    per_cycle = drive_line_bytes_per_cycle(read_log(result.log_path), cycles)
     return {
         "log": result.log_path,
         "summary": summary,

@@ -3,6 +3,8 @@ latency from the raw serial times, and the warning with its likeliest cause."""
 
 from __future__ import annotations
 
+import json
+
 import pytest
 
 from twip_hil.clock import SimClock
@@ -35,9 +37,14 @@ def _loop(cycle: int, *, io_us: float, overrun: bool, late_us: float = 0.0) -> d
     )
 
 
-def _record(path, cycles: int, *, clock_name: str, io_us: float, every_s: float) -> None:
+def _record(
+    path, cycles: int, *, clock_name: str, io_us: float, every_s: float, baud: int | None = None
+) -> None:
     clock = SimClock()
-    with Recorder(path, clock, {"rate_hz": "100", "clock": clock_name}) as rec:
+    metadata = {"rate_hz": "100", "clock": clock_name}
+    if baud is not None:
+        metadata["config"] = json.dumps({"drives": {"baud": baud}})
+    with Recorder(path, clock, metadata) as rec:
         port = rec.tap(Line(), "left")
         for k in range(cycles):
             t = k * every_s
@@ -68,6 +75,32 @@ def test_a_run_at_half_its_rate_says_so_and_blames_the_io(tmp_path):
     text = report(tmp_path / "slow.mcap", as_json=False)  # what replay prints
     assert "Hz achieved of 100 Hz asked" in text and "host turn    p50 40.0" in text
     assert f"warning      {warning}" in text
+
+
+@pytest.mark.parametrize(
+    ("baud", "cause"),
+    [
+        (
+            115200,
+            "only 0.43 ms of it the busiest drive line's bytes on the wire at 115200 baud "
+            "(the devices answer slowly",
+        ),
+        (
+            2400,
+            "20.83 ms of it the busiest drive line's bytes on the wire at 2400 baud "
+            "(too low a baud for this rate)",
+        ),
+    ],
+)
+def test_slow_io_is_put_down_to_the_wire_or_to_the_turns_by_the_bytes_at_the_baud(
+    tmp_path, baud, cause
+):
+    """Five bytes a cycle on the line: 0.43 ms of wire at 115200 of the 19 ms the I/O took,
+    20.8 ms at 2400."""
+    path = tmp_path / f"slow-{baud}.mcap"
+    _record(path, 50, clock_name="real", io_us=19000.0, every_s=0.02, baud=baud)
+    warning = summarize(path)["rate_warning"]
+    assert "serial I/O takes 19.00 ms of the 10.00 ms period, " + cause in warning
 
 
 def test_an_on_time_run_has_no_warning_and_a_simulated_clock_no_turn_latency(tmp_path):

@@ -26,7 +26,9 @@ Run summary (the DESIGN.md contract), derived as follows:
   of the time from a chunk read to the host's next write on that line, the turn the host
   owes a handshake; from the raw serial timing, null on a simulated clock (no real time).
 - ``rate_warning`` (an addition): null, or one line when the run achieved less than 99 % of
-  its target or overran in more than 1 % of its cycles, with the likeliest cause in /loop.
+  its target or overran in more than 1 % of its cycles, with the likeliest cause in /loop
+  (and, when the I/O is to blame, how much of it the busiest drive line's bytes need on the
+  wire at the configured baud: the rest is the devices' and the host's turns).
 - ``dry_run`` (an addition): the run read and computed but never enabled a drive nor
   wrote a setpoint.
 - ``drives_end`` (logs of ``run``, whose shutdown writes them): per drive role, from the last
@@ -47,6 +49,7 @@ from typing import Any
 
 import numpy as np
 
+from protocols import BITS_PER_BYTE
 from twip_hil.record.logread import Log, Window, read_log
 from twip_hil.record.messages import DRIVE_END, event_category, read_drive_end
 
@@ -176,12 +179,41 @@ def summary_of(log: Log, window: Window | None = None) -> dict[str, Any]:
         "serial_errors": dict(sorted(serial_errors.items())),
         "faults": faults,
         "host_turn_latency_us": host_turn_latency_us(log, window),
-        "rate_warning": rate_warning(loop, rate_hz, target_hz, overruns),
+        "rate_warning": rate_warning(
+            loop, rate_hz, target_hz, overruns, wire=drive_wire(log, cycles, window)
+        ),
         "dry_run": log.run.get("dry_run") == "true",
     }
     if drives_end:
         summary["drives_end"] = dict(sorted(drives_end.items()))
     return summary
+
+
+def drive_line_bytes_per_cycle(log: Log, cycles: int, window: Window | None = None) -> float:
+    """Bytes both ways on the busiest drive line per control cycle, from the raw taps (0 with
+    no cycles or no drive traffic)."""
+    window = window or Window()
+    busiest = max(
+        (
+            sum(len(chunk) for _, _, t_s, chunk in log.serial(role) if window.contains(t_s))
+            for role in DRIVE_ROLES
+        ),
+        default=0,
+    )
+    return busiest / cycles if cycles else 0.0
+
+
+def drive_wire(log: Log, cycles: int, window: Window | None = None) -> tuple[float, int] | None:
+    """(microseconds a cycle the busiest drive line's bytes take on the wire, its baud), or
+    None where the log does not give the baud. The handshake's bytes go one way at a time,
+    so each costs its wire time in a cycle's I/O."""
+    try:
+        baud = int(json.loads(log.run["config"])["drives"]["baud"])
+    except (KeyError, TypeError, ValueError):
+        return None
+    if baud <= 0:
+        return None
+    return 1e6 * drive_line_bytes_per_cycle(log, cycles, window) * BITS_PER_BYTE / baud, baud
 
 
 def host_turn_latency_us(log: Log, window: Window | None = None) -> dict[str, float | None]:
@@ -204,10 +236,16 @@ def host_turn_latency_us(log: Log, window: Window | None = None) -> dict[str, fl
 
 
 def rate_warning(
-    loop: list[tuple[float, Any]], rate_hz: float | None, target_hz: float | None, overruns: int
+    loop: list[tuple[float, Any]],
+    rate_hz: float | None,
+    target_hz: float | None,
+    overruns: int,
+    *,
+    wire: tuple[float, int] | None = None,
 ) -> str | None:
     """One line when the run fell short of its rate or overran too often, with the likeliest
-    cause in the /loop timing.
+    cause in the /loop timing; ``wire`` (``drive_wire``) tells an I/O time the wire needs
+    (too low a baud for the rate) from one the devices' or the host's turns make long.
 
     Below CAUSE_MIN_CYCLES cycles no cause is named: a run that a fault ended in its first
     cycles, which were its retries, has no usual cycle. A cycle's usual (median) serial I/O
@@ -236,10 +274,20 @@ def rate_warning(
         return "; ".join(what) + f": too few cycles ({cycles}) to tell why"
     if io >= USUAL_SHARE * period_us or cpu >= USUAL_SHARE * period_us:
         if io >= cpu:
-            cause = (
-                f"serial I/O takes {io / 1000:.2f} ms of the {period_us / 1000:.2f} ms "
-                "period (the wire or the devices are too slow for this rate)"
-            )
+            cause = f"serial I/O takes {io / 1000:.2f} ms of the {period_us / 1000:.2f} ms period"
+            if wire is None:
+                cause += " (the wire or the devices are too slow for this rate)"
+            elif wire[0] >= USUAL_SHARE * period_us:
+                cause += (
+                    f", {wire[0] / 1000:.2f} ms of it the busiest drive line's bytes on the "
+                    f"wire at {wire[1]} baud (too low a baud for this rate)"
+                )
+            else:
+                cause += (
+                    f", only {wire[0] / 1000:.2f} ms of it the busiest drive line's bytes on "
+                    f"the wire at {wire[1]} baud (the devices answer slowly, or this machine "
+                    "wakes them or the host late)"
+                )
         else:
             cause = f"the host's own CPU time is {cpu / 1000:.2f} ms a cycle"
         return "; ".join(what) + f": likeliest cause, {cause}"
