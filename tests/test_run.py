@@ -265,8 +265,10 @@ def test_real_time_run_against_emulate_in_another_process(tmp_path: Path, emulat
     summary, _, status = run_json(tmp_path, *ports, "--config", str(cfg), "--duration", "5")
     assert status == "", status
     # Generous bounds: on a shared machine even a bare 100 Hz sleep loop loses up to 7 % of
-    # its cycles to stalls of up to 300 ms; the loop benchmark measures the real figures.
-    assert summary["cycles"] >= 300, summary
+    # its cycles to stalls of up to 300 ms, and one slow to wake an idle CPU has run this
+    # loop at 40 Hz (the loop benchmark's handoff floor shows such a machine, and measures
+    # the real figures). Asserted: the loop ran through its duration and balanced.
+    assert summary["cycles"] >= 100, summary
     assert summary["settling_time_s"] is not None and summary["settling_time_s"] < 4.5, summary
     assert abs(summary["theta_deg"]["final"]) < 2.0, summary
 
@@ -280,7 +282,7 @@ def test_real_time_emulated_robot_in_its_own_process_keeps_faults_and_truth(tmp_
     assert out.returncode == 1, out.stderr
     assert "left: drive fault 0x2310" in out.stderr.strip().splitlines()[-1]
     summary = summarize(log)
-    assert summary["channels"]["/plant/truth"] == summary["cycles"] > 50
+    assert summary["channels"]["/plant/truth"] == summary["cycles"] > 10
     assert summary["target_rate_hz"] == 100.0 and summary["rate_hz"] > 0
     assert_disabled(log, "right")
 
@@ -318,7 +320,7 @@ def test_sigint_in_the_background_stops_cleanly(tmp_path: Path):
     assert "Traceback" not in err
     assert log.exists()
     summary = summarize(log)
-    assert summary["cycles"] > 50
+    assert summary["cycles"] > 10  # it was running (the rate is the benchmark's to measure)
     assert summary["faults"] == []
     assert {e["state"] for e in summary["drives_end"].values()} == {"disabled"}
     events = [m["message"] for _, m in read_log(log).messages("/events")]
