@@ -12,7 +12,6 @@ they come, and ``send(reply, start_s)`` queues the reply's chunks, which the rea
 when each is due, so a fast device answers within a scheduler wake-up of the wire time. Bytes
 from the host reach the pty at once; ``arrived_s`` says when the last ones read would have
 arrived on a real wire, and a device answers them with ``send(reply, start_s=line.arrived_s)``.
-A device with a thread of its own may use the blocking ``read`` and ``write`` instead.
 
 Faults (``fakes.faults.LineFaults``) are applied here, with a seeded RNG, at times measured on
 the injected clock from ``epoch_s`` (the robot's start):
@@ -40,7 +39,6 @@ import collections
 import errno
 import os
 import random
-import select
 import termios
 import threading
 import time
@@ -53,7 +51,7 @@ from fakes.world import Clock
 from protocols import BITS_PER_BYTE
 
 _CHUNK_WIRE_S = 0.001  # bytes to the host are released in chunks of about this much wire time
-_SELECT_SLICE_S = 0.05  # a blocked read, or a served line, notices hang-ups at least this often
+_HANGUP_WATCH_S = 0.05  # a served line notices a due hang-up at least this often
 _READ_SIZE = 4096
 
 
@@ -108,9 +106,6 @@ class Line:
         self._own_reactor = reactor is None
         # Never held while calling the reactor: its thread takes this lock inside its own.
         self._lock = threading.Lock()
-        self._released = threading.Condition(self._lock)  # chunks handed to the host
-        self._writers_waiting = 0  # blocking writes waiting for their chunks to be released
-        self._closed_event = threading.Event()
         self._closed = False
         self._hung_up = False
         self._wire_free_s = 0.0  # monotonic time at which the transmitter is next idle
@@ -181,50 +176,13 @@ class Line:
             self._start_own_reactor()
         return wire_free_s
 
-    def read(self, timeout_s: float) -> bytes:
-        """Blocking: bytes from the host (faults applied); b"" if none came within
-        ``timeout_s``. For a device with a thread of its own, not for a served line."""
-        deadline = time.monotonic() + max(0.0, timeout_s)
-        while True:
-            remaining = deadline - time.monotonic()
-            self._hang_up_if_due(self._fault_time())
-            if self._closed:
-                time.sleep(max(0.0, remaining))  # a device still polling must not spin
-                return b""
-            if self._hung_up:
-                self._closed_event.wait(max(0.0, remaining))
-                return b""
-            readable, _, _ = select.select(
-                [self._master], [], [], max(0.0, min(remaining, _SELECT_SLICE_S))
-            )
-            if readable and (data := self._receive()):
-                return data
-            if remaining <= 0.0:
-                return b""
-
-    def write(self, data: bytes, start_s: float | None = None) -> None:
-        """Blocking ``send``: returns once the bytes are with the host (with added latency,
-        once they are through the wire, still in flight)."""
-        wire_free_s = self.send(data, start_s)
-        if self.faults.latency_s > 0.0:  # in flight once through the wire
-            self._closed_event.wait(max(0.0, wire_free_s - time.monotonic()))
-            return
-        with self._released:
-            self._writers_waiting += 1
-            self._released.wait_for(
-                lambda: self._closed or not self._pending or self._pending[0][0] > wire_free_s
-            )
-            self._writers_waiting -= 1
-
     def close(self) -> None:
         """Release the pty; idempotent."""
         with self._lock:
             if self._closed:
                 return
             self._closed = True
-            self._closed_event.set()
             self._pending.clear()
-            self._released.notify_all()
         self.unserve()
         if self._own_reactor:
             self.reactor.stop()
@@ -269,8 +227,6 @@ class Line:
                 self._deliver(pending.popleft()[1])
             next_due_s = pending[0][0] if pending else None
             self._release_armed = next_due_s is not None
-            if self._writers_waiting:
-                self._released.notify_all()
         if next_due_s is not None:
             self.reactor.call_at(next_due_s, self._release)
 
@@ -278,7 +234,7 @@ class Line:
         """Reactor call while served: a hang-up comes on time even on a silent line."""
         self._hang_up_if_due(self._fault_time())
         if not (self._hung_up or self._closed or self._on_bytes is None):
-            due_s = time.monotonic() + _SELECT_SLICE_S
+            due_s = time.monotonic() + _HANGUP_WATCH_S
             self._hangup_watch = self.reactor.call_at(due_s, self._watch_hangup)
 
     def _fault_time(self) -> float:
@@ -293,7 +249,6 @@ class Line:
                 return
             self._hung_up = True
             self._pending.clear()
-            self._released.notify_all()
             # Point the master's fd number at /dev/null rather than closing it, so a read
             # blocked in select() elsewhere never meets a reused descriptor.
             null = os.open(os.devnull, os.O_RDWR)

@@ -1,6 +1,6 @@
 import os
+import queue
 import termios
-import threading
 import time
 
 import pytest
@@ -15,9 +15,34 @@ pytestmark = pytest.mark.timeout(20)
 ALL_BYTES = bytes(range(256))
 
 
+class Device:
+    """The device end of a line as the emulated devices use it: the host's bytes as ``serve``
+    hands them over on the reactor's thread, replies queued with ``send``."""
+
+    def __init__(self, line: Line) -> None:
+        self.line = line
+        self._received: queue.SimpleQueue[bytes] = queue.SimpleQueue()
+        line.serve(self._received.put)
+
+    def send(self, data: bytes) -> float:
+        return self.line.send(data)
+
+    def read(self, timeout_s: float) -> bytes:
+        """What the host has written, waiting up to ``timeout_s`` for the first of it."""
+        try:
+            chunks = [self._received.get(timeout=timeout_s)]
+        except queue.Empty:
+            return b""
+        while True:
+            try:
+                chunks.append(self._received.get_nowait())
+            except queue.Empty:
+                return b"".join(chunks)
+
+
 @pytest.fixture
 def open_line():
-    """Make lines and pyserial clients; close them all at the end."""
+    """Make served lines and pyserial clients; close them all at the end."""
     made = []
 
     def make(*, host_baud=None, **kwargs):
@@ -26,7 +51,7 @@ def open_line():
         line = Line(**kwargs)
         host = serial.Serial(line.slave_path, host_baud or line.baud, timeout=1.0)
         made.append((line, host))
-        return line, host
+        return Device(line), host
 
     yield make
     for line, host in made:
@@ -34,105 +59,116 @@ def open_line():
         line.close()
 
 
-def read_exactly(line, n, timeout_s=5.0):
+def read_exactly(device, n, timeout_s=5.0):
     data = b""
     deadline = time.monotonic() + timeout_s
     while len(data) < n and time.monotonic() < deadline:
-        data += line.read(0.05)
+        data += device.read(0.05)
     return data
 
 
+def wait_for(condition, timeout_s=5.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.005)
+    return True
+
+
 def test_raw_bytes_pass_both_ways(open_line):
-    line, host = open_line()
-    line.write(ALL_BYTES)
+    device, host = open_line()
+    device.send(ALL_BYTES)
     assert host.read(256) == ALL_BYTES
     host.write(ALL_BYTES)
-    assert read_exactly(line, 256) == ALL_BYTES
+    assert read_exactly(device, 256) == ALL_BYTES
 
 
 def test_slave_shows_the_nominal_baud_and_stays_raw():
     with Line(baud=115200, clock=RealClock()) as line:
+        device = Device(line)
         fd = os.open(line.slave_path, os.O_RDWR | os.O_NOCTTY)  # no set-up by the client
         try:
             attrs = termios.tcgetattr(fd)
             assert attrs[4] == attrs[5] == termios.B115200
             os.write(fd, b"a\nb\r\x03\x11")  # no newline translation, no signals, no flow control
-            assert read_exactly(line, 6) == b"a\nb\r\x03\x11"
+            assert read_exactly(device, 6) == b"a\nb\r\x03\x11"
         finally:
             os.close(fd)
 
 
-def test_read_times_out_with_nothing(open_line):
-    line, _ = open_line()
-    assert line.read(0.02) == b""
+def test_a_silent_host_hands_the_device_nothing(open_line):
+    device, _ = open_line()
+    assert device.read(0.02) == b""
 
 
 def test_pacing_never_faster_than_the_wire(open_line):
-    line, host = open_line(baud=38400)
+    device, host = open_line(baud=38400)
     n = 1920  # 500 ms at 38400 baud: long enough that one scheduling stall cannot hide pacing
     wire_s = n * BITS_PER_BYTE / 38400
     host.timeout = 0.005
     arrivals = []
     start = time.monotonic()
-    writer = threading.Thread(target=line.write, args=(b"\x55" * n,))
-    writer.start()
+    device.send(b"\x55" * n)
     received = 0
     while received < n and time.monotonic() - start < 5.0:
         received += len(host.read(n - received))
         arrivals.append((time.monotonic() - start, received))
-    writer.join()
     done_s = arrivals[-1][0]
     assert received == n
     assert done_s >= 0.95 * wire_s
     for elapsed_s, count in arrivals:  # progressive: never ahead of the line rate
-        assert count <= elapsed_s / (BITS_PER_BYTE / 38400) + line._chunk_bytes
+        assert count <= elapsed_s / (BITS_PER_BYTE / 38400) + device.line._chunk_bytes
     assert sum(1 for _, count in arrivals if 0 < count < n) >= 3
 
 
-def test_write_returns_after_the_wire_time(open_line):
-    line, host = open_line(baud=115200)
+def test_send_tells_when_the_wire_is_free_and_the_last_byte_comes_no_sooner(open_line):
+    device, host = open_line(baud=115200)
     start = time.monotonic()
-    line.write(b"\xaa" * 230)  # 20 ms at 115200
-    assert time.monotonic() - start >= 0.95 * 230 * BITS_PER_BYTE / 115200
+    free_s = device.send(b"\xaa" * 230)  # 20 ms at 115200
+    assert free_s - start >= 230 * BITS_PER_BYTE / 115200
     assert host.read(230) == b"\xaa" * 230
+    assert time.monotonic() >= free_s
 
 
 def test_latency_delays_bytes_to_the_host(open_line):
-    line, host = open_line(faults=LineFaults(latency_s=0.08))
+    device, host = open_line(faults=LineFaults(latency_s=0.08))
     start = time.monotonic()
-    line.write(b"x")
+    device.send(b"x")
     assert host.read(1) == b"x"
     assert time.monotonic() - start >= 0.08
 
 
 def test_client_can_close_and_reopen_without_eio(open_line):
-    line, host = open_line()
+    device, host = open_line()
     host.write(b"one")
-    assert read_exactly(line, 3) == b"one"
+    assert read_exactly(device, 3) == b"one"
     host.close()
-    assert line.read(0.02) == b""  # no client: silence, not EIO
-    line.write(b"lost?")  # goes nowhere useful, must not fail
+    assert device.read(0.02) == b""  # no client: silence, not EIO
+    free_s = device.send(b"lost?")  # goes nowhere useful, must not fail
+    time.sleep(free_s - time.monotonic() + 0.2)  # released, and flushed by the reopening
     host.open()
     host.write(b"two")
-    assert read_exactly(line, 3) == b"two"
-    line.write(b"back")
+    assert read_exactly(device, 3) == b"two"
+    device.send(b"back")
     assert host.read(4) == b"back"
 
 
 def test_device_writes_without_a_reading_host_overflow_instead_of_blocking():
     with Line(baud=38400, clock=SimClock(), pace=False) as line:
-        line.write(b"z" * 200_000)
+        line.send(b"z" * 200_000)
         assert line.overflowed > 0
 
 
 def corrupted_copy(seed, data, **faults):
     clock = SimClock()
     with Line(baud=38400, clock=clock, pace=False, faults=LineFaults(**faults), seed=seed) as line:
+        device = Device(line)
         host = serial.Serial(line.slave_path, 38400, timeout=0.05)
         try:
             host.write(data)
-            received = read_exactly(line, len(data), timeout_s=0.5)
-            line.write(data)
+            received = read_exactly(device, len(data), timeout_s=0.5)
+            line.send(data)
             sent = host.read(len(data) + 1)
         finally:
             host.close()
@@ -163,19 +199,20 @@ def test_stall_loses_everything_for_its_duration_then_recovers():
     clock = SimClock()
     faults = LineFaults(stalls=((1.0, 0.5),))
     with Line(baud=38400, clock=clock, pace=False, faults=faults) as line:
+        device = Device(line)
         host = serial.Serial(line.slave_path, 38400, timeout=0.05)
         try:
             host.write(b"before")
-            assert read_exactly(line, 6, 0.5) == b"before"
+            assert read_exactly(device, 6, 0.5) == b"before"
             clock.sleep_until(1.2)
             host.write(b"during")
-            assert line.read(0.05) == b""
-            line.write(b"during")
+            assert device.read(0.05) == b""
+            line.send(b"during")
             assert host.read(6) == b""
             clock.sleep_until(1.5)
             host.write(b"after")
-            assert read_exactly(line, 5, 0.5) == b"after"
-            line.write(b"after")
+            assert read_exactly(device, 5, 0.5) == b"after"
+            line.send(b"after")
             assert host.read(5) == b"after"
             assert line.dropped == 12
         finally:
@@ -185,17 +222,19 @@ def test_stall_loses_everything_for_its_duration_then_recovers():
 def test_disconnect_silences_the_line_for_good_but_the_port_stays_open():
     clock = SimClock()
     with Line(baud=38400, clock=clock, pace=False, faults=LineFaults(disconnect_at_s=2.0)) as line:
+        device = Device(line)
         host = serial.Serial(line.slave_path, 38400, timeout=0.05)
         try:
-            line.write(b"ok")
+            line.send(b"ok")
             assert host.read(2) == b"ok"
             clock.sleep_until(2.0)
-            line.write(b"gone")
+            line.send(b"gone")
             host.write(b"gone")
             assert host.read(4) == b""
-            assert line.read(0.05) == b""
+            assert device.read(0.05) == b""
             clock.sleep_until(100.0)
-            assert line.read(0.05) == b""
+            host.write(b"still gone")
+            assert device.read(0.05) == b""
             assert host.is_open
         finally:
             host.close()
@@ -204,16 +243,16 @@ def test_disconnect_silences_the_line_for_good_but_the_port_stays_open():
 def test_hangup_closes_the_pty_under_the_host():
     clock = SimClock()
     with Line(baud=38400, clock=clock, pace=False, faults=LineFaults(hangup_at_s=1.0)) as line:
+        Device(line)
         host = serial.Serial(line.slave_path, 38400, timeout=0.05)
         try:
-            clock.sleep_until(1.0)
-            assert line.read(0.01) == b""  # the device's next call applies the hang-up
+            clock.sleep_until(1.0)  # a served line hangs up on time, even with nothing said
+            assert wait_for(lambda: not os.path.exists(line.slave_path))
             with pytest.raises(serial.SerialException):
                 host.read(1)
             with pytest.raises(serial.SerialException):
                 host.write(b"x")
-            assert not os.path.exists(line.slave_path)
-            line.write(b"nobody")  # the device side just sees a dead line
+            line.send(b"nobody")  # the device side just sees a dead line
         finally:
             host.close()
 
@@ -223,8 +262,9 @@ def test_close_is_idempotent_and_a_closed_line_is_inert():
     path = line.slave_path
     line.close()
     line.close()
-    line.write(b"after close")
-    assert line.read(0.01) == b""
+    line.send(b"after close")
+    device = Device(line)  # serving a closed line hands over nothing
+    assert device.read(0.01) == b""
     assert not os.path.exists(path)
 
 
@@ -233,11 +273,12 @@ def test_a_host_at_the_wrong_speed_gets_garbage_both_ways():
         Line(baud=38400, clock=RealClock(), pace=False, seed=3) as line,
         serial.Serial(line.slave_path, 115200, timeout=0.5) as host,
     ):
+        device = Device(line)
         host.write(b"\x0e")
-        assert line.read(0.5) != b"\x0e"
-        line.write(b"hello")
+        assert device.read(0.5) != b"\x0e"
+        line.send(b"hello")
         assert host.read(5) != b"hello"
         assert line.garbled == 6
         host.baudrate = 38400
         host.write(b"\x0e")
-        assert line.read(0.5) == b"\x0e"
+        assert device.read(0.5) == b"\x0e"
