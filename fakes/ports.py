@@ -172,7 +172,7 @@ class Line:
             self._release_armed = True
             first_due_s = pending[0][0]
         if arm:
-            self.reactor.call_at(first_due_s, self._release)
+            self.reactor.call_at(first_due_s, self._release, precise=True)
             self._start_own_reactor()
         return wire_free_s
 
@@ -211,8 +211,8 @@ class Line:
     def _receive(self) -> bytes:
         """What the host has written (faults applied), without waiting."""
         data = self._read_master()
-        if data:  # the host's UART sends the bytes from now on, one after another
-            self.arrived_s = time.monotonic() + len(data) * self._byte_s
+        if data:  # the host's UART sends them from now on, behind any it is still sending
+            self.arrived_s = max(time.monotonic(), self.arrived_s) + len(data) * self._byte_s
             if self.faults.silenced(self._fault_time()):
                 self.dropped += len(data)
                 return b""
@@ -228,7 +228,7 @@ class Line:
             next_due_s = pending[0][0] if pending else None
             self._release_armed = next_due_s is not None
         if next_due_s is not None:
-            self.reactor.call_at(next_due_s, self._release)
+            self.reactor.call_at(next_due_s, self._release, precise=True)
 
     def _watch_hangup(self) -> None:
         """Reactor call while served: a hang-up comes on time even on a silent line."""

@@ -131,6 +131,17 @@ def test_send_tells_when_the_wire_is_free_and_the_last_byte_comes_no_sooner(open
     assert time.monotonic() >= free_s
 
 
+def test_host_bytes_written_while_its_earlier_ones_are_on_the_wire_arrive_behind_them(open_line):
+    device, host = open_line(baud=9600)  # 1.04 ms a byte
+    byte_s = BITS_PER_BYTE / 9600
+    start = time.monotonic()
+    host.write(b"\x10" * 10)
+    assert read_exactly(device, 10) == b"\x10" * 10  # the device has it, its UART still busy
+    host.write(b"\x20" * 10)
+    assert read_exactly(device, 10) == b"\x20" * 10
+    assert device.line.arrived_s >= start + 20 * byte_s
+
+
 def test_latency_delays_bytes_to_the_host(open_line):
     device, host = open_line(faults=LineFaults(latency_s=0.08))
     start = time.monotonic()
