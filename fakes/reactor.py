@@ -7,9 +7,17 @@ chunk was a sleep and a wake-up of its own thread. Here the wake-up on the host'
 the device at once, and what it sends is released by the same thread when the wire allows.
 
 Within one turn of the loop the readable lines are served before the timed calls that are
-due, so a device's answer never waits behind a plant step. Callbacks run with the reactor's
-lock held; another thread's call (registering, cancelling, ``stop``) waits for the callback
-running, so once it returns that callback is over and no cancelled one will run.
+due, so a device's answer never waits behind a plant step.
+
+A call the host sees the time of (a chunk released to it, ``precise=True``) is not left to
+the timer alone: a sleep in select() wakes tens of microseconds late on a machine whose idle
+CPUs sleep deeply (p50 56 us, p99 126 us for a 0.9 ms wait on one here), and a device turn
+has one such wake-up. The loop wakes ``SPIN_S`` before such a call and polls its lines until
+it is due (then p50 0.1 us, p99 28 us), at the cost of that much CPU a call.
+
+Callbacks run with the reactor's lock held; another thread's call (registering, cancelling,
+``stop``) waits for the callback running, so once it returns that callback is over and no
+cancelled one will run.
 """
 
 from __future__ import annotations
@@ -25,15 +33,18 @@ import time
 from collections.abc import Callable
 
 _IDLE_S = 1.0  # with nothing timed, the loop still looks around this often
+SPIN_S = 0.0001  # a precise call's wake-up this much early, the rest polled
 
 
 class Timer:
     """A timed call; ``cancel()`` before it runs drops it."""
 
-    __slots__ = ("callback",)
+    __slots__ = ("callback", "due_s", "wake_s")
 
-    def __init__(self, callback: Callable[[], None]) -> None:
+    def __init__(self, callback: Callable[[], None], due_s: float, precise: bool) -> None:
         self.callback: Callable[[], None] | None = callback
+        self.due_s = due_s
+        self.wake_s = due_s - SPIN_S if precise else due_s  # the loop's select() ends here
 
     def cancel(self) -> None:
         self.callback = None
@@ -69,12 +80,15 @@ class Reactor:
         with self._lock:
             self._readers.pop(fd, None)
 
-    def call_at(self, due_s: float, callback: Callable[[], None]) -> Timer:
-        """Call ``callback()`` once at ``due_s`` (time.monotonic) or as soon after as it can."""
-        timer = Timer(callback)
+    def call_at(
+        self, due_s: float, callback: Callable[[], None], *, precise: bool = False
+    ) -> Timer:
+        """Call ``callback()`` once at ``due_s`` (time.monotonic) or as soon after as it can;
+        ``precise``: within microseconds of it, polling the lines for the last ``SPIN_S``."""
+        timer = Timer(callback, due_s, precise)
         with self._lock:
-            first = not self._timers or due_s < self._timers[0][0]
-            heapq.heappush(self._timers, (due_s, next(self._order), timer))
+            first = not self._timers or timer.wake_s < self._timers[0][0]
+            heapq.heappush(self._timers, (timer.wake_s, next(self._order), timer))
             if first:
                 self._wake()
         return timer
@@ -121,8 +135,8 @@ class Reactor:
                 while timers and timers[0][2].callback is None:
                     heapq.heappop(timers)
                 timeout_s = _IDLE_S
-                if timers:
-                    timeout_s = min(_IDLE_S, max(0.0, timers[0][0] - time.monotonic()))
+                if timers:  # a precise call in its last SPIN_S: 0, a poll
+                    timeout_s = min(_IDLE_S, max(0.0, timers[0][2].wake_s - time.monotonic()))
                 readers = self._readers
                 fds = [wake_r, *readers]
                 lock.release()
@@ -141,10 +155,18 @@ class Reactor:
                     elif (callback := readers.get(fd)) is not None:
                         callback()
                 now_s = time.monotonic()
-                while timers and timers[0][0] <= now_s and not self._stopping:
-                    callback = heapq.heappop(timers)[2].callback
-                    if callback is not None:
-                        callback()
+                due = []
+                while timers and timers[0][0] <= now_s:
+                    _, order, timer = heapq.heappop(timers)
+                    if timer.due_s > now_s:  # woken early for it: polled from now on
+                        heapq.heappush(timers, (timer.due_s, order, timer))
+                    else:
+                        due.append((timer.due_s, order, timer))
+                for _, _, timer in sorted(due):  # in due order, whatever their wake-ups
+                    if self._stopping:
+                        break
+                    if timer.callback is not None:
+                        timer.callback()
         except BaseException as exc:  # a failing device ends the loop; the owner reads .error
             self.error = exc
         finally:
