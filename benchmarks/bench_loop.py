@@ -1,6 +1,8 @@
 """The control loop against the emulated robot in real time, beside this machine's noise
 floor: the host's CPU time per cycle and turn latency, the logging cost, the highest rate
-sustained beside the rate the wires allow, and how fast ``replay --verify`` reads the log.
+sustained beside the rate the wires allow (and the wires with this machine's wake-ups: each
+device turn of the handshake is a handoff between the host's process and the emulator's, two
+wake-ups that no code of either removes), and how fast ``replay --verify`` reads the log.
 
 The emulated robot runs in its own process (``twip-hil emulate``), so the CPU time measured
 here is the host side alone: drivers, codecs, controller and recorder.
@@ -23,6 +25,7 @@ import tempfile
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from itertools import pairwise
 from pathlib import Path
 from typing import Any
 
@@ -34,9 +37,9 @@ from twip_hil.host.loop import Runner
 from twip_hil.host.realtime import cut_timer_slack
 from twip_hil.host.run import execute
 from twip_hil.record import forked
-from twip_hil.record.logread import read_log
+from twip_hil.record.logread import Log, read_log
 from twip_hil.record.recorder import Recorder
-from twip_hil.record.summary import drive_line_bytes_per_cycle, summarize
+from twip_hil.record.summary import DRIVE_ROLES, drive_line_bytes_per_cycle, summarize
 from twip_hil.record.verify import verify
 
 IMU_FRAME_RATE_HZ = 1 / 0.0065536  # one 0x31 frame per calculation cycle at the defaults
@@ -107,6 +110,19 @@ def loop_phase_cpu() -> Iterator[list[float]]:
         Runner._loop = original  # type: ignore[method-assign]
 
 
+def device_turns_per_cycle(log: Log, cycles: int) -> float:
+    """Device turns a cycle on the busiest drive line: a chunk read after a chunk written, the
+    host's bytes answered. Each is a handoff to the emulator's process and back."""
+    busiest = max(
+        (
+            sum(a[1] == "tx" and b[1] == "rx" for a, b in pairwise(log.serial(role)))
+            for role in DRIVE_ROLES
+        ),
+        default=0,
+    )
+    return busiest / cycles if cycles else 0.0
+
+
 def run_metadata(config: configuration.RunConfig) -> dict[str, Any]:
     """What ``twip-hil run`` records of its configuration, so ``verify`` can re-run the law."""
     settings = config.to_dict()
@@ -168,7 +184,8 @@ def trial(
     recorded = read_log(result.log_path, topics=frozenset({"/loop"}))
     loop = [m for _, m in recorded.messages("/loop")]
     cycles = summary["cycles"] or 1
-    per_cycle = drive_line_bytes_per_cycle(read_log(result.log_path), cycles)
+    serial = read_log(result.log_path)
+    per_cycle = drive_line_bytes_per_cycle(serial, cycles)
     return {
         "log": result.log_path,
         "summary": summary,
@@ -176,6 +193,7 @@ def trial(
         "overrun_fraction": summary["overruns"] / cycles,
         "period_p99_us": summary["period_us"]["p99"],
         "bytes_per_cycle": per_cycle,
+        "device_turns": device_turns_per_cycle(serial, cycles),
         "drive_wire_limit_hz": config.drives.baud / BITS_PER_BYTE / per_cycle,
         "process_cpu_us": 1e6 * loop_s[0] / cycles,
         "user_cpu_us": 1e6 * loop_s[1] / cycles,
@@ -252,11 +270,16 @@ def verify_speed(log: Path, *, one_core: bool = False) -> tuple[float, float]:
 
 
 def sweep(rates: list[float], seconds: float, workdir: Path, pipeline: bool) -> float | None:
+    """Each rate for ``seconds``; the highest sustained. The handoff floor is measured again
+    first: a machine's wake-ups change over minutes, and the ceiling is set by this one."""
     handshake = "pipelined requests" if pipeline else "the documented handshake"
-    print(f"-- EPOS transactions with {handshake}")
+    trips_us = handoff.round_trips_us()
+    handoff_us = trips_us[len(trips_us) // 2]
+    print(f"-- EPOS transactions with {handshake}; {handoff.describe(trips_us)}")
     print(
         f"{'rate Hz':>8} {'achieved':>9} {'overruns':>9} {'p99 us':>8} {'B/cycle':>8} "
-        f"{'drive wire Hz':>14} {'CPU us/cycle':>13} {'I/O p50 us':>11} {'of it wire':>11}"
+        f"{'drive wire Hz':>14} {'+ handoffs Hz':>14} {'CPU us/cycle':>13} "
+        f"{'I/O p50 us':>11} {'of it wire':>11}"
     )
     sustained = None
     for rate in rates:
@@ -267,20 +290,26 @@ def sweep(rates: list[float], seconds: float, workdir: Path, pipeline: bool) -> 
             and not r["fault"]
         ):
             sustained = rate
+        turns = r["device_turns"]
+        handed_hz = 1e6 / (r["wire_us"] + turns * handoff_us)
         print(
             f"{rate:8.0f} {r['achieved_hz']:9.1f} {100 * r['overrun_fraction']:8.1f}% "
             f"{r['period_p99_us']:8.0f} {r['bytes_per_cycle']:8.1f} "
-            f"{r['drive_wire_limit_hz']:14.1f} {r['process_cpu_us']:13.0f} "
+            f"{r['drive_wire_limit_hz']:14.1f} {handed_hz:14.1f} {r['process_cpu_us']:13.0f} "
             f"{r['io_p50_us']:11.0f} {r['wire_us']:11.0f}"
             + (f"  fault: {r['fault']}" if r["fault"] else "")
         )
         wire = r["drive_wire_limit_hz"]
-    # Two bounds, both printed: the drive line's bytes per cycle at its baud (what the issue
-    # calls wire-limited), and the IMU's own sample rate, above which a cycle reuses a sample.
+    # Three bounds, all printed: the drive line's bytes per cycle at its baud (what the issue
+    # calls wire-limited); those bytes with a handoff floor's p50 for each device turn (the
+    # least a cycle against an emulator in another process costs on this machine, no Python
+    # run on either side); and the IMU's own sample rate, above which a cycle reuses a sample.
+    handed = f"{handed_hz:.0f} Hz: {turns:.1f} device turns a cycle, {handoff_us:.0f} us each"
     print(
         "highest rate sustained (>= 99 % achieved, < 1 % overruns): "
         + (f"{sustained:g} Hz" if sustained else "none of those tried")
         + f", {(sustained or 0) / wire:.2f} x the drive line's wire-limited rate ({wire:.0f} Hz)"
+        + f", {(sustained or 0) / handed_hz:.2f} x that with the handoffs ({handed})"
         + f", {(sustained or 0) / IMU_FRAME_RATE_HZ:.2f} x the IMU's sample rate"
     )
     return sustained
