@@ -145,3 +145,29 @@ def test_idle_runs_once_in_the_silence_a_written_request_guarantees():
     finally:
         host.close()
         device.close()
+
+
+def test_an_end_ack_goes_out_with_the_next_transactions_opcode_and_the_last_alone():
+    """Back to back on the wire either way; one write less a transaction. Both answers are
+    read whole, so the drive took the merged bytes as the end-ack and a new opcode."""
+    host, device = socket.socketpair()
+    slow_first_answer(device, delay_s=0.0)
+    try:
+        line = EposLine(SocketPort(host), "left", retries=0, baud=115200)
+        sent = []
+        real_write = line.port.write
+
+        def write(data: bytes) -> int:
+            sent.append(data)
+            return real_write(data)
+
+        line.port.write = write
+        request = epos.VELOCITY_ACTUAL.read(0).encode()
+        first, second = (line.submit(epos.VELOCITY_ACTUAL.read(0)) for _ in range(2))
+        Exchange(RealClock(), [line]).run(0.1)
+        assert [epos.VELOCITY_ACTUAL.decode(p.outcome.data) for p in (first, second)] == [1234] * 2
+        opcode, rest = request[:1], request[1:]
+        assert sent == [opcode, rest, b"O", b"O" + opcode, rest, b"O", b"O"]
+    finally:
+        host.close()
+        device.close()

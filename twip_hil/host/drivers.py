@@ -430,6 +430,10 @@ class EposLine:
         self._current: Pending | None = None
         self._tx: epos.HostTransaction | None = None
         self._timeout_s = epos.DEFAULT_TIMEOUT_S
+        # A transaction's end-ack, written with the next one's opcode: on the wire they go
+        # back to back either way (the UART is still sending the one when the other comes),
+        # and one write less is one wake-up less of the device's side and ~20 us of host CPU.
+        self._end_ack = b""
 
     def fileno(self) -> int:
         return self.port.fileno()
@@ -483,6 +487,8 @@ class EposLine:
         self._send(self._tx.start(now), now)
 
     def _send(self, data: bytes, now: float) -> None:
+        if self._end_ack:
+            data, self._end_ack = self._end_ack + data, b""
         _write(self.port, data, self.role)
         self.quiet_until = now + (len(data) + 1) * self._byte_s
 
@@ -502,7 +508,10 @@ class EposLine:
             return  # stray bytes between transactions; the next one resynchronises
         out = tx.receive_data(data, now)
         try:
-            if out:
+            settled_ok = tx.done and not isinstance(tx.outcome, epos.TransactionFailure)
+            if out and settled_ok and self._queue:
+                self._end_ack = out  # the next transaction begins at once: its opcode with it
+            elif out:
                 self._send(out, now)
             if tx.done:
                 self._settle(tx.outcome, now)
