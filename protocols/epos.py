@@ -791,9 +791,13 @@ class Sniffer:
             tag, direction, t_s, data = chunks[i]
             i += 1
             n = len(data)
+            if n == 2 and acks_due == 1 and direction == "tx" and not tx and data[0] == ACK:
+                # a response's end-ack written with the next request's opcode
+                acks_due, data, n = 0, data[1:], 1
             if n == 1 and direction == "tx" and not tx and i + 6 <= count and data[0] not in _ACKS:
                 # the fast path: a whole transaction, chunked as a host reads and writes it
-                # (opcode, ready-ack, the rest, end-ack and 0x00, ack, the response, ack)
+                # (opcode, ready-ack, the rest, end-ack and 0x00, ack, the response, ack, or
+                # that ack with the next opcode)
                 (_, d1, _, b1), (tag2, d2, t2, b2), (_, d3, t3, b3) = chunks[i : i + 3]
                 (_, d4, _, b4), (tag5, d5, t5, b5), (_, d6, _, b6) = chunks[i + 3 : i + 6]
                 if (
@@ -809,7 +813,8 @@ class Sniffer:
                     and d5 == "rx"
                     and b5
                     and len(b5) == frame_length(b5[0]) - 1
-                    and b6 == b"O"
+                    and b6[:1] == b"O"
+                    and len(b6) <= 2
                     and d6 == "tx"
                     and (t_s is None or t2 is None or t2 - t_s <= self.frame_timeout_s)
                     and (t3 is None or t5 is None or t5 - t3 <= self.frame_timeout_s)
@@ -821,8 +826,9 @@ class Sniffer:
                         out.append((tag5, SniffedFrame("rx", frame, response, t5)))
                         if response is not None and response.ok:
                             self._frame_timeout_written(asked)
-                        tx_t, rx_t, acks_due, request, expect = t_s, t3, 0, None, None
-                        i += 6
+                        tx_t, rx_t, request, expect = t_s, t3, None, None
+                        acks_due = len(b6) - 1  # 1: the last chunk is the ack and an opcode
+                        i += 6 - acks_due
                         continue
             if direction == "tx":
                 if tx and self._stale(tx_t, t_s):

@@ -774,8 +774,21 @@ def handshake(request: bytes, response: bytes | None) -> list[tuple[str, bytes]]
     return [*chunks, ("rx", b"O" + response[:1]), ("tx", b"O"), ("rx", response[1:]), ("tx", b"O")]
 
 
+def end_acks_with_opcodes(chunks: list[tuple[str, bytes]]) -> list[tuple[str, bytes]]:
+    """The chunks as a host writes them that sends a response's end-ack with its next
+    request's opcode (the drivers do)."""
+    merged: list[tuple[str, bytes]] = []
+    for direction, data in chunks:
+        if merged and merged[-1] == ("tx", b"O") and direction == "tx" and len(data) == 1:
+            merged[-1] = ("tx", b"O" + data)
+        else:
+            merged.append((direction, data))
+    return merged
+
+
 # Every worked example as a recorded line would hold it, the same frames again (a control loop
-# repeats them), and a pipelining host's whole frames in one chunk.
+# repeats them), again with each end-ack written with the next opcode, and a pipelining host's
+# whole frames in one chunk.
 SPEC_LINE = (
     [
         c
@@ -790,6 +803,13 @@ SPEC_LINE = (
         for _, _, wire, asked, _ in WORKED_RESPONSES * 2
         for c in handshake(asked.encode(), bytes.fromhex(wire))
     ]
+    + end_acks_with_opcodes(
+        [
+            c
+            for _, _, wire, asked, _ in WORKED_RESPONSES
+            for c in handshake(asked.encode(), bytes.fromhex(wire))
+        ]
+    )
     + [
         ("tx", ReadObject(0x6041, 0, 0).encode() + b"O"),
         ("rx", b"OO" + answer(ReadObject(0, 0, 0)).encode()),
@@ -833,7 +853,7 @@ def test_sniffer_decodes_the_spec_frames_on_a_line():
     responses = [f.message for _, f in frames if f.direction == "rx"]
     assert requests[: len(WORKED_REQUESTS)] == [r[3] for r in WORKED_REQUESTS]
     first = sum(r[3].expects_response for r in WORKED_REQUESTS)
-    worked = [r[4] for r in WORKED_RESPONSES] * 2
+    worked = [r[4] for r in WORKED_RESPONSES] * 3
     assert responses[first : first + len(worked)] == worked
     assert responses[-2:] == [answer(ReadObject(0, 0, 0)), WriteObjectResponse(0)]
     assert requests[-3:] == [
