@@ -17,10 +17,12 @@ pytestmark = pytest.mark.timeout(20)
 
 
 class SocketPort:
-    """The host end, shaped like the part of a pyserial port the drivers use."""
+    """The host end, shaped like the part of a pyserial port the drivers use; ``written``
+    keeps each write's bytes."""
 
     def __init__(self, sock: socket.socket) -> None:
         self.sock = sock
+        self.written: list[bytes] = []
         sock.setblocking(False)
 
     def read(self, size: int = 1) -> bytes:
@@ -30,6 +32,7 @@ class SocketPort:
             return b""
 
     def write(self, data: bytes) -> int:
+        self.written.append(data)
         self.sock.sendall(data)
         return len(data)
 
@@ -119,14 +122,7 @@ def test_idle_runs_once_in_the_silence_a_written_request_guarantees():
     seen = []
     try:
         line = EposLine(SocketPort(host), "left", retries=0, baud=115200)
-        sent = []
-        real_write = line.port.write
-
-        def write(data: bytes) -> int:
-            sent.append(data)
-            return real_write(data)
-
-        line.port.write = write
+        sent = line.port.written
         pending = line.submit(epos.VELOCITY_ACTUAL.read(0))
 
         def idle() -> None:
@@ -154,14 +150,7 @@ def test_an_end_ack_goes_out_with_the_next_transactions_opcode_and_the_last_alon
     slow_first_answer(device, delay_s=0.0)
     try:
         line = EposLine(SocketPort(host), "left", retries=0, baud=115200)
-        sent = []
-        real_write = line.port.write
-
-        def write(data: bytes) -> int:
-            sent.append(data)
-            return real_write(data)
-
-        line.port.write = write
+        sent = line.port.written
         request = epos.VELOCITY_ACTUAL.read(0).encode()
         first, second = (line.submit(epos.VELOCITY_ACTUAL.read(0)) for _ in range(2))
         Exchange(RealClock(), [line]).run(0.1)
