@@ -2,7 +2,7 @@
 floor: the host's CPU time per cycle and turn latency, the logging cost, the highest rate
 sustained beside the rate the wires allow (and the wires with this machine's wake-ups: each
 device turn of the handshake is a handoff between the host's process and the emulator's, two
-wake-ups that no code of either removes), and how fast ``replay --verify`` reads the log.
+wake-ups that only a CPU kept spinning avoids), and how fast ``replay --verify`` reads the log.
 
 The emulated robot runs in its own process (``twip-hil emulate``), so the CPU time measured
 here is the host side alone: drivers, codecs, controller and recorder.

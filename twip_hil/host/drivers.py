@@ -432,7 +432,7 @@ class EposLine:
         self._timeout_s = epos.DEFAULT_TIMEOUT_S
         # A transaction's end-ack, written with the next one's opcode: on the wire they go
         # back to back either way (the UART is still sending the one when the other comes),
-        # and one write less is one wake-up less of the device's side and ~20 us of host CPU.
+        # and one write less is a system call less here and a wake-up less on the device's side.
         self._end_ack = b""
 
     def fileno(self) -> int:
