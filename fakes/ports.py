@@ -211,8 +211,10 @@ class Line:
     def _receive(self) -> bytes:
         """What the host has written (faults applied), without waiting."""
         data = self._read_master()
-        if data:  # the host's UART sends them from now on, behind any it is still sending
-            self.arrived_s = max(time.monotonic(), self.arrived_s) + len(data) * self._byte_s
+        if data:  # the host's UART sends them from when the reactor saw them (not from now,
+            # after the lines served before this one), behind any it is still sending
+            sent_s = max(self.reactor.woke_s, self.arrived_s)
+            self.arrived_s = sent_s + len(data) * self._byte_s
             if self.faults.silenced(self._fault_time()):
                 self.dropped += len(data)
                 return b""

@@ -69,6 +69,9 @@ class Reactor:
         self._stopping = False
         self._closed = False
         self.error: BaseException | None = None
+        # When (time.monotonic) the loop's select() last returned: the readers it woke all
+        # had their bytes by then, however long the ones served before them took.
+        self.woke_s = 0.0
 
     def add_reader(self, fd: int, callback: Callable[[], None]) -> None:
         """Call ``callback()`` whenever ``fd`` is readable."""
@@ -142,6 +145,7 @@ class Reactor:
                 lock.release()
                 try:
                     readable, _, _ = select.select(fds, [], [], timeout_s)
+                    self.woke_s = time.monotonic()
                 except OSError as exc:  # a line closed since the list was made: look again
                     if exc.errno != errno.EBADF:
                         raise

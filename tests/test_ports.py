@@ -8,6 +8,7 @@ import serial
 
 from fakes.faults import LineFaults
 from fakes.ports import BITS_PER_BYTE, Line
+from fakes.reactor import Reactor
 from twip_hil.clock import RealClock, SimClock
 
 pytestmark = pytest.mark.timeout(20)
@@ -140,6 +141,31 @@ def test_host_bytes_written_while_its_earlier_ones_are_on_the_wire_arrive_behind
     host.write(b"\x20" * 10)
     assert read_exactly(device, 10) == b"\x20" * 10
     assert device.line.arrived_s >= start + 20 * byte_s
+
+
+def test_bytes_read_in_one_wake_up_arrive_from_it_not_after_the_lines_served_before():
+    """Two lines of one reactor, both written to before it looks: each device takes 50 ms
+    over the bytes, yet neither line's bytes arrive later than their wire time after the
+    reactor saw them (the one served second used to count from the first one's end)."""
+    reactor = Reactor()
+    lines = [Line(baud=115200, clock=RealClock(), reactor=reactor) for _ in range(2)]
+    hosts = [serial.Serial(line.slave_path, 115200, timeout=1.0) for line in lines]
+    served = queue.SimpleQueue()
+    try:
+        start = time.monotonic()
+        for host in hosts:
+            host.write(b"\x10")
+        for line in lines:
+            line.serve(lambda data, line=line: (time.sleep(0.05), served.put(line.arrived_s)))
+        reactor.start()
+        arrived = sorted(served.get(timeout=5.0) for _ in lines)
+        assert arrived[1] - start < 0.05
+    finally:
+        for host in hosts:
+            host.close()
+        for line in lines:
+            line.close()
+        reactor.stop()
 
 
 def test_latency_delays_bytes_to_the_host(open_line):
