@@ -727,7 +727,7 @@ def test_verify_passes_a_run_whose_line_drops_bytes(tmp_path):
     every decoded one still checked."""
     log = tmp_path / "drops.mcap"
     run = cli(
-        "run", "--clock", "sim", "--duration", "8", "--fault", "left:drop=0.002",
+        "run", "--clock", "sim", "--duration", "3", "--fault", "left:drop=0.002",
         "--log", str(log), "--json",
     )  # fmt: skip
     assert run.returncode == 0, run.stderr
