@@ -9,9 +9,11 @@ then show against the fakes, not first on the hardware.
 A line is served by a ``fakes.reactor.Reactor`` (its own, or one shared by every line of the
 robot): ``serve(on_bytes)`` hands the host's bytes to the device on the reactor's thread as
 they come, and ``send(reply, start_s)`` queues the reply's chunks, which the reactor releases
-when each is due, so a fast device answers within a scheduler wake-up of the wire time. Bytes
-from the host reach the pty at once; ``arrived_s`` says when the last ones read would have
-arrived on a real wire, and a device answers them with ``send(reply, start_s=line.arrived_s)``.
+when each is due (a precise call: to the microsecond, not a timer's wake-up later). Bytes from
+the host reach the pty at once; ``arrived_s`` says when the last ones read would have arrived
+on a real wire, counted from the reactor's wake-up on them, and a device answers them with
+``send(reply, start_s=line.arrived_s)``. What a device turn still costs beyond the wire is the
+wake-ups of the two processes, the host's and this one's, on each other's bytes.
 
 Faults (``fakes.faults.LineFaults``) are applied here, with a seeded RNG, at times measured on
 the injected clock from ``epoch_s`` (the robot's start):
