@@ -39,7 +39,7 @@ from twip_hil.host.run import execute
 from twip_hil.record import forked
 from twip_hil.record.logread import Log, read_log
 from twip_hil.record.recorder import Recorder
-from twip_hil.record.summary import DRIVE_ROLES, drive_line_bytes_per_cycle, summarize
+from twip_hil.record.summary import DRIVE_ROLES, drive_line_bytes_per_cycle, summary_of
 from twip_hil.record.verify import verify
 
 IMU_FRAME_RATE_HZ = 1 / 0.0065536  # one 0x31 frame per calculation cycle at the defaults
@@ -180,12 +180,11 @@ def trial(
     finally:
         proc.send_signal(signal.SIGINT)
         proc.wait(10)
-    summary = summarize(result.log_path)
-    recorded = read_log(result.log_path, topics=frozenset({"/loop"}))
+    recorded = read_log(result.log_path)
+    summary = summary_of(recorded)
     loop = [m for _, m in recorded.messages("/loop")]
     cycles = summary["cycles"] or 1
-    serial = read_log(result.log_path)
-    per_cycle = drive_line_bytes_per_cycle(serial, cycles)
+    per_cycle = drive_line_bytes_per_cycle(recorded, cycles)
     return {
         "log": result.log_path,
         "summary": summary,
@@ -193,7 +192,7 @@ def trial(
         "overrun_fraction": summary["overruns"] / cycles,
         "period_p99_us": summary["period_us"]["p99"],
         "bytes_per_cycle": per_cycle,
-        "device_turns": device_turns_per_cycle(serial, cycles),
+        "device_turns": device_turns_per_cycle(recorded, cycles),
         "drive_wire_limit_hz": config.drives.baud / BITS_PER_BYTE / per_cycle,
         "process_cpu_us": 1e6 * loop_s[0] / cycles,
         "user_cpu_us": 1e6 * loop_s[1] / cycles,

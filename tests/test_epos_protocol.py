@@ -786,6 +786,12 @@ def end_acks_with_opcodes(chunks: list[tuple[str, bytes]]) -> list[tuple[str, by
     return merged
 
 
+WORKED_RESPONSE_LINE = [
+    c
+    for _, _, wire, asked, _ in WORKED_RESPONSES
+    for c in handshake(asked.encode(), bytes.fromhex(wire))
+]
+
 # Every worked example as a recorded line would hold it, the same frames again (a control loop
 # repeats them), again with each end-ack written with the next opcode, and a pipelining host's
 # whole frames in one chunk.
@@ -798,18 +804,8 @@ SPEC_LINE = (
             None if not request.expects_response else answer(request).encode(),
         )
     ]
-    + [
-        c
-        for _, _, wire, asked, _ in WORKED_RESPONSES * 2
-        for c in handshake(asked.encode(), bytes.fromhex(wire))
-    ]
-    + end_acks_with_opcodes(
-        [
-            c
-            for _, _, wire, asked, _ in WORKED_RESPONSES
-            for c in handshake(asked.encode(), bytes.fromhex(wire))
-        ]
-    )
+    + WORKED_RESPONSE_LINE * 2
+    + end_acks_with_opcodes(WORKED_RESPONSE_LINE)
     + [
         ("tx", ReadObject(0x6041, 0, 0).encode() + b"O"),
         ("rx", b"OO" + answer(ReadObject(0, 0, 0)).encode()),
