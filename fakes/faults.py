@@ -54,6 +54,9 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field, fields, replace
 from typing import TypeVar
 
+# The grammar as `twip-hil emulate --help` shows it: this text after its first paragraph.
+GRAMMAR = (__doc__ or "").partition("\n\n")[2]
+
 ROLES = ("imu", "left", "right", "drives")
 DRIVE_ROLES = ("left", "right", "drives")
 _EVENTS = {"overcurrent": ("overcurrent_at_s", DRIVE_ROLES), "silent": ("silent_at_s", ("imu",))}

@@ -8,9 +8,9 @@ from typing import Annotated
 
 import typer
 
+from fakes import faults
 from twip_hil import __version__
 from twip_hil.host import signals
-from twip_hil.host.emulated import FAULT_GRAMMAR
 
 app = typer.Typer(
     name="twip-hil",
@@ -146,10 +146,10 @@ def _summary(log_path: Path, as_json: bool) -> tuple[str, str | None, str | None
 
 RUN_HELP = """Run the controller against the robot's serial ports, or the emulated robot.
 
-With no --port, the emulated robot (a 3DM-GX1 and two EPOS 24/5 on pty pairs, backed by the
-paper's model) is started in this process and opened through the same serial code path as
-hardware. Every run is recorded to MCAP. Exit status: 0 completed, 1 ended on a fault
-(reason on stderr), 2 bad usage or input.
+With no --port, the emulated robot (a 3DM-GX1 and two EPOS 24/5 on pty pairs,
+backed by the paper's model) is started in this process and opened through the
+same serial code path as hardware. Every run is recorded to MCAP. Exit status:
+0 completed, 1 ended on a fault (reason on stderr), 2 bad usage or input.
 """
 
 
@@ -480,7 +480,7 @@ SIGTERM or --duration. The robot is held at --theta0 until a drive is first
 enabled, as a hand lets go once the motors are live. Exit status: 0 stopped,
 1 a device or the plant failed, 2 bad usage or input.
 
---fault SPEC, repeatable. {FAULT_GRAMMAR}"""
+--fault SPEC, repeatable. {faults.GRAMMAR}"""
 
 
 @app.command(help=EMULATE_HELP)
@@ -580,12 +580,14 @@ def ports(
     typer.echo("\n".join(p.line() for p in found) if found else "no serial ports found")
 
 
-PROBE_HELP = """Identify what is on each serial line, read-only: a 3DM-GX1 (its stream stopped,
-firmware and serial read; 38400 baud, then its other rates) or an EPOS (identity objects read
-at node 0 and each node id of --nodes; 115200, then the other EPOS rates). Never enables a
-drive or writes a setting. With no PORT, every port `twip-hil ports` lists. Exit status: 0
-every line probed, 1 a line could not be opened or --write-config could not tell the roles,
-2 bad usage.
+PROBE_HELP = """Identify what is on each serial line, read-only.
+
+Each line is tried for a 3DM-GX1 (its stream stopped, firmware and serial
+read; 38400 baud, then its other rates) and for an EPOS (identity objects read
+at node 0 and each node id of --nodes; 115200, then the other EPOS rates).
+Never enables a drive or writes a setting. With no PORT, every port `twip-hil
+ports` lists. Exit status: 0 every line probed, 1 a line could not be opened
+or --write-config could not tell the roles, 2 bad usage.
 """
 
 
@@ -631,13 +633,14 @@ def probe(
 
 SWEEP_HELP = """Run a campaign of simulated runs: the grid (or a Latin hypercube) of the axes.
 
-Each sample is the simulation `sim` runs, the plant perturbed, the controller at the nominal
-model. Axes: NAME=START:STOP:STEP or NAME=V1,V2,... over the inputs theta0_deg, theta_dot0,
-phi_dot0, motor_torque_limit_Nm, rate_hz, delay_ms, gyro_noise, quantize, err_m, err_Mr,
-err_l, err_r, err_Ip, err_Ir, err_k, push_Nm, push_t_s, push_s, phi_dot_ref, controller and
-the weights w1s, w1r, w2r, wus, wur, gamma. Runs on every core, or on a Dask cluster with
---scheduler. Exit status: 0 done, 1 it failed or was interrupted (the --out file keeps the
-finished batches), 2 bad usage or input.
+Each sample is the simulation `sim` runs, the plant perturbed, the controller
+at the nominal model. Axes: NAME=START:STOP:STEP or NAME=V1,V2,... over the
+inputs theta0_deg, theta_dot0, phi_dot0, motor_torque_limit_Nm, rate_hz,
+delay_ms, gyro_noise, quantize, err_m, err_Mr, err_l, err_r, err_Ip, err_Ir,
+err_k, push_Nm, push_t_s, push_s, phi_dot_ref, controller and the weights w1s,
+w1r, w2r, wus, wur, gamma. Runs on every core, or on a Dask cluster with
+--scheduler. Exit status: 0 done, 1 it failed or was interrupted (the --out
+file keeps the finished batches), 2 bad usage or input.
 """
 
 

@@ -29,8 +29,6 @@ from twip_hil.host.realtime import DEVICES_FIFO_PRIORITY, cut_timer_slack, realt
 from twip_hil.record.messages import truth_message
 
 THETA0_LIMIT_DEG = 100.0  # beyond it the pendulum lies on the ground
-# The --fault grammar as the fakes document it (their module text after its first paragraph).
-FAULT_GRAMMAR = (fault_grammar.__doc__ or "").partition("\n\n")[2]
 
 
 @dataclass(frozen=True)
