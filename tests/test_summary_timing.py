@@ -10,7 +10,7 @@ import pytest
 from twip_hil.clock import SimClock
 from twip_hil.record.messages import loop_message
 from twip_hil.record.recorder import Recorder
-from twip_hil.record.summary import report, summarize
+from twip_hil.record.summary import report, report_and_warning, summarize
 
 
 class Line:
@@ -145,3 +145,7 @@ def test_a_run_of_a_few_cycles_names_no_cause(tmp_path):
             rec.write("/loop", _loop(k, io_us=io_us, overrun=k == 0), k * 0.01)
     warning = summarize(path)["rate_warning"]
     assert warning == "1 of 2 cycles overran (50.0 %): too few cycles (2) to tell why"
+    # On stderr it would only stand beside the failure that says why; the summary keeps it.
+    text, beside_failure = report_and_warning(path, as_json=True, failed=True)
+    assert beside_failure is None and json.loads(text)["rate_warning"] == warning
+    assert report_and_warning(path, as_json=True)[1] == warning  # a short run that ended well

@@ -132,14 +132,16 @@ def sim(
         raise _fail("sim", "; ".join(filter(None, (fault, unreadable))), 1)
 
 
-def _summary(log_path: Path, as_json: bool) -> tuple[str, str | None, str | None]:
+def _summary(
+    log_path: Path, as_json: bool, failed: bool = False
+) -> tuple[str, str | None, str | None]:
     """The summary ``run`` and ``sim`` print from their log and its rate warning, or why the
     log gives none."""
     from twip_hil.record.logread import LogError
     from twip_hil.record.summary import report_and_warning
 
     try:
-        return *report_and_warning(log_path, as_json=as_json), None
+        return *report_and_warning(log_path, as_json=as_json, failed=failed), None
     except LogError as exc:
         return "", None, f"no summary: {exc}"
 
@@ -280,7 +282,8 @@ def run(
         if view is not None:
             view.close()
             _report_live("run", view)
-    summary, rate_warning, unreadable = _summary(result.log_path, json_out)
+    failed = result.reason is not None
+    summary, rate_warning, unreadable = _summary(result.log_path, json_out, failed)
     if summary:
         typer.echo(summary)
     if rate_warning is not None:

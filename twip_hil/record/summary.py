@@ -343,11 +343,17 @@ def report(path: Path | str, *, as_json: bool) -> str:
     return report_and_warning(path, as_json=as_json)[0]
 
 
-def report_and_warning(path: Path | str, *, as_json: bool) -> tuple[str, str | None]:
-    """``report``, and the summary's ``rate_warning`` for stderr."""
+def report_and_warning(
+    path: Path | str, *, as_json: bool, failed: bool = False
+) -> tuple[str, str | None]:
+    """``report``, and the summary's ``rate_warning`` for stderr. None there beside a failure
+    that ended the run before it had CAUSE_MIN_CYCLES cycles: those few cycles were mostly
+    the failing one's retries, and the failure itself says why (the summary keeps it)."""
     log = read_log(path, topics=SUMMARY_TOPICS)
     summary = summary_of(log)
     text = json.dumps(summary) if as_json else render(log, summary)
+    if failed and summary["cycles"] < CAUSE_MIN_CYCLES:
+        return text, None
     return text, summary["rate_warning"]
 
 
