@@ -1,6 +1,7 @@
 """replay and recover: the summary, --verify, salvage of cut and killed logs, bad input."""
 
 import dataclasses
+import itertools
 import json
 import math
 import signal
@@ -77,34 +78,46 @@ def cli(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=60)
 
 
-def rewrite(src: Path, dst: Path, topic: str, index: int, change) -> None:
-    """Copy a log with the ``index``-th message on ``topic`` changed by ``change(dict)``."""
+def copy_log(src: Path, dst: Path, message=None, metadata=None) -> None:
+    """Copy a log, each message through ``message(topic, log_time_ns, data) -> (topic,
+    data)`` and each metadata record through ``metadata(name, fields) -> fields``."""
     with src.open("rb") as fh, dst.open("wb") as out:
         reader, writer = make_reader(fh), Writer(out)
         writer.start()
-        for metadata in reader.iter_metadata():
-            writer.add_metadata(metadata.name, metadata.metadata)
-        schemas, channels, seen = {}, {}, 0
-        for schema, channel, message in reader.iter_messages(log_time_order=False):
+        for record in reader.iter_metadata():
+            fields = dict(record.metadata)
+            writer.add_metadata(record.name, metadata(record.name, fields) if metadata else fields)
+        schemas, channels = {}, {}
+        for schema, channel, record in reader.iter_messages(log_time_order=False):
             if schema.id not in schemas:
                 schemas[schema.id] = writer.register_schema(
                     schema.name, schema.encoding, schema.data
                 )
-            if channel.id not in channels:
-                channels[channel.id] = writer.register_channel(
-                    channel.topic, channel.message_encoding, schemas[schema.id]
+            topic, data = channel.topic, record.data
+            if message is not None:
+                topic, data = message(topic, record.log_time, data)
+            if topic not in channels:
+                channels[topic] = writer.register_channel(
+                    topic, channel.message_encoding, schemas[schema.id]
                 )
-            data = message.data
-            if channel.topic == topic:
-                if seen == index:
-                    decoded = json.loads(data)
-                    change(decoded)
-                    data = json.dumps(decoded).encode()
-                seen += 1
             writer.add_message(
-                channels[channel.id], message.log_time, data, message.publish_time, message.sequence
+                channels[topic], record.log_time, data, record.publish_time, record.sequence
             )
         writer.finish()
+
+
+def rewrite(src: Path, dst: Path, topic: str, index: int, change) -> None:
+    """Copy a log with the ``index``-th message on ``topic`` changed by ``change(dict)``."""
+    seen = itertools.count()
+
+    def changed(on: str, _log_time_ns: int, data: bytes) -> tuple[str, bytes]:
+        if on == topic and next(seen) == index:
+            decoded = json.loads(data)
+            change(decoded)
+            data = json.dumps(decoded).encode()
+        return on, data
+
+    copy_log(src, dst, changed)
 
 
 # -- the summary -----------------------------------------------------------------------------
@@ -215,6 +228,38 @@ def test_verify_passes_on_emulated_runs(run_logs, capsys):
         for check in ("verify: /imu: ", "verify: /drive/left: ", "verify: /drive/right: "):
             assert check in out
         assert "torques recomputed bit for bit" in out
+
+
+def test_verify_checks_a_drive_on_two_lines_against_both(run_logs, tmp_path, capsys):
+    """A gateway line beside the right drive's own (a log ``run`` does not write: its config
+    refuses the pair): half-way, the right drive's traffic moves to the gateway line, where
+    the config makes it node 0. Each of its messages is checked against both lines."""
+    src = run_logs[0]  # the sim clock's
+    times = [m.log_time for _, _, m in make_reader(src.open("rb")).iter_messages(["/control"])]
+    half_ns = times[len(times) // 2]
+
+    def moved(topic: str, log_time_ns: int, data: bytes) -> tuple[str, bytes]:
+        if topic.startswith("/serial/right/") and log_time_ns >= half_ns:
+            topic = topic.replace("/serial/right/", "/serial/drives/")
+        return topic, data
+
+    def right_at_node_0(name: str, fields: dict) -> dict:
+        if "config" in fields:
+            config = json.loads(fields["config"])
+            config["drives"]["right_node"] = 0
+            fields["config"] = json.dumps(config)
+        return fields
+
+    split = tmp_path / "split.mcap"
+    copy_log(src, split, moved, right_at_node_0)
+    assert {"/serial/drives/tx", "/serial/right/tx"} <= set(read_log(split).raw)
+    assert replay_command(split, check=True) == 0, capsys.readouterr().err
+    assert "verify: /drive/right: " in capsys.readouterr().out
+    # The control: without the gateway line's half, the right drive's later values are missing.
+    halved = tmp_path / "halved.mcap"
+    copy_log(split, halved, lambda t, _ns, d: (t.replace("/serial/drives/", "/elsewhere/"), d))
+    assert replay_command(halved, check=True) == 1
+    assert "/drive/right" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize(
