@@ -5,6 +5,7 @@ drops and counts batches rather than hold up the recorder.
 Waits below are bounded loops on a state (a process ended), never timing assertions.
 """
 
+import contextlib
 import json
 import os
 import signal
@@ -143,7 +144,8 @@ def test_the_server_ends_when_its_host_is_killed(holder):
         assert _ended(pid), "the live server outlived its host"
         LiveView("127.0.0.1", port).close()  # and the port is free again
     finally:
-        os.killpg(host.pid, signal.SIGKILL)  # the forked holder
+        with contextlib.suppress(ProcessLookupError):  # alone: the group may be gone already
+            os.killpg(host.pid, signal.SIGKILL)  # the forked holder
 
 
 def test_ctrl_c_ends_the_run_and_its_server(tmp_path):
