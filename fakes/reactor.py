@@ -101,6 +101,19 @@ class Reactor:
         with self._lock:
             timer.cancel()
 
+    def quiet(self) -> bool:
+        """Nothing in flight: no callback running (the lock waits for it), no timed call due
+        to come, no reader with bytes unread. Then the devices send nothing until bytes
+        come: what a simulated clock tells a host that waits for an answer."""
+        with self._lock:
+            if any(timer.callback is not None for _, _, timer in self._timers):
+                return False
+            fds = list(self._readers)
+            try:
+                return not fds or not select.select(fds, [], [], 0)[0]
+            except OSError:  # a line closed under us: look again later
+                return False
+
     def start(self) -> None:
         with self._lock:
             if self._thread is not None or self._stopping:

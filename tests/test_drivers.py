@@ -9,7 +9,7 @@ import time
 import pytest
 
 from protocols import epos
-from twip_hil.clock import RealClock
+from twip_hil.clock import RealClock, SimClock
 from twip_hil.host import drivers
 from twip_hil.host.drivers import DeviceError, EposLine, Exchange
 
@@ -160,3 +160,35 @@ def test_an_end_ack_goes_out_with_the_next_transactions_opcode_and_the_last_alon
     finally:
         host.close()
         device.close()
+
+
+def test_a_quiet_simulated_world_ends_a_steps_wait_past_the_frame_timeout(line):
+    """No answer can come once the world is quiet: the step ends ``quiet_after_s`` after it
+    began, as it would have at its deadline (20 s here), and fails the same way."""
+    epos_line, _silent = line
+    clock = SimClock()
+    asked = []
+
+    def quiet() -> bool:
+        asked.append(time.monotonic())
+        return True
+
+    clock.add_quiet_probe(quiet)
+    pending = epos_line.submit(epos.VELOCITY_ACTUAL.read(0))
+    t0 = time.monotonic()
+    Exchange(clock, [epos_line]).run(20.0, quiet_after_s=0.1)
+    assert isinstance(pending.outcome, epos.Timeout)
+    assert asked and min(asked) - t0 >= 0.1  # asked only once the step was that old
+    assert time.monotonic() - t0 < 10.0  # generous: the deadline was 20 s away
+
+
+def test_a_world_with_something_in_flight_is_waited_for_to_the_deadline(line):
+    epos_line, _silent = line
+    assert not SimClock().quiet()  # a world that tells nothing is never taken for quiet
+    clock = SimClock()
+    clock.add_quiet_probe(lambda: False)
+    pending = epos_line.submit(epos.VELOCITY_ACTUAL.read(0))
+    t0 = time.monotonic()
+    Exchange(clock, [epos_line]).run(0.3, quiet_after_s=0.05)
+    assert isinstance(pending.outcome, epos.Timeout)
+    assert time.monotonic() - t0 >= 0.3

@@ -113,3 +113,37 @@ def test_stop_is_idempotent_and_a_stopped_reactor_takes_no_start():
     reactor.call_at(time.monotonic(), lambda: ran.append(True))
     time.sleep(0.02)
     assert ran == []
+
+
+def test_quiet_only_with_nothing_timed_nothing_unread_and_no_callback_running(reactor):
+    r, w = os.pipe()
+    entered, release = threading.Event(), threading.Event()
+    try:
+        reactor.add_reader(r, lambda: os.read(r, 16))
+        assert reactor.quiet()
+        timer = reactor.call_at(time.monotonic() + 60, lambda: None)
+        assert not reactor.quiet()  # a timed call to come (a chunk still to release)
+        reactor.cancel(timer)
+        assert reactor.quiet()
+        os.write(w, b"x")
+        assert not reactor.quiet()  # bytes not yet read (the reactor is not started)
+
+        def busy() -> None:  # a callback under way holds the answer it will send
+            entered.set()
+            release.wait(5.0)
+
+        reactor.call_at(time.monotonic(), busy)
+        reactor.start()
+        wait_for(entered)
+        answer = []
+        asking = threading.Thread(target=lambda: answer.append(reactor.quiet()))
+        asking.start()
+        asking.join(0.2)
+        assert asking.is_alive() and not answer  # it waits for the callback to end
+        release.set()
+        asking.join(5.0)
+        assert answer == [True]  # the bytes read, the timer run: nothing in flight
+    finally:
+        release.set()
+        os.close(r)
+        os.close(w)

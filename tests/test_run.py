@@ -105,8 +105,11 @@ def test_sim_clock_run_balances_from_20_degrees(tmp_path: Path):
     assert summary == summarize(log)
 
 
-def test_sim_clock_runs_are_deterministic(tmp_path: Path):
-    args = ("--clock", "sim", "--theta0", "30", "--duration", "2")
+@pytest.mark.parametrize("faults", [(), ("--fault", "left:drop=0.002")])
+def test_sim_clock_runs_are_deterministic(tmp_path: Path, faults: tuple[str, ...]):
+    """With a lossy line too: each transaction it breaks ends once the simulated world is
+    quiet (nothing in flight), and the runs stay the same."""
+    args = ("--clock", "sim", "--theta0", "30", "--duration", "2", *faults)
     _, first, _ = run_json(tmp_path, *args, name="a.mcap")
     _, second, _ = run_json(tmp_path, *args, name="b.mcap")
     a, b = control_values(first), control_values(second)

@@ -50,7 +50,9 @@ class SimClock:
     """Simulated time in seconds, advanced only by ``sleep_until``.
 
     Subscribers (the plant, emulated devices) are called synchronously with the new time,
-    in subscription order, before ``sleep_until`` returns.
+    in subscription order, before ``sleep_until`` returns. The simulated world also says
+    when it is ``quiet``: nothing in flight, so a host waiting for an answer waits in vain,
+    and need not wait out a timeout sized for hardware and for a machine's stalls.
     """
 
     simulated = True
@@ -58,7 +60,18 @@ class SimClock:
     def __init__(self, start_s: float = 0.0) -> None:
         self._now_s = start_s
         self._subscribers: list[Callable[[float], None]] = []
+        self._quiet_probes: list[Callable[[], bool]] = []
         self._lock = threading.Lock()
+
+    def add_quiet_probe(self, probe: Callable[[], bool]) -> None:
+        """``probe()`` is True while a part of the world (a device reactor) has nothing in
+        flight."""
+        self._quiet_probes.append(probe)
+
+    def quiet(self) -> bool:
+        """Every part of the world has nothing in flight; False with none registered."""
+        probes = self._quiet_probes
+        return bool(probes) and all(probe() for probe in probes)
 
     def now(self) -> float:
         return self._now_s

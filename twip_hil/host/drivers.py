@@ -27,6 +27,7 @@ from twip_hil.clock import Clock
 READ_CHUNK = 4096
 IDLE_MIN_S = 0.0005  # silence ahead on every line that an exchange's idle() may use
 STALL_GRACE_S = 0.02  # waking this much later than planned means this process was stalled
+QUIET_POLL_S = 0.005  # on a simulated clock, how often a wait asks whether the world is quiet
 
 
 class DeviceError(Exception):
@@ -450,6 +451,18 @@ class EposLine:
     def deadline(self) -> float | None:
         return self._tx.deadline if self._tx is not None else None
 
+    @property
+    def step_began_s(self) -> float | None:
+        """When the current handshake step began (its deadline less its timeout)."""
+        tx = self._tx
+        return tx.deadline - tx.timeout_s if tx is not None and tx.deadline is not None else None
+
+    def expire(self, now: float) -> None:
+        """End the current handshake step's wait now, as its deadline would have."""
+        if self._tx is not None and self._tx.deadline is not None:
+            self._tx.deadline = min(self._tx.deadline, now)
+            self.feed(b"", now)
+
     def postpone(self, deadline: float) -> None:
         """Move the current handshake step's deadline to no earlier than ``deadline``."""
         if self._tx is not None and self._tx.deadline is not None:
@@ -601,6 +614,7 @@ class Exchange:
         imu_reply_within_s: float | None = None,
         within_s: float | None = None,
         idle: Callable[[], None] | None = None,
+        quiet_after_s: float | None = None,
     ) -> None:
         """Run every queued transaction to its end, each handshake step bounded by
         ``step_timeout_s`` (real time), each transaction tried ``retries + 1`` times.
@@ -611,9 +625,17 @@ class Exchange:
         queue); what is still unsettled then is given up. ``idle()`` is called once, the
         first time every busy line has IDLE_MIN_S of silence ahead (``quiet_until``): work
         done there costs the cycle nothing, where after the exchange it would lengthen it.
+
+        ``quiet_after_s``, on a simulated clock whose world says it is quiet (nothing in
+        flight: no answer can come), ends a step's wait that long after it began instead
+        of at its deadline: past the drive's frame timeout, so that a retry finds the drive
+        has dropped a broken frame, as it would have at the deadline.
         """
+        # Only a simulated clock (its world) can tell that nothing is in flight.
+        quiet = getattr(self._clock, "quiet", None) if quiet_after_s is not None else None
+        after_s = quiet_after_s or 0.0
         now = time.monotonic()
-        imu_end = now + (imu_reply_within_s or 0.0)
+        imu_began, imu_end = now, now + (imu_reply_within_s or 0.0)
         if within_s is None:
             tries = 1 + max(line.retries for line in self.lines)
             queued = max(len(line) for line in self.lines)
@@ -642,8 +664,24 @@ class Exchange:
                 idle()
                 idle = None
             fds = [*self._line_fds, imu.fileno()] if waiting_imu else self._line_fds
-            readable = _wait_readable(fds, wake - time.monotonic())
+            wait_s = wake - time.monotonic()
+            if quiet is not None:
+                wait_s = min(wait_s, QUIET_POLL_S)
+            readable = _wait_readable(fds, wait_s)
             now = time.monotonic()
+            if quiet is not None and not readable and now < wake:
+                # Only a wait old enough asks; then the world must be quiet and nothing
+                # arrived meanwhile: what it waits for was lost.
+                old = [
+                    ln for ln in busy if (t := ln.step_began_s) is not None and now - t >= after_s
+                ]
+                imu_lost = waiting_imu and now - imu_began >= after_s
+                if (old or imu_lost) and quiet() and not _wait_readable(fds, 0.0):
+                    for line in old:
+                        line.expire(now)
+                    if imu_lost:
+                        imu_end = now
+                continue
             if now - wake > STALL_GRACE_S and not readable:
                 # This process woke well after it meant to: the machine stalled it, and the
                 # device may have been stalled with it. A deadline that passed unseen is no

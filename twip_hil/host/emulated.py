@@ -23,7 +23,7 @@ from typing import Any
 from fakes import faults as fault_grammar
 from fakes.robot import EmulatedRobot
 from fakes.world import Snapshot
-from twip_hil.clock import Clock, RealClock
+from twip_hil.clock import Clock, RealClock, SimClock
 from twip_hil.control.model import TwipParams, rk4_step
 from twip_hil.host.realtime import DEVICES_FIFO_PRIORITY, cut_timer_slack, realtime_requested
 from twip_hil.record.messages import truth_message
@@ -57,7 +57,8 @@ def build(
     baud_imu: int,
     baud_drives: int,
 ) -> EmulatedRobot:
-    """The emulated robot on ``clock``, held at theta0 until a drive is first enabled.
+    """The emulated robot on ``clock``, held at theta0 until a drive is first enabled. On a
+    simulated clock, the reactor serving its devices tells the clock when they are quiet.
 
     ValueError for a bad option (theta0 out of range, a fault spec that does not parse).
     """
@@ -66,7 +67,7 @@ def build(
             f"bad --theta0 {options.theta0_deg}: within +-{THETA0_LIMIT_DEG:g} degrees"
         )
     specs: Iterable[fault_grammar.FaultSpec] = fault_grammar.parse_faults(options.faults).values()
-    return EmulatedRobot(
+    robot = EmulatedRobot(
         functools.partial(rk4_step, params),
         clock,
         theta0_rad=math.radians(options.theta0_deg),
@@ -77,6 +78,9 @@ def build(
         seed=options.seed,
         hold=True,
     )
+    if isinstance(clock, SimClock):
+        clock.add_quiet_probe(robot.reactor.quiet)
+    return robot
 
 
 def truth_source(robot: EmulatedRobot) -> Callable[[], dict[str, float]]:

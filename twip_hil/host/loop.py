@@ -218,9 +218,12 @@ class Runner:
         poll_mode = r.imu.mode == "poll"
         imu_reply_s = self.config.imu.timeout_s if poll_mode and clock.simulated else None
         # Simulated time has no deadline to protect: wait as patiently as during setup, so a
-        # machine's stall is never taken for a dead drive. Real time: the short in-loop bound.
+        # machine's stall is never taken for a dead drive, but only while the simulated world
+        # has something in flight; once it is quiet, no answer can come, and a step ends once
+        # the drive's frame timeout is past. Real time: the short in-loop bound.
         d = self.config.drives
-        step_timeout_s = d.timeout_s if clock.simulated else d.cycle_timeout_s
+        step_s = d.timeout_s if clock.simulated else d.cycle_timeout_s
+        quiet_after_s = step_timeout_s(d.frame_timeout_ms) if clock.simulated else None
         # A cycle's log is written while the next one waits on the wire (``Recorder.hold``):
         # not in the time between the last answer and the next deadline, which is the rate's.
         held_writer = None if clock.simulated else rec.write_held
@@ -260,7 +263,12 @@ class Runner:
             if poll_mode:
                 r.imu.poll(start, give_up_s=0.5 * period)  # one cycle unanswered: lost
             i0 = time.perf_counter()
-            r.exchange.run(step_timeout_s, imu_reply_within_s=imu_reply_s, idle=held_writer)
+            r.exchange.run(
+                step_s,
+                imu_reply_within_s=imu_reply_s,
+                idle=held_writer,
+                quiet_after_s=quiet_after_s,
+            )
             io_us = (time.perf_counter() - i0) * 1e6
             rec.write_held()  # if the lines gave it no silence to be written in
 
