@@ -110,8 +110,10 @@ def test_sim_clock_runs_are_deterministic(tmp_path: Path, faults: tuple[str, ...
     """With a lossy line too: each transaction it breaks ends once the simulated world is
     quiet (nothing in flight), and the runs stay the same."""
     args = ("--clock", "sim", "--theta0", "30", "--duration", "2", *faults)
-    _, first, _ = run_json(tmp_path, *args, name="a.mcap")
-    _, second, _ = run_json(tmp_path, *args, name="b.mcap")
+    summary, first, _ = run_json(tmp_path, *args, name="a.mcap")
+    again, second, _ = run_json(tmp_path, *args, name="b.mcap")
+    assert summary["serial_errors"] == again["serial_errors"]
+    assert (summary["serial_errors"].get("left", 0) > 0) == bool(faults)  # the fault bit
     a, b = control_values(first), control_values(second)
     assert len(a) == 200
     assert a == b
