@@ -235,7 +235,8 @@ def test_verify_checks_a_drive_on_two_lines_against_both(run_logs, tmp_path, cap
     refuses the pair): half-way, the right drive's traffic moves to the gateway line, where
     the config makes it node 0. Each of its messages is checked against both lines."""
     src = run_logs[0]  # the sim clock's
-    times = [m.log_time for _, _, m in make_reader(src.open("rb")).iter_messages(["/control"])]
+    with src.open("rb") as fh:
+        times = [m.log_time for _, _, m in make_reader(fh).iter_messages(["/control"])]
     half_ns = times[len(times) // 2]
 
     def moved(topic: str, log_time_ns: int, data: bytes) -> tuple[str, bytes]:
