@@ -6,7 +6,7 @@ the CiA-402 state machine, and the motor current, which follows the 0x2030 setpo
 ``EmulatedEposPort`` serves one line with ``protocols.epos.DeviceConnection``: one drive, or two
 behind a gateway, reached by node id.
 
-Emulator choices where the EPOS notes leave a value open (UNCONFIRMED there):
+Emulator choices where the public sources leave a value open (docs/protocols.md):
 
 - Identity: device type 0x00020192 (CiA 402 drive), vendor 0x000000FB (maxon), product code
   0x6210, software version 0x2033, serial numbers 0x1000 + node id; power-on mode of operation

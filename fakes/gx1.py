@@ -1,6 +1,6 @@
 """An emulated 3DM-GX1 IMU on a pty line, reading its orientation from the running plant.
 
-Mounting (DESIGN.md): pitch = theta, the rate about Y = theta_dot; roll and yaw and their rates
+Mounting (default): pitch = theta, the rate about Y = theta_dot; roll and yaw and their rates
 are zero. Sensor frame x forward, y right, z down, so the accelerometer reads the specific
 force of gravity (g sin theta, 0, -g cos theta): (0, 0, -1 g) when level. The plant's own
 accelerations are not added. Every reply is quantized by ``protocols.gx1`` exactly as the
@@ -18,7 +18,7 @@ sampled exactly at each cycle when the IMU is started before the world (its cloc
 then runs first and advances the world to each cycle's time); started after, the cycles passed
 in one clock advance all see the plant as at the end of that advance.
 
-Choices where the sources say nothing (specs/gx1.md marks them UNCONFIRMED): the stop command
+Choices where the public sources say nothing (docs/protocols.md): the stop command
 ``10 00 00`` gets no reply (``ack_stop=True`` sends ``10 00 00 TT CS``); EEPROM writes are
 stored and echoed but, like the real unit's calculation-cycle settings, take effect only at
 the next power-up (a new device built with ``eeprom=``); tare re-references the orientation

@@ -14,8 +14,8 @@ Commands without a response frame (SendNMTService, SendCANFrame) end after the d
 
 Both ends are state machines fed with received bytes and the current time (no I/O, no clock):
 ``HostTransaction`` runs one request, ``DeviceConnection`` serves a stream of them, and
-``Sniffer`` decodes both directions of recorded traffic. Facts and sources: the EPOS notes
-(CRC, handshake, opcodes, abort codes, object dictionary, CiA-402 states).
+``Sniffer`` decodes both directions of recorded traffic. Facts and their public sources (CRC,
+handshake, opcodes, abort codes, object dictionary, CiA-402 states): docs/protocols.md.
 """
 
 from __future__ import annotations
@@ -398,7 +398,7 @@ class HostTransaction:
     ``pipelined`` sends the whole request, and the ack of the response opcode, at once
     instead of waiting for each turn (as one published client does): two turnarounds fewer
     per transaction. Whether EPOS firmware tolerates it is UNCONFIRMED; the emulated drive
-    does, as the spec asks of an emulator.
+    does, so that a host can be tried with it.
     """
 
     __slots__ = (

@@ -1,4 +1,4 @@
-"""protocols.epos against outside facts (the worked frames of the EPOS notes, the EPOS4 CRC
+"""protocols.epos against outside facts (the worked frames of docs/protocols.md, the EPOS4 CRC
 example) and against itself: the host and device state machines wired together in memory."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""3DM-GX1 codec: the worked frames of specs/gx1.md in both directions, the checksum pitfalls,
+"""3DM-GX1 codec: the worked frames of docs/protocols.md in both directions, the checksum pitfalls,
 and property tests for round trips, chunking, garbage and random input."""
 
 import itertools
@@ -50,7 +50,7 @@ def hx(text: str) -> bytes:
     return bytes.fromhex(text)
 
 
-# --- Worked examples, specs/gx1.md section 3 (verbatim) ------------------------------------
+# --- Worked examples, docs/protocols.md (verbatim) -----------------------------------------
 
 EULER_0E = hx("0E 07 1C FC 72 40 00 12 34 55 D0")
 CONTINUOUS_ACK_31 = hx("10 00 31 01 00 01 41")

@@ -1,4 +1,4 @@
-"""The loop's conversions, against hand arithmetic of the DESIGN.md robot conventions."""
+"""The loop's conversions against hand arithmetic (conventions: docs/configuration.md)."""
 
 import math
 

@@ -182,7 +182,7 @@ def run(
         typer.Option(
             "--config",
             help="TOML file with the sections loop, imu, drives, params, weights (every "
-            "number's range: README, Configuration).",
+            "number's range: docs/configuration.md).",
         ),
     ] = None,
     theta0: Annotated[

@@ -94,7 +94,7 @@ RANGES: dict[str, dict[str, Range]] = {
         name: _positive_up_to(1e4) for name in ("w1s", "w1r", "w2r", "wus", "wur", "gamma")
     },
 }
-"""Every number of the configuration and its range (README: Configuration)."""
+"""Every number of the configuration and its range (docs/configuration.md)."""
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,4 @@
-"""The robot's conventions (DESIGN.md "Robot conventions"): torque to the two motor currents,
+"""The robot's conventions (docs/configuration.md, the defaults): torque to the two motor currents,
 wheel velocities to phi_dot, an IMU sample to theta and theta_dot as the IMU is mounted."""
 
 from __future__ import annotations

@@ -3,20 +3,20 @@
 Probing is read-only. On each line it asks, at one baud after another, what a 3DM-GX1 or an
 EPOS answers about itself, and stops at the first answer that decodes:
 
-- 3DM-GX1 (specs/gx1.md): the stop-continuous command (a stream left running would drown the
+- 3DM-GX1 (docs/protocols.md): the stop-continuous command (a stream left running would drown the
   replies), then the firmware version (0xF0) and serial number (0xF1). 38400 first, the
-  factory default ("Default baud" there), then 115200 (confirmed) and the rates the 3DM-G
+  factory default, then 115200 (confirmed) and the rates the 3DM-G
   SDK supports (unconfirmed for the GX1).
-- EPOS (specs/epos.md): ReadObject only, never a write: Version (0x2003-02 hardware,
+- EPOS (docs/protocols.md): ReadObject only, never a write: Version (0x2003-02 hardware,
   -01 software), Identity serial number (0x1018-04, the object the Avalon tools probe nodes
   with), Statusword (0x6041), and the node's own id (0x2000). 115200 first (this robot's
-  drives, DESIGN.md), then 38400 (the factory default) and the other rates of §1. Each node id
+  drives), then 38400 (the factory default) and the other EPOS rates. Each node id
   asked (1-9 by default) that answers is a drive on that line: one on a line of its own, two
   or more behind a gateway.
 
 Bytes meant for the other device, or sent at a wrong baud, can leave an EPOS inside a frame it
 will not finish; it drops it after its RS-232 frame timeout (0x2005, 500 ms: "EPOS will reset
-communication after 500ms of inactivity", libEPOS in specs/epos.md §4), so each EPOS attempt
+communication after 500ms of inactivity", libEPOS; docs/protocols.md), so each EPOS attempt
 first waits for that much quiet on the line.
 """
 
@@ -51,7 +51,7 @@ EPOS_PROBE_BAUDS = (115200, 38400, 57600, 19200, 14400, 9600)
 DEFAULT_NODES = tuple(range(1, 10))
 REPLY_TIMEOUT_S = 0.1  # GX1 clients wait at most 50 ms for a reply; one EPOS handshake step
 EPOS_QUIET_S = epos.DEFAULT_FRAME_TIMEOUT_S
-LEFT_NODE, RIGHT_NODE = 1, 2  # the robot's convention behind a gateway (DESIGN.md)
+LEFT_NODE, RIGHT_NODE = 1, 2  # the robot's convention behind a gateway
 LATENCY_WARN_MS = 1
 
 

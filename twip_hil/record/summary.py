@@ -1,8 +1,8 @@
-"""The run summary (the DESIGN.md contract) of a log, and its readable rendering.
+"""The run summary (docs/replay.md) of a log, and its readable rendering.
 
 Time axis: ``t_s`` is seconds from the log start, the earliest message's log_time.
 
-Run summary (the DESIGN.md contract), derived as follows:
+Run summary (docs/replay.md), derived as follows:
 - ``cycles``: /loop messages (one per control cycle); /control messages if there is no /loop.
 - ``target_rate_hz``: the configured rate (``rate_hz`` of the twip-hil.run metadata), null
   if the log does not say.
@@ -358,7 +358,7 @@ def report_and_warning(
 
 
 def summarize(path: Path | str) -> dict[str, Any]:
-    """The DESIGN.md run summary of the log at ``path``, from the log alone."""
+    """The run summary (docs/replay.md) of the log at ``path``, from the log alone."""
     return summary_of(read_log(path, topics=SUMMARY_TOPICS))
 
 
