@@ -149,9 +149,10 @@ def _summary(
 RUN_HELP = """Run the controller against the robot's serial ports, or the emulated robot.
 
 With no --port, the emulated robot (a 3DM-GX1 and two EPOS 24/5 on pty pairs,
-backed by the paper's model) is started in this process and opened through the
-same serial code path as hardware. Every run is recorded to MCAP. Exit status:
-0 completed, 1 ended on a fault (reason on stderr), 2 bad usage or input.
+backed by the paper's model) is started in a process of its own (with --clock
+sim, in this one) and opened through the same serial code path as hardware.
+Every run is recorded to MCAP. Exit status: 0 completed, 1 ended on a fault
+(reason on stderr), 2 bad usage or input.
 """
 
 
