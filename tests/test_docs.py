@@ -180,3 +180,44 @@ def test_log_format_page_names_every_schema_and_field():
         assert f"`{name}`" in page
         for field in schema["properties"]:
             assert f"`{field}`" in page, f"{name}.{field} is not documented"
+
+
+def _table_defaults(page: str) -> dict[tuple[str, str], str]:
+    """(section, key) -> the default column of the configuration page's tables."""
+    defaults = {}
+    section = ""
+    for line in page.splitlines():
+        heading = re.fullmatch(r"### `\[(\w+)\]`", line)
+        if heading:
+            section = heading.group(1)
+            continue
+        cells = [cell.strip() for cell in line.strip("|").split("|")]
+        if section and line.startswith("| `") and len(cells) >= 3:
+            keys = re.findall(r"`(\w+)`", cells[0])
+            values = [v.strip().strip("`") for v in cells[1].split(",")]
+            if len(values) != len(keys):
+                values = values[:1] * len(keys)
+            for key, value in zip(keys, values, strict=True):
+                defaults[(section, key)] = value
+    return defaults
+
+
+def test_configuration_defaults_are_the_printed_ones():
+    """The default column says what `run --print-config` prints ("unset" where it is)."""
+    from twip_hil.host.config import RunConfig
+
+    documented = _table_defaults((ROOT / "docs" / "configuration.md").read_text(encoding="utf-8"))
+    section = ""
+    checked = 0
+    for line in RunConfig().to_toml().splitlines():
+        if line.startswith("["):
+            section = line.strip("[]")
+        elif "(unset)" in line:
+            key = line.lstrip("# ").split(" =")[0]
+            assert documented[(section, key)] == "unset", f"[{section}] {key}"
+            checked += 1
+        elif " = " in line:
+            key, value = line.split(" = ", 1)
+            assert documented[(section, key)] == value, f"[{section}] {key}"
+            checked += 1
+    assert checked >= 50
