@@ -390,6 +390,10 @@ def replay(
     csv_dir: Annotated[
         Path | None, typer.Option("--csv", help="Write one CSV per topic into this directory.")
     ] = None,
+    topics: Annotated[
+        list[str] | None,
+        typer.Option("--topic", metavar="TOPIC", help="With --csv: only this topic (repeatable)."),
+    ] = None,
     plot: Annotated[
         Path | None, typer.Option("--plot", help="Draw the paper's panels to this image.")
     ] = None,
@@ -447,6 +451,7 @@ def replay(
             check=verify,
             as_json=json_out,
             csv_dir=csv_dir,
+            csv_topics=topics or (),
             plot_path=plot,
             start_s=start,
             end_s=end,

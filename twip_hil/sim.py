@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from twip_hil.clock import SimClock
-from twip_hil.control.controller import CONTROLLERS, Controller, HInfWeights, make_controller
+from twip_hil.control.controller import CONTROLLERS, Evaluating, HInfWeights, make_controller
 from twip_hil.control.model import State, TwipParams, control_steps, rk4_step, saturate
 from twip_hil.host.config import RANGES, LoopConfig
 from twip_hil.record.messages import control_message, loop_message, truth_message
@@ -151,7 +151,7 @@ def _push_torque(pushes: tuple[Push, ...], t_s: float) -> float:
 
 def simulate(
     params: TwipParams,
-    controller: Controller,
+    controller: Evaluating,
     config: SimConfig,
     *,
     recorder: Recorder | None = None,

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -67,12 +67,26 @@ class HInfWeights:
         return self.nu * self.mu * (1.0 / self.wur**2 - 1.0 / self.gamma**2)
 
 
+@runtime_checkable
 class Controller(Protocol):
+    """What twip-hil runs: a name (logged) and the torque law.
+
+    ``torque`` gets the inclination theta [rad], its rate theta_dot [rad/s], the wheels' mean
+    velocity phi_dot [rad/s] and its reference [rad/s], and returns the torque of both motors
+    together [N m], unsaturated: the actuator limit stays the host's. Optional, looked up by
+    name: ``reset()``, called once before the first cycle, and ``evaluate(...)``, which
+    returns ``(torque, terms)`` with named intermediate terms (floats) for ``/control``.
+    """
+
     name: str
 
     def torque(
         self, theta: float, theta_dot: float, phi_dot: float, phi_dot_ref: float = 0.0
     ) -> float: ...
+
+
+class Evaluating(Controller, Protocol):
+    """A controller that reports its intermediate terms: what the loop and sim call."""
 
     def evaluate(
         self, theta: float, theta_dot: float, phi_dot: float, phi_dot_ref: float = 0.0
@@ -219,9 +233,22 @@ class LqrController:
 CONTROLLERS = ("hinf", "lqr")
 
 
+def hinf(params: TwipParams, rate_hz: float, **weights: float) -> HInfController:
+    """The built-in ``hinf``: the paper's law, its options the weights (``w1s``... ``gamma``;
+    defaults: the paper's tuning). The law is continuous-time: ``rate_hz`` does not enter."""
+    return HInfController(params, HInfWeights(**weights))
+
+
+def lqr(params: TwipParams, rate_hz: float, **options: Any) -> LqrController:
+    """The built-in ``lqr``; options ``q_diag`` (three weights) and ``r``."""
+    if "q_diag" in options:
+        options["q_diag"] = tuple(options["q_diag"])
+    return LqrController(params, **options)
+
+
 def make_controller(
     name: str, params: TwipParams | None = None, weights: HInfWeights | None = None
-) -> Controller:
+) -> Evaluating:
     """The controller called ``name`` ("hinf" or "lqr"; the LQR ignores ``weights``)."""
     if name == "hinf":
         return HInfController(params, weights)

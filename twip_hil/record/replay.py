@@ -14,6 +14,7 @@ import json
 import math
 import re
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +35,7 @@ from twip_hil.plot import (
 from twip_hil.record.logread import Log, LogError, Window, read_log
 from twip_hil.record.messages import event_category
 from twip_hil.record.summary import SUMMARY_TOPICS, fmt, render, summary_of
+from twip_hil.record.tables import topic_rows
 from twip_hil.record.verify import logged_params, logged_weights, verify
 
 # -- counterfactual --------------------------------------------------------------------------
@@ -108,41 +110,30 @@ def counterfactual(
 # -- export and plot -------------------------------------------------------------------------
 
 
-def _flatten(value: Any, prefix: str, out: dict[str, Any]) -> None:
-    if isinstance(value, dict):
-        for key, item in value.items():
-            _flatten(item, f"{prefix}.{key}" if prefix else str(key), out)
-    elif isinstance(value, list):
-        for i, item in enumerate(value):
-            _flatten(item, f"{prefix}.{i}" if prefix else str(i), out)
-    else:
-        out[prefix or "value"] = value
-
-
 def csv_name(topic: str) -> str:
     """/drive/left/state -> drive_left_state.csv"""
     return topic.strip("/").replace("/", "_") + ".csv"
 
 
-def export_csv(log: Log, directory: Path, window: Window | None = None) -> list[Path]:
-    """One CSV per topic: t_s, log_time_ns, then the message's fields flattened (a.b, v.0)."""
+def export_csv(
+    log: Log,
+    directory: Path,
+    window: Window | None = None,
+    topics: Sequence[str] | None = None,
+) -> list[Path]:
+    """One CSV per topic (``topics``, or all): ``tables.topic_rows``'s columns."""
     directory.mkdir(parents=True, exist_ok=True)
     written = []
-    for topic in sorted(log.raw):
-        rows = []
-        columns: dict[str, None] = {"t_s": None}
-        for t, message in log.messages(topic, window):
-            row = {"t_s": f"{t:.9f}"}
-            _flatten(message, "", row)
-            columns.update(dict.fromkeys(row))
-            rows.append(row)
+    for topic in sorted(log.raw) if topics is None else topics:
+        columns, rows = topic_rows(log, topic, window)
         if not rows:
             continue
         path = directory / csv_name(topic)
         with path.open("w", newline="") as fh:
-            writer = csv.DictWriter(fh, fieldnames=list(columns), restval="")
+            writer = csv.DictWriter(fh, fieldnames=columns, restval="")
             writer.writeheader()
-            writer.writerows(rows)
+            for row in rows:
+                writer.writerow({**row, "t_s": f"{row['t_s']:.9f}"})
         written.append(path)
     return written
 
@@ -270,6 +261,7 @@ def replay_command(
     check: bool = False,
     as_json: bool = False,
     csv_dir: Path | None = None,
+    csv_topics: Sequence[str] = (),
     plot_path: Path | None = None,
     start_s: float | None = None,
     end_s: float | None = None,
@@ -286,6 +278,8 @@ def replay_command(
                 raise LogError(f"{name} must be a finite number of seconds, got {value!r}")
         if start_s is not None and end_s is not None and start_s >= end_s:
             raise LogError("--start must be before --end")
+        if csv_topics and csv_dir is None:
+            raise LogError("--topic selects what --csv writes: give --csv DIR too")
         window = Window(start_s, end_s)
         overrides = parse_weights(weights) if weights else {}
         everything = check or csv_dir is not None
@@ -299,8 +293,12 @@ def replay_command(
             cf_summary, cf_tau = counterfactual(log, controller, overrides, window)
         outputs = []
         if csv_dir is not None:
+            unknown = [t for t in csv_topics if t not in log.times]
+            if unknown:
+                known = ", ".join(sorted(log.times))
+                raise LogError(f"--topic {unknown[0]}: not in this log; its topics: {known}")
             try:
-                files = export_csv(log, csv_dir, window)
+                files = export_csv(log, csv_dir, window, list(dict.fromkeys(csv_topics)) or None)
             except OSError as error:
                 raise LogError(f"--csv: {error}") from None
             outputs.append(f"csv: {len(files)} files in {csv_dir}")

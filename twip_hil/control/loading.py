@@ -1,0 +1,235 @@
+"""Controllers by SPEC: a built-in, an installed plug-in, a module or a file.
+
+A SPEC is one of
+
+- ``hinf`` or ``lqr``, the built-ins (also registered as entry points, so that a listing of
+  the group shows them beside the plug-ins);
+- a name of the entry-point group ``twip_hil.controllers``, which installed packages fill;
+- ``package.module:ATTR``, imported from the Python path;
+- ``path/to/file.py:ATTR``, loaded from that file.
+
+``ATTR`` is called as ``ATTR(params, rate_hz, **options)`` and must return an object with a
+``name`` and ``torque(theta, theta_dot, phi_dot, phi_dot_ref) -> float``. Whatever goes wrong
+on the way (a missing file, a syntax error, a missing attribute, options the factory refuses,
+an object without ``torque``) is a ``ControllerSpecError`` naming the SPEC: bad usage, found
+before any port is opened. The ``ControllerSource`` of what was loaded (its import target, the
+SHA-256 of its source file, a plug-in's distribution version) goes into the run's log, so that
+``replay --verify`` can refuse to check a log against other code.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib
+import importlib.metadata
+import importlib.util
+import math
+import sys
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+from twip_hil.control.controller import Controller
+from twip_hil.control.model import TwipParams
+
+ENTRY_POINT_GROUP = "twip_hil.controllers"
+BUILTINS = {
+    "hinf": "twip_hil.control.controller:hinf",
+    "lqr": "twip_hil.control.controller:lqr",
+}
+"""The built-ins' targets, the same as their entry points in pyproject.toml: resolved here
+first, so that no installed package can shadow the paper's law under its name."""
+
+
+class ControllerSpecError(ValueError):
+    """A controller SPEC that cannot be loaded or built; the message names the SPEC."""
+
+
+@dataclass(frozen=True)
+class ControllerSource:
+    """Where a controller came from, as recorded in the log."""
+
+    spec: str
+    target: str  # "module:ATTR", or "path/to/file.py:ATTR" for a file
+    sha256: str | None  # of the source file that defines ATTR's module
+    version: str | None = None  # the distribution's, for an entry point
+
+    def to_dict(self) -> dict[str, str]:
+        out = {"spec": self.spec, "target": self.target}
+        if self.sha256 is not None:
+            out["sha256"] = self.sha256
+        if self.version is not None:
+            out["version"] = self.version
+        return out
+
+
+def is_file_spec(spec: str) -> bool:
+    path, sep, _ = spec.rpartition(":")
+    return bool(sep) and (path.endswith(".py") or "/" in path)
+
+
+def resolve(spec: str) -> tuple[Callable[..., Any], ControllerSource]:
+    """The factory a SPEC names and where it came from."""
+    spec = spec.strip()
+    if not spec:
+        raise ControllerSpecError("controller: empty SPEC")
+    if spec in BUILTINS:
+        return _from_target(spec, BUILTINS[spec])
+    if is_file_spec(spec):
+        return _from_file(spec)
+    if ":" in spec:
+        return _from_target(spec, spec)
+    return _from_entry_point(spec)
+
+
+def build(
+    spec: str,
+    params: TwipParams,
+    rate_hz: float,
+    options: Mapping[str, Any] | None = None,
+) -> tuple[Controller, ControllerSource]:
+    """The controller a SPEC builds with ``options``, checked to have what the loop calls."""
+    factory, source = resolve(spec)
+    try:
+        controller = factory(params, rate_hz, **dict(options or {}))
+    except TypeError as exc:
+        raise ControllerSpecError(f"controller {spec}: bad options: {exc}") from None
+    except Exception as exc:  # the user's code: any failure is the SPEC's, said in one line
+        raise ControllerSpecError(f"controller {spec}: {type(exc).__name__}: {exc}") from None
+    return adapt(controller, spec), source
+
+
+def adapt(controller: Any, spec: str) -> Controller:
+    """``controller`` with an ``evaluate`` (from its ``torque`` where it has none) and a
+    string ``name``, or a ControllerSpecError saying what it lacks."""
+    if not callable(getattr(controller, "torque", None)):
+        raise ControllerSpecError(
+            f"controller {spec}: what it built ({type(controller).__name__}) has no torque() method"
+        )
+    name = getattr(controller, "name", None)
+    if not isinstance(name, str) or not name:
+        raise ControllerSpecError(f"controller {spec}: what it built has no name (a str)")
+    if callable(getattr(controller, "evaluate", None)):
+        return controller
+    return _TorqueOnly(controller)
+
+
+class _TorqueOnly:
+    """A controller with ``torque`` alone, given the ``evaluate`` the loop calls."""
+
+    def __init__(self, inner: Any) -> None:
+        self.inner = inner
+        self.name: str = inner.name
+        self.params = getattr(inner, "params", None)
+
+    def torque(
+        self, theta: float, theta_dot: float, phi_dot: float, phi_dot_ref: float = 0.0
+    ) -> float:
+        return self.inner.torque(theta, theta_dot, phi_dot, phi_dot_ref)
+
+    def evaluate(
+        self, theta: float, theta_dot: float, phi_dot: float, phi_dot_ref: float = 0.0
+    ) -> tuple[float, dict[str, float]]:
+        return self.inner.torque(theta, theta_dot, phi_dot, phi_dot_ref), {}
+
+    def reset(self) -> None:
+        reset = getattr(self.inner, "reset", None)
+        if callable(reset):
+            reset()
+
+
+def finite_torque(tau: Any) -> float | None:
+    """``tau`` as a float if it is a finite number, else None (NaN, infinite, not a number)."""
+    try:
+        value = float(tau)
+    except (TypeError, ValueError):
+        return None
+    return value if math.isfinite(value) else None
+
+
+def source_sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _attribute(module: ModuleType, attr: str, spec: str) -> Callable[..., Any]:
+    factory: Any = module
+    for part in attr.split("."):
+        try:
+            factory = getattr(factory, part)
+        except AttributeError:
+            raise ControllerSpecError(
+                f"controller {spec}: {module.__name__} has no attribute {attr!r}"
+            ) from None
+    if not callable(factory):
+        raise ControllerSpecError(f"controller {spec}: {attr} is not callable")
+    return factory
+
+
+def _module_sha256(module: ModuleType) -> str | None:
+    file = getattr(module, "__file__", None)
+    return source_sha256(Path(file)) if file and Path(file).is_file() else None
+
+
+def _from_target(spec: str, target: str, version: str | None = None):
+    module_name, _, attr = target.partition(":")
+    if not module_name or not attr:
+        raise ControllerSpecError(f"controller {spec}: expected package.module:ATTR")
+    try:
+        module = importlib.import_module(module_name)
+    except Exception as exc:  # ImportError, or whatever the module raises while importing
+        raise ControllerSpecError(
+            f"controller {spec}: cannot import {module_name}: {type(exc).__name__}: {exc}"
+        ) from None
+    factory = _attribute(module, attr, spec)
+    return factory, ControllerSource(spec, target, _module_sha256(module), version)
+
+
+def _from_file(spec: str):
+    file_text, _, attr = spec.rpartition(":")
+    path = Path(file_text).expanduser()
+    if not path.is_file():
+        raise ControllerSpecError(f"controller {spec}: no file {file_text}")
+    try:
+        source = path.read_bytes()
+    except OSError as exc:
+        raise ControllerSpecError(f"controller {spec}: {exc.strerror}") from None
+    digest = hashlib.sha256(source).hexdigest()
+    # One module per file content: a changed file loads afresh, the same one is not re-run.
+    name = f"twip_hil_user.{path.stem}_{digest[:12]}"
+    module = sys.modules.get(name)
+    if module is None:
+        module_spec = importlib.util.spec_from_file_location(name, path)
+        if module_spec is None or module_spec.loader is None:
+            raise ControllerSpecError(f"controller {spec}: {file_text} is not a Python file")
+        module = importlib.util.module_from_spec(module_spec)
+        sys.modules[name] = module  # dataclasses and pickling look the module up by name
+        try:
+            module_spec.loader.exec_module(module)
+        except Exception as exc:
+            del sys.modules[name]
+            where = f" (line {exc.lineno})" if isinstance(exc, SyntaxError) else ""
+            raise ControllerSpecError(
+                f"controller {spec}: {type(exc).__name__}{where}: {exc}"
+            ) from None
+    factory = _attribute(module, attr, spec)
+    return factory, ControllerSource(spec, f"{path.resolve()}:{attr}", digest)
+
+
+def _from_entry_point(spec: str):
+    found = importlib.metadata.entry_points(group=ENTRY_POINT_GROUP, name=spec)
+    if not found:
+        names = sorted({*BUILTINS, *controller_names()})
+        raise ControllerSpecError(
+            f"unknown controller {spec!r}: choose one of {', '.join(names)}, "
+            "package.module:ATTR or path/to/file.py:ATTR"
+        )
+    entry = next(iter(found))
+    version = entry.dist.version if entry.dist is not None else None
+    return _from_target(spec, entry.value, version)
+
+
+def controller_names() -> list[str]:
+    """The names registered in the entry-point group, built-ins included."""
+    return sorted({e.name for e in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP)})
