@@ -65,7 +65,9 @@ def test_a_missing_topic_names_the_topics_there(sim_log, tmp_path, capsys):
 def test_to_pandas_is_the_table(sim_log):
     pd = pytest.importorskip("pandas")
     frame = open_log(sim_log).to_pandas("/loop")
-    assert isinstance(frame, pd.DataFrame) and list(frame.columns)[0] == "t_s"
+    assert isinstance(frame, pd.DataFrame)
+    assert list(frame.columns) == list(open_log(sim_log).table("/loop"))
+    assert len(frame) == 100
 
 
 def test_open_log_refuses_what_is_not_a_log(tmp_path):
