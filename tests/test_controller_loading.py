@@ -7,6 +7,7 @@ import textwrap
 
 import pytest
 
+import twip_hil
 from twip_hil import Controller, TwipParams
 from twip_hil.control import loading
 from twip_hil.control.controller import HInfController, LqrController
@@ -38,7 +39,8 @@ def pd_file(tmp_path):
 def test_builtins_by_name_take_their_options():
     hinf, source = build("hinf", P, 100.0, {"gamma": 7.0})
     assert isinstance(hinf, HInfController) and hinf.weights.gamma == 7.0
-    assert source.target == "twip_hil.control.controller:hinf" and len(source.sha256) == 64
+    assert source.target == "twip_hil.control.controller:hinf"
+    assert (source.sha256, source.version) == (None, twip_hil.__version__)
     lqr, _ = build("lqr", P, 100.0, {"r": 2.0})
     assert isinstance(lqr, LqrController)
     assert lqr.gains != build("lqr", P, 100.0)[0].gains
@@ -133,3 +135,45 @@ def test_file_specs_are_told_from_module_specs():
     assert not loading.is_file_spec("lab.ctrl:PD") and not loading.is_file_spec("hinf")
     factory, _ = resolve("lqr")
     assert math.isfinite(factory(P, 100.0).torque(0.1, 0.0, 0.0))
+
+
+@pytest.mark.parametrize(
+    ("text", "option"),
+    [
+        ("kp=40", ("kp", 40)),
+        ("kp = 4.5", ("kp", 4.5)),
+        ("gains=[1, 2.5]", ("gains", [1, 2.5])),
+        ('mode="fast"', ("mode", "fast")),
+        ("mode=fast", ("mode", "fast")),
+        ("on=true", ("on", True)),
+    ],
+)
+def test_controller_options_are_toml_values(text, option):
+    assert loading.parse_option(text) == option
+
+
+@pytest.mark.parametrize("text", ["kp", "=3", "kp=1e", "kp=[1,", "k p=1"])
+def test_a_bad_controller_option_is_one_line(text):
+    with pytest.raises(ControllerSpecError, match="--controller-opt"):
+        loading.parse_option(text)
+
+
+def test_a_changed_source_is_named(pd_file):
+    _, then = build(f"{pd_file}:PD", P, 100.0)
+    pd_file.write_text(PD_SOURCE + "# tuned\n")
+    _, now = build(f"{pd_file}:PD", P, 100.0)
+    assert now.changes_since(then.to_dict()).startswith(f"its sha256 was {then.sha256[:12]}")
+    assert then.changes_since(then.to_dict()) is None
+    _, builtin = build("hinf", P, 100.0)
+    assert builtin.changes_since({"version": "0.0.1"}) == (
+        f"its version was 0.0.1 in the run, is {twip_hil.__version__} now"
+    )
+
+
+def test_hinf_takes_the_weights_under_its_options():
+    from twip_hil.control.controller import HInfWeights
+
+    weights = HInfWeights(gamma=6.0, w2r=10.0)
+    assert loading.options_for("hinf", {"gamma": 7.0}, weights)["gamma"] == 7.0
+    assert loading.options_for("hinf", {}, weights)["w2r"] == 10.0
+    assert loading.options_for("lqr", {"r": 2.0}, weights) == {"r": 2.0}

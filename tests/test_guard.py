@@ -6,7 +6,8 @@ import time
 
 import pytest
 
-from twip_hil.host.guard import ControllerFault, ControllerHung, GuardedController, Watchdog
+from twip_hil.control.guard import ControllerFault, GuardedController
+from twip_hil.host.watchdog import ControllerHung, Watchdog
 
 
 class Law:

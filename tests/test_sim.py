@@ -166,7 +166,7 @@ def test_parse_push_rejects_garbage(text, message):
         ({"duration_s": -1.0}, "duration must be"),
         ({"duration_s": 0.001}, "shorter than one control period"),
         ({"theta0_deg": 120.0}, "theta0 must lie within"),
-        ({"controller": "pid"}, "unknown controller"),
+        ({"controller": " "}, "controller must be a SPEC"),
         ({"phi_dot_ref_rad_s": math.inf}, "phi_dot_ref must be"),
     ],
 )

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
@@ -73,7 +73,11 @@ def sim(
             "replaces the scenario's pushes.",
         ),
     ] = None,
-    controller: Annotated[str, typer.Option("--controller", help="hinf or lqr.")] = "hinf",
+    controller: Annotated[str, typer.Option("--controller", help=CONTROLLER_HELP)] = "hinf",
+    controller_opt: Annotated[
+        list[str] | None,
+        typer.Option("--controller-opt", metavar="KEY=VALUE", help=CONTROLLER_OPT_HELP),
+    ] = None,
     scenario: Annotated[
         str,
         typer.Option(
@@ -110,6 +114,7 @@ def sim(
             rate_hz=rate,
             phi_dot_ref_rad_s=phi_dot_ref,
             controller=controller,
+            controller_options=_controller_options(controller_opt),
             pushes=push or [],
         )
         size_in, dpi = parse_size(size), check_dpi(dpi)
@@ -130,6 +135,20 @@ def sim(
     if trace.fault is not None or unreadable:
         fault = f"fault at t = {trace.fault_t_s:.2f} s: {trace.fault}" if trace.fault else ""
         raise _fail("sim", "; ".join(filter(None, (fault, unreadable))), 1)
+
+
+CONTROLLER_HELP = (
+    "hinf, lqr, an installed plug-in's name, package.module:ATTR or path/to/file.py:ATTR "
+    "(README: Your own controller)."
+)
+CONTROLLER_OPT_HELP = "An option of the controller, the value read as TOML. Repeatable."
+
+
+def _controller_options(items: list[str] | None) -> dict[str, Any]:
+    """``--controller-opt KEY=VALUE`` options; ControllerSpecError (a ValueError) if bad."""
+    from twip_hil.control.loading import parse_option
+
+    return dict(parse_option(item) for item in items or ())
 
 
 def _summary(
@@ -414,7 +433,17 @@ def replay(
     controller: Annotated[
         str | None,
         typer.Option(
-            "--controller", help="Counterfactual: the torque hinf or lqr would have asked."
+            "--controller",
+            metavar="SPEC",
+            help="Counterfactual: the torque this controller would have asked (a SPEC as for run).",
+        ),
+    ] = None,
+    controller_opt: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--controller-opt",
+            metavar="KEY=VALUE",
+            help="Counterfactual: an option of the controller, read as TOML. Repeatable.",
         ),
     ] = None,
     live: Annotated[
@@ -439,6 +468,7 @@ def replay(
 
     try:
         size_in, dpi = parse_size(size), check_dpi(dpi)
+        options = _controller_options(controller_opt) if controller_opt else None
     except ValueError as exc:
         raise _fail("replay", str(exc), 2) from None
 
@@ -457,6 +487,7 @@ def replay(
             end_s=end,
             weights=weights,
             controller=controller,
+            controller_options=options,
             dpi=dpi,
             size_in=size_in,
         )

@@ -17,7 +17,9 @@ from pathlib import Path
 from typing import Any
 
 from twip_hil.clock import SimClock
-from twip_hil.control.controller import CONTROLLERS, Evaluating, HInfWeights, make_controller
+from twip_hil.control import loading
+from twip_hil.control.controller import Evaluating, HInfWeights
+from twip_hil.control.guard import ControllerFault, GuardedController
 from twip_hil.control.model import State, TwipParams, control_steps, rk4_step, saturate
 from twip_hil.host.config import RANGES, LoopConfig
 from twip_hil.record.messages import control_message, loop_message, truth_message
@@ -79,7 +81,8 @@ class SimConfig:
     rate_hz: float = 100.0
     phi_dot_ref_rad_s: float = 0.0
     pushes: tuple[Push, ...] = ()
-    controller: str = "hinf"
+    controller: str = "hinf"  # a SPEC (``control.loading``)
+    controller_options: dict[str, Any] = field(default_factory=dict)
     scenario: str | None = "fig3"
     tilt_limit_deg: float = LoopConfig.tilt_limit_deg
 
@@ -106,10 +109,8 @@ class SimConfig:
             raise ValueError(
                 f"phi_dot_ref must be {phi_dot_ref.describe()}, got {self.phi_dot_ref_rad_s!r}"
             )
-        if self.controller not in CONTROLLERS:
-            raise ValueError(
-                f"unknown controller {self.controller!r}: choose one of {', '.join(CONTROLLERS)}"
-            )
+        if not (isinstance(self.controller, str) and self.controller.strip()):
+            raise ValueError(f"controller must be a SPEC (e.g. hinf), got {self.controller!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -160,7 +161,8 @@ def simulate(
     """Run ``config`` from rest at theta0; record every cycle when given a recorder.
 
     The run ends early, with ``Trace.fault`` set, once |theta| passes the tilt limit (the
-    pendulum is on the ground). ``clock``, if given, is advanced to each control instant.
+    pendulum is on the ground), or once the controller faults: a ``GuardedController``'s
+    exception or non-finite torque. ``clock``, if given, is advanced to each control instant.
     """
     period_s, substeps, dt_s = control_steps(config.rate_hz)
     cycles = round(config.duration_s * config.rate_hz)
@@ -177,7 +179,15 @@ def simulate(
             clock.sleep_until(t_s)
         phi, theta, phi_dot, theta_dot = state
         started_ns = time.perf_counter_ns()
-        tau_asked, terms = controller.evaluate(theta, theta_dot, phi_dot, ref)
+        try:
+            tau_asked, terms = controller.evaluate(theta, theta_dot, phi_dot, ref)
+        except ControllerFault as fault:
+            trace.fault, trace.fault_t_s = str(fault), t_s
+            if recorder is not None:
+                if fault.details:
+                    recorder.event("error", "traceback", fault.details, t_s=t_s)
+                recorder.event("error", "fault", trace.fault, t_s=t_s)
+            break
         tau = saturate(params, tau_asked)
         compute_us = (time.perf_counter_ns() - started_ns) / 1000.0
         tau_push = _push_torque(pushes, t_s)
@@ -291,15 +301,18 @@ def run_sim(
     cannot be created, LogWriteError when writing it fails."""
     params = params if params is not None else TwipParams()
     weights = weights if weights is not None else HInfWeights()
-    controller = make_controller(config.controller, params, weights)
+    options = loading.options_for(config.controller, config.controller_options, weights)
+    built, source = loading.build(config.controller, params, config.rate_hz, options)
+    controller = GuardedController(built)
+    controller.reset()
     clock = SimClock()
     metadata = {
         "command_line": command_line,
         "config": json.dumps({"sim": config.to_dict()}),
         "params": json.dumps(dataclasses.asdict(params)),
         "weights": json.dumps(dataclasses.asdict(weights)),
-        "controller": config.controller,
         "rate_hz": repr(float(config.rate_hz)),
+        **loading.metadata(source, options),
     }
     with Recorder(log_path, clock, metadata) as recorder, recorder.finish_on_signals():
         trace = simulate(params, controller, config, recorder=recorder, clock=clock)
@@ -314,6 +327,7 @@ def config_for(
     rate_hz: float = 100.0,
     phi_dot_ref_rad_s: float = 0.0,
     controller: str = "hinf",
+    controller_options: dict[str, Any] | None = None,
     pushes: list[str] | tuple[str, ...] = (),
 ) -> SimConfig:
     """A scenario with the command line's changes (``pushes`` as T:TORQUE:DURATION texts,
@@ -324,6 +338,7 @@ def config_for(
         "rate_hz": rate_hz,
         "phi_dot_ref_rad_s": phi_dot_ref_rad_s,
         "controller": controller,
+        "controller_options": dict(controller_options or {}),
     }
     if theta0_deg is not None:
         changes["theta0_deg"] = theta0_deg

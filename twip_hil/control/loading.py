@@ -19,19 +19,23 @@ SHA-256 of its source file, a plug-in's distribution version) goes into the run'
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import importlib
 import importlib.metadata
 import importlib.util
+import json
 import math
 import sys
+import tomllib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
 from typing import Any
 
-from twip_hil.control.controller import Controller
+import twip_hil
+from twip_hil.control.controller import Controller, HInfWeights
 from twip_hil.control.model import TwipParams
 
 ENTRY_POINT_GROUP = "twip_hil.controllers"
@@ -64,6 +68,17 @@ class ControllerSource:
             out["version"] = self.version
         return out
 
+    def changes_since(self, recorded: Mapping[str, Any]) -> str | None:
+        """What differs from the source ``recorded`` in a log (None: nothing): the file's
+        SHA-256, or the distribution's version. A built-in is twip-hil's own code, recorded
+        by twip-hil's version."""
+        for key, now in (("sha256", self.sha256), ("version", self.version)):
+            then = recorded.get(key)
+            if then is not None and then != now:
+                shown = (then[:12], (now or "none")[:12]) if key == "sha256" else (then, now)
+                return f"its {key} was {shown[0]} in the run, is {shown[1]} now"
+        return None
+
 
 def is_file_spec(spec: str) -> bool:
     path, sep, _ = spec.rpartition(":")
@@ -76,7 +91,8 @@ def resolve(spec: str) -> tuple[Callable[..., Any], ControllerSource]:
     if not spec:
         raise ControllerSpecError("controller: empty SPEC")
     if spec in BUILTINS:
-        return _from_target(spec, BUILTINS[spec])
+        factory, _ = _from_target(spec, BUILTINS[spec])
+        return factory, ControllerSource(spec, BUILTINS[spec], None, twip_hil.__version__)
     if is_file_spec(spec):
         return _from_file(spec)
     if ":" in spec:
@@ -99,6 +115,49 @@ def build(
     except Exception as exc:  # the user's code: any failure is the SPEC's, said in one line
         raise ControllerSpecError(f"controller {spec}: {type(exc).__name__}: {exc}") from None
     return adapt(controller, spec), source
+
+
+def options_for(
+    spec: str, options: Mapping[str, Any], weights: HInfWeights | None
+) -> dict[str, Any]:
+    """The options ``build`` passes: for ``hinf``, the ``[weights]`` under ``options``."""
+    if spec.strip() == "hinf" and weights is not None:
+        return {**dataclasses.asdict(weights), **options}
+    return dict(options)
+
+
+def logged_spec(spec: str, recorded: Mapping[str, Any]) -> str:
+    """The SPEC to load a logged controller by: a file by the absolute path it was loaded
+    from (the run's working directory is not this one's)."""
+    target = recorded.get("target")
+    return target if is_file_spec(spec) and isinstance(target, str) else spec
+
+
+def metadata(source: ControllerSource, options: Mapping[str, Any]) -> dict[str, str]:
+    """The run metadata's record of the controller: its SPEC, options and source."""
+    return {
+        "controller": source.spec,
+        "controller_options": json.dumps(dict(options)),
+        "controller_source": json.dumps(source.to_dict()),
+    }
+
+
+def parse_option(text: str) -> tuple[str, Any]:
+    """``KEY=VALUE`` of ``--controller-opt``, the value read as TOML (``kp=40``,
+    ``gains=[1, 2]``, ``mode="fast"``); a bare word that is no TOML value is a string."""
+    key, sep, value = text.partition("=")
+    key, value = key.strip(), value.strip()
+    if not sep or not key.isidentifier():
+        raise ControllerSpecError(f"--controller-opt {text!r}: expected KEY=VALUE")
+    try:
+        return key, tomllib.loads(f"v = {value}")["v"]
+    except (tomllib.TOMLDecodeError, RecursionError):
+        if value.replace("_", "").replace("-", "").isalnum() and not value[0].isdigit():
+            return key, value
+        raise ControllerSpecError(
+            f"--controller-opt {text!r}: {value} is not a TOML value (a number, true, a "
+            '"string", [a, list])'
+        ) from None
 
 
 def adapt(controller: Any, spec: str) -> Controller:

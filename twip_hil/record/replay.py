@@ -20,7 +20,9 @@ from typing import Any
 
 import numpy as np
 
-from twip_hil.control.controller import HInfWeights, make_controller
+from twip_hil.control import loading
+from twip_hil.control.controller import HInfWeights
+from twip_hil.control.guard import ControllerFault, GuardedController
 from twip_hil.control.model import saturate
 from twip_hil.plot import (
     ASKED_LABEL,
@@ -60,8 +62,11 @@ def counterfactual(
     controller: str | None,
     weight_overrides: dict[str, float],
     window: Window | None = None,
+    options: dict[str, Any] | None = None,
 ) -> tuple[dict[str, Any], list[float]]:
-    """What another controller or tuning would have asked on the same logged inputs.
+    """What another controller (a SPEC, with ``options``) or tuning would have asked on the
+    same logged inputs. Without ``controller``, the run's own, with its recorded options
+    unless ``options`` are given.
 
     Returns its summary (torque statistics and the difference from the recorded
     tau_asked_Nm) and the torque per /control cycle of ``window``.
@@ -74,19 +79,32 @@ def counterfactual(
         raise LogError(
             f"--weights: unknown {', '.join(unknown)} (known: {', '.join(sorted(known))})"
         )
+    name = controller or log.run.get("controller") or "hinf"
+    if controller is None:  # the run's own: as it was loaded, with its options unless given
+        name = loading.logged_spec(name, json.loads(log.run.get("controller_source") or "{}"))
+        if options is None:
+            options = json.loads(log.run.get("controller_options") or "{}")
     try:
         weights = dataclasses.replace(base, **weight_overrides)
-        name = controller or log.run.get("controller") or "hinf"
-        ctrl = make_controller(name, params, weights)
+        rate_hz = float(log.run["rate_hz"])
+        options = loading.options_for(name, options or {}, weights)
+        built, _ = loading.build(name, params, rate_hz, options)
+    except KeyError:
+        raise LogError(f"{log.path.name}: the run metadata has no rate_hz") from None
     except ValueError as error:
         raise LogError(str(error)) from None
+    ctrl = GuardedController(built)
     control = log.messages("/control", window)
-    tau = [
-        ctrl.torque(
-            m["theta_rad"], m["theta_dot_rad_s"], m["phi_dot_rad_s"], m["phi_dot_ref_rad_s"]
-        )
-        for _, m in control
-    ]
+    try:
+        ctrl.reset()
+        tau = [
+            ctrl.evaluate(
+                m["theta_rad"], m["theta_dot_rad_s"], m["phi_dot_rad_s"], m["phi_dot_ref_rad_s"]
+            )[0]
+            for _, m in control
+        ]
+    except ControllerFault as fault:
+        raise LogError(f"--controller: {fault}") from None
     recorded = np.array([m.get("tau_asked_Nm") for _, m in control], dtype=float)
     diff = np.array(tau, dtype=float) - recorded
     summary = {
@@ -267,6 +285,7 @@ def replay_command(
     end_s: float | None = None,
     weights: str | None = None,
     controller: str | None = None,
+    controller_options: dict[str, Any] | None = None,
     dpi: int = DEFAULT_DPI,
     size_in: tuple[float, float] = DEFAULT_SIZE_IN,
 ) -> int:
@@ -289,8 +308,10 @@ def replay_command(
             print(notice, file=sys.stderr)
         summary = summary_of(log, window)
         cf_summary, cf_tau = None, None
-        if weights is not None or controller is not None:
-            cf_summary, cf_tau = counterfactual(log, controller, overrides, window)
+        if weights is not None or controller is not None or controller_options is not None:
+            cf_summary, cf_tau = counterfactual(
+                log, controller, overrides, window, controller_options
+            )
         outputs = []
         if csv_dir is not None:
             unknown = [t for t in csv_topics if t not in log.times]

@@ -11,7 +11,8 @@ and the shutdown record them after each exchange). Beside a transaction the loop
 failed, a message with no decodable frame is counted as unverifiable rather than failed; a
 decoded value that differs always fails.
 (b) The controller is re-run from every logged /control input with the logged parameters and
-weights, and its torque compared bit for bit with the logged ``tau_asked_Nm``.
+weights (a user's controller: its recorded SPEC and options, refused if its source changed),
+and its torque compared bit for bit with the logged ``tau_asked_Nm``.
 """
 
 from __future__ import annotations
@@ -28,7 +29,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from protocols import epos, gx1
-from twip_hil.control.controller import HInfWeights, make_controller
+from twip_hil.control import loading
+from twip_hil.control.controller import Evaluating, HInfWeights, make_controller
 from twip_hil.control.model import TwipParams
 from twip_hil.record import forked
 from twip_hil.record.logread import Log, LogError, collector_paused
@@ -95,25 +97,74 @@ def _from_metadata(log: Log, key: str, cls: Any) -> Any:
         raise LogError(f"{log.path.name}: the run metadata's {key} are unusable: {error}") from None
 
 
-def verify_controller(log: Log) -> tuple[list[str], Mismatch | None]:
-    """Recompute every /control tau_asked_Nm from its logged inputs, bit for bit."""
+def logged_controller(log: Log) -> Evaluating | None:
+    """The controller the run metadata records, built again as it ran; None for a log from
+    before controllers were recorded (its /control names the built-ins it ran).
+
+    LogError when it cannot be built again, or its source is not the one that ran: a
+    verification against other code would say nothing about the run.
+    """
+    run = log.run
+    if "controller_source" not in run:
+        return None
+    spec = run.get("controller", "")
+    try:
+        recorded = json.loads(run["controller_source"])
+        options = json.loads(run.get("controller_options") or "{}")
+        rate_hz = float(run["rate_hz"])
+    except (KeyError, ValueError, TypeError) as error:
+        raise LogError(
+            f"{log.path.name}: the run metadata's controller is unusable: {error}"
+        ) from None
+    try:
+        controller, source = loading.build(
+            loading.logged_spec(spec, recorded), logged_params(log), rate_hz, options
+        )
+    except loading.ControllerSpecError as error:
+        raise LogError(f"--verify cannot re-run the controller that ran: {error}") from None
+    change = source.changes_since(recorded)
+    if change is not None:
+        raise LogError(
+            f"--verify: controller {spec}: {change}; it checks a log only against the code that ran"
+        )
+    return controller
+
+
+def verify_controller(
+    log: Log, controller: Evaluating | None = None
+) -> tuple[list[str], Mismatch | None]:
+    """Recompute every /control tau_asked_Nm from its logged inputs, bit for bit: with
+    ``controller`` (``logged_controller``, reset, then fed every cycle in order, as the loop
+    did), or for an older log with the built-in each message names."""
     control = log.messages("/control")
     if not control:
         return [], None
-    params = logged_params(log)
-    weights = logged_weights(log) if "weights" in log.run else None
-    controllers: dict[str, Any] = {}
+    if controller is not None:
+        reset = getattr(controller, "reset", None)
+        if callable(reset):
+            reset()
+        controllers: dict[str, Any] = {controller.name: controller}
+    else:
+        params = logged_params(log)
+        weights = logged_weights(log) if "weights" in log.run else None
+        controllers = {}
     for t, m in control:
         name = m.get("controller")
         try:
-            ctrl = controllers.get(name) or controllers.setdefault(
-                name, make_controller(name, params, weights)
-            )
-            tau = ctrl.torque(
+            ctrl = controllers.get(name)
+            if ctrl is None:
+                if controller is not None:
+                    return [], Mismatch("/control", t, "controller", name, controller.name)
+                ctrl = controllers[name] = make_controller(name, params, weights)
+            tau = ctrl.evaluate(
                 m["theta_rad"], m["theta_dot_rad_s"], m["phi_dot_rad_s"], m["phi_dot_ref_rad_s"]
-            )
+            )[0]
         except (KeyError, TypeError, ValueError) as error:
             return [], Mismatch("/control", t, "inputs", m, f"no torque: {error}")
+        except Exception as error:  # the user's controller, run again on the logged inputs
+            return [], Mismatch(
+                "/control", t, "tau_asked_Nm", m, f"{type(error).__name__}: {error}"
+            )
         if not _same_bits(m.get("tau_asked_Nm"), tau):
             return [], Mismatch("/control", t, "tau_asked_Nm", m.get("tau_asked_Nm"), tau)
     names = ", ".join(sorted(str(n) for n in controllers))
@@ -506,7 +557,11 @@ def verify(log: Log) -> Verification:
     def size(*topics: str) -> int:
         return sum(len(raw.get(topic, ())) for topic in topics)
 
-    jobs: list[Callable[[], Any]] = [lambda: verify_imu(log), lambda: verify_controller(log)]
+    controller = logged_controller(log)  # here: a refusal comes before any work
+    jobs: list[Callable[[], Any]] = [
+        lambda: verify_imu(log),
+        lambda: verify_controller(log, controller),
+    ]
     costs = [size("/serial/imu/rx", "/imu"), size("/control")]
     for role in roles:
         jobs.append(lambda role=role: line_checks(log, role))

@@ -1,14 +1,11 @@
-"""A user's controller inside a loop with live drives: what it may do wrong, and the answer.
+"""The watchdog of a user's controller inside the loop: a call that never returns.
 
-The controller is code the host does not trust. It may raise, return NaN or something that is
-no number, or never return. The first two are faults of the cycle (``ControllerFault``): the
-run ends the usual safe way, with the traceback kept for the log. A call that outlives its
-cycle's deadline by ``HANG_GRACE_S`` is hung: the ``Watchdog`` thread, which looks every
-``POLL_S``, stops the drives itself while the call is still stuck, then interrupts the main
-thread with ``HUNG_SIGNAL``, whose handler raises ``ControllerHung`` out of the controller's
-code (a ``BaseException``, so that a controller's own ``except Exception`` cannot swallow it).
-A sleep or a Python loop is interrupted so; C code that holds the interpreter lock is not,
-and nothing inside the process could be.
+A call that outlives its cycle's deadline by ``HANG_GRACE_S`` is hung. The ``Watchdog``
+thread, which looks every ``POLL_S``, stops the drives itself while the call is still stuck,
+then interrupts the main thread with ``HUNG_SIGNAL``, whose handler raises ``ControllerHung``
+out of the controller's code (a ``BaseException``, so that a controller's own ``except
+Exception`` cannot swallow it). A sleep or a Python loop is interrupted so; C code that holds
+the interpreter lock is not, and nothing inside the process could be.
 
 The watchdog costs a wake-up every ``POLL_S`` and a lock per call: nothing a cycle waits for.
 """
@@ -16,15 +13,11 @@ The watchdog costs a wake-up every ``POLL_S`` and a lock per call: nothing a cyc
 from __future__ import annotations
 
 import contextlib
-import math
 import signal
 import threading
 import time
-import traceback
 from collections.abc import Callable, Iterator
 from typing import Any
-
-from twip_hil.control.controller import Evaluating
 
 HANG_GRACE_S = 0.25
 """How far past its deadline a controller call may run before it counts as hung: above the
@@ -33,56 +26,8 @@ POLL_S = 0.05
 HUNG_SIGNAL = signal.SIGUSR2
 
 
-class ControllerFault(Exception):
-    """The controller raised or returned no finite torque; the message is the run's reason."""
-
-    def __init__(self, reason: str, details: str | None = None) -> None:
-        super().__init__(reason)
-        self.details = details  # the traceback, for the log's /events
-
-
 class ControllerHung(BaseException):
     """Raised in the main thread out of a controller call the watchdog gave up on."""
-
-
-class GuardedController:
-    """Calls ``controller.evaluate``, turning whatever it does wrong into a ControllerFault."""
-
-    def __init__(self, controller: Evaluating) -> None:
-        self.controller = controller
-        self.name = controller.name
-
-    def reset(self) -> None:
-        """The controller's ``reset()``, if it has one (once, before the first cycle)."""
-        reset = getattr(self.controller, "reset", None)
-        if callable(reset):
-            self._call(reset)
-
-    def evaluate(
-        self, theta: float, theta_dot: float, phi_dot: float, phi_dot_ref: float
-    ) -> tuple[float, dict[str, float]]:
-        result = self._call(self.controller.evaluate, theta, theta_dot, phi_dot, phi_dot_ref)
-        try:
-            tau, terms = result
-            tau = float(tau)
-        except (TypeError, ValueError):
-            raise ControllerFault(
-                f"controller {self.name} returned {_short(result)}, not (torque, terms)"
-            ) from None
-        if not math.isfinite(tau):
-            raise ControllerFault(f"controller {self.name} returned a torque of {tau}")
-        return tau, terms
-
-    def _call(self, method: Callable[..., Any], *args: float) -> Any:
-        try:
-            return method(*args)
-        except ControllerHung:
-            raise
-        except Exception as exc:
-            raise ControllerFault(
-                f"controller {self.name} raised {type(exc).__name__}: {_short(exc)}",
-                traceback.format_exc(),
-            ) from None
 
 
 class Watchdog:
@@ -143,8 +88,3 @@ class Watchdog:
     def _interrupted(self, signum: int, frame: Any) -> None:
         if self.hung and self._limit_s is not None:
             raise ControllerHung
-
-
-def _short(value: Any, limit: int = 120) -> str:
-    text = " ".join(str(value).split()) or repr(value)
-    return text if len(text) <= limit else text[: limit - 3] + "..."
