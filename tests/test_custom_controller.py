@@ -155,3 +155,38 @@ def test_a_bad_controller_is_bad_usage_and_makes_no_log(pd_file, tmp_path, args,
     (line,) = done.stderr.strip().splitlines()
     assert says in line
     assert not log.exists()
+
+
+def test_a_sweep_runs_a_file_controller_beside_hinf(pd_file, tmp_path):
+    out = tmp_path / "s.parquet"
+    done = cli("sweep", "--axis", f"controller=hinf,{pd_file}:PD", "--axis",
+               "theta0_deg=10:30:10", "--duration", 2, "--workers", 2, "--out", out,
+               "--json")  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert json.loads(done.stdout)["samples"] == 6
+    pq = pytest.importorskip("pyarrow.parquet")
+    rows = pq.read_table(out).to_pylist()
+    assert sorted({r["controller"] for r in rows}) == sorted({"hinf", f"{pd_file}:PD"})
+    assert all(r["recovered"] for r in rows)
+
+
+def test_a_sweep_sample_whose_controller_raises_falls_and_the_rest_run(tmp_path):
+    from twip_hil.campaign.engine import run_batch
+    from twip_hil.campaign.inputs import defaults
+
+    path = tmp_path / "flaky.py"
+    raising = "if theta > 0.5:\n            raise ValueError\n        return self.kp"
+    path.write_text(PD.replace("return self.kp", raising))
+    samples = [{**defaults(), "controller": f"{path}:PD", "theta0_deg": t, "duration_s": 2.0,
+                "seed": 0} for t in (10.0, 40.0)]  # fmt: skip
+    outcome = run_batch(samples)
+    assert outcome["recovered"] == [True, False]
+    assert outcome["fell_at_s"][0] is None and outcome["fell_at_s"][1] is not None
+
+
+def test_a_sweep_with_a_controller_that_does_not_build_is_bad_usage(tmp_path):
+    done = cli("sweep", "--set", f"controller={tmp_path}/none.py:PD", "--duration", 1)
+    assert done.returncode == 2
+    assert done.stderr.strip().splitlines() == [
+        f"twip-hil sweep: controller {tmp_path}/none.py:PD: no file {tmp_path}/none.py"
+    ]

@@ -234,7 +234,7 @@ def test_plot_draws_the_workspace_map(tmp_path):
         (["--axis", "theta0_deg=0:10:0"], "empty range"),
         (["--axis", "theta0_deg=0:120:10"], "out of range"),
         (["--axis", "theta0_deg"], "expected NAME=START:STOP:STEP"),
-        (["--axis", "controller=hinf,pid"], "controller='pid'"),
+        (["--axis", "controller=hinf,pid"], "unknown controller 'pid'"),
         (["--set", "err_m=heavy"], "expected a number"),
         (["--set", "wus=6"], "gamma must exceed"),
         (["--boundary", "phi_dot0"], "unknown boundary"),

@@ -14,7 +14,15 @@ from typing import Any
 import numpy as np
 
 from twip_hil.campaign import inputs
-from twip_hil.control.batch import BatchHInf, BatchLqr, BatchPlant, BatchRuns, simulate_batch
+from twip_hil.control import loading
+from twip_hil.control.batch import (
+    BatchHInf,
+    BatchLqr,
+    BatchPlant,
+    BatchRuns,
+    BatchScalar,
+    simulate_batch,
+)
 from twip_hil.control.model import TwipParams
 
 OUTCOMES = (
@@ -61,11 +69,7 @@ def run_batch(samples: list[dict[str, Any]]) -> dict[str, list[Any]]:
     def column(name: str, scale: float = 1.0) -> np.ndarray:
         return np.array([float(s[name]) * scale for s in samples])
 
-    controller = (
-        BatchHInf(_NOMINAL, [inputs.hinf_weights(s) for s in samples])
-        if controller_name == "hinf"
-        else BatchLqr(_NOMINAL)
-    )
+    controller = batch_controller(controller_name, rate_hz, samples)
     runs = BatchRuns(
         theta0_rad=np.radians(column("theta0_deg")),
         theta_dot0_rad_s=column("theta_dot0"),
@@ -100,6 +104,32 @@ def run_batch(samples: list[dict[str, Any]]) -> dict[str, list[Any]]:
         "tail_rms_theta_deg": _nullable(result.tail_rms_theta_rad * degrees),
         "tail_rms_tau_Nm": _nullable(result.tail_rms_tau_Nm),
     }
+
+
+def batch_controller(
+    spec: str, rate_hz: float, samples: list[dict[str, Any]]
+) -> BatchHInf | BatchLqr | BatchScalar:
+    """The built-ins on arrays; any other SPEC as one controller per sample, built as
+    ``run`` builds it (nominal model, the batch's rate, no options) and reset."""
+    if spec == "hinf":
+        return BatchHInf(_NOMINAL, [inputs.hinf_weights(s) for s in samples])
+    if spec == "lqr":
+        return BatchLqr(_NOMINAL)
+    controllers = []
+    for _ in samples:
+        controller, _source = loading.build(spec, _NOMINAL, rate_hz)
+        reset = getattr(controller, "reset", None)
+        if callable(reset):
+            reset()
+        controllers.append(controller)
+    return BatchScalar(controllers)
+
+
+def check_controllers(specs: set[str], rate_hz: set[float]) -> None:
+    """Each SPEC builds (ControllerSpecError otherwise): before any sample runs."""
+    for spec in specs - {"hinf", "lqr"}:
+        for rate in rate_hz:
+            loading.build(spec, _NOMINAL, rate)
 
 
 def _nullable(values: np.ndarray) -> list[float | None]:

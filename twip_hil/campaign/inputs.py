@@ -14,7 +14,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from twip_hil.control.controller import CONTROLLERS, HInfWeights
+from twip_hil.control.controller import HInfWeights
 from twip_hil.control.model import TwipParams
 from twip_hil.host.config import LoopConfig
 
@@ -49,7 +49,9 @@ _NOMINAL = TwipParams()
 _WEIGHTS = HInfWeights()
 
 INPUTS: dict[str, Input] = {
-    "controller": Input(str, "hinf", lambda v: v in CONTROLLERS, "hinf or lqr"),
+    "controller": Input(
+        str, "hinf", lambda v: bool(v.strip()), "hinf, lqr, or a SPEC as for run --controller"
+    ),
     # initial state: deg, rad/s, rad/s
     "theta0_deg": Input(
         float,

@@ -96,8 +96,7 @@ def parse_axis(text: str) -> Axis:
     if not sep or not values.strip():
         raise SpecError(f"--axis {text!r}: expected NAME=START:STOP:STEP or NAME=V1,V2,...")
     try:
-        inputs.input_named(name)
-        if ":" in values:
+        if ":" in values and inputs.input_named(name).kind is float:
             return _range_axis(name, values)
         return Axis(name, tuple(inputs.parse_value(name, v) for v in values.split(",")))
     except ValueError as exc:
@@ -105,8 +104,6 @@ def parse_axis(text: str) -> Axis:
 
 
 def _range_axis(name: str, text: str) -> Axis:
-    if inputs.INPUTS[name].kind is not float:
-        raise ValueError(f"{name} takes a list of values, not a range")
     parts = text.split(":")
     if len(parts) != 3:
         raise ValueError("a range is START:STOP:STEP")

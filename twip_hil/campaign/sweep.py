@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from twip_hil.campaign import boundary as boundary_search
-from twip_hil.campaign.engine import batch_key, robot_s, sample_key
+from twip_hil.campaign.engine import batch_key, check_controllers, robot_s, sample_key
 from twip_hil.campaign.execute import Batch, Executor, executor
 from twip_hil.campaign.inputs import INPUTS
 from twip_hil.campaign.progress import SweepProgress
@@ -107,6 +107,10 @@ def run_sweep(
 ) -> SweepResult:
     """Run the campaign; SpecError, StoreError or ExecutorError before anything runs."""
     points = spec.points()
+    try:
+        check_controllers({p["controller"] for p in points}, {p["rate_hz"] for p in points})
+    except ValueError as error:  # a user's controller that does not build
+        raise SpecError(str(error)) from None
     store = Store(out, resume=resume)
     started = time.perf_counter()
     with (

@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -186,6 +187,35 @@ class BatchLqr:
         return self.k * ref - (k1 * (phi_dot - ref) + k2 * theta_dot + k3 * theta)
 
 
+class BatchScalar:
+    """A scalar controller per sample (a user's, with no vectorized form), stepped in turn.
+
+    A sample whose controller raises or returns no finite torque is given NaN, which makes it
+    fall at once: the campaign records it as not recovered, and the other samples go on.
+    """
+
+    def __init__(self, controllers: Sequence[Any]) -> None:
+        self.controllers = list(controllers)
+        self.name = self.controllers[0].name if self.controllers else ""
+
+    def take(self, keep: np.ndarray) -> None:
+        self.controllers = [c for c, kept in zip(self.controllers, keep, strict=True) if kept]
+
+    def torque(
+        self, theta: np.ndarray, theta_dot: np.ndarray, phi_dot: np.ndarray, ref: np.ndarray
+    ) -> np.ndarray:
+        out = np.empty(len(self.controllers))
+        rows = zip(self.controllers, theta.tolist(), theta_dot.tolist(), phi_dot.tolist(),
+                   ref.tolist(), strict=True)  # fmt: skip
+        for i, (controller, *inputs) in enumerate(rows):
+            try:
+                out[i] = controller.torque(*inputs)
+            except Exception:  # the user's code: this sample faults, the batch goes on
+                out[i] = math.nan
+        out[~np.isfinite(out)] = math.nan  # an infinite torque must not pass as saturated
+        return out
+
+
 @dataclass
 class BatchRuns:
     """What differs per sample besides the plant and the weights (arrays of length n)."""
@@ -327,7 +357,7 @@ class _Sensors:
 
 def simulate_batch(
     plant: BatchPlant,
-    controller: BatchHInf | BatchLqr,
+    controller: BatchHInf | BatchLqr | BatchScalar,
     runs: BatchRuns,
     *,
     rate_hz: float,
