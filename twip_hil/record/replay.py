@@ -14,12 +14,15 @@ import json
 import math
 import re
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from twip_hil.control.controller import HInfWeights, make_controller
+from twip_hil.control import loading
+from twip_hil.control.controller import HInfWeights
+from twip_hil.control.guard import ControllerFault, GuardedController
 from twip_hil.control.model import saturate
 from twip_hil.plot import (
     ASKED_LABEL,
@@ -34,6 +37,7 @@ from twip_hil.plot import (
 from twip_hil.record.logread import Log, LogError, Window, read_log
 from twip_hil.record.messages import event_category
 from twip_hil.record.summary import SUMMARY_TOPICS, fmt, render, summary_of
+from twip_hil.record.tables import topic_rows
 from twip_hil.record.verify import logged_params, logged_weights, verify
 
 # -- counterfactual --------------------------------------------------------------------------
@@ -58,8 +62,11 @@ def counterfactual(
     controller: str | None,
     weight_overrides: dict[str, float],
     window: Window | None = None,
+    options: dict[str, Any] | None = None,
 ) -> tuple[dict[str, Any], list[float]]:
-    """What another controller or tuning would have asked on the same logged inputs.
+    """What another controller (a SPEC, with ``options``) or tuning would have asked on the
+    same logged inputs. Without ``controller``, the run's own, with its recorded options
+    unless ``options`` are given.
 
     Returns its summary (torque statistics and the difference from the recorded
     tau_asked_Nm) and the torque per /control cycle of ``window``.
@@ -72,19 +79,32 @@ def counterfactual(
         raise LogError(
             f"--weights: unknown {', '.join(unknown)} (known: {', '.join(sorted(known))})"
         )
+    name = controller or log.run.get("controller") or "hinf"
+    if controller is None:  # the run's own: as it was loaded, with its options unless given
+        name = loading.logged_spec(name, json.loads(log.run.get("controller_source") or "{}"))
+        if options is None:
+            options = json.loads(log.run.get("controller_options") or "{}")
     try:
         weights = dataclasses.replace(base, **weight_overrides)
-        name = controller or log.run.get("controller") or "hinf"
-        ctrl = make_controller(name, params, weights)
+        rate_hz = float(log.run["rate_hz"])
+        options = loading.options_for(name, options or {}, weights)
+        built, _ = loading.build(name, params, rate_hz, options)
+    except KeyError:
+        raise LogError(f"{log.path.name}: the run metadata has no rate_hz") from None
     except ValueError as error:
         raise LogError(str(error)) from None
+    ctrl = GuardedController(built)
     control = log.messages("/control", window)
-    tau = [
-        ctrl.torque(
-            m["theta_rad"], m["theta_dot_rad_s"], m["phi_dot_rad_s"], m["phi_dot_ref_rad_s"]
-        )
-        for _, m in control
-    ]
+    try:
+        ctrl.reset()
+        tau = [
+            ctrl.evaluate(
+                m["theta_rad"], m["theta_dot_rad_s"], m["phi_dot_rad_s"], m["phi_dot_ref_rad_s"]
+            )[0]
+            for _, m in control
+        ]
+    except ControllerFault as fault:
+        raise LogError(f"--controller: {fault}") from None
     recorded = np.array([m.get("tau_asked_Nm") for _, m in control], dtype=float)
     diff = np.array(tau, dtype=float) - recorded
     summary = {
@@ -108,41 +128,30 @@ def counterfactual(
 # -- export and plot -------------------------------------------------------------------------
 
 
-def _flatten(value: Any, prefix: str, out: dict[str, Any]) -> None:
-    if isinstance(value, dict):
-        for key, item in value.items():
-            _flatten(item, f"{prefix}.{key}" if prefix else str(key), out)
-    elif isinstance(value, list):
-        for i, item in enumerate(value):
-            _flatten(item, f"{prefix}.{i}" if prefix else str(i), out)
-    else:
-        out[prefix or "value"] = value
-
-
 def csv_name(topic: str) -> str:
     """/drive/left/state -> drive_left_state.csv"""
     return topic.strip("/").replace("/", "_") + ".csv"
 
 
-def export_csv(log: Log, directory: Path, window: Window | None = None) -> list[Path]:
-    """One CSV per topic: t_s, log_time_ns, then the message's fields flattened (a.b, v.0)."""
+def export_csv(
+    log: Log,
+    directory: Path,
+    window: Window | None = None,
+    topics: Sequence[str] | None = None,
+) -> list[Path]:
+    """One CSV per topic (``topics``, or all): ``tables.topic_rows``'s columns."""
     directory.mkdir(parents=True, exist_ok=True)
     written = []
-    for topic in sorted(log.raw):
-        rows = []
-        columns: dict[str, None] = {"t_s": None}
-        for t, message in log.messages(topic, window):
-            row = {"t_s": f"{t:.9f}"}
-            _flatten(message, "", row)
-            columns.update(dict.fromkeys(row))
-            rows.append(row)
+    for topic in sorted(log.raw) if topics is None else topics:
+        columns, rows = topic_rows(log, topic, window)
         if not rows:
             continue
         path = directory / csv_name(topic)
         with path.open("w", newline="") as fh:
-            writer = csv.DictWriter(fh, fieldnames=list(columns), restval="")
+            writer = csv.DictWriter(fh, fieldnames=columns, restval="")
             writer.writeheader()
-            writer.writerows(rows)
+            for row in rows:
+                writer.writerow({**row, "t_s": f"{row['t_s']:.9f}"})
         written.append(path)
     return written
 
@@ -270,11 +279,13 @@ def replay_command(
     check: bool = False,
     as_json: bool = False,
     csv_dir: Path | None = None,
+    csv_topics: Sequence[str] = (),
     plot_path: Path | None = None,
     start_s: float | None = None,
     end_s: float | None = None,
     weights: str | None = None,
     controller: str | None = None,
+    controller_options: dict[str, Any] | None = None,
     dpi: int = DEFAULT_DPI,
     size_in: tuple[float, float] = DEFAULT_SIZE_IN,
 ) -> int:
@@ -286,6 +297,8 @@ def replay_command(
                 raise LogError(f"{name} must be a finite number of seconds, got {value!r}")
         if start_s is not None and end_s is not None and start_s >= end_s:
             raise LogError("--start must be before --end")
+        if csv_topics and csv_dir is None:
+            raise LogError("--topic selects what --csv writes: give --csv DIR too")
         window = Window(start_s, end_s)
         overrides = parse_weights(weights) if weights else {}
         everything = check or csv_dir is not None
@@ -295,12 +308,18 @@ def replay_command(
             print(notice, file=sys.stderr)
         summary = summary_of(log, window)
         cf_summary, cf_tau = None, None
-        if weights is not None or controller is not None:
-            cf_summary, cf_tau = counterfactual(log, controller, overrides, window)
+        if weights is not None or controller is not None or controller_options is not None:
+            cf_summary, cf_tau = counterfactual(
+                log, controller, overrides, window, controller_options
+            )
         outputs = []
         if csv_dir is not None:
+            unknown = [t for t in csv_topics if t not in log.times]
+            if unknown:
+                known = ", ".join(sorted(log.times))
+                raise LogError(f"--topic {unknown[0]}: not in this log; its topics: {known}")
             try:
-                files = export_csv(log, csv_dir, window)
+                files = export_csv(log, csv_dir, window, list(dict.fromkeys(csv_topics)) or None)
             except OSError as error:
                 raise LogError(f"--csv: {error}") from None
             outputs.append(f"csv: {len(files)} files in {csv_dir}")
