@@ -26,6 +26,7 @@ from operator import itemgetter, sub, truediv
 from pathlib import Path
 from typing import Any, BinaryIO
 
+import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import EndOfFile
 from mcap.opcode import Opcode
@@ -41,11 +42,15 @@ from mcap.records import (
     Schema,
     Statistics,
 )
-from mcap.stream_reader import get_chunk_data_stream
 
 from twip_hil.record.recorder import CHANNELS_METADATA, RUN_METADATA
 from twip_hil.record.schemas import schema_data
 from twip_hil.record.taps import decode_chunks, decode_topic_chunks
+
+try:
+    from lz4.frame import decompress as lz4_decompress
+except ImportError:  # an optional codec, as for the mcap library: such chunks do not read
+    lz4_decompress = None
 
 MAGIC = b"\x89MCAP0\r\n"
 PROGRESS_MIN_BYTES = 8 * 1024 * 1024
@@ -147,13 +152,32 @@ class MessageRows(list[tuple[int, int, bytes]]):
     ``read_log`` keeps of a message, without a record object for each of ~10^5."""
 
 
+def _chunk_data(chunk: Chunk) -> bytes:
+    """A chunk's records, decompressed and checked against its CRC (uncompressed_crc), or
+    its uncompressed_size where it has none (a CRC of 0). Raises on either mismatch."""
+    if chunk.compression == "zstd":
+        data = zstandard.decompress(chunk.data, max_output_size=chunk.uncompressed_size)
+    elif chunk.compression == "lz4" and lz4_decompress is not None:
+        data = lz4_decompress(chunk.data)
+    elif chunk.compression == "":
+        data = chunk.data
+    else:
+        raise ValueError(f"unsupported chunk compression {chunk.compression!r}")
+    if chunk.uncompressed_crc:
+        if zlib.crc32(data) != chunk.uncompressed_crc:
+            raise ValueError("chunk CRC mismatch")
+    elif len(data) != chunk.uncompressed_size:
+        raise ValueError("chunk size mismatch")
+    return data
+
+
 def _chunk_records(chunk: Chunk, rows: bool = False) -> list[McapRecord | MessageRows]:
     """The channel, schema and message records of a chunk, its CRC checked, read as mcap's
     ``breakup_chunk`` reads them but each message in one struct call: a log is almost all
     messages; with ``rows``, each run of messages as MessageRows. Raises on a record that
     does not fit."""
-    stream, size = get_chunk_data_stream(chunk, validate_crc=True)
-    data = stream.read(size)
+    data = _chunk_data(chunk)
+    size = len(data)
     records: list[McapRecord | MessageRows] = []
     run = None
     pos = 0
@@ -187,6 +211,8 @@ def _chunk_records(chunk: Chunk, rows: bool = False) -> list[McapRecord | Messag
             records.append(Schema.read(_stream(data[pos : pos + length])))
             run = None
         pos += length
+    if pos != size:
+        raise EndOfFile()  # the last record overran the chunk
     return records
 
 
