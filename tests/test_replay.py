@@ -667,7 +667,8 @@ def test_a_broken_chunk_length_is_jumped_over_to_the_next_indexed_chunk(sim_log,
     damaged, second = _damaged_copy(path, tmp_path / "length.mcap", 1, 8)  # length's top byte
     assert replay_command(damaged, as_json=True) == 0
     err = capsys.readouterr().err
-    assert f"damaged at byte {second.chunk_start_offset}: read on from the next chunk" in err
+    at = second.chunk_start_offset
+    assert f"damaged at byte {at}: read on from the next indexed record" in err
     log = read_log(damaged)
     assert log.end_ns == full.end_ns and sum(log.counts.values()) < sum(full.counts.values())
     assert recover_command(damaged) == 3

@@ -40,11 +40,12 @@ from mcap.records import (
     Message,
     Metadata,
     Schema,
-    Statistics,
 )
 
+from twip_hil.record.mcapwrite import MAGIC
 from twip_hil.record.recorder import CHANNELS_METADATA, RUN_METADATA
 from twip_hil.record.schemas import schema_data
+from twip_hil.record.summarysection import Summary, opcode_name, read_summary
 from twip_hil.record.taps import decode_chunks, decode_topic_chunks
 
 try:
@@ -52,7 +53,6 @@ try:
 except ImportError:  # an optional codec, as for the mcap library: such chunks do not read
     lz4_decompress = None
 
-MAGIC = b"\x89MCAP0\r\n"
 PROGRESS_MIN_BYTES = 8 * 1024 * 1024
 RECOGNIZED_TOPICS = frozenset({"/control", "/loop", "/events"})
 
@@ -63,14 +63,14 @@ _DATA_OPCODES = frozenset(
 )
 
 
-# Records that only index others: a log is read from start to end, so they are skipped (a
-# 60 s run's log has some ten thousand message indexes, one per channel and chunk).
-_INDEX_OPCODES = frozenset(
-    {Opcode.MESSAGE_INDEX, Opcode.CHUNK_INDEX, Opcode.ATTACHMENT_INDEX, Opcode.METADATA_INDEX}
-    | {Opcode.SUMMARY_OFFSET}
+# Records that belong after the data section (or at its start): one inside it is a damaged
+# record, whatever it was. Message indexes do belong there, and are skipped unread (a 60 s
+# run's log has some ten thousand, one per channel and chunk): a log is read start to end.
+_OUT_OF_PLACE = frozenset(
+    {Opcode.FOOTER, Opcode.CHUNK_INDEX, Opcode.ATTACHMENT_INDEX, Opcode.METADATA_INDEX}
+    | {Opcode.STATISTICS, Opcode.SUMMARY_OFFSET}
 )
 MAX_RECORD_BYTES = 256 * 1024 * 1024  # a longer record is a damaged length field
-FOOTER_BYTES = 1 + 8 + 20  # opcode, length, summary_start, summary_offset_start, crc
 
 
 @contextlib.contextmanager
@@ -115,7 +115,7 @@ class ScanReport:
     size_bytes: int
     read_bytes: int = 8
     header: Header | None = None
-    finished: bool = False  # the data section ended (a Data End record)
+    finished: bool = False  # its writer finished it (a Data End record, a checked summary)
     stop: str | None = None  # why reading stopped before the end of the file
     dropped: bool = False  # records carrying messages were lost
     skipped_chunks: list[tuple[int, int]] = field(default_factory=list)  # damaged, log_time span
@@ -123,10 +123,25 @@ class ScanReport:
     expected_messages: int | None = None  # the Statistics record's count, when present
     start_ns: int | None = None  # the Statistics record's earliest log_time, when present
     named_finished: bool = False  # the file's name says its writer finished it (no .active)
+    data_end: int | None = None  # where the (checked) summary says the data section ends
+    damaged: dict[int, str] = field(default_factory=dict)  # byte -> what is lost there
+    summary_unused: str | None = None  # why a summary section there was not believed
 
     @property
     def lost(self) -> bool:
-        return self.dropped or bool(self.skipped_chunks) or bool(self.resumed) or self.cut_finished
+        return (
+            self.dropped
+            or bool(self.skipped_chunks)
+            or bool(self.resumed)
+            or bool(self.damaged)
+            or self.cut_finished
+        )
+
+    def messages_missing(self, read: int) -> int:
+        """How many of the Statistics record's messages ``read`` falls short of: 0 without
+        one, or when more were read (then the count is wrong, not the file)."""
+        expected = self.expected_messages
+        return 0 if expected is None else max(0, expected - read)
 
     @property
     def cut_finished(self) -> bool:
@@ -233,54 +248,6 @@ def open_log(path: Path) -> BinaryIO:
     return os.fdopen(fd, "rb")
 
 
-@dataclass
-class Summary:
-    """What a finished log's summary section says: its channels, counts and chunks."""
-
-    records: list[McapRecord]  # schemas and channels
-    statistics: Statistics | None
-    chunks: dict[int, ChunkIndex]  # chunk_start_offset -> index
-
-
-def read_summary(fh: BinaryIO, size: int) -> Summary | None:
-    """The summary section found through the footer at the end of the file, if it is there
-    and reads; None otherwise (an unfinished or cut log)."""
-    if size < len(MAGIC) * 2 + FOOTER_BYTES:
-        return None
-    fh.seek(size - len(MAGIC) - FOOTER_BYTES)
-    tail = fh.read(FOOTER_BYTES + len(MAGIC))
-    if tail[-len(MAGIC) :] != MAGIC or tail[0] != Opcode.FOOTER:
-        return None
-    summary_start, _, summary_crc = struct.unpack_from("<QQI", tail, 9)
-    footer_at = size - len(MAGIC) - FOOTER_BYTES
-    if not len(MAGIC) < summary_start < footer_at:
-        return None
-    summary = Summary([], None, {})
-    fh.seek(summary_start)
-    section = fh.read(footer_at - summary_start)
-    if summary_crc and zlib.crc32(tail[: FOOTER_BYTES - 4], zlib.crc32(section)) != summary_crc:
-        return None  # a damaged summary would mislead more than it helps
-    pos = 0
-    while pos + 9 <= len(section):
-        opcode = section[pos]
-        length = struct.unpack_from("<Q", section, pos + 1)[0]
-        body = section[pos + 9 : pos + 9 + length]
-        pos += 9 + length
-        try:
-            if opcode == Opcode.SCHEMA:
-                summary.records.append(Schema.read(_stream(body)))
-            elif opcode == Opcode.CHANNEL:
-                summary.records.append(Channel.read(_stream(body)))
-            elif opcode == Opcode.STATISTICS:
-                summary.statistics = Statistics.read(_stream(body))
-            elif opcode == Opcode.CHUNK_INDEX:
-                index = ChunkIndex.read(_stream(body))
-                summary.chunks[index.chunk_start_offset] = index
-        except Exception:  # a damaged summary record: the data section still counts
-            continue
-    return summary
-
-
 def scan(
     fh: BinaryIO,
     report: ScanReport,
@@ -288,15 +255,19 @@ def scan(
     *,
     message_rows: bool = False,
 ) -> Iterator[McapRecord | MessageRows]:
-    """Yield the file's schema, channel, message, metadata, attachment and statistics records,
+    """Yield the data section's schema, channel, message, metadata and attachment records,
     reading ``fh`` one record at a time (memory bounded by the largest record); with
     ``message_rows``, a chunk's messages as MessageRows.
 
-    The summary section's schemas and channels come first, so that messages whose channel
-    record was in a damaged chunk still have their topic. A chunk that is framed correctly
-    but fails to decompress or to match its CRC is skipped and noted; where the framing
-    itself is broken, reading resumes at the next chunk the summary section indexes, or
-    stops (setting ``report.stop``). Raises LogError only when the file is not MCAP at all.
+    A summary section is used only once it passes its checks (``summarysection``). Its
+    schemas and channels come first, so that messages whose channel record was in a damaged
+    chunk still have their topic. Reading ends at the Data End record (or where the checked
+    summary says the data section ends): nothing after it is data. A chunk that is framed
+    correctly but fails to decompress or to match its CRC is skipped and noted; where the
+    framing itself is broken, reading resumes at the next chunk or metadata record the
+    summary indexes, or stops (setting ``report.stop``). Once read, every chunk and metadata
+    record the summary indexes but the file did not yield is noted as lost. Raises LogError
+    only when the file is not MCAP at all.
     """
     size = report.size_bytes
     if not size:
@@ -304,51 +275,67 @@ def scan(
     fh.seek(0)
     if fh.read(len(MAGIC)) != MAGIC:
         raise LogError("not an MCAP file (no MCAP magic)")
-    summary = read_summary(fh, size)
-    chunk_offsets: list[int] = []
-    chunks: dict[int, ChunkIndex] = {}
+    summary, report.summary_unused = read_summary(fh, size)
+    chunks = summary.chunks if summary is not None else {}
     if summary is not None:
+        report.finished = True  # its writer finished it, whatever happened to its Data End
+        report.data_end = summary.data_end
         if summary.statistics is not None:
             report.expected_messages = summary.statistics.message_count
             report.start_ns = summary.statistics.message_start_time
-        chunks = summary.chunks
-        chunk_offsets = sorted(chunks)
+    data_end = report.data_end or size
+    resumes = sorted(chunks | (summary.metadata if summary is not None else {}))
+    seen_chunks: set[int] = set()  # indexed chunks read, or noted as damaged
+    metadata_at: dict[int, str] = {}  # byte -> name of each metadata record read
     pos = len(MAGIC)
     summary_yielded = False
     known: set[tuple[type, int]] = set()  # (Schema or Channel, id) already yielded
-    while pos < size:
+    while pos < data_end:
         fh.seek(pos)
         head = fh.read(9)
         opcode = head[0]
         if len(head) < 9:
             report.stop = f"the file ends inside a record at byte {pos}"
-            report.dropped |= opcode in _DATA_OPCODES and not report.finished
+            report.dropped |= opcode in _DATA_OPCODES
             break
         length = struct.unpack_from("<Q", head, 1)[0]
         end = pos + 9 + length
         if report.header is None and opcode != Opcode.HEADER:
             raise LogError("not a valid MCAP file (no header record)")
+        if end == data_end and length == 4 and summary is not None:
+            opcode = Opcode.DATA_END  # its size and place, before a checked summary, say so
         framing, loses = None, False
-        if opcode == 0 or 0x10 <= opcode < 0x80 or length > MAX_RECORD_BYTES:
+        invalid = opcode == 0 or 0x10 <= opcode < 0x80 or length > MAX_RECORD_BYTES
+        if invalid or end > data_end:
             framing, loses = f"damaged at byte {pos}: no valid record there", True
-        elif end > size:
-            framing = f"the file ends inside a record at byte {pos}"
-            loses = opcode in _DATA_OPCODES
+            if not invalid and summary is None:  # the file is cut, or still being written
+                framing = f"the file ends inside a record at byte {pos}"
+                loses = opcode in _DATA_OPCODES
         if framing is not None:
-            resume = next((o for o in chunk_offsets if o > pos), None)
-            if resume is None or report.finished:
+            resume = next((o for o in resumes if o > pos), None)
+            if resume is None:
                 report.stop = framing
-                report.dropped |= loses and not report.finished
+                report.dropped |= loses
                 break
             report.resumed.append((pos, resume))
-            report.skipped_chunks.extend(
-                (chunks[o].message_start_time, chunks[o].message_end_time)
-                for o in chunk_offsets
-                if pos <= o < resume
-            )
+            for o in chunks:
+                if pos <= o < resume:
+                    report.skipped_chunks.append(_span(chunks[o]))
+                    seen_chunks.add(o)
             pos = resume
             continue
-        if opcode in _INDEX_OPCODES:  # nothing read from them: not even their bytes
+        if opcode == Opcode.DATA_END and (summary is None or end == data_end):
+            report.finished = True
+            report.read_bytes = end
+            break
+        if (
+            opcode in _OUT_OF_PLACE
+            or opcode == Opcode.DATA_END
+            or (opcode == Opcode.HEADER and report.header is not None)
+        ):
+            report.damaged[pos] = f"a {opcode_name(opcode)} record out of place at byte {pos}"
+            opcode = Opcode.MESSAGE_INDEX  # skipped as one: its kind is not what it was
+        if opcode == Opcode.MESSAGE_INDEX:  # nothing read from them: not even their bytes
             pos = end
             report.read_bytes = pos
             continue
@@ -360,12 +347,14 @@ def scan(
                 index = chunks.get(pos)
                 span = struct.unpack_from("<QQ", body)
                 if index is not None:
-                    span = (index.message_start_time, index.message_end_time)
+                    span = _span(index)
                 report.skipped_chunks.append(span)
             else:
                 report.dropped |= opcode in _DATA_OPCODES
             records = []
-        pos = end
+        if opcode == Opcode.CHUNK:
+            seen_chunks.add(pos)
+        start, pos = pos, end
         report.read_bytes = pos
         if progress is not None:
             progress(pos)
@@ -373,14 +362,38 @@ def scan(
             summary_yielded = True
             records = (summary.records if summary is not None else []) + records
         for record in records:
-            if isinstance(record, Metadata) and record.name == CHANNELS_METADATA:
-                yield from _announced(record, known)
-                continue
+            if isinstance(record, Metadata):
+                metadata_at[start] = record.name
+                if record.name == CHANNELS_METADATA:
+                    yield from _announced(record, known)
+                    continue
             if isinstance(record, Channel | Schema):
                 known.add((type(record), record.id))
             yield record
-        if opcode == Opcode.FOOTER:
-            break
+    if summary is not None:
+        _check_against_summary(report, summary, seen_chunks, metadata_at)
+    elif report.finished and report.read_bytes < size and report.summary_unused is None:
+        report.summary_unused = "no footer at the end of the file"
+
+
+def _span(index: ChunkIndex) -> tuple[int, int]:
+    return index.message_start_time, index.message_end_time
+
+
+def _check_against_summary(
+    report: ScanReport, summary: Summary, seen_chunks: set[int], metadata_at: dict[int, str]
+) -> None:
+    """Note each chunk and metadata record the summary indexes that reading did not meet
+    (a damaged opcode skips a record silently: the index is what knows it was there)."""
+    for offset in sorted(set(summary.chunks) - seen_chunks):
+        report.skipped_chunks.append(_span(summary.chunks[offset]))
+        report.damaged.pop(offset, None)  # the damaged chunk says it
+    for offset, entry in summary.metadata.items():
+        if metadata_at.get(offset) != entry.name:
+            report.damaged[offset] = (
+                f"the {entry.name} metadata record at byte {offset} that the summary "
+                f"indexes is missing"
+            )
 
 
 def _announced(metadata: Metadata, known: set[tuple[type, int]]) -> Iterator[McapRecord]:
@@ -414,12 +427,6 @@ def _parse(
         return [Message.read(_stream(body), length)]
     if opcode == Opcode.HEADER:
         report.header = Header.read(_stream(body))
-    elif opcode == Opcode.DATA_END:
-        report.finished = True
-    elif opcode == Opcode.STATISTICS:
-        statistics = Statistics.read(_stream(body))
-        report.expected_messages = statistics.message_count
-        report.start_ns = statistics.message_start_time
     else:
         reader = {
             Opcode.SCHEMA: Schema.read,
@@ -596,11 +603,12 @@ def loss_notice(
     elif not report.finished:
         parts.append("unfinished log (no summary section): read up to the last complete chunk")
     if report.stop:
-        unread = report.size_bytes - report.read_bytes
-        after = " (in the summary section: no message lost)" if report.finished else ""
-        parts.append(f"{report.stop}, {unread} bytes from there unreadable{after}")
+        unread = (report.data_end or report.size_bytes) - report.read_bytes
+        parts.append(f"{report.stop}, {unread} bytes from there unreadable")
     for damaged_at, resumed_at in report.resumed:
-        parts.append(f"damaged at byte {damaged_at}: read on from the next chunk, {resumed_at}")
+        parts.append(
+            f"damaged at byte {damaged_at}: read on from the next indexed record, {resumed_at}"
+        )
     for chunk_start_ns, chunk_end_ns in report.skipped_chunks:
         if start_ns is None:
             parts.append("a damaged chunk skipped")
@@ -609,11 +617,17 @@ def loss_notice(
             f"a damaged chunk skipped ({(chunk_start_ns - start_ns) / 1e9:.3f}-"
             f"{(chunk_end_ns - start_ns) / 1e9:.3f} s)"
         )
+    parts.extend(note for _, note in sorted(report.damaged.items()))
     if orphans:
         parts.append(f"{orphans} messages without their channel record dropped")
-    expected = report.expected_messages
-    if expected is not None and messages + orphans < expected:
-        parts.append(f"{expected - messages - orphans} of {expected} messages missing")
+    expected, read = report.expected_messages, messages + orphans
+    if report.messages_missing(read):
+        parts.append(f"{report.messages_missing(read)} of {expected} messages missing")
+    elif expected is not None and read > expected:
+        parts.append(f"the summary counts {expected} messages, not the {read} read: count unused")
+    if report.summary_unused:
+        lost = "" if parts else ", no message lost"
+        parts.append(f"summary section not used ({report.summary_unused}{lost})")
     if not parts:
         return None
     span_s = 0.0 if start_ns is None or end_ns is None else (end_ns - start_ns) / 1e9

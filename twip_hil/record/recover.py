@@ -91,8 +91,7 @@ def _recover(path: Path, fh: BinaryIO, out: Path) -> Recovery:
 
 
 def _lost(report: ScanReport, orphans: int, messages: int) -> bool:
-    expected = report.expected_messages
-    return report.lost or orphans > 0 or (expected is not None and messages + orphans < expected)
+    return report.lost or orphans > 0 or report.messages_missing(messages + orphans) > 0
 
 
 def _copy_records(
