@@ -101,6 +101,8 @@ def _copy_records(
     orphans = 0
     start_ns: int | None = None
     end_ns: int | None = None
+    schemas: dict[int, Schema] = {}  # the last read of each id: the data section's, if any
+    channels: dict[int, Channel] = {}
     schema_ids: dict[int, int] = {}
     channel_ids: dict[int, tuple[int, str]] = {}
     records = scan(fh, report)
@@ -113,32 +115,29 @@ def _copy_records(
             if isinstance(record, Message):
                 channel = channel_ids.get(record.channel_id)
                 if channel is None:
-                    orphans += 1
-                    continue
+                    channel = _register(writer, record.channel_id, channels, schemas, schema_ids)
+                    if channel is None:
+                        orphans += 1
+                        continue
+                    channel_ids[record.channel_id] = channel
                 writer.add_message(
                     channel[0], record.log_time, record.data, record.publish_time, record.sequence
                 )
                 counts[channel[1]] = counts.get(channel[1], 0) + 1
                 start_ns = record.log_time if start_ns is None else min(start_ns, record.log_time)
                 end_ns = record.log_time if end_ns is None else max(end_ns, record.log_time)
-            elif isinstance(record, Schema) and record.id not in schema_ids:
-                schema_ids[record.id] = writer.register_schema(
-                    record.name, record.encoding, record.data
-                )
-            elif isinstance(record, Channel) and record.id not in channel_ids:
-                new_id = writer.register_channel(
-                    record.topic,
-                    record.message_encoding,
-                    schema_ids.get(record.schema_id, 0),
-                    dict(record.metadata),
-                )
-                channel_ids[record.id] = (new_id, record.topic)
+            elif isinstance(record, Schema):
+                schemas[record.id] = record
+            elif isinstance(record, Channel):
+                channels[record.id] = record
             elif isinstance(record, Metadata):
                 writer.add_metadata(record.name, dict(record.metadata))
             elif isinstance(record, Attachment):
                 writer.add_attachment(
                     record.create_time, record.log_time, record.name, record.media_type, record.data
                 )
+        for channel_id in sorted(channels.keys() - channel_ids.keys()):  # without messages
+            _register(writer, channel_id, channels, schemas, schema_ids)
         writer.add_metadata(
             RECOVERY_METADATA,
             {
@@ -150,6 +149,31 @@ def _copy_records(
         )
         writer.finish()
     return counts, orphans, start_ns, end_ns
+
+
+def _register(
+    writer: Writer,
+    channel_id: int,
+    channels: dict[int, Channel],
+    schemas: dict[int, Schema],
+    schema_ids: dict[int, int],
+) -> tuple[int, str] | None:
+    """(new id, topic) of a channel registered at its first message, so that the data
+    section's record of it (read after the summary's, and inside a CRC-checked chunk) is
+    the one copied; None if no record of it was read."""
+    channel = channels.get(channel_id)
+    if channel is None:
+        return None
+    schema = schemas.get(channel.schema_id)
+    if schema is not None and schema.id not in schema_ids:
+        schema_ids[schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
+    new_id = writer.register_channel(
+        channel.topic,
+        channel.message_encoding,
+        schema_ids.get(channel.schema_id, 0),
+        dict(channel.metadata),
+    )
+    return new_id, channel.topic
 
 
 def _read_back(path: Path, expected: dict[str, int]) -> None:
