@@ -181,6 +181,17 @@ def test_a_flipped_statistics_count_is_not_believed(good, tmp_path, capsys, crc)
     assert code == 0 and "(nothing lost)" in out
 
 
+@pytest.mark.parametrize("bit", [0, 4, 7])  # 0x0f -> an attachment index, invalid, private
+def test_a_damaged_data_end_before_a_checked_summary_loses_nothing(good, tmp_path, capsys, bit):
+    at, _ = first(data_records(good), Opcode.DATA_END)
+    path = write(tmp_path, flipped(good, at, bit))
+    code, summary, err, _, text = replayed(path, capsys)
+    assert code == 0 and summary["channels"] == {"/loop": CYCLES}
+    assert err == "" and "finished)" in text
+    code, out, _ = recovered(path, capsys)
+    assert code == 0 and "(nothing lost)" in out
+
+
 # -- the summary's other checks ----------------------------------------------------------------
 
 
