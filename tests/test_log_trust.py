@@ -15,6 +15,7 @@ import pytest
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
 from mcap.records import Metadata
+from mcap.writer import Writer
 
 from twip_hil.clock import SimClock
 from twip_hil.record.logread import read_log
@@ -230,6 +231,29 @@ def test_a_damaged_chunk_crc_is_still_caught(good, tmp_path, capsys):
     code, summary, err, _, _ = replayed(path, capsys)
     assert code == 0 and summary["channels"]["/loop"] < CYCLES and "a damaged chunk" in err
     assert recovered(path, capsys)[0] == 3
+
+
+def test_a_lost_attachment_is_reported(tmp_path, capsys):
+    """The recorder writes no attachments: this log comes from the mcap library's writer."""
+    path = tmp_path / "attached.mcap"
+    with path.open("wb") as fh:
+        writer = Writer(fh)
+        writer.start()
+        writer.add_metadata(RUN_METADATA, {"rate_hz": "100"})
+        writer.add_attachment(1, 2, "notes.txt", "text/plain", b"a note")
+        channel = writer.register_channel("/loop", "json", 0)
+        for k in range(CYCLES):
+            writer.add_message(channel, k * 10**7, json.dumps({"cycle": k}).encode(), k * 10**7)
+        writer.finish()
+    data = path.read_bytes()
+    at, _ = first(data_records(data), Opcode.ATTACHMENT)
+    damaged = write(tmp_path, flipped(data, at, 7))  # private 0x89: skipped, as the spec says
+    code, summary, err, _, _ = replayed(damaged, capsys)
+    assert code == 0 and summary["channels"] == {"/loop": CYCLES}
+    note = f"the notes.txt attachment at byte {at} that the summary indexes is missing"
+    assert note in err
+    code, out, err = recovered(damaged, capsys)
+    assert code == 3 and "(records were dropped)" in out and note in err
 
 
 # -- every byte of the summary section --------------------------------------------------------

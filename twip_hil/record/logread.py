@@ -284,9 +284,11 @@ def scan(
             report.expected_messages = summary.statistics.message_count
             report.start_ns = summary.statistics.message_start_time
     data_end = report.data_end or size
-    resumes = sorted(chunks | (summary.metadata if summary is not None else {}))
+    resumes = sorted(
+        chunks | summary.metadata | summary.attachments if summary is not None else chunks
+    )
     seen_chunks: set[int] = set()  # indexed chunks read, or noted as damaged
-    metadata_at: dict[int, str] = {}  # byte -> name of each metadata record read
+    names_at: dict[int, str] = {}  # byte -> name of each metadata record or attachment read
     pos = len(MAGIC)
     summary_yielded = False
     known: set[tuple[type, int]] = set()  # (Schema or Channel, id) already yielded
@@ -362,8 +364,10 @@ def scan(
             summary_yielded = True
             records = (summary.records if summary is not None else []) + records
         for record in records:
+            if isinstance(record, Attachment):
+                names_at[start] = record.name
             if isinstance(record, Metadata):
-                metadata_at[start] = record.name
+                names_at[start] = record.name
                 if record.name == CHANNELS_METADATA:
                     yield from _announced(record, known)
                     continue
@@ -371,7 +375,7 @@ def scan(
                 known.add((type(record), record.id))
             yield record
     if summary is not None:
-        _check_against_summary(report, summary, seen_chunks, metadata_at)
+        _check_against_summary(report, summary, seen_chunks, names_at)
     elif report.finished and report.read_bytes < size and report.summary_unused is None:
         report.summary_unused = "no footer at the end of the file"
 
@@ -381,19 +385,22 @@ def _span(index: ChunkIndex) -> tuple[int, int]:
 
 
 def _check_against_summary(
-    report: ScanReport, summary: Summary, seen_chunks: set[int], metadata_at: dict[int, str]
+    report: ScanReport, summary: Summary, seen_chunks: set[int], names_at: dict[int, str]
 ) -> None:
-    """Note each chunk and metadata record the summary indexes that reading did not meet
-    (a damaged opcode skips a record silently: the index is what knows it was there)."""
+    """Note each chunk, metadata record and attachment the summary indexes that reading did
+    not meet (a damaged opcode skips a record silently: the index knows it was there)."""
     for offset in sorted(set(summary.chunks) - seen_chunks):
         report.skipped_chunks.append(_span(summary.chunks[offset]))
         report.damaged.pop(offset, None)  # the damaged chunk says it
-    for offset, entry in summary.metadata.items():
-        if metadata_at.get(offset) != entry.name:
-            report.damaged[offset] = (
-                f"the {entry.name} metadata record at byte {offset} that the summary "
-                f"indexes is missing"
-            )
+    for kind, entries in (
+        ("metadata record", summary.metadata),
+        ("attachment", summary.attachments),
+    ):
+        for offset, entry in entries.items():
+            if names_at.get(offset) != entry.name:
+                report.damaged[offset] = (
+                    f"the {entry.name} {kind} at byte {offset} that the summary indexes is missing"
+                )
 
 
 def _announced(metadata: Metadata, known: set[tuple[type, int]]) -> Iterator[McapRecord]:

@@ -6,8 +6,8 @@ or count billions of messages missing, so it is used only when every check passe
 footer's summary CRC (over the summary section and the footer's fields before it); each
 record framed inside the section and of a kind the summary section holds; each Summary Offset
 record pointing at a group of records of the opcode it names; the Statistics record's counts
-agreeing with the chunk and metadata indexes; every indexed chunk and metadata record lying
-in the data section. The checks cost a pass over the summary's records, nothing per message.
+agreeing with the chunk, attachment and metadata indexes; every indexed record lying in the
+data section. The checks cost a pass over the summary's records, nothing per message.
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ from typing import BinaryIO
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
 from mcap.records import (
+    AttachmentIndex,
     Channel,
     ChunkIndex,
     McapRecord,
@@ -55,6 +56,7 @@ class Summary:
     statistics: Statistics | None
     chunks: dict[int, ChunkIndex]  # chunk_start_offset -> index
     metadata: dict[int, MetadataIndex]  # offset -> index
+    attachments: dict[int, AttachmentIndex]  # offset -> index
     data_end: int  # where the data section ends: the summary section's first byte
 
 
@@ -118,7 +120,7 @@ def _checked(section: bytes, summary_start: int, offsets_start: int) -> Summary:
     split = offsets_start - summary_start
     if not 0 <= split <= len(section):
         raise Untrusted("the footer's summary offset start is outside the summary")
-    summary = Summary([], None, {}, {}, summary_start)
+    summary = Summary([], None, {}, {}, {}, summary_start)
     records = _records(section, 0, split, summary_start)
     for at, opcode, body in records:
         if opcode >= 0x80:
@@ -164,6 +166,9 @@ def _add(summary: Summary, opcode: int, body: bytes) -> None:
     elif opcode == Opcode.METADATA_INDEX:
         entry = MetadataIndex.read(stream)
         summary.metadata[entry.offset] = entry
+    elif opcode == Opcode.ATTACHMENT_INDEX:
+        attachment = AttachmentIndex.read(stream)
+        summary.attachments[attachment.offset] = attachment
 
 
 def _check_group(offset: SummaryOffset, starts: dict[int, int], offsets_start: int) -> None:
@@ -180,7 +185,7 @@ def _check_group(offset: SummaryOffset, starts: dict[int, int], offsets_start: i
 
 
 def _check_indexes(summary: Summary) -> None:
-    """Indexed chunks and metadata lie in the data section, the chunks one after another."""
+    """Indexed records lie in the data section, the chunks one after another."""
     data_end = summary.data_end
     previous_end = len(MAGIC)
     for start in sorted(summary.chunks):
@@ -188,11 +193,12 @@ def _check_indexes(summary: Summary) -> None:
         if start < previous_end or start + index.chunk_length > data_end:
             raise Untrusted(f"the chunk index of byte {start} points outside the data section")
         previous_end = start + index.chunk_length
-    for entry in summary.metadata.values():
-        if entry.offset < len(MAGIC) or entry.offset + entry.length > data_end:
-            raise Untrusted(
-                f"the metadata index of byte {entry.offset} points outside the data section"
-            )
+    for kind, entries in (("metadata", summary.metadata), ("attachment", summary.attachments)):
+        for offset, entry in entries.items():
+            if offset < len(MAGIC) or offset + entry.length > data_end:
+                raise Untrusted(
+                    f"the {kind} index of byte {offset} points outside the data section"
+                )
 
 
 def _check_statistics(summary: Summary) -> None:
@@ -222,6 +228,11 @@ def _check_statistics(summary: Summary) -> None:
         )
     ):
         raise Untrusted("the statistics' time span does not cover the indexed chunks")
+    if summary.attachments and len(summary.attachments) != stats.attachment_count:
+        raise Untrusted(
+            f"the statistics count {stats.attachment_count} attachments, the summary "
+            f"indexes {len(summary.attachments)}"
+        )
     if summary.metadata and len(summary.metadata) != stats.metadata_count:
         raise Untrusted(
             f"the statistics count {stats.metadata_count} metadata records, the summary "
