@@ -11,7 +11,6 @@ from __future__ import annotations
 import bisect
 import contextlib
 import gc
-import io
 import itertools
 import json
 import os
@@ -27,7 +26,6 @@ from pathlib import Path
 from typing import Any, BinaryIO
 
 import zstandard
-from mcap.data_stream import ReadDataStream
 from mcap.exceptions import EndOfFile
 from mcap.opcode import Opcode
 from mcap.records import (
@@ -45,7 +43,7 @@ from mcap.records import (
 from twip_hil.record.mcapwrite import MAGIC
 from twip_hil.record.recorder import CHANNELS_METADATA, RUN_METADATA
 from twip_hil.record.schemas import schema_data
-from twip_hil.record.summarysection import Summary, opcode_name, read_summary
+from twip_hil.record.summarysection import Summary, body_stream, opcode_name, read_summary
 from twip_hil.record.taps import decode_chunks, decode_topic_chunks
 
 try:
@@ -154,10 +152,6 @@ class ScanReport:
         return min((start for start, _ in self.skipped_chunks), default=None)
 
 
-def _stream(body: bytes) -> ReadDataStream:
-    return ReadDataStream(io.BytesIO(body))
-
-
 _RECORD_HEAD = struct.Struct("<BQ")  # opcode, length
 _MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
 
@@ -220,10 +214,10 @@ def _chunk_records(chunk: Chunk, rows: bool = False) -> list[McapRecord | Messag
             else:
                 run.append((channel_id, log_time, payload))
         elif opcode == Opcode.CHANNEL:
-            records.append(Channel.read(_stream(data[pos : pos + length])))
+            records.append(Channel.read(body_stream(data[pos : pos + length])))
             run = None
         elif opcode == Opcode.SCHEMA:
-            records.append(Schema.read(_stream(data[pos : pos + length])))
+            records.append(Schema.read(body_stream(data[pos : pos + length])))
             run = None
         pos += length
     if pos != size:
@@ -429,11 +423,11 @@ def _parse(
     opcode: int, body: bytes, length: int, report: ScanReport, rows: bool
 ) -> list[McapRecord | MessageRows]:
     if opcode == Opcode.CHUNK:
-        return _chunk_records(Chunk.read(_stream(body)), rows)
+        return _chunk_records(Chunk.read(body_stream(body)), rows)
     if opcode == Opcode.MESSAGE:
-        return [Message.read(_stream(body), length)]
+        return [Message.read(body_stream(body), length)]
     if opcode == Opcode.HEADER:
-        report.header = Header.read(_stream(body))
+        report.header = Header.read(body_stream(body))
     else:
         reader = {
             Opcode.SCHEMA: Schema.read,
@@ -442,7 +436,7 @@ def _parse(
             Opcode.ATTACHMENT: Attachment.read,
         }.get(opcode)
         if reader is not None:
-            return [reader(_stream(body))]
+            return [reader(body_stream(body))]
     return []
 
 

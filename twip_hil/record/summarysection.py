@@ -60,12 +60,13 @@ class Summary:
     data_end: int  # where the data section ends: the summary section's first byte
 
 
-def _stream(body: bytes) -> ReadDataStream:
+def body_stream(body: bytes) -> ReadDataStream:
+    """A record's body as the mcap library's record readers take it."""
     return ReadDataStream(io.BytesIO(body))
 
 
 def opcode_name(opcode: int) -> str:
-    """ "chunk index" for 0x08, for the user; an unknown opcode in hex."""
+    """A record's kind for the user ("chunk index" for 0x08), or its unknown opcode in hex."""
     try:
         return Opcode(opcode).name.lower().replace("_", " ")
     except ValueError:
@@ -106,9 +107,9 @@ def _records(section: bytes, start: int, end: int, base: int) -> list[tuple[int,
     records = []
     pos = start
     while pos < end:
-        if pos + 9 > end or pos + 9 + _RECORD_HEAD.unpack_from(section, pos)[1] > end:
+        length = _RECORD_HEAD.unpack_from(section, pos)[1] if pos + 9 <= end else end
+        if pos + 9 + length > end:
             raise Untrusted(f"the record at byte {base + pos} runs past its section")
-        length = _RECORD_HEAD.unpack_from(section, pos)[1]
         records.append((base + pos, section[pos], section[pos + 9 : pos + 9 + length]))
         pos += 9 + length
     return records
@@ -140,7 +141,7 @@ def _checked(section: bytes, summary_start: int, offsets_start: int) -> Summary:
             what = opcode_name(opcode)
             raise Untrusted(f"a {what} record among the summary offsets, at byte {at}")
         try:
-            offset = SummaryOffset.read(_stream(body))
+            offset = SummaryOffset.read(body_stream(body))
         except Exception:
             raise Untrusted(f"the summary offset record at byte {at} does not read") from None
         _check_group(offset, starts, offsets_start)
@@ -151,7 +152,7 @@ def _checked(section: bytes, summary_start: int, offsets_start: int) -> Summary:
 
 
 def _add(summary: Summary, opcode: int, body: bytes) -> None:
-    stream = _stream(body)
+    stream = body_stream(body)
     if opcode == Opcode.SCHEMA:
         summary.records.append(Schema.read(stream))
     elif opcode == Opcode.CHANNEL:
