@@ -235,6 +235,59 @@ ROWS: dict[str, Row] = {
         _symlink_to_zero("z.mcap.active"),
         timeout_s=20,
     ),
+    # -- config and spec files: regular files of a sane size and depth only
+    "run --config /dev/zero": Row(
+        ("run", "--config", "/dev/zero", "--print-config"),
+        2,
+        "cannot read /dev/zero: a device, not a regular file",
+        timeout_s=20,
+    ),
+    "run --config a FIFO": Row(
+        ("run", "--config", "{dir}/c.toml", "--log", "{dir}/x.mcap"),
+        2,
+        "a FIFO, not a regular file",
+        _fifo("c.toml"),
+        no_log=True,
+        timeout_s=20,
+    ),
+    "sweep --spec a FIFO": Row(
+        ("sweep", "--spec", "{dir}/s.toml"),
+        2,
+        "a FIFO, not a regular file",
+        _fifo("s.toml"),
+        timeout_s=20,
+    ),
+    "sweep --spec /dev/zero": Row(
+        ("sweep", "--spec", "{dir}/s.toml"),
+        2,
+        "a device, not a regular file",
+        _symlink_to_zero("s.toml"),
+        timeout_s=20,
+    ),
+    "a config of 2 MiB": Row(
+        ("run", "--config", "{dir}/c.toml", "--print-config"),
+        2,
+        "c.toml: larger than 1 MiB",
+        _write("c.toml", "#" * (2 << 20)),
+    ),
+    "a config nested too deeply": Row(
+        ("run", "--config", "{dir}/c.toml", "--print-config"),
+        2,
+        "c.toml: not valid TOML (arrays or tables nested too deeply)",
+        _write("c.toml", "a = " + "[" * 100_000),
+    ),
+    "a spec nested too deeply": Row(
+        ("sweep", "--spec", "{dir}/s.toml"),
+        2,
+        "s.toml: not valid TOML (arrays or tables nested too deeply)",
+        _write("s.toml", "a = " + "{b = " * 100_000),
+    ),
+    "a spec not UTF-8": Row(
+        ("sweep", "--spec", "{dir}/s.toml"),
+        2,
+        "s.toml: not UTF-8 text (byte 17)",
+        _write("s.toml", "[set]\nrate_hz = '\xe9'\n".encode("latin-1")),
+    ),
     # -- configuration files and the command line
     "non-UTF-8 TOML": Row(
         ("run", "--config", "{dir}/c.toml", "--print-config"),

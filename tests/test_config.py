@@ -77,7 +77,7 @@ def test_bad_config_names_file_section_and_key(tmp_path: Path, text: str, needle
 
 
 def test_missing_file_is_a_config_error(tmp_path: Path):
-    with pytest.raises(ConfigError, match="cannot read config file"):
+    with pytest.raises(ConfigError, match=r"cannot read .*absent\.toml: No such file"):
         config.load(tmp_path / "absent.toml")
 
 

@@ -23,13 +23,13 @@ from __future__ import annotations
 
 import itertools
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from twip_hil import files
 from twip_hil.campaign import inputs
 
 BOUNDARIES: dict[str, tuple[float, float, float]] = {
@@ -133,11 +133,9 @@ def parse_setting(text: str) -> tuple[str, Any]:
 def load_spec(path: Path) -> SweepSpec:
     """A spec file (see the module); SpecError for an unreadable or bad one."""
     try:
-        data = tomllib.loads(path.read_text())
-    except OSError as exc:
-        raise SpecError(f"cannot read {path}: {exc.strerror or exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise SpecError(f"{path}: not TOML: {exc}") from None
+        data = files.read_toml(path)
+    except files.FileError as exc:
+        raise SpecError(str(exc)) from None
     unknown = set(data) - {"duration", "boundary", "set", "axes", "random"}
     if unknown:
         raise SpecError(f"{path}: unknown keys {', '.join(sorted(unknown))}")

@@ -8,13 +8,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from twip_hil import files
 from twip_hil.control.controller import HInfWeights
 from twip_hil.control.model import TwipParams
 
@@ -275,15 +275,9 @@ def load(path: Path | None = None, overrides: dict[str, dict[str, Any]] | None =
     if path is not None:
         layers.append(str(path))
         try:
-            text = Path(path).read_bytes().decode("utf-8")
-        except OSError as exc:
-            raise ConfigError(f"{path}: cannot read config file ({exc.strerror})") from None
-        except UnicodeDecodeError as exc:
-            raise ConfigError(f"{path}: not UTF-8 text (byte {exc.start})") from None
-        try:
-            sections = tomllib.loads(text)
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+            sections = files.read_toml(Path(path))
+        except files.FileError as exc:
+            raise ConfigError(str(exc)) from None
     config = _build(RunConfig(), sections, str(path))
     if overrides and any(overrides.values()):
         layers.append("command line")

@@ -15,7 +15,6 @@ import io
 import itertools
 import json
 import os
-import stat
 import struct
 import sys
 import zlib
@@ -43,6 +42,7 @@ from mcap.records import (
 )
 from mcap.stream_reader import get_chunk_data_stream
 
+from twip_hil import files
 from twip_hil.record.recorder import CHANNELS_METADATA, RUN_METADATA
 from twip_hil.record.schemas import schema_data
 from twip_hil.record.taps import decode_chunks, decode_topic_chunks
@@ -191,20 +191,12 @@ def _chunk_records(chunk: Chunk, rows: bool = False) -> list[McapRecord | Messag
 
 
 def open_log(path: Path) -> BinaryIO:
-    """``path`` opened for reading if it is a regular file: never a FIFO that would wait for
-    a writer, nor a device that never ends. LogError otherwise."""
+    """``path`` opened for reading if it is a regular file (``files.open_regular``);
+    LogError otherwise."""
     try:
-        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
-    except OSError as error:
-        raise LogError(f"cannot read {path}: {error.strerror or error}") from None
-    mode = os.fstat(fd).st_mode
-    if not stat.S_ISREG(mode):
-        os.close(fd)
-        kinds = {stat.S_ISDIR: "a directory", stat.S_ISFIFO: "a FIFO", stat.S_ISCHR: "a device"}
-        kind = next((k for test, k in kinds.items() if test(mode)), "not a file")
-        raise LogError(f"cannot read {path}: {kind}, not a regular file")
-    os.set_blocking(fd, True)
-    return os.fdopen(fd, "rb")
+        return files.open_regular(path)
+    except files.FileError as error:
+        raise LogError(str(error)) from None
 
 
 @dataclass
