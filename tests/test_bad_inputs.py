@@ -540,3 +540,54 @@ def test_a_dry_run_says_so_in_its_summary(tmp_path):
         [*CLI, "replay", str(tmp_path / "d.mcap")], capture_output=True, text=True, timeout=60
     )
     assert "no drive was enabled" in replayed.stdout
+
+
+def _plant_link_at_partial(out: Path) -> Path:
+    """A symlink where the old code put its temporary file, pointing at a file of value."""
+    victim = out.parent / "victim"
+    victim.write_text("keep me")
+    os.symlink(victim, out.with_name(out.name + ".partial"))
+    return victim
+
+
+def test_recover_never_writes_through_a_link_planted_at_a_temporary_name(tmp_path, finished_log):
+    out = tmp_path / "out.mcap"
+    victim = _plant_link_at_partial(out)
+    done = subprocess.run(
+        [*CLI, "recover", str(finished_log), "-o", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert done.returncode == 0, done.stderr
+    assert f"to {out} (nothing lost)" in done.stdout
+    assert victim.read_text() == "keep me"
+    replayed = subprocess.run(
+        [*CLI, "replay", "--json", str(out)], capture_output=True, text=True, timeout=60
+    )
+    assert replayed.returncode == 0 and json.loads(replayed.stdout)["cycles"] > 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.mcap", "out.mcap.partial", "victim"]
+
+
+def test_sweep_out_never_writes_through_a_link_planted_at_a_temporary_name(tmp_path):
+    pq = pytest.importorskip("pyarrow.parquet")
+    out = tmp_path / "out.parquet"
+    victim = _plant_link_at_partial(out)
+    args = [*CLI, "sweep", "--set", "theta0_deg=5", "--duration", "0.5", "--workers", "1"]
+    first = subprocess.run(
+        [*args, "--out", str(out), "--json"], capture_output=True, text=True, timeout=60
+    )
+    assert first.returncode == 0, first.stderr
+    assert victim.read_text() == "keep me"
+    assert pq.read_table(out).num_rows == 1
+    resumed = subprocess.run(
+        [*args, "--out", str(out), "--resume", "--json"], capture_output=True, text=True, timeout=60
+    )
+    assert resumed.returncode == 0, resumed.stderr
+    assert json.loads(resumed.stdout)["resumed"] == 1
+    assert victim.read_text() == "keep me"
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "out.parquet",
+        "out.parquet.partial",
+        "victim",
+    ]

@@ -1,17 +1,18 @@
 """The campaign's Parquet file: one row per sample, its inputs and outcomes as columns.
 
 A Parquet file is readable only once its footer is written, so each finished batch rewrites the
-whole file to a temporary name and renames it over the old one: whenever the sweep is killed,
-the file on disk is a complete Parquet file of the batches finished by then. Rewriting costs
-milliseconds per thousand rows, small beside simulating them.
+whole file to a new file beside it (``files.NewFile``: created exclusively under a random name,
+never through a planted link) and renames it over the old one: whenever the sweep is killed,
+the file on disk is a complete Parquet file of the batches finished by then, which --resume
+reads. Rewriting costs milliseconds per thousand rows, small beside simulating them.
 """
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Any
 
+from twip_hil import files
 from twip_hil.campaign import inputs
 from twip_hil.campaign.engine import OUTCOMES, sample_key
 
@@ -85,6 +86,6 @@ class Store:
     def _write(self) -> None:
         assert self.path is not None
         table = self._pa.Table.from_pylist(list(self.rows.values()), schema=_schema(self._pa))
-        partial = self.path.with_name(self.path.name + ".partial")
-        self._pq.write_table(table, partial)
-        os.replace(partial, self.path)
+        with files.NewFile(self.path) as partial:
+            self._pq.write_table(table, partial.file)
+            partial.publish(overwrite=True)

@@ -17,6 +17,7 @@ from mcap.reader import make_reader
 from mcap.records import Attachment, Channel, Header, Message, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
+from twip_hil import files
 from twip_hil.record.logread import LogError, ScanReport, loss_notice, open_log, scan, scan_report
 from twip_hil.record.recorder import ACTIVE_SUFFIX, CHUNK_SIZE_BYTES
 
@@ -59,34 +60,35 @@ def recover(path: Path, out: Path | None = None) -> Recovery:
 
 
 def _recover(path: Path, fh: BinaryIO, out: Path) -> Recovery:
-    if out.exists() or out.resolve() == path.resolve():
+    if os.path.lexists(out) or out.resolve() == path.resolve():
         raise LogError(f"{out} exists: choose another output with -o")
-    partial = out.with_name(out.name + ".partial")
     report = scan_report(path, fh)
     try:
-        copied = _copy_records(fh, report, partial, path.name)
-    except LogError as error:
-        partial.unlink(missing_ok=True)
-        return Recovery(None, 0, True, f"{path.name}: {error}")
+        partial = files.NewFile(out)
     except OSError as error:
-        partial.unlink(missing_ok=True)
-        raise LogError(f"cannot write {partial}: {error.strerror or error}") from None
-    counts, orphans, start_ns, end_ns = copied
-    messages = sum(counts.values())
-    notice = loss_notice(path.name, report, orphans, messages, start_ns, end_ns)
-    if messages == 0:
-        partial.unlink(missing_ok=True)
-        return Recovery(None, 0, True, notice or f"{path.name}: no messages to recover")
-    try:
-        _read_back(partial, counts)
-    except LogError as error:
-        partial.unlink(missing_ok=True)
-        return Recovery(None, 0, True, str(error))
-    try:
-        os.replace(partial, out)
-    except OSError as error:
-        partial.unlink(missing_ok=True)
         raise LogError(f"cannot write {out}: {error.strerror or error}") from None
+    with partial:
+        try:
+            copied = _copy_records(fh, report, partial.file, path.name)
+        except LogError as error:
+            return Recovery(None, 0, True, f"{path.name}: {error}")
+        except OSError as error:
+            raise LogError(f"cannot write {partial.path}: {error.strerror or error}") from None
+        counts, orphans, start_ns, end_ns = copied
+        messages = sum(counts.values())
+        notice = loss_notice(path.name, report, orphans, messages, start_ns, end_ns)
+        if messages == 0:
+            return Recovery(None, 0, True, notice or f"{path.name}: no messages to recover")
+        try:
+            _read_back(partial.file, counts)
+        except LogError as error:
+            return Recovery(None, 0, True, str(error))
+        try:
+            partial.publish(overwrite=False)
+        except FileExistsError:
+            raise LogError(f"{out} exists: choose another output with -o") from None
+        except OSError as error:
+            raise LogError(f"cannot write {out}: {error.strerror or error}") from None
     return Recovery(out, messages, _lost(report, orphans, messages), notice, report.finished)
 
 
@@ -96,7 +98,7 @@ def _lost(report: ScanReport, orphans: int, messages: int) -> bool:
 
 
 def _copy_records(
-    fh: BinaryIO, report: ScanReport, out: Path, source_name: str
+    fh: BinaryIO, report: ScanReport, out: BinaryIO, source_name: str
 ) -> tuple[dict[str, int], int, int | None, int | None]:
     counts: dict[str, int] = {}
     orphans = 0
@@ -105,64 +107,64 @@ def _copy_records(
     schema_ids: dict[int, int] = {}
     channel_ids: dict[int, tuple[int, str]] = {}
     records = scan(fh, report)
-    with out.open("wb") as fh:
-        writer = Writer(fh, chunk_size=CHUNK_SIZE_BYTES, compression=CompressionType.ZSTD)
-        first = next(records, None)  # reading the first record reads the header
-        header = report.header or Header(profile="", library="")
-        writer.start(profile=header.profile, library=header.library)
-        for record in itertools.chain([first] if first is not None else [], records):
-            if isinstance(record, Message):
-                channel = channel_ids.get(record.channel_id)
-                if channel is None:
-                    orphans += 1
-                    continue
-                writer.add_message(
-                    channel[0], record.log_time, record.data, record.publish_time, record.sequence
-                )
-                counts[channel[1]] = counts.get(channel[1], 0) + 1
-                start_ns = record.log_time if start_ns is None else min(start_ns, record.log_time)
-                end_ns = record.log_time if end_ns is None else max(end_ns, record.log_time)
-            elif isinstance(record, Schema) and record.id not in schema_ids:
-                schema_ids[record.id] = writer.register_schema(
-                    record.name, record.encoding, record.data
-                )
-            elif isinstance(record, Channel) and record.id not in channel_ids:
-                new_id = writer.register_channel(
-                    record.topic,
-                    record.message_encoding,
-                    schema_ids.get(record.schema_id, 0),
-                    dict(record.metadata),
-                )
-                channel_ids[record.id] = (new_id, record.topic)
-            elif isinstance(record, Metadata):
-                writer.add_metadata(record.name, dict(record.metadata))
-            elif isinstance(record, Attachment):
-                writer.add_attachment(
-                    record.create_time, record.log_time, record.name, record.media_type, record.data
-                )
-        writer.add_metadata(
-            RECOVERY_METADATA,
-            {
-                "source": source_name,
-                "messages": str(sum(counts.values())),
-                "source_finished": str(report.finished).lower(),
-                "records_dropped": str(_lost(report, orphans, sum(counts.values()))).lower(),
-            },
-        )
-        writer.finish()
+    writer = Writer(out, chunk_size=CHUNK_SIZE_BYTES, compression=CompressionType.ZSTD)
+    first = next(records, None)  # reading the first record reads the header
+    header = report.header or Header(profile="", library="")
+    writer.start(profile=header.profile, library=header.library)
+    for record in itertools.chain([first] if first is not None else [], records):
+        if isinstance(record, Message):
+            channel = channel_ids.get(record.channel_id)
+            if channel is None:
+                orphans += 1
+                continue
+            writer.add_message(
+                channel[0], record.log_time, record.data, record.publish_time, record.sequence
+            )
+            counts[channel[1]] = counts.get(channel[1], 0) + 1
+            start_ns = record.log_time if start_ns is None else min(start_ns, record.log_time)
+            end_ns = record.log_time if end_ns is None else max(end_ns, record.log_time)
+        elif isinstance(record, Schema) and record.id not in schema_ids:
+            schema_ids[record.id] = writer.register_schema(
+                record.name, record.encoding, record.data
+            )
+        elif isinstance(record, Channel) and record.id not in channel_ids:
+            new_id = writer.register_channel(
+                record.topic,
+                record.message_encoding,
+                schema_ids.get(record.schema_id, 0),
+                dict(record.metadata),
+            )
+            channel_ids[record.id] = (new_id, record.topic)
+        elif isinstance(record, Metadata):
+            writer.add_metadata(record.name, dict(record.metadata))
+        elif isinstance(record, Attachment):
+            writer.add_attachment(
+                record.create_time, record.log_time, record.name, record.media_type, record.data
+            )
+    writer.add_metadata(
+        RECOVERY_METADATA,
+        {
+            "source": source_name,
+            "messages": str(sum(counts.values())),
+            "source_finished": str(report.finished).lower(),
+            "records_dropped": str(_lost(report, orphans, sum(counts.values()))).lower(),
+        },
+    )
+    writer.finish()
     return counts, orphans, start_ns, end_ns
 
 
-def _read_back(path: Path, expected: dict[str, int]) -> None:
+def _read_back(fh: BinaryIO, expected: dict[str, int]) -> None:
     """Re-validate with the mcap library's indexed reader: summary, CRCs, every message."""
     try:
-        with path.open("rb") as fh:
-            reader = make_reader(fh, validate_crcs=True)
-            summary = reader.get_summary()
-            counts: dict[str, int] = {}
-            for _, channel, _ in reader.iter_messages(log_time_order=False):
-                counts[channel.topic] = counts.get(channel.topic, 0) + 1
-            list(reader.iter_metadata())
+        fh.flush()
+        fh.seek(0)
+        reader = make_reader(fh, validate_crcs=True)
+        summary = reader.get_summary()
+        counts: dict[str, int] = {}
+        for _, channel, _ in reader.iter_messages(log_time_order=False):
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+        list(reader.iter_metadata())
     except Exception as error:  # whatever the reader objects to, the output is not valid
         raise LogError(f"the recovered log does not read back: {error}") from None
     if summary is None or summary.statistics is None:
