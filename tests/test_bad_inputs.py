@@ -38,6 +38,7 @@ class Row:
     file_limit: int | None = None  # RLIMIT_FSIZE: writes past it fail, like a full disk
     stdout: str | None = None  # a file to write stdout to (default: a pipe)
     no_log: bool = False  # nothing may be created under the row's logs/ nor as x.mcap
+    absent: tuple[str, ...] = ()  # paths in the row's directory that must not exist after
     timeout_s: float = 30.0
     env: dict[str, str] = field(default_factory=dict)
 
@@ -329,6 +330,22 @@ ROWS: dict[str, Row] = {
     "--log under a regular file": Row(
         (*RUN_SIM, "--log", "{dir}/file/x.mcap"), 2, "is not a directory", _write("file", "x")
     ),
+    "--log ''": Row((*RUN_SIM, "--log", ""), 2, "the log needs a file name", no_log=True),
+    "sim --log ''": Row(
+        ("sim", "--duration", "0.2", "--log", ""), 2, "the log needs a file name", no_log=True
+    ),
+    "--log into a missing directory tree": Row(
+        (*RUN_SIM, "--log", "{dir}/usb/logs/x.mcap"),
+        2,
+        "cannot create the log: no directory",
+        absent=("usb",),
+    ),
+    "sim --log into a missing directory": Row(
+        ("sim", "--duration", "0.2", "--log", "{dir}/usb/x.mcap"),
+        2,
+        "usb (create it first)",
+        absent=("usb",),
+    ),
     "--log in /proc": Row(
         (*RUN_SIM, "--log", "/proc/x.mcap"), 2, "cannot create the log /proc/x.mcap.active"
     ),
@@ -487,6 +504,7 @@ def test_bad_input_is_one_line_and_an_exit_status(name, tmp_path, finished_log):
     assert elapsed_s < row.timeout_s
     if row.no_log:
         assert not (directory / "logs").exists() and not list(directory.glob("x.mcap*"))
+    assert not [name for name in row.absent if os.path.lexists(directory / name)]
 
 
 def test_printed_config_with_a_newline_in_a_port_path_reads_back(tmp_path):

@@ -85,13 +85,22 @@ def active_path_for(path: Path) -> Path:
 def create_log_file(path: Path | None) -> tuple[Path, BinaryIO]:
     """Create ``path``'s ``.active`` file exclusively (None: the first free default name).
 
-    LogPathError, one line, for anything that stops it: a parent that is not a directory, no
-    permission, a finished log or an unfinished one already there.
+    Only the default directory (``logs``) is created, and only its last level: a ``--log``
+    into a directory that is not there (a USB stick not mounted) must not write to the file
+    system underneath. LogPathError, one line, for anything that stops it: no file name, a
+    missing directory or a parent that is not one, no permission, a finished log or an
+    unfinished one already there.
     """
+    if path is not None and Path(path).name in ("", ".."):
+        raise LogPathError("the log needs a file name, e.g. --log logs/run.mcap")
     candidates = default_log_paths() if path is None else iter([Path(path)])
     for candidate in candidates:
+        if path is not None and not os.path.lexists(candidate.parent):
+            raise LogPathError(
+                f"cannot create the log: no directory {candidate.parent} (create it first)"
+            )
         try:
-            candidate.parent.mkdir(parents=True, exist_ok=True)
+            candidate.parent.mkdir(exist_ok=True)
         except FileExistsError:
             raise LogPathError(
                 f"cannot create the log: {candidate.parent} is not a directory"
