@@ -77,6 +77,43 @@ def test_the_cli_refuses_a_taken_port_in_one_line_and_exit_2(tmp_path, taken_por
         assert not log.exists() and not live_path(log).exists()  # refused before the run
 
 
+def _ipv6_loopback() -> bool:
+    try:
+        with socket.socket(socket.AF_INET6) as probe:
+            probe.bind(("::1", 0))
+    except OSError:
+        return False
+    return True
+
+
+@pytest.mark.skipif(not _ipv6_loopback(), reason="no IPv6 loopback here")
+@pytest.mark.parametrize("address", ["[::1]:0", "::1:0"])
+def test_an_ipv6_address_is_announced_in_brackets(tmp_path, address):
+    out = subprocess.run(
+        [sys.executable, "-m", "twip_hil", "run", "--clock", "sim", "--duration", "0.3",
+         "--log", str(tmp_path / "x.mcap"), "--json", "--live", address],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    announced = out.stderr.splitlines()[0]
+    assert announced.startswith("twip-hil run: live view on ws://[::1]:"), announced
+    port = announced.removeprefix("twip-hil run: live view on ws://[::1]:").split()[0]
+    assert 0 < int(port) <= 65535
+
+
+@pytest.mark.parametrize("address", ["[::1:8765", "::1]:8765"])
+def test_an_unbalanced_bracket_is_a_bad_address(tmp_path, address):
+    log = tmp_path / "x.mcap"
+    out = subprocess.run(
+        [sys.executable, "-m", "twip_hil", "run", "--clock", "sim", "--log", str(log),
+         "--live", address],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert out.returncode == 2 and out.stdout == ""
+    assert out.stderr == f"twip-hil run: bad --live '{address}': expected [HOST:]PORT, e.g. 8765\n"
+    assert not log.exists() and not live_path(log).exists()
+
+
 def live_path(log: Path) -> Path:
     return log.with_name(log.name + ".active")
 

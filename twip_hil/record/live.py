@@ -49,13 +49,17 @@ class LiveUnavailable(RuntimeError):
 
 
 def parse_address(text: str) -> tuple[str, int]:
-    """``[HOST:]PORT`` -> (host, port), loopback unless a host is given. ValueError if bad."""
+    """``[HOST:]PORT`` -> (host, port), loopback unless a host is given; an IPv6 host with or
+    without brackets (``[::1]:8765``, ``::1:8765``). ValueError if bad."""
     host, sep, port_text = text.rpartition(":")
-    host = host.strip("[]") if sep else DEFAULT_HOST
+    bracketed = host.startswith("["), host.endswith("]")
     try:
+        if bracketed[0] != bracketed[1]:
+            raise ValueError
         port = int(port_text)
     except ValueError:
         raise ValueError(f"bad --live {text!r}: expected [HOST:]PORT, e.g. 8765") from None
+    host = host[1:-1] if all(bracketed) else host if sep else DEFAULT_HOST
     if not 0 <= port <= 65535 or (sep and not host):
         raise ValueError(f"bad --live {text!r}: expected [HOST:]PORT with PORT 0..65535")
     return host, port
@@ -100,7 +104,7 @@ class LiveView:
             raise LiveUnavailable(
                 reply[1:].decode(errors="replace")
                 if reply.startswith(liveserver.FAILED)
-                else f"the live view's server on {host}:{port} did not start"
+                else f"the live view's server on {liveserver.host_port(host, port)} did not start"
             )
         self.host = host
         self.port = int(reply[1:])
@@ -119,7 +123,7 @@ class LiveView:
 
     @property
     def url(self) -> str:
-        return f"ws://{self.host}:{self.port}"
+        return f"ws://{liveserver.host_port(self.host, self.port)}"
 
     def advertise(self, topics: list[str]) -> None:
         """Offer these topics now, before their first message: a viewer that connects sees

@@ -35,6 +35,11 @@ NO_SDK = "the live view needs foxglove-sdk: pip install 'twip-hil[live]'"
 BACKLOG_MESSAGES = 1024  # per viewer; beyond it the SDK drops that viewer's oldest
 
 
+def host_port(host: str, port: int) -> str:
+    """``HOST:PORT`` as a URL writes it: an IPv6 address in brackets (RFC 3986, 3.2.2)."""
+    return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+
+
 def lower_priority() -> str:
     """SCHED_IDLE for this thread and every thread it starts, else nice 19; returns which."""
     try:
@@ -71,7 +76,9 @@ def serve(sock: socket.socket, host: str, port: int, parent_pid: int) -> int:
         )
     except Exception as exc:  # the SDK raises its own error types
         text = " ".join(str(exc).split())
-        sock.send(FAILED + f"cannot serve the live view on {host}:{port}: {text}".encode())
+        sock.send(
+            FAILED + f"cannot serve the live view on {host_port(host, port)}: {text}".encode()
+        )
         return 1
     try:
         sock.send(LISTENING + str(server.port).encode())
