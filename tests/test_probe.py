@@ -98,6 +98,26 @@ def test_probe_finds_a_gateway_and_devices_at_other_bauds(emulate, tmp_path):
     assert (cfg.imu.port, cfg.imu.baud) == (ports["imu"], 115200)
 
 
+def test_write_config_keeps_an_existing_file_unless_force(emulate, tmp_path):
+    ports = emulate()
+    path = tmp_path / "robot.toml"
+    path.write_text("# mine\n")
+    lines = ports["imu"], ports["left"], ports["right"]
+    kept = twip_hil("probe", *lines, "--write-config", str(path))
+    assert kept.returncode == 2 and kept.stdout == ""  # refused before probing
+    assert kept.stderr == f"twip-hil probe: {path} exists: give --force to replace it\n"
+    assert path.read_text() == "# mine\n"
+
+    nothing = twip_hil("probe", ports["imu"], "--write-config", str(path), "--force")
+    assert nothing.returncode == 1 and "no config written: found 0 EPOS lines" in nothing.stderr
+    assert path.read_text() == "# mine\n"  # a failed probe leaves it
+
+    replaced = twip_hil("probe", *lines, "--write-config", str(path), "--force")
+    assert replaced.returncode == 0, replaced.stderr
+    assert configuration.load(path).imu.port == ports["imu"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["robot.toml"]
+
+
 def test_probe_only_reads(monkeypatch):
     """Device side: no drive is written to, and both stay as they powered on."""
     writes = []

@@ -627,7 +627,8 @@ read; 38400 baud, then its other rates) and for an EPOS (identity objects read
 at node 0 and each node id of --nodes; 115200, then the other EPOS rates).
 Never enables a drive or writes a setting. With no PORT, every port `twip-hil
 ports` lists. Exit status: 0 every line probed, 1 a line could not be opened
-or --write-config could not tell the roles, 2 bad usage.
+or --write-config could not tell the roles, 2 bad usage (also: the --write-config
+file exists and --force was not given).
 """
 
 
@@ -641,6 +642,10 @@ def probe(
         Path | None,
         typer.Option("--write-config", help="Write the TOML `run --config` takes, roles guessed."),
     ] = None,
+    force: Annotated[
+        bool,
+        typer.Option("--force", help="With --write-config: replace a file already there."),
+    ] = False,
     nodes: Annotated[
         str, typer.Option("--nodes", help="EPOS node ids to ask for, e.g. 1-9 or 1,2.")
     ] = "1-9",
@@ -653,6 +658,12 @@ def probe(
         node_ids = probing.parse_nodes(nodes)
     except ValueError as exc:
         raise _fail("probe", str(exc), 2) from None
+    if (
+        write_config is not None
+        and not force
+        and (write_config.exists() or write_config.is_symlink())
+    ):
+        raise _fail("probe", f"{write_config} exists: give --force to replace it", 2)
     paths = port or [p.device for p in probing.list_serial_ports()]
     reports = probing.probe(paths, node_ids)
     if json_out:
@@ -662,8 +673,12 @@ def probe(
     unopened = [r.port for r in reports if r.error is not None]
     if write_config is not None:
         try:
-            write_config.write_text(probing.config_toml(reports))
-        except (probing.RolesUnclear, OSError) as exc:
+            probing.write_config(write_config, reports, overwrite=force)
+        except FileExistsError:
+            raise _fail("probe", f"{write_config} exists: give --force to replace it", 2) from None
+        except OSError as exc:
+            raise _fail("probe", f"no config written: {exc.strerror or exc}", 1) from None
+        except probing.RolesUnclear as exc:
             raise _fail("probe", f"no config written: {exc}", 1) from None
         if not json_out:
             typer.echo(f"config -> {write_config}")

@@ -27,12 +27,14 @@ import threading
 import warnings
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any
 
 import serial
 from serial.tools import list_ports
 
 from protocols import epos
+from twip_hil import files
 from twip_hil.clock import RealClock
 from twip_hil.host.config import toml_value
 from twip_hil.host.drivers import (
@@ -338,3 +340,13 @@ def config_toml(reports: Sequence[PortReport]) -> str:
         lines += [f"{key} = {toml_value(value)}" for key, value in values.items()]
         lines.append("")
     return "\n".join(lines)
+
+
+def write_config(path: Path, reports: Sequence[PortReport], *, overwrite: bool) -> None:
+    """``config_toml`` written to ``path`` through a new file beside it, renamed into place:
+    a failed write leaves whatever was there. FileExistsError if something is at ``path``
+    and not ``overwrite``; RolesUnclear or OSError otherwise, nothing written."""
+    text = config_toml(reports)
+    with files.NewFile(path) as new:
+        new.file.write(text.encode())
+        new.publish(overwrite=overwrite)
