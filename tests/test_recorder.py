@@ -596,6 +596,7 @@ def test_a_full_disk_keeps_what_was_flushed_and_says_what_was_lost(tmp_path):
 
 def test_a_log_directory_removed_mid_run_is_a_failure_not_a_traceback(tmp_path):
     directory = tmp_path / "logs"
+    directory.mkdir()
     rec = Recorder(directory / "x.mcap", SimClock(), {})
     rec.write("/loop", MESSAGES["/loop"])
     shutil.rmtree(directory)

@@ -95,10 +95,15 @@ def create_log_file(path: Path | None) -> tuple[Path, BinaryIO]:
         raise LogPathError("the log needs a file name, e.g. --log logs/run.mcap")
     candidates = default_log_paths() if path is None else iter([Path(path)])
     for candidate in candidates:
-        if path is not None and not os.path.lexists(candidate.parent):
+        try:
+            if path is not None:
+                os.stat(candidate.parent)
+        except FileNotFoundError:
             raise LogPathError(
                 f"cannot create the log: no directory {candidate.parent} (create it first)"
-            )
+            ) from None
+        except OSError:
+            pass  # not a directory, no permission: creating it below says which
         try:
             candidate.parent.mkdir(exist_ok=True)
         except FileExistsError:
