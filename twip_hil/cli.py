@@ -626,9 +626,9 @@ Each line is tried for a 3DM-GX1 (its stream stopped, firmware and serial
 read; 38400 baud, then its other rates) and for an EPOS (identity objects read
 at node 0 and each node id of --nodes; 115200, then the other EPOS rates).
 Never enables a drive or writes a setting. With no PORT, every port `twip-hil
-ports` lists. Exit status: 0 every line probed, 1 a line could not be opened
-or --write-config could not tell the roles, 2 bad usage (also: the --write-config
-file exists and --force was not given).
+ports` lists. --write-config refuses a FILE that exists unless --force. Exit
+status: 0 every line probed, 1 a line could not be opened or --write-config
+could not tell the roles, 2 bad usage (an existing FILE among it).
 """
 
 
