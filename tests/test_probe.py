@@ -144,6 +144,10 @@ def test_probe_bad_input(tmp_path):
     assert out.returncode == 1 and "could not open" in out.stderr
     (report,) = json.loads(out.stdout)
     assert report["device"] is None and "cannot open" in report["error"]
+    nowhere = tmp_path / "usb" / "robot.toml"
+    out = twip_hil("probe", str(tmp_path / "no-such-tty"), "--write-config", str(nowhere))
+    assert out.returncode == 2 and out.stdout == "" and not nowhere.parent.exists()
+    assert out.stderr == f"twip-hil probe: cannot write {nowhere}: no directory {nowhere.parent}\n"
 
 
 def test_roles_that_cannot_be_told_write_no_config():

@@ -664,6 +664,8 @@ def probe(
         and (write_config.exists() or write_config.is_symlink())
     ):
         raise _fail("probe", f"{write_config} exists: give --force to replace it", 2)
+    if write_config is not None and not write_config.parent.is_dir():
+        raise _fail("probe", f"cannot write {write_config}: no directory {write_config.parent}", 2)
     paths = port or [p.device for p in probing.list_serial_ports()]
     reports = probing.probe(paths, node_ids)
     if json_out:
