@@ -38,6 +38,7 @@ class Row:
     file_limit: int | None = None  # RLIMIT_FSIZE: writes past it fail, like a full disk
     stdout: str | None = None  # a file to write stdout to (default: a pipe)
     no_log: bool = False  # nothing may be created under the row's logs/ nor as x.mcap
+    absent: tuple[str, ...] = ()  # paths in the row's directory that must not exist after
     timeout_s: float = 30.0
     env: dict[str, str] = field(default_factory=dict)
 
@@ -235,6 +236,59 @@ ROWS: dict[str, Row] = {
         _symlink_to_zero("z.mcap.active"),
         timeout_s=20,
     ),
+    # -- config and spec files: regular files of a sane size and depth only
+    "run --config /dev/zero": Row(
+        ("run", "--config", "/dev/zero", "--print-config"),
+        2,
+        "cannot read /dev/zero: a device, not a regular file",
+        timeout_s=20,
+    ),
+    "run --config a FIFO": Row(
+        ("run", "--config", "{dir}/c.toml", "--log", "{dir}/x.mcap"),
+        2,
+        "a FIFO, not a regular file",
+        _fifo("c.toml"),
+        no_log=True,
+        timeout_s=20,
+    ),
+    "sweep --spec a FIFO": Row(
+        ("sweep", "--spec", "{dir}/s.toml"),
+        2,
+        "a FIFO, not a regular file",
+        _fifo("s.toml"),
+        timeout_s=20,
+    ),
+    "sweep --spec /dev/zero": Row(
+        ("sweep", "--spec", "{dir}/s.toml"),
+        2,
+        "a device, not a regular file",
+        _symlink_to_zero("s.toml"),
+        timeout_s=20,
+    ),
+    "a config of 2 MiB": Row(
+        ("run", "--config", "{dir}/c.toml", "--print-config"),
+        2,
+        "c.toml: larger than 1 MiB",
+        _write("c.toml", "#" * (2 << 20)),
+    ),
+    "a config nested too deeply": Row(
+        ("run", "--config", "{dir}/c.toml", "--print-config"),
+        2,
+        "c.toml: not valid TOML (arrays or tables nested too deeply)",
+        _write("c.toml", "a = " + "[" * 100_000),
+    ),
+    "a spec nested too deeply": Row(
+        ("sweep", "--spec", "{dir}/s.toml"),
+        2,
+        "s.toml: not valid TOML (arrays or tables nested too deeply)",
+        _write("s.toml", "a = " + "{b = " * 100_000),
+    ),
+    "a spec not UTF-8": Row(
+        ("sweep", "--spec", "{dir}/s.toml"),
+        2,
+        "s.toml: not UTF-8 text (byte 17)",
+        _write("s.toml", "[set]\nrate_hz = '\xe9'\n".encode("latin-1")),
+    ),
     # -- configuration files and the command line
     "non-UTF-8 TOML": Row(
         ("run", "--config", "{dir}/c.toml", "--print-config"),
@@ -275,6 +329,22 @@ ROWS: dict[str, Row] = {
     # -- where the log goes
     "--log under a regular file": Row(
         (*RUN_SIM, "--log", "{dir}/file/x.mcap"), 2, "is not a directory", _write("file", "x")
+    ),
+    "--log ''": Row((*RUN_SIM, "--log", ""), 2, "the log needs a file name", no_log=True),
+    "sim --log ''": Row(
+        ("sim", "--duration", "0.2", "--log", ""), 2, "the log needs a file name", no_log=True
+    ),
+    "--log into a missing directory tree": Row(
+        (*RUN_SIM, "--log", "{dir}/usb/logs/x.mcap"),
+        2,
+        "cannot create the log: no directory",
+        absent=("usb",),
+    ),
+    "sim --log into a missing directory": Row(
+        ("sim", "--duration", "0.2", "--log", "{dir}/usb/x.mcap"),
+        2,
+        "usb (create it first)",
+        absent=("usb",),
     ),
     "--log in /proc": Row(
         (*RUN_SIM, "--log", "/proc/x.mcap"), 2, "cannot create the log /proc/x.mcap.active"
@@ -434,6 +504,7 @@ def test_bad_input_is_one_line_and_an_exit_status(name, tmp_path, finished_log):
     assert elapsed_s < row.timeout_s
     if row.no_log:
         assert not (directory / "logs").exists() and not list(directory.glob("x.mcap*"))
+    assert not [name for name in row.absent if os.path.lexists(directory / name)]
 
 
 def test_printed_config_with_a_newline_in_a_port_path_reads_back(tmp_path):
@@ -487,3 +558,54 @@ def test_a_dry_run_says_so_in_its_summary(tmp_path):
         [*CLI, "replay", str(tmp_path / "d.mcap")], capture_output=True, text=True, timeout=60
     )
     assert "no drive was enabled" in replayed.stdout
+
+
+def _plant_link_at_partial(out: Path) -> Path:
+    """A symlink where the old code put its temporary file, pointing at a file of value."""
+    victim = out.parent / "victim"
+    victim.write_text("keep me")
+    os.symlink(victim, out.with_name(out.name + ".partial"))
+    return victim
+
+
+def test_recover_never_writes_through_a_link_planted_at_a_temporary_name(tmp_path, finished_log):
+    out = tmp_path / "out.mcap"
+    victim = _plant_link_at_partial(out)
+    done = subprocess.run(
+        [*CLI, "recover", str(finished_log), "-o", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert done.returncode == 0, done.stderr
+    assert f"to {out} (nothing lost)" in done.stdout
+    assert victim.read_text() == "keep me"
+    replayed = subprocess.run(
+        [*CLI, "replay", "--json", str(out)], capture_output=True, text=True, timeout=60
+    )
+    assert replayed.returncode == 0 and json.loads(replayed.stdout)["cycles"] > 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.mcap", "out.mcap.partial", "victim"]
+
+
+def test_sweep_out_never_writes_through_a_link_planted_at_a_temporary_name(tmp_path):
+    pq = pytest.importorskip("pyarrow.parquet")
+    out = tmp_path / "out.parquet"
+    victim = _plant_link_at_partial(out)
+    args = [*CLI, "sweep", "--set", "theta0_deg=5", "--duration", "0.5", "--workers", "1"]
+    first = subprocess.run(
+        [*args, "--out", str(out), "--json"], capture_output=True, text=True, timeout=60
+    )
+    assert first.returncode == 0, first.stderr
+    assert victim.read_text() == "keep me"
+    assert pq.read_table(out).num_rows == 1
+    resumed = subprocess.run(
+        [*args, "--out", str(out), "--resume", "--json"], capture_output=True, text=True, timeout=60
+    )
+    assert resumed.returncode == 0, resumed.stderr
+    assert json.loads(resumed.stdout)["resumed"] == 1
+    assert victim.read_text() == "keep me"
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "out.parquet",
+        "out.parquet.partial",
+        "victim",
+    ]
