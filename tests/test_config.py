@@ -51,7 +51,7 @@ def test_command_line_overrides_file(tmp_path: Path):
         ("[params]\nm = 1e300", "[params] m must be positive, at most 1000 kg"),
         ("[weights]\ngamma = 1e300", "gamma must be positive, at most 10000"),
         ("[drives]\nstatus_every = 100000000000000000000", "status_every must be within"),
-        ("[loop]\ncontroller = 'pid'", "expected one of hinf, lqr"),
+        ("[loop]\ncontroller = 3", "expected a string"),
         ("[weights]\ngamma = 0.2", "gamma"),
         ("[params]\nm = -1", "[params] m must be positive"),
         ("[loop]\nrate_hz = nan", "expected a finite number"),

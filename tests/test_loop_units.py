@@ -49,12 +49,13 @@ def test_mounting_axis_sign_and_offset():
 def _runner(**loop):
     import dataclasses
 
+    from twip_hil.control.controller import HInfController
     from twip_hil.host.config import RunConfig
     from twip_hil.host.loop import Runner
 
     config = RunConfig()
     config = dataclasses.replace(config, loop=dataclasses.replace(config.loop, **loop))
-    return Runner(config, clock=None, robot=None, controller=None, recorder=None)
+    return Runner(config, clock=None, robot=None, controller=HInfController(), recorder=None)
 
 
 def test_a_robot_lying_at_the_tilt_limit_faults_despite_a_noisy_reading():

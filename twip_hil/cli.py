@@ -46,6 +46,20 @@ def _fail(command: str, message: str, code: int) -> typer.Exit:
     return typer.Exit(code)
 
 
+CONTROLLER_HELP = (
+    "hinf, lqr, an installed plug-in's name, package.module:ATTR or path/to/file.py:ATTR "
+    "(README: Your own controller)."
+)
+CONTROLLER_OPT_HELP = "An option of the controller, the value read as TOML. Repeatable."
+
+
+def _controller_options(items: list[str] | None) -> dict[str, Any]:
+    """``--controller-opt KEY=VALUE`` options; ControllerSpecError (a ValueError) if bad."""
+    from twip_hil.control.loading import parse_option
+
+    return dict(parse_option(item) for item in items or ())
+
+
 @app.command()
 def sim(
     theta0: Annotated[
@@ -135,20 +149,6 @@ def sim(
     if trace.fault is not None or unreadable:
         fault = f"fault at t = {trace.fault_t_s:.2f} s: {trace.fault}" if trace.fault else ""
         raise _fail("sim", "; ".join(filter(None, (fault, unreadable))), 1)
-
-
-CONTROLLER_HELP = (
-    "hinf, lqr, an installed plug-in's name, package.module:ATTR or path/to/file.py:ATTR "
-    "(README: Your own controller)."
-)
-CONTROLLER_OPT_HELP = "An option of the controller, the value read as TOML. Repeatable."
-
-
-def _controller_options(items: list[str] | None) -> dict[str, Any]:
-    """``--controller-opt KEY=VALUE`` options; ControllerSpecError (a ValueError) if bad."""
-    from twip_hil.control.loading import parse_option
-
-    return dict(parse_option(item) for item in items or ())
 
 
 def _summary(
@@ -249,6 +249,13 @@ def run(
             "loopback unless a host is given.",
         ),
     ] = None,
+    controller: Annotated[
+        str | None, typer.Option("--controller", metavar="SPEC", help=CONTROLLER_HELP)
+    ] = None,
+    controller_opt: Annotated[
+        list[str] | None,
+        typer.Option("--controller-opt", metavar="KEY=VALUE", help=CONTROLLER_OPT_HELP),
+    ] = None,
 ) -> None:
     from twip_hil.host import config as configuration
     from twip_hil.host import probe as probing
@@ -264,9 +271,12 @@ def run(
         raise _fail("run", f"bad --clock {clock!r}: real or sim", 2)
     if clock == "sim":
         overrides["imu"]["mode"] = "poll"
+    if controller is not None:
+        overrides["loop"]["controller"] = controller
     try:
+        overrides["controller"] = _controller_options(controller_opt)
         cfg = configuration.load(config_file, overrides)
-    except configuration.ConfigError as exc:
+    except ValueError as exc:  # ConfigError, or a --controller-opt that is no KEY=VALUE
         raise _fail("run", str(exc), 2) from None
     if print_config:
         typer.echo(cfg.to_toml(), nl=False)

@@ -103,7 +103,7 @@ class LoopConfig:
 
     rate_hz: float = 100.0
     duration_s: float | None = None
-    controller: Literal["hinf", "lqr"] = "hinf"
+    controller: str = "hinf"  # a SPEC: hinf, lqr, a plug-in's name, module:ATTR, file.py:ATTR
     phi_dot_ref_rad_s: float = 0.0
     tilt_limit_deg: float = 100.0
     tilt_grace_s: float = 0.5
@@ -194,6 +194,9 @@ class RunConfig:
     drives: DrivesConfig = field(default_factory=DrivesConfig)
     params: TwipParams = field(default_factory=TwipParams)
     weights: HInfWeights = field(default_factory=HInfWeights)
+    controller: dict[str, Any] = field(default_factory=dict)
+    """The ``[controller]`` table: options of ``[loop] controller``, as TOML gives them
+    (checked by the controller's own factory, which alone knows them)."""
 
     @property
     def emulated(self) -> bool:
@@ -228,7 +231,12 @@ class RunConfig:
                 )
 
     def to_dict(self) -> dict[str, dict[str, Any]]:
-        return {s.name: dataclasses.asdict(getattr(self, s.name)) for s in dataclasses.fields(self)}
+        sections = {
+            s.name: dataclasses.asdict(getattr(self, s.name))
+            for s in dataclasses.fields(self)
+            if s.name != "controller"
+        }
+        return {**sections, "controller": dict(self.controller)}
 
     def to_toml(self) -> str:
         """The effective configuration as TOML that ``load`` reads back (unset ports omitted)."""
@@ -249,6 +257,12 @@ def toml_value(value: Any) -> str:
         return "true" if value else "false"
     if isinstance(value, str):
         return _toml_string(value)
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(toml_value(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return (
+            "{" + ", ".join(f"{_toml_string(k)} = {toml_value(v)}" for k, v in value.items()) + "}"
+        )
     return repr(value)
 
 
@@ -304,6 +318,9 @@ def _build(base: RunConfig, sections: dict[str, Any], origin: str) -> RunConfig:
         if not isinstance(values, dict):
             raise ConfigError(f"{origin}: [{name}] must be a table of keys")
         current = getattr(base, name)
+        if name == "controller":  # free-form: the command line's options over the file's
+            replaced[name] = {**current, **values}
+            continue
         hints = typing.get_type_hints(type(current))
         fields_ = {f.name for f in dataclasses.fields(current)}
         changes = {}

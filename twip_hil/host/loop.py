@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import contextlib
 import math
+import os
+import sys
 import time
 import traceback
 import warnings
@@ -23,6 +25,7 @@ from typing import Any
 
 from protocols import epos, gx1
 from twip_hil.clock import Clock
+from twip_hil.control.guard import ControllerFault, GuardedController
 from twip_hil.control.model import saturate
 from twip_hil.host.config import RunConfig
 from twip_hil.host.conventions import Mounting, motor_currents_mA, wheel_speed_rad_s
@@ -39,6 +42,7 @@ from twip_hil.host.drivers import (
 from twip_hil.host.realtime import SlackCollector, cut_timer_slack, realtime_requested
 from twip_hil.host.shutdown import DriveEnd, step_timeout_s, stop_drives
 from twip_hil.host.status import StatusLine
+from twip_hil.host.watchdog import HANG_GRACE_S, ControllerHung, Watchdog
 from twip_hil.record.messages import (
     DRIVE_END,
     control_message,
@@ -90,7 +94,7 @@ class Runner:
         self.config = config
         self.clock = clock
         self.robot = robot
-        self.controller = controller
+        self.controller = GuardedController(controller)
         self.recorder = recorder
         self.dry_run = dry_run
         self.truth = truth
@@ -108,6 +112,9 @@ class Runner:
         self.cycles = 0
         self.overruns = 0
         self.collector = SlackCollector()
+        self._watchdog: Watchdog | None = None
+        self._call_deadline_s = 0.0  # the deadline of the controller call under way
+        self._hang_stop: tuple[float, list[DriveEnd]] | None = None  # the watchdog's stop
 
     def request_stop(self, reason: str, *, fault: bool = True) -> None:
         """Ask the run to end at its next step (safe from a signal handler); ``fault=False``
@@ -134,6 +141,12 @@ class Runner:
             reason = str(exc)
         except DeviceError as exc:
             reason = str(exc)
+        except ControllerFault as exc:
+            reason = str(exc)
+            if exc.details:
+                self.recorder.event("error", "traceback", exc.details)
+        except ControllerHung:
+            reason = self._hang_reason()
         except KeyboardInterrupt:
             reason = "interrupted"
         except Exception as exc:  # the log and the drives must survive any bug
@@ -206,14 +219,56 @@ class Runner:
                         stacklevel=2,
                     )
             stack.enter_context(self.collector.frozen())
+            if not self.clock.simulated:
+                watchdog = Watchdog(self._stop_hung, self._exit_stuck)
+                self._watchdog = stack.enter_context(watchdog.running())
+            self.controller.reset()
             self._cycles()
+
+    def _hang_reason(self) -> str:
+        stopped = self._hang_stop
+        if stopped is None:
+            how = "it was interrupted before the drives were stopped"
+        else:
+            after_s, ends = stopped
+            held = [e.role for e in ends if not e.disabled]
+            what = f"the {' and '.join(held)} drive not reached" if held else "both drives stopped"
+            how = f"{what} {after_s * 1000:.0f} ms after that deadline, while it hung"
+        return (
+            f"controller {self.controller.name} did not return within {HANG_GRACE_S:g} s of its "
+            f"cycle's deadline: {how}"
+        )
+
+    def _exit_stuck(self) -> None:
+        """The watchdog's, when the interrupted controller does not let go: the drives are
+        stopped; finish the log and end the process (exit 1) rather than wait for it."""
+        reason = f"{self._hang_reason()}; it ignored the interrupt, the process ends"
+        with contextlib.suppress(Exception):
+            self.recorder.event("error", "fault", reason)
+            self.recorder.close()
+        print(f"twip-hil run: {reason}", file=sys.stderr, flush=True)
+        os._exit(1)
+
+    def _stop_hung(self) -> None:
+        """The watchdog's: zero and disable the drives while the main thread is stuck in the
+        controller (its shutdown does it again, and logs it, once the call is interrupted)."""
+        r, d = self.robot, self.config.drives
+        ends = stop_drives(
+            r.exchange,
+            (r.left, r.right),
+            budget_s=d.shutdown_timeout_s,
+            step_timeout_s=step_timeout_s(d.frame_timeout_ms),
+            write=not self.dry_run,
+        )
+        self._hang_stop = (time.monotonic() - self._call_deadline_s, ends)
 
     def _cycles(self) -> None:
         cfg, clock, r, rec = self.config.loop, self.clock, self.robot, self.recorder
         collector = self.collector
         period = self.period_s
-        params = self.controller.params
+        params = self.config.params
         ref = cfg.phi_dot_ref_rad_s
+        watchdog = self._watchdog
         status_every = self.config.drives.status_every
         poll_mode = r.imu.mode == "poll"
         imu_reply_s = self.config.imu.timeout_s if poll_mode and clock.simulated else None
@@ -247,7 +302,12 @@ class Runner:
             self._check_tilt(theta, start)
 
             c0 = time.perf_counter()
+            if watchdog is not None:  # the real clock's time is time.monotonic()
+                self._call_deadline_s = t0 + (slot + 1) * period
+                watchdog.enter(self._call_deadline_s + HANG_GRACE_S)
             tau_asked, terms = self.controller.evaluate(theta, theta_dot, phi_dot, ref)
+            if watchdog is not None:
+                watchdog.leave()
             tau_sent = saturate(params, tau_asked)
             currents = motor_currents_mA(tau_sent, params, self._polarities)
             compute_us = (time.perf_counter() - c0) * 1e6

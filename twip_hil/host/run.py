@@ -19,7 +19,8 @@ from pathlib import Path
 from typing import Any
 
 from twip_hil.clock import Clock, RealClock, SimClock
-from twip_hil.control.controller import make_controller
+from twip_hil.control import loading
+from twip_hil.control.controller import Evaluating
 from twip_hil.host import emulated, signals
 from twip_hil.host.config import RunConfig
 from twip_hil.host.drivers import DeviceError, EposDrive, EposLine, Exchange, Gx1Imu, open_port
@@ -133,6 +134,7 @@ def execute(
     ports: dict[str, str],
     log_path: Path | None,
     metadata: dict[str, Any],
+    controller: Evaluating | None = None,
     *,
     dry_run: bool = False,
     truth: Callable[[], dict[str, float]] | None = None,
@@ -143,8 +145,10 @@ def execute(
     """Run the loop against ``ports``, recording to ``log_path`` (None: a default name; and
     serving every message on ``live`` as it is logged). ``early_warnings`` came before the
     log existed (from the emulated robot's start): they are logged and shown like the
-    devices' own. Stop signals are caught throughout, so none can cut the shutdown short."""
-    controller = make_controller(config.loop.controller, config.params, config.weights)
+    devices' own. Stop signals are caught throughout, so none can cut the shutdown short.
+    ``controller``: the one ``build_controller`` made of ``config``, built here if None."""
+    if controller is None:
+        controller, _ = build_controller(config)
     if live is not None:
         live.advertise(run_topics(list(ports), truth=truth is not None))
     recorder = Recorder(log_path, clock, metadata, mirror=live.publish if live else None)
@@ -176,6 +180,15 @@ def execute(
                 port.close()
         final = recorder.close()
     return RunResult(final, recorder.failure or reason)
+
+
+def build_controller(config: RunConfig) -> tuple[Evaluating, dict[str, str]]:
+    """``[loop] controller`` built with its ``[controller]`` options (for ``hinf``, the
+    ``[weights]`` under them), and its record for the run metadata."""
+    spec = config.loop.controller
+    options = loading.options_for(spec, config.controller, config.weights)
+    controller, source = loading.build(spec, config.params, config.loop.rate_hz, options)
+    return controller, loading.metadata(source, options)
 
 
 @contextlib.contextmanager
@@ -210,16 +223,17 @@ def run(
     robot built from ``emulated_robot``, on the ``real`` or ``sim`` clock; ``live``, if
     given, serves the run's topics while it runs. Stop signals are caught from the start.
 
-    ValueError for an emulated robot that cannot be built as asked.
+    ValueError for an emulated robot that cannot be built as asked, and ControllerSpecError
+    (a ValueError) for a controller that cannot: both before any port or log is opened.
     """
+    controller, metadata = build_controller(config)
     ticker = SimClock() if clock == "sim" else RealClock()
     settings = config.to_dict()
-    metadata: dict[str, Any] = {
+    metadata |= {
         "command_line": command_line,
         "config": settings,
         "params": settings["params"],
         "weights": settings["weights"],
-        "controller": config.loop.controller,
         "rate_hz": repr(config.loop.rate_hz),
         "emulated": json.dumps(config.emulated),
         "dry_run": json.dumps(dry_run),
@@ -228,7 +242,15 @@ def run(
         ports = ports_of(config)
         metadata["ports"] = ports
         return execute(
-            config, ticker, ports, log_path, metadata, dry_run=dry_run, warn=warn, live=live
+            config,
+            ticker,
+            ports,
+            log_path,
+            metadata,
+            controller,
+            dry_run=dry_run,
+            warn=warn,
+            live=live,
         )
     options = emulated_robot or emulated.EmulatedOptions()
     metadata["emulated_robot"] = options.to_metadata()
@@ -253,6 +275,7 @@ def run(
                 child.ports,
                 log_path,
                 metadata,
+                controller,
                 dry_run=dry_run,
                 truth=child.truth,
                 warn=warn,
@@ -270,6 +293,7 @@ def run(
             robot.ports,
             log_path,
             metadata,
+            controller,
             dry_run=dry_run,
             truth=emulated.truth_source(robot),
             warn=warn,

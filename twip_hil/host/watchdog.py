@@ -23,6 +23,9 @@ HANG_GRACE_S = 0.25
 """How far past its deadline a controller call may run before it counts as hung: above the
 wake-up lateness of a busy machine, and with ``POLL_S`` and a drive's stop inside 0.5 s."""
 POLL_S = 0.05
+UNWIND_S = 2.0
+"""How long the interrupted main thread has to come out of the controller before the watchdog
+gives up on it (``on_stuck``): C code that ignores signals."""
 HUNG_SIGNAL = signal.SIGUSR2
 
 
@@ -36,10 +39,19 @@ class Watchdog:
     ``on_hang`` runs in the watchdog's thread once a call has outlived its limit; it must
     stop the drives without the main thread's help (which is stuck). The main thread is then
     interrupted; ``leave`` raises ControllerHung as well, should the call return just then.
+    If the watched block has not ended ``UNWIND_S`` later, ``on_stuck`` runs (it may end the
+    process: the drives are stopped already).
     """
 
-    def __init__(self, on_hang: Callable[[], None], *, poll_s: float = POLL_S) -> None:
+    def __init__(
+        self,
+        on_hang: Callable[[], None],
+        on_stuck: Callable[[], None] | None = None,
+        *,
+        poll_s: float = POLL_S,
+    ) -> None:
         self._on_hang = on_hang
+        self._on_stuck = on_stuck
         self._poll_s = poll_s
         self._lock = threading.Lock()
         self._limit_s: float | None = None  # time.monotonic() by which the call must be done
@@ -83,6 +95,8 @@ class Watchdog:
             self._on_hang()
             if main is not None and signal.getsignal(HUNG_SIGNAL) == self._interrupted:
                 signal.pthread_kill(main, HUNG_SIGNAL)
+            if not self._stopped.wait(UNWIND_S) and self._on_stuck is not None:
+                self._on_stuck()
             return
 
     def _interrupted(self, signum: int, frame: Any) -> None:

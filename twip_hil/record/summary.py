@@ -64,6 +64,7 @@ OVERRUN_LIMIT = 0.01  # above this fraction of overrunning cycles, too
 LATE_WAKE_US = 1000.0  # a cycle that starts this late after an on-time one: a machine stall
 USUAL_SHARE = 0.8  # a median I/O or CPU time this share of the period: the rate is too high
 LONG_IO = 1.5  # a cycle's serial I/O this many times the median: a stall set off its overrun
+SLOW_CONTROLLER_SHARE = 0.5  # a controller's usual step this share of the period: named
 CAUSE_MIN_CYCLES = 20  # fewer cycles have no usual one to judge a cause by
 
 
@@ -180,7 +181,12 @@ def summary_of(log: Log, window: Window | None = None) -> dict[str, Any]:
         "faults": faults,
         "host_turn_latency_us": host_turn_latency_us(log, window),
         "rate_warning": rate_warning(
-            loop, rate_hz, target_hz, overruns, wire=drive_wire(log, cycles, window)
+            loop,
+            rate_hz,
+            target_hz,
+            overruns,
+            wire=drive_wire(log, cycles, window),
+            controller=log.run.get("controller"),
         ),
         "dry_run": log.run.get("dry_run") == "true",
     }
@@ -242,10 +248,12 @@ def rate_warning(
     overruns: int,
     *,
     wire: tuple[float, int] | None = None,
+    controller: str | None = None,
 ) -> str | None:
-    """One line when the run fell short of its rate or overran too often, with the likeliest
-    cause in the /loop timing; ``wire`` (``drive_wire``) tells an I/O time the wire needs
-    (too low a baud for the rate) from one the devices' or the host's turns make long.
+    """One line when the run fell short of its rate or overran too often, or its controller
+    (named by its SPEC, ``controller``) usually took half the period or more, with the
+    likeliest cause in the /loop timing; ``wire`` (``drive_wire``) tells an I/O time the wire
+    needs (too low a baud for the rate) from one the devices' or the host's turns make long.
 
     Below CAUSE_MIN_CYCLES cycles no cause is named: a run that a fault ended in its first
     cycles, which were its retries, has no usual cycle. A cycle's usual (median) serial I/O
@@ -260,9 +268,17 @@ def rate_warning(
         return None
     short = rate_hz < RATE_SHORTFALL * target_hz
     overran = overruns > OVERRUN_LIMIT * cycles
-    if not (short or overran):
-        return None
     period_us = 1e6 / target_hz
+    compute = _percentiles([m.get("compute_us") for _, m in loop])["p50"] or 0.0
+    slow = cycles >= CAUSE_MIN_CYCLES and compute >= SLOW_CONTROLLER_SHARE * period_us
+    if not (short or overran or slow):
+        return None
+    if slow:  # whatever else the cycle spends, this share is the user's code
+        name = f"controller {controller}" if controller else "the controller"
+        return (
+            f"{name} takes {compute / 1000:.2f} ms a cycle (p50) of the "
+            f"{period_us / 1000:.2f} ms period: lower --rate or make it faster"
+        )
     io = _percentiles([m.get("io_us") for _, m in loop])["p50"] or 0.0
     cpu = _percentiles([m.get("cpu_us") for _, m in loop])["p50"] or 0.0
     what = []
