@@ -107,7 +107,7 @@ def test_an_entry_point_spec_resolves_through_the_group(tmp_path, monkeypatch):
     ("spec", "source", "options", "says"),
     [
         ("nosuch", None, None, "unknown controller 'nosuch': choose one of hinf, lqr"),
-        ("{dir}/missing.py:PD", None, None, "no file"),
+        ("{dir}/missing.py:PD", None, None, "No such file"),
         ("{file}:PD", "class PD(:\n", None, "SyntaxError (line 1)"),
         ("{file}:Nope", PD_SOURCE, None, "has no attribute 'Nope'"),
         ("{file}:PD", PD_SOURCE, {"kq": 1}, "bad options"),
@@ -177,3 +177,20 @@ def test_hinf_takes_the_weights_under_its_options():
     assert loading.options_for("hinf", {"gamma": 7.0}, weights)["gamma"] == 7.0
     assert loading.options_for("hinf", {}, weights)["w2r"] == 10.0
     assert loading.options_for("lqr", {"r": 2.0}, weights) == {"r": 2.0}
+
+
+def test_a_fifo_or_device_is_refused_not_read(tmp_path):
+    import os
+
+    fifo = tmp_path / "ctrl.py"
+    os.mkfifo(fifo)
+    for spec in (f"{fifo}:PD", "/dev/zero:PD"):
+        with pytest.raises(ControllerSpecError, match="not a regular file"):
+            build(spec, P, 100.0)
+
+
+def test_the_bytes_hashed_are_the_bytes_run(pd_file):
+    controller, source = build(f"{pd_file}:PD", P, 100.0)
+    module = sys.modules[type(controller.inner).__module__]
+    assert module.__file__ == str(pd_file.resolve())
+    assert source.sha256 == loading.source_sha256(pd_file)

@@ -142,7 +142,7 @@ def test_a_controller_that_raises_or_returns_nan_ends_sim_as_a_fault(tmp_path, b
 @pytest.mark.parametrize(
     ("args", "says"),
     [
-        (["--controller", "{dir}/missing.py:PD"], "no file"),
+        (["--controller", "{dir}/missing.py:PD"], "No such file"),
         (["--controller", "{dir}/pd.py:Nope"], "has no attribute 'Nope'"),
         (["--controller", "{dir}/pd.py:PD", "--controller-opt", "kq=1"], "bad options"),
         (["--controller", "{dir}/pd.py:PD", "--controller-opt", "kp"], "expected KEY=VALUE"),
@@ -187,6 +187,5 @@ def test_a_sweep_sample_whose_controller_raises_falls_and_the_rest_run(tmp_path)
 def test_a_sweep_with_a_controller_that_does_not_build_is_bad_usage(tmp_path):
     done = cli("sweep", "--set", f"controller={tmp_path}/none.py:PD", "--duration", 1)
     assert done.returncode == 2
-    assert done.stderr.strip().splitlines() == [
-        f"twip-hil sweep: controller {tmp_path}/none.py:PD: no file {tmp_path}/none.py"
-    ]
+    (line,) = done.stderr.strip().splitlines()
+    assert line.startswith(f"twip-hil sweep: controller {tmp_path}/none.py:PD: cannot read")

@@ -89,7 +89,7 @@ def test_options_come_from_the_config_and_the_command_line_over_it(pd_file, tmp_
 @pytest.mark.parametrize(
     ("args", "says"),
     [
-        (["--controller", "{dir}/none.py:PD"], "no file"),
+        (["--controller", "{dir}/none.py:PD"], "No such file"),
         (["--controller", "{dir}/pd.py:Nope"], "has no attribute 'Nope'"),
         (["--controller", "{dir}/pd.py:PD", "--controller-opt", "kq=1"], "bad options"),
         (["--controller", "{dir}/pd.py:PD", "--controller-opt", "kp"], "expected KEY=VALUE"),

@@ -23,7 +23,6 @@ import dataclasses
 import hashlib
 import importlib
 import importlib.metadata
-import importlib.util
 import json
 import math
 import sys
@@ -35,10 +34,12 @@ from types import ModuleType
 from typing import Any
 
 import twip_hil
+from twip_hil import files
 from twip_hil.control.controller import Controller, HInfWeights
 from twip_hil.control.model import TwipParams
 
 ENTRY_POINT_GROUP = "twip_hil.controllers"
+SOURCE_LIMIT_BYTES = 16 << 20
 BUILTINS = {
     "hinf": "twip_hil.control.controller:hinf",
     "lqr": "twip_hil.control.controller:lqr",
@@ -248,24 +249,26 @@ def _from_target(spec: str, target: str, version: str | None = None):
 def _from_file(spec: str):
     file_text, _, attr = spec.rpartition(":")
     path = Path(file_text).expanduser()
-    if not path.is_file():
-        raise ControllerSpecError(f"controller {spec}: no file {file_text}")
     try:
-        source = path.read_bytes()
-    except OSError as exc:
-        raise ControllerSpecError(f"controller {spec}: {exc.strerror}") from None
+        with files.open_regular(path) as fh:  # never a FIFO or a device
+            source = fh.read(SOURCE_LIMIT_BYTES + 1)
+    except (files.FileError, OSError) as exc:
+        raise ControllerSpecError(f"controller {spec}: {exc}") from None
+    if len(source) > SOURCE_LIMIT_BYTES:
+        raise ControllerSpecError(f"controller {spec}: {file_text} is larger than 16 MiB")
     digest = hashlib.sha256(source).hexdigest()
-    # One module per file content: a changed file loads afresh, the same one is not re-run.
-    name = f"twip_hil_user.{path.stem}_{digest[:12]}"
+    # One module per file and content: a changed file loads afresh, the same one is not
+    # re-run. The bytes hashed are the bytes run: the file is not read a second time.
+    where = str(path.resolve())
+    key = hashlib.sha256(f"{where}\0{digest}".encode()).hexdigest()[:12]
+    name = f"twip_hil_user.{path.stem}_{key}"
     module = sys.modules.get(name)
     if module is None:
-        module_spec = importlib.util.spec_from_file_location(name, path)
-        if module_spec is None or module_spec.loader is None:
-            raise ControllerSpecError(f"controller {spec}: {file_text} is not a Python file")
-        module = importlib.util.module_from_spec(module_spec)
+        module = ModuleType(name)
+        module.__file__ = where
         sys.modules[name] = module  # dataclasses and pickling look the module up by name
         try:
-            module_spec.loader.exec_module(module)
+            exec(compile(source, str(path), "exec"), module.__dict__)
         except Exception as exc:
             del sys.modules[name]
             where = f" (line {exc.lineno})" if isinstance(exc, SyntaxError) else ""
@@ -273,7 +276,7 @@ def _from_file(spec: str):
                 f"controller {spec}: {type(exc).__name__}{where}: {exc}"
             ) from None
     factory = _attribute(module, attr, spec)
-    return factory, ControllerSource(spec, f"{path.resolve()}:{attr}", digest)
+    return factory, ControllerSource(spec, f"{where}:{attr}", digest)
 
 
 def _from_entry_point(spec: str):
