@@ -12,6 +12,7 @@ import functools
 import gc
 import math
 import multiprocessing
+import os
 import signal
 import sys
 import threading
@@ -25,6 +26,7 @@ from fakes.robot import EmulatedRobot
 from fakes.world import Snapshot
 from twip_hil.clock import Clock, RealClock, SimClock
 from twip_hil.control.model import TwipParams, rk4_step
+from twip_hil.host.lifeline import die_with_parent
 from twip_hil.host.realtime import DEVICES_FIFO_PRIORITY, cut_timer_slack, realtime_requested
 from twip_hil.record.messages import truth_message
 
@@ -106,7 +108,9 @@ class RobotProcess:
     byte and handshake turn would wait for the loop (or the loop for them). The child builds
     the robot, hands back its ports, and answers each ``truth()`` with the plant's state over
     a pipe; it ignores the terminal's signals (the host must still be able to disable the
-    drives through it) and ends when asked or when the host is gone (the pipe closes).
+    drives through it) and ends when asked or when the host is gone, even killed with
+    SIGKILL: the kernel's parent-death signal on Linux, and everywhere the EOF on the pipe.
+    Start it from a thread that lives as long as it (``lifeline.die_with_parent``).
     """
 
     START_TIMEOUT_S = 10.0
@@ -124,7 +128,7 @@ class RobotProcess:
         self._conn, child = context.Pipe()
         self._process = context.Process(
             target=_serve_child,
-            args=(options, params, baud_imu, baud_drives, realtime, child),
+            args=(options, params, baud_imu, baud_drives, realtime, child, self._conn, os.getpid()),
             name="twip-hil-emulated-robot",
             daemon=True,
         )
@@ -169,7 +173,11 @@ def _serve_child(
     baud_drives: int,
     realtime: bool,
     conn: Any,
+    host_end: Any,
+    host_pid: int,
 ) -> None:
+    die_with_parent(host_pid)
+    host_end.close()  # the host's end, forked along: held here, the host's death is no EOF
     for signum in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(signum, signal.SIG_IGN)
     try:
@@ -180,15 +188,10 @@ def _serve_child(
     serve_promptly()
     with devices_realtime(realtime) as refused, robot:
         gc.freeze()  # the heap forked from the host too: a full collection would walk it all
-        conn.send((robot.ports, refused))
-        while True:
-            try:
-                request = conn.recv_bytes()
-            except (EOFError, OSError):
-                return
-            if not request:
-                return
-            conn.send(astuple(robot.world.snapshot()))
+        with contextlib.suppress(EOFError, OSError):  # the host is gone
+            conn.send((robot.ports, refused))
+            while conn.recv_bytes():  # empty: the host asks to stop
+                conn.send(astuple(robot.world.snapshot()))
 
 
 def serve_promptly() -> None:

@@ -1,0 +1,180 @@
+"""Safe to start, leaving nothing behind: the emulated robot starts its run where it was asked,
+and no process that ``run`` or ``sweep`` started outlives them, however they end (SIGKILL
+included). Processes are watched from outside, through /proc; every wait is a generous poll,
+never a timing assertion.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+
+pytestmark = [
+    pytest.mark.timeout(90),
+    pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="watches processes in /proc"),
+]
+
+TWIP = [sys.executable, "-m", "twip_hil"]
+PATIENCE_S = 20.0  # for a process to get going on a busy machine
+GONE_WITHIN_S = 10.0  # for a process to end: generous, it is expected within a second
+
+
+def alive(pid: int) -> bool:
+    """Whether the process exists and has not ended (a zombie has)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat.rpartition(")")[2].split()[0] != "Z"
+
+
+def children_of(pid: int) -> set[int]:
+    """The live processes whose parent is ``pid``."""
+    found = set()
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            fields = (entry / "stat").read_text().rpartition(")")[2].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid and fields[0] != "Z":
+            found.add(int(entry.name))
+    return found
+
+
+def wait_for(condition: Callable[[], bool], seconds: float, what: str) -> None:
+    deadline = time.monotonic() + seconds
+    while not condition():
+        assert time.monotonic() < deadline, what
+        time.sleep(0.02)
+
+
+def assert_all_end(pids: set[int]) -> None:
+    wait_for(lambda: not any(alive(p) for p in pids), GONE_WITHIN_S, f"still running: {pids}")
+
+
+def kill_leftovers(pids: set[int]) -> None:
+    """Whatever a failed test leaves running: it must not spin on the machine for ever."""
+    for pid in pids:
+        if alive(pid):
+            os.kill(pid, signal.SIGKILL)
+
+
+# --- run: the emulated robot's process ends with the run -----------------------------------
+
+
+def start_run(tmp_path: Path, *args: str) -> tuple[subprocess.Popen[str], set[int]]:
+    """``run --theta0 20`` in real time until stopped, once its loop is running: the process
+    and its children (the emulated robot's)."""
+    log = tmp_path / "run.mcap"
+    proc = subprocess.Popen(
+        [*TWIP, "run", "--json", "--log", str(log), "--theta0", "20", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    active = Path(f"{log}.active")  # made once the robot's process has handed its ports
+    wait_for(lambda: active.exists() or proc.poll() is not None, PATIENCE_S, "no log")
+    assert proc.poll() is None, proc.communicate()
+    children = children_of(proc.pid)
+    assert children, "no emulated robot process"
+    return proc, children
+
+
+def test_a_sigkilled_run_takes_its_emulated_robot_with_it(tmp_path: Path):
+    proc, children = start_run(tmp_path)
+    try:
+        proc.send_signal(signal.SIGKILL)
+        proc.communicate(timeout=10)
+        assert_all_end(children)
+    finally:
+        kill_leftovers(children)
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGHUP])
+def test_a_stop_signal_ends_the_run_as_a_fault_and_its_robot_with_it(tmp_path, signum):
+    proc, children = start_run(tmp_path)
+    try:
+        proc.send_signal(signum)
+        _, err = proc.communicate(timeout=30)
+        assert proc.returncode == 1, err
+        assert err.strip().splitlines()[-1] == (
+            f"twip-hil run: interrupted by {signal.Signals(signum).name}"
+        )
+        assert_all_end(children)
+    finally:
+        kill_leftovers(children)
+
+
+EOF_ONLY_HOST = textwrap.dedent(
+    """
+    import time
+    from twip_hil.control.model import TwipParams
+    from twip_hil.host import emulated
+    emulated.die_with_parent = lambda pid: None  # no parent-death signal: the pipe's EOF alone
+    with emulated.RobotProcess(
+        emulated.EmulatedOptions(), TwipParams(), baud_imu=38400, baud_drives=115200
+    ):
+        print("ready", flush=True)
+        time.sleep(60)
+    """
+)
+
+
+def test_without_the_parent_death_signal_the_robot_ends_on_the_pipe_eof():
+    """The portable way alone: a host killed with SIGKILL closes its end of the pipe."""
+    proc = subprocess.Popen(
+        [sys.executable, "-c", EOF_ONLY_HOST], stdout=subprocess.PIPE, text=True
+    )
+    children: set[int] = set()
+    try:
+        assert proc.stdout is not None and proc.stdout.readline() == "ready\n"
+        children = children_of(proc.pid)
+        assert children
+        proc.kill()
+        proc.wait(10)
+        assert_all_end(children)
+    finally:
+        kill_leftovers(children | {proc.pid})
+
+
+ORPHAN = textwrap.dedent(
+    """
+    import os, sys, time
+    from pathlib import Path
+    from twip_hil.host.lifeline import die_with_parent
+    parent = os.getpid()
+    child = os.fork()
+    if child == 0:
+        while os.getppid() == parent:  # until the parent is gone
+            time.sleep(0.01)
+        Path(sys.argv[1], "asked").touch()
+        die_with_parent(parent)  # too late to be signalled: it must end here
+        Path(sys.argv[1], "survived").touch()
+        os._exit(0)
+    print(child, flush=True)
+    """
+)
+
+
+def test_a_child_whose_parent_died_before_it_asked_ends_at_once(tmp_path: Path):
+    done = subprocess.run(
+        [sys.executable, "-c", ORPHAN, str(tmp_path)], capture_output=True, text=True, timeout=30
+    )
+    assert done.returncode == 0, done.stderr
+    orphan = int(done.stdout)
+    try:
+        assert_all_end({orphan})
+        assert (tmp_path / "asked").exists()
+        assert not (tmp_path / "survived").exists()
+    finally:
+        kill_leftovers({orphan})
