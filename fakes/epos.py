@@ -179,6 +179,9 @@ class EposDrive:
         self._epoch_s = clock.now() if epoch_s is None else epoch_s
         self._overcurrent_at_s = faults.overcurrent_at_s if faults else None
         self.respond_s = faults.respond_s if faults else 0.0
+        # A current setpoint has been written while the power stage was on: the host's
+        # control has begun (the setup's zero before enabling does not count). Latched.
+        self.commanded = False
         self._lock = threading.Lock()
         self._power_on()
 
@@ -308,6 +311,8 @@ class EposDrive:
         if entry is epos.CONTROLWORD:
             return self._apply_controlword(value)
         running = self._state is DriveState.OPERATION_ENABLED
+        if entry is epos.CURRENT_SETTING and running:
+            self.commanded = True
         if entry is epos.MODES_OF_OPERATION and running and value != OperationMode.CURRENT:
             return AbortCode.DEVICE_STATE  # only current mode is emulated
         if entry is epos.ERROR_HISTORY_COUNT:

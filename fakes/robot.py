@@ -9,9 +9,10 @@ and its line; ``drives`` on both drives and on their line(s), beneath any ``left
 values. In gateway mode the drives have no lines of their own, so line faults must name
 ``drives``. Fault times count from the robot's construction.
 
-With ``hold`` the robot is held at ``theta0_rad`` until a drive first enables its power
-stage, as a hand lets go once the motors are live: a host that connects late still starts
-from the given inclination rather than from the ground.
+With ``hold`` the robot is held at ``theta0_rad``, at rest, until the first current setpoint
+reaches a drive whose power stage is on, as a hand lets go once the motors take over: a host
+that connects late, arms, or enables its drives a while before its first cycle still starts
+its control from the given inclination rather than from wherever the fall had taken it.
 """
 
 from __future__ import annotations
@@ -24,7 +25,6 @@ from fakes.gx1 import EmulatedGx1
 from fakes.ports import Line
 from fakes.reactor import Reactor
 from fakes.world import Clock, Stepper, World
-from protocols.epos import DriveState
 
 LEFT_NODE_ID = 1
 RIGHT_NODE_ID = 2
@@ -62,7 +62,7 @@ class EmulatedRobot:
             self._close_lines()
             raise
         if hold:
-            self.world.hold_until(self._a_drive_is_enabled)
+            self.world.hold_until(self._a_drive_is_commanded)
 
     def _build(
         self,
@@ -124,8 +124,8 @@ class EmulatedRobot:
                 for role, drive in (("left", self.left), ("right", self.right))
             ]
 
-    def _a_drive_is_enabled(self) -> bool:
-        return DriveState.OPERATION_ENABLED in (self.left.state, self.right.state)
+    def _a_drive_is_commanded(self) -> bool:
+        return self.left.commanded or self.right.commanded
 
     @property
     def ports(self) -> dict[str, str]:

@@ -104,14 +104,25 @@ def enable(drive, now):
         )
 
 
-def test_a_held_robot_keeps_its_inclination_until_a_drive_is_enabled():
+def write_setpoint(drive, current_mA, now):
+    request = epos.CURRENT_SETTING.write(current_mA, drive.node_id)
+    assert drive.write_object(request.index, request.subindex, request.data, now).error_code == 0
+
+
+def test_a_held_robot_keeps_its_inclination_until_an_enabled_drive_takes_a_setpoint():
+    """The setup's zero before enabling, and enabling itself, leave it held; the first
+    setpoint to an enabled drive (the host's first cycle) lets it go."""
     clock = SimClock()
     with EmulatedRobot(falling_step, clock, theta0_rad=0.2, hold=True) as robot:
+        write_setpoint(robot.right, 0, clock.now())
         clock.sleep_until(0.5)
-        assert robot.world.snapshot().theta_rad == 0.2
         enable(robot.right, clock.now())
         assert robot.right.state is DriveState.OPERATION_ENABLED
         clock.sleep_until(0.6)
+        held = robot.world.snapshot()
+        assert (held.theta_rad, held.theta_dot_rad_s) == (0.2, 0.0)
+        write_setpoint(robot.right, 0, clock.now())
+        clock.sleep_until(0.7)
         assert robot.world.snapshot().theta_rad > 0.2
 
 

@@ -6,6 +6,7 @@ never a timing assertion.
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 import subprocess
@@ -17,6 +18,8 @@ from pathlib import Path
 
 import pytest
 
+from twip_hil.record.logread import read_log
+
 pytestmark = [
     pytest.mark.timeout(90),
     pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="watches processes in /proc"),
@@ -25,6 +28,8 @@ pytestmark = [
 TWIP = [sys.executable, "-m", "twip_hil"]
 PATIENCE_S = 20.0  # for a process to get going on a busy machine
 GONE_WITHIN_S = 10.0  # for a process to end: generous, it is expected within a second
+# The emulated IMU's pitch: 0.05 deg of white noise (sigma) on a 360/65536 deg quantum.
+IMU_PITCH_TOLERANCE_DEG = 0.3
 
 
 def alive(pid: int) -> bool:
@@ -178,3 +183,24 @@ def test_a_child_whose_parent_died_before_it_asked_ends_at_once(tmp_path: Path):
         assert not (tmp_path / "survived").exists()
     finally:
         kill_leftovers({orphan})
+
+
+# --- run: the plant starts where it was asked ----------------------------------------------
+
+
+@pytest.mark.parametrize("clock", ["sim", "real"])
+def test_the_first_cycle_sees_the_robot_at_its_theta0(tmp_path: Path, clock: str):
+    """Held until the run's first setpoint reaches a drive, the plant has not fallen
+    meanwhile (enabling the drives takes a real-time run about 0.1 s): the first /control
+    theta is theta0 within the IMU's noise."""
+    log = tmp_path / "start.mcap"
+    done = subprocess.run(
+        [*TWIP, "run", "--clock", clock, "--theta0", "20", "--duration", "0.3", "--log", str(log)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert done.returncode == 0, done.stderr
+    recorded = read_log(log, topics=frozenset({"/control"}))
+    (_, first), *_ = recorded.messages("/control")
+    assert math.degrees(first["theta_rad"]) == pytest.approx(20.0, abs=IMU_PITCH_TOLERANCE_DEG)

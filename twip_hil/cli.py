@@ -479,9 +479,10 @@ model running in real time.
 
 Prints one JSON line {{"imu": PATH, "left": PATH, "right": PATH}} (with
 --gateway: imu, drives) once the ports are ready, then serves until SIGINT or
-SIGTERM or --duration. The robot is held at --theta0 until a drive is first
-enabled, as a hand lets go once the motors are live. Exit status: 0 stopped,
-1 a device or the plant failed, 2 bad usage or input.
+SIGTERM or --duration. The robot is held at --theta0, at rest, until the first
+current setpoint reaches an enabled drive, as a hand lets go once the motors
+take over. Exit status: 0 stopped, 1 a device or the plant failed, 2 bad usage
+or input.
 
 --fault SPEC, repeatable. {faults.GRAMMAR}"""
 

@@ -59,8 +59,9 @@ def build(
     baud_imu: int,
     baud_drives: int,
 ) -> EmulatedRobot:
-    """The emulated robot on ``clock``, held at theta0 until a drive is first enabled. On a
-    simulated clock, the reactor serving its devices tells the clock when they are quiet.
+    """The emulated robot on ``clock``, held at theta0 until a drive first takes a current
+    setpoint with its power stage on (the run's first cycle). On a simulated clock, the
+    reactor serving its devices tells the clock when they are quiet.
 
     ValueError for a bad option (theta0 out of range, a fault spec that does not parse).
     """
