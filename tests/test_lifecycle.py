@@ -204,3 +204,65 @@ def test_the_first_cycle_sees_the_robot_at_its_theta0(tmp_path: Path, clock: str
     recorded = read_log(log, topics=frozenset({"/control"}))
     (_, first), *_ = recorded.messages("/control")
     assert math.degrees(first["theta_rad"]) == pytest.approx(20.0, abs=IMU_PITCH_TOLERANCE_DEG)
+
+
+# --- sweep: its pool workers end with it ---------------------------------------------------
+
+
+def start_sweep(out: Path) -> tuple[subprocess.Popen[str], set[int]]:
+    """A long sweep on two workers, in a session of its own (its process group is a
+    terminal's), once its first batch is in ``out``: the process and its workers."""
+    pytest.importorskip("pyarrow")
+    proc = subprocess.Popen(
+        [*TWIP, "sweep", "--axis", "theta0_deg=0:60:0.001", "--duration", "0.5",
+         "--workers", "2", "--out", str(out), "--json"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )  # fmt: skip
+    wait_for(lambda: out.exists() or proc.poll() is not None, PATIENCE_S * 3, "no batch done")
+    assert proc.poll() is None, proc.communicate()
+    workers = children_of(proc.pid)
+    assert len(workers) == 2, workers
+    return proc, workers
+
+
+@pytest.mark.parametrize(
+    ("signum", "to_group"),
+    [
+        (signal.SIGHUP, False),  # hung up by another process
+        (signal.SIGHUP, True),  # the terminal closed: every process of its group
+        (signal.SIGINT, True),  # Ctrl-C on the terminal
+    ],
+    ids=["SIGHUP", "SIGHUP-to-group", "SIGINT-to-group"],
+)
+def test_an_interrupted_sweep_keeps_its_batches_and_ends_its_workers(tmp_path, signum, to_group):
+    import pyarrow.parquet as pq
+
+    out = tmp_path / "sweep.parquet"
+    proc, workers = start_sweep(out)
+    try:
+        if to_group:
+            os.killpg(proc.pid, signum)
+        else:
+            proc.send_signal(signum)
+        _, err = proc.communicate(timeout=30)
+        assert proc.returncode == 1, err
+        assert err.strip().splitlines() == [
+            f"twip-hil sweep: interrupted; {out} holds the finished batches (--resume continues)"
+        ]
+        assert pq.read_table(out).num_rows > 0
+        assert_all_end(workers)
+    finally:
+        kill_leftovers(workers)
+
+
+def test_a_sigkilled_sweep_takes_its_workers_with_it(tmp_path: Path):
+    proc, workers = start_sweep(tmp_path / "sweep.parquet")
+    try:
+        proc.send_signal(signal.SIGKILL)
+        proc.communicate(timeout=10)
+        assert_all_end(workers)
+    finally:
+        kill_leftovers(workers)

@@ -9,6 +9,7 @@ a batch keeps one core busy in numpy.
 from __future__ import annotations
 
 import os
+import signal
 from collections.abc import Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from contextlib import contextmanager
@@ -16,6 +17,7 @@ from typing import Any, Protocol
 
 from twip_hil.campaign.engine import run_batch
 from twip_hil.campaign.store import INSTALL_HINT
+from twip_hil.host.lifeline import die_with_parent
 
 Batch = list[dict[str, Any]]
 CONNECT_TIMEOUT_S = 5.0
@@ -112,7 +114,9 @@ def executor(workers: int | None, scheduler: str | None) -> Iterator[Executor]:
     if count == 1:
         yield InProcess()
         return
-    with ProcessPoolExecutor(max_workers=count) as pool:
+    with ProcessPoolExecutor(
+        max_workers=count, initializer=_start_worker, initargs=(os.getpid(),)
+    ) as pool:
         try:
             yield LocalPool(pool, count)
         except BaseException:
@@ -122,6 +126,17 @@ def executor(workers: int | None, scheduler: str | None) -> Iterator[Executor]:
                 process.terminate()
             pool.shutdown(wait=False, cancel_futures=True)
             raise
+
+
+def _start_worker(sweep_pid: int) -> None:
+    """A pool worker ends with the sweep's process, even a SIGKILLed one, and leaves the
+    stop signals to it: a Ctrl-C or a hang-up reaches the whole process group, and the sweep
+    then ends its workers itself (SIGTERM), keeping what finished; a worker that raised the
+    KeyboardInterrupt it inherited from the sweep would print a traceback."""
+    die_with_parent(sweep_pid)
+    for signum in (signal.SIGINT, signal.SIGHUP):
+        signal.signal(signum, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 @contextmanager

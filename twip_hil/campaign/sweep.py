@@ -137,7 +137,9 @@ def run_sweep(
 
 @contextmanager
 def _terminate_as_interrupt() -> Iterator[None]:
-    """SIGTERM ends the sweep as Ctrl-C does: workers stopped, the finished batches kept."""
+    """SIGTERM and SIGHUP (the terminal closed) end the sweep as Ctrl-C does: workers
+    stopped, the finished batches kept, exit 1; by default they would kill this process
+    before it could stop its workers."""
 
     def interrupt(signum: int, frame: object) -> None:
         raise KeyboardInterrupt
@@ -145,11 +147,13 @@ def _terminate_as_interrupt() -> Iterator[None]:
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    previous = signal.signal(signal.SIGTERM, interrupt)
+    stops = (signal.SIGTERM, signal.SIGHUP)  # SIGINT raises KeyboardInterrupt already
+    previous = {signum: signal.signal(signum, interrupt) for signum in stops}
     try:
         yield
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
 
 
 def plot_axes(spec: SweepSpec) -> tuple[str, str]:
