@@ -266,3 +266,26 @@ def test_a_sigkilled_sweep_takes_its_workers_with_it(tmp_path: Path):
         assert_all_end(workers)
     finally:
         kill_leftovers(workers)
+
+
+FORK_SERVER_SWEEP = textwrap.dedent(
+    """
+    import multiprocessing
+    from twip_hil.campaign import spec
+    from twip_hil.campaign.sweep import run_sweep
+    if __name__ == "__main__":
+        multiprocessing.set_start_method("forkserver")  # Python 3.14's default on Linux
+        points = spec.build(None, axes=["theta0_deg=0:60:1"], settings=[], random=None,
+                            seed=None, duration_s=0.5, boundary=None)
+        print(len(run_sweep(points, workers=2).rows))
+    """
+)
+
+
+def test_workers_started_by_a_fork_server_run(tmp_path: Path):
+    """Their parent is the fork server, not the sweep: that is no reason to end at once."""
+    script = tmp_path / "sweep_forkserver.py"
+    script.write_text(FORK_SERVER_SWEEP)
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == ["61"]

@@ -8,6 +8,7 @@ a batch keeps one core busy in numpy.
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 import signal
 from collections.abc import Iterator
@@ -114,8 +115,11 @@ def executor(workers: int | None, scheduler: str | None) -> Iterator[Executor]:
     if count == 1:
         yield InProcess()
         return
+    # Forked or spawned, a worker is this process's child; started by a fork server (the
+    # default from Python 3.14 on Linux), the server's, which ends with this process.
+    parent = None if multiprocessing.get_start_method() == "forkserver" else os.getpid()
     with ProcessPoolExecutor(
-        max_workers=count, initializer=_start_worker, initargs=(os.getpid(),)
+        max_workers=count, initializer=_start_worker, initargs=(parent,)
     ) as pool:
         try:
             yield LocalPool(pool, count)
@@ -128,12 +132,12 @@ def executor(workers: int | None, scheduler: str | None) -> Iterator[Executor]:
             raise
 
 
-def _start_worker(sweep_pid: int) -> None:
+def _start_worker(parent_pid: int | None) -> None:
     """A pool worker ends with the sweep's process, even a SIGKILLed one, and leaves the
     stop signals to it: a Ctrl-C or a hang-up reaches the whole process group, and the sweep
     then ends its workers itself (SIGTERM), keeping what finished; a worker that raised the
     KeyboardInterrupt it inherited from the sweep would print a traceback."""
-    die_with_parent(sweep_pid)
+    die_with_parent(parent_pid)
     for signum in (signal.SIGINT, signal.SIGHUP):
         signal.signal(signum, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)

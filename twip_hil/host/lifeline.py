@@ -18,15 +18,16 @@ import sys
 PR_SET_PDEATHSIG = 1  # prctl(2): the signal this process gets when its parent dies
 
 
-def die_with_parent(parent_pid: int) -> None:
+def die_with_parent(parent_pid: int | None) -> None:
     """First thing in a child of ``parent_pid``: on Linux, have the kernel SIGKILL this
     process when the parent dies (strictly: when the parent's thread that started this child
     ends, so start children from a thread that lives as long as they do, such as the main
     thread). A parent that died before the request took effect has left this process
-    reparented already: then it ends here at once.
+    reparented already: then it ends here at once. None: the parent is whichever process
+    started this one (a fork server's child cannot tell it from a reaper, so no check).
     """
     if sys.platform.startswith("linux"):
         with contextlib.suppress(OSError, AttributeError):  # no prctl: the check below remains
             ctypes.CDLL(None).prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
-    if os.getppid() != parent_pid:
+    if parent_pid is not None and os.getppid() != parent_pid:
         os._exit(1)
