@@ -105,7 +105,7 @@ def test_a_sigkilled_run_takes_its_emulated_robot_with_it(tmp_path: Path):
         kill_leftovers(children)
 
 
-@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGHUP])
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGHUP], ids=["SIGTERM", "SIGHUP"])
 def test_a_stop_signal_ends_the_run_as_a_fault_and_its_robot_with_it(tmp_path, signum):
     proc, children = start_run(tmp_path)
     try:
