@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -157,13 +158,40 @@ def test_a_lost_line_leaves_the_other_drive_disabled_at_zero(tmp_path: Path):
     left = summary["drives_end"]["left"]
     sent = [m["current_mA"] for _, m in read_log(result.log_path).messages("/drive/left/command")]
     loop_sent = sent[:-1]  # the shutdown's zero comes last
-    # It reports the last setpoint sent; the drive holds that one, or the one before if the
-    # line died under that very write.
-    assert left["state"] == "unreachable" and left["setpoint_mA"] == loop_sent[-1]
-    assert setpoint_mA(robot.left, clock.now()) in loop_sent[-2:]
-    assert f"left drive unreachable, last setpoint {left['setpoint_mA']} mA: cut its power" in (
-        result.reason
+    # It reports the last setpoint the drive acknowledged, which is what the drive holds.
+    held = setpoint_mA(robot.left, clock.now())
+    assert left["state"] == "unreachable" and left["setpoint_mA"] == held
+    assert held in loop_sent and held != 0
+    assert f"left drive unreachable, last acknowledged setpoint {held} mA" in result.reason
+    assert "cut its power" in result.reason
+
+
+@pytest.mark.parametrize("at_s", [0.5, 0.73, 1.01])
+def test_a_cut_line_reports_the_setpoint_the_drive_holds(tmp_path: Path, at_s: float):
+    """The reason names the setpoint the drive acknowledged, not the one asked after it: the
+    emulated drive, asked afterwards, holds exactly that value."""
+    result, robot, clock = run_in_process(tmp_path, (f"left:hangup={at_s}",), duration_s=2.0)
+    assert_safe_end(result, robot, clock, {"left"})
+    held = setpoint_mA(robot.left, clock.now())
+    asked = [m["current_mA"] for _, m in read_log(result.log_path).messages("/drive/left/command")]
+    assert held != 0 and held in asked
+    (value,) = re.findall(
+        r"left drive unreachable, last acknowledged setpoint (-?\d+) mA", result.reason
     )
+    assert int(value) == held, (result.reason, held)
+    last_asked = asked[-2]  # the shutdown's zero comes last
+    if last_asked != held:  # the line died under that write (0.73 s and 1.01 s here)
+        assert f"({last_asked} mA asked after it, unconfirmed)" in result.reason
+
+
+def test_a_drive_never_enabled_is_not_said_to_need_its_power_cut(tmp_path: Path):
+    """A line dead from the start: the drive was never enabled, so the reason says so rather
+    than ask for its power to be cut."""
+    result, robot, _ = run_in_process(tmp_path, ("left:disconnect=0",), overrides=QUICK)
+    assert result.reason is not None
+    assert robot.left.state is not epos.DriveState.OPERATION_ENABLED
+    assert "cut its power" not in result.reason, result.reason
+    assert "left drive unreachable; this run never enabled it" in result.reason, result.reason
 
 
 @pytest.mark.parametrize(

@@ -34,6 +34,14 @@ class DeviceError(Exception):
     """A device that cannot be used; the message is one line and starts with its role."""
 
 
+class NoAnswer(DeviceError):
+    """The device did not answer in its protocol: the line may hold another device."""
+
+    def __init__(self, role: str, message: str) -> None:
+        super().__init__(message)
+        self.role = role
+
+
 class DeviceRefused(DeviceError):
     """The drive answered, with an abort code: the line works, the request does not."""
 
@@ -240,8 +248,9 @@ class Gx1Imu:
             self._parser.clear_expected()
         garbled = self._parser.bad_checksums or self._parser.skipped_bytes
         hint = "garbled bytes: wrong baud rate?" if garbled else "silent: unplugged?"
-        raise DeviceError(
-            f"imu: no answer to {what} within {self._timeout_s:g} s, {tries} tries ({hint})"
+        raise NoAnswer(
+            self.role,
+            f"imu: no answer to {what} within {self._timeout_s:g} s, {tries} tries ({hint})",
         )
 
     def identify(self, tries: int = 3) -> tuple[str, int]:
@@ -330,7 +339,7 @@ class Gx1Imu:
                 return self.latest
             left = deadline - time.monotonic()
             if left <= 0:
-                raise DeviceError(f"imu: no 0x31 sample within {self._timeout_s} s")
+                raise NoAnswer(self.role, f"imu: no 0x31 sample within {self._timeout_s} s")
             _wait_readable([self.port.fileno()], left)
 
     def poll(self, now_s: float | None = None, *, give_up_s: float = 0.0) -> None:
@@ -718,9 +727,10 @@ class Exchange:
         outcome = pending.outcome
         if isinstance(outcome, epos.TransactionFailure) or outcome is None:
             tries = len(pending.failures)
-            raise DeviceError(
+            raise NoAnswer(
+                line.role,
                 f"{line.role}: {describe_request(request)} failed after {tries} tries: "
-                f"{pending.failures[-1] if pending.failures else outcome}"
+                f"{pending.failures[-1] if pending.failures else outcome}",
             )
         if isinstance(outcome, epos.Acknowledged):
             return epos.WriteObjectResponse(0)
@@ -771,8 +781,12 @@ class EposDrive:
         self.node_id = node_id
         self.timeout_s = timeout_s
         self.enabled = False
-        # The last current setpoint sent, which the drive may hold; None: not known yet.
+        # Set before the enable request goes out (its answer may be lost with the drive on),
+        # or when a statusword read shows the drive on: this drive may drive its motor.
+        self.ever_enabled = False
+        # The last current setpoint the drive acknowledged: what it holds; None: not known.
         self.setpoint_mA: int | None = None
+        self._last_write: tuple[Pending, int] | None = None  # the last setpoint queued, its value
 
     def _read(self, exchange: Exchange, entry: epos.ObjectEntry) -> int:
         response = exchange.call(self.line, entry.read(self.node_id), self.timeout_s)
@@ -803,6 +817,8 @@ class EposDrive:
                 stacklevel=2,
             )
         statusword = self._read(exchange, epos.STATUSWORD)
+        if epos.decode_statusword(statusword) is epos.DriveState.OPERATION_ENABLED:
+            self.ever_enabled = True  # left on by whatever ran before
         if epos.decode_statusword(statusword) is epos.DriveState.FAULT:
             self._write(exchange, epos.CONTROLWORD, epos.Controlword.DISABLE_VOLTAGE)
             self._write(exchange, epos.CONTROLWORD, epos.Controlword.FAULT_RESET)
@@ -818,6 +834,7 @@ class EposDrive:
             self._expect_state(exchange, epos.DriveState.READY_TO_SWITCH_ON, "shutdown")
             self._write(exchange, epos.CONTROLWORD, epos.Controlword.SWITCH_ON)
             self._expect_state(exchange, epos.DriveState.SWITCHED_ON, "switch on")
+            self.ever_enabled = True
             self._write(exchange, epos.CONTROLWORD, epos.Controlword.ENABLE_OPERATION)
             self.enabled = True
             statusword = self._expect_state(
@@ -854,10 +871,34 @@ class EposDrive:
         line, node = self.line, self.node_id
         write = None
         if current_mA is not None:
+            self.settle_setpoint()
             write = line.submit(epos.CURRENT_SETTING.write(current_mA, node))
-            self.setpoint_mA = current_mA
+            self._last_write = (write, current_mA)
         if read_status:
             return write, None, line.submit(epos.STATUSWORD.read(node)), None
         if read_current:
             return write, None, None, line.submit(epos.CURRENT_ACTUAL.read(node))
         return write, line.submit(epos.VELOCITY_ACTUAL.read(node)), None, None
+
+    def settle_setpoint(self) -> None:
+        """Take the last setpoint queued as held once the drive has acknowledged it."""
+        if self._last_write is not None and acknowledged(self._last_write[0].outcome):
+            self.setpoint_mA, self._last_write = self._last_write[1], None
+
+    def held(self, current_mA: int) -> None:
+        """The drive acknowledged ``current_mA`` outside the cycle (the shutdown's zero)."""
+        self.setpoint_mA, self._last_write = current_mA, None
+
+    @property
+    def unconfirmed_mA(self) -> int | None:
+        """A setpoint asked after the last acknowledged one and never acknowledged (it may
+        or may not have reached the drive); None if there is none."""
+        self.settle_setpoint()
+        return None if self._last_write is None else self._last_write[1]
+
+
+def acknowledged(outcome: epos.Outcome | None) -> bool:
+    """The drive took the request: an answer without an abort code."""
+    if outcome is None or isinstance(outcome, epos.TransactionFailure):
+        return False
+    return isinstance(outcome, epos.Acknowledged) or outcome.ok

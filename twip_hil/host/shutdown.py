@@ -46,21 +46,28 @@ class DriveEnd:
 
     role: str
     disabled: bool  # its statusword, read back, shows the power stage off
-    setpoint_mA: int | None  # the setpoint it may hold (0 once the zero was acknowledged)
+    setpoint_mA: int | None  # the last setpoint it acknowledged (0 once the zero was)
     zeroed: bool  # the zero setpoint was acknowledged
     statusword: int | None
     problem: str | None  # the last failure, if any
+    unconfirmed_mA: int | None = None  # a later setpoint asked, never acknowledged
+    ever_enabled: bool = True  # this run enabled it (or may have), or found it on
 
     @property
     def state(self) -> str:
         return "disabled" if self.disabled else "unreachable"
 
     def reason(self) -> str:
-        """The one-line fault reason for a drive left unreachable."""
+        """The one-line fault reason for a drive left unreachable: what it holds, as far as
+        its acknowledgements tell; "cut its power" only if it may be on."""
+        if not self.ever_enabled:
+            return f"{self.role} drive unreachable; this run never enabled it"
         if self.setpoint_mA is None:
             held = "setpoint unknown"
         else:
-            held = f"last setpoint {self.setpoint_mA} mA"
+            held = f"last acknowledged setpoint {self.setpoint_mA} mA"
+        if self.unconfirmed_mA is not None and self.unconfirmed_mA != self.setpoint_mA:
+            held += f" ({self.unconfirmed_mA} mA asked after it, unconfirmed)"
         return f"{self.role} drive unreachable, {held}: cut its power"
 
 
@@ -113,11 +120,12 @@ class _DriveStop:
                 continue
             if phase == "zero":
                 self.zeroed = True
-                self.drive.setpoint_mA = 0
+                self.drive.held(0)
             elif phase == "status":
                 assert isinstance(outcome, epos.ReadObjectResponse)
                 self.statusword = epos.STATUSWORD.decode(outcome.data)
                 self.disabled = epos.decode_statusword(self.statusword) in DISABLED_STATES
+                self.drive.ever_enabled |= not self.disabled
                 self.write = self.write or not self.disabled
         self._queued = []
         lost = self.drive.line.lost
@@ -131,7 +139,14 @@ class _DriveStop:
         if self.statusword is not None:
             d.enabled = not self.disabled
         return DriveEnd(
-            d.role, self.disabled, d.setpoint_mA, self.zeroed, self.statusword, self.problem
+            d.role,
+            self.disabled,
+            d.setpoint_mA,
+            self.zeroed,
+            self.statusword,
+            self.problem,
+            d.unconfirmed_mA,
+            d.ever_enabled,
         )
 
 

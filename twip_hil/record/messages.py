@@ -157,12 +157,13 @@ def drive_end_message(
     problem: str | None,
 ) -> str:
     """The /events message of one drive's end, e.g. "disabled: setpoint 0 mA, statusword
-    0x0121" or "unreachable: last setpoint 9 mA, no statusword (right: line lost ...)"."""
+    0x0121" or "unreachable: last acknowledged setpoint 9 mA, no statusword (right: line
+    lost ...)"."""
     state = DRIVE_STATES[0] if disabled else DRIVE_STATES[1]
     if setpoint_mA is None:
         setpoint = "setpoint unknown"
     else:
-        setpoint = f"{'' if zeroed else 'last '}setpoint {setpoint_mA} mA"
+        setpoint = f"{'' if zeroed else 'last acknowledged '}setpoint {setpoint_mA} mA"
     status = "no statusword" if statusword is None else f"statusword 0x{statusword:04X}"
     detail = f" ({problem})" if problem and not disabled else ""
     return f"{state}: {setpoint}, {status}{detail}"

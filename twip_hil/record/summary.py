@@ -34,8 +34,8 @@ Run summary (docs/replay.md), derived as follows:
 - ``drives_end`` (logs of ``run``, whose shutdown writes them): per drive role, from the last
   /events message of category ``drive_end/<role>``: ``state`` "disabled" (its statusword read back
   shows the power stage off) or "unreachable"; ``setpoint_mA``, the current setpoint it may
-  hold (0 once the zero was acknowledged; the last one sent for an unreachable drive; null if
-  none was ever known); ``t_s``, when the shutdown settled it.
+  hold (0 once the zero was acknowledged; the last one it acknowledged for an unreachable
+  drive; null if none was ever known); ``t_s``, when the shutdown settled it.
 With ``--start``/``--end`` every figure covers only the messages inside the window.
 """
 
