@@ -88,6 +88,16 @@ def run_in_process(
     return result, robot, clock
 
 
+def was_enabled(log: Path, role: str) -> bool:
+    """Whether the run's setup enabled the drive (its /events say so)."""
+    events = read_log(log, topics=frozenset({"/events"})).messages("/events")
+    return any(
+        m["message"].startswith(f"state: {role}: EPOS")
+        and m["message"].endswith("current mode enabled")
+        for _, m in events
+    )
+
+
 def assert_safe_end(result, robot, clock, dead: set[str]) -> dict:
     """Device side: every drive on a live line disabled at 0 mA; the report agrees (a drive
     reported disabled is off at 0 mA, one left on is reported unreachable)."""
@@ -104,8 +114,11 @@ def assert_safe_end(result, robot, clock, dead: set[str]) -> dict:
                 assert off and held == 0 and end["setpoint_mA"] == 0, (role, end, held)
             else:
                 assert role in dead, (role, end)
-                assert f"{role} drive unreachable" in result.reason
-                assert "cut its power" in result.reason
+                # One this run enabled may be on: the reason says so; one never enabled
+                # holds no current and is left out of it.
+                named = f"{role} drive unreachable" in result.reason
+                if was_enabled(result.log_path, role) or not off or held != 0:
+                    assert named and "cut its power" in result.reason, (role, result.reason)
             if not off:
                 assert end["state"] == "unreachable", (role, end)
     if ends:  # the robot was opened: both drives are reported, the last command is the zero
@@ -185,13 +198,15 @@ def test_a_cut_line_reports_the_setpoint_the_drive_holds(tmp_path: Path, at_s: f
 
 
 def test_a_drive_never_enabled_is_not_said_to_need_its_power_cut(tmp_path: Path):
-    """A line dead from the start: the drive was never enabled, so the reason says so rather
-    than ask for its power to be cut."""
-    result, robot, _ = run_in_process(tmp_path, ("left:disconnect=0",), overrides=QUICK)
-    assert result.reason is not None
+    """A line dead from the start: the drive was never enabled, so the reason is the line's
+    failure alone, with no power to cut; the summary still says the drive was not reached."""
+    result, robot, clock = run_in_process(tmp_path, ("left:disconnect=0",), overrides=QUICK)
+    summary = assert_safe_end(result, robot, clock, {"left"})
     assert robot.left.state is not epos.DriveState.OPERATION_ENABLED
-    assert "cut its power" not in result.reason, result.reason
-    assert "left drive unreachable; this run never enabled it" in result.reason, result.reason
+    assert setpoint_mA(robot.left, clock.now()) == 0
+    assert result.reason.startswith("left: ") and ";" not in result.reason, result.reason
+    assert "unreachable" not in result.reason and "cut its power" not in result.reason
+    assert summary["drives_end"]["left"]["state"] == "unreachable"
 
 
 @pytest.mark.parametrize(

@@ -43,6 +43,7 @@ from twip_hil.host.realtime import SlackCollector, cut_timer_slack, realtime_req
 from twip_hil.host.shutdown import DriveEnd, step_timeout_s, stop_drives
 from twip_hil.host.status import StatusLine
 from twip_hil.host.watchdog import HANG_GRACE_S, ControllerHung, Watchdog
+from twip_hil.host.wiring import ResponseCheck, check_node_ids, other_device_named
 from twip_hil.record.messages import (
     DRIVE_END,
     control_message,
@@ -115,6 +116,7 @@ class Runner:
         self._watchdog: Watchdog | None = None
         self._call_deadline_s = 0.0  # the deadline of the controller call under way
         self._hang_stop: tuple[float, list[DriveEnd]] | None = None  # the watchdog's stop
+        self._wiring = ResponseCheck(config.params, gateway=robot.left.line is robot.right.line)
 
     def request_stop(self, reason: str, *, fault: bool = True) -> None:
         """Ask the run to end at its next step (safe from a signal handler); ``fault=False``
@@ -133,7 +135,8 @@ class Runner:
         """Set up, loop, shut down. Returns the fault reason, or None if the run completed."""
         reason: str | None = None
         try:
-            self._setup()
+            with other_device_named(self.robot, self.config):
+                self._setup()
             self._loop()
         except _Stopped:
             pass
@@ -156,7 +159,8 @@ class Runner:
             self.drive_ends = self._shutdown()
         if reason is None and self._stop_reason is not None and self._stop_is_fault:
             reason = self._stop_reason
-        unreachable = [end.reason() for end in self.drive_ends if not end.disabled]
+        # A drive never enabled holds no current: its line's failure is said already.
+        unreachable = [e.reason() for e in self.drive_ends if not e.disabled and e.ever_enabled]
         if unreachable:
             reason = "; ".join([reason, *unreachable] if reason else unreachable)
         if reason is not None:
@@ -193,6 +197,7 @@ class Runner:
                     "state",
                     f"{line.role}: RS-232 frame timeout {old} -> {d.frame_timeout_ms} ms",
                 )
+        rec.event("info", "state", check_node_ids(r.exchange, r.left, r.right, self.config))
         for drive in (r.left, r.right):
             self._check_stop()
             d = drive.setup(r.exchange, enable=not self.dry_run)
@@ -311,6 +316,8 @@ class Runner:
             tau_sent = saturate(params, tau_asked)
             currents = motor_currents_mA(tau_sent, params, self._polarities)
             compute_us = (time.perf_counter() - c0) * 1e6
+            if why := self._wiring.observe(start, theta, theta_dot, phi_dot):
+                raise Fault(why)
 
             read_status = self.cycles % status_every == 0
             # The actual current half-way between two statusword reads, in the velocity's place.

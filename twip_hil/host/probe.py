@@ -53,6 +53,7 @@ EPOS_PROBE_BAUDS = (115200, 38400, 57600, 19200, 14400, 9600)
 DEFAULT_NODES = tuple(range(1, 10))
 REPLY_TIMEOUT_S = 0.1  # GX1 clients wait at most 50 ms for a reply; one EPOS handshake step
 EPOS_QUIET_S = epos.DEFAULT_FRAME_TIMEOUT_S
+GX1, EPOS = "3DM-GX1", "EPOS"  # the devices probing tells apart
 LEFT_NODE, RIGHT_NODE = 1, 2  # the robot's convention behind a gateway
 LATENCY_WARN_MS = 1
 
@@ -150,9 +151,9 @@ class PortReport:
 
     def to_json(self) -> dict[str, Any]:
         out: dict[str, Any] = {"port": self.port, "device": self.device, "baud": self.baud}
-        if self.device == "3DM-GX1":
+        if self.device == GX1:
             out |= {"firmware": self.firmware, "serial": self.serial}
-        elif self.device == "EPOS":
+        elif self.device == EPOS:
             out["nodes"] = [asdict(n) for n in self.nodes]
         if self.error is not None:
             out["error"] = self.error
@@ -164,7 +165,7 @@ class PortReport:
         if self.device is None:
             return f"{self.port}: nothing answered (3DM-GX1 or EPOS, at any baud)"
         head = f"{self.port}: {self.device} at {self.baud} baud"
-        if self.device == "3DM-GX1":
+        if self.device == GX1:
             return f"{head}, firmware {self.firmware}, serial {self.serial}"
         nodes = "; ".join(
             f"node {n.node_id}: hardware 0x{n.hardware_version:04X}, software "
@@ -235,6 +236,20 @@ def _probe_into(report: PortReport, nodes: Sequence[int]) -> None:
         port.close()
 
 
+def answers_as(port: serial.Serial, device: str, baud: int) -> PortReport | None:
+    """What answers on an opened ``port`` in ``device``'s protocol at ``baud`` (read-only, as
+    ``probe``), or None; the port's own baud is put back."""
+    report = PortReport(str(getattr(port, "port", "")))
+    baud_before = port.baudrate
+    try:
+        found = _gx1_at(port, baud, report) if device == GX1 else _epos_at(port, baud, (), report)
+    except (serial.SerialException, OSError, DeviceError):
+        found = False
+    finally:
+        port.baudrate = baud_before
+    return report if found else None
+
+
 def _gx1_at(port: serial.Serial, baud: int, report: PortReport) -> bool:
     port.baudrate = baud
     port.reset_input_buffer()
@@ -244,7 +259,7 @@ def _gx1_at(port: serial.Serial, baud: int, report: PortReport) -> bool:
     except DeviceError:
         return False
     report.device, report.baud, report.firmware, report.serial = (
-        "3DM-GX1",
+        GX1,
         baud,
         firmware,
         serial_number,
@@ -289,7 +304,7 @@ def _epos_at(port: serial.Serial, baud: int, nodes: Sequence[int], report: PortR
             )
         except DeviceError:
             continue  # no such node on this line (error Node-ID, or no answer)
-    report.device, report.baud, report.nodes = "EPOS", baud, found
+    report.device, report.baud, report.nodes = EPOS, baud, found
     return True
 
 
@@ -303,8 +318,8 @@ class RolesUnclear(ValueError):
 def config_toml(reports: Sequence[PortReport]) -> str:
     """The ``[imu]`` and ``[drives]`` sections ``run --config`` takes, roles guessed: the IMU;
     two drives by node id (1 = left, 2 = right) on lines of their own or behind a gateway."""
-    imus = [r for r in reports if r.device == "3DM-GX1"]
-    drives = [r for r in reports if r.device == "EPOS" and r.nodes]
+    imus = [r for r in reports if r.device == GX1]
+    drives = [r for r in reports if r.device == EPOS and r.nodes]
     if len(imus) != 1:
         raise RolesUnclear(f"found {len(imus)} 3DM-GX1 IMUs, need exactly one")
     imu = imus[0]

@@ -51,17 +51,16 @@ class DriveEnd:
     statusword: int | None
     problem: str | None  # the last failure, if any
     unconfirmed_mA: int | None = None  # a later setpoint asked, never acknowledged
-    ever_enabled: bool = True  # this run enabled it (or may have), or found it on
+    ever_enabled: bool = True  # this run enabled it (or may have), or found it on: it may
+    # drive its motor; one never enabled holds no current and needs no power cut
 
     @property
     def state(self) -> str:
         return "disabled" if self.disabled else "unreachable"
 
     def reason(self) -> str:
-        """The one-line fault reason for a drive left unreachable: what it holds, as far as
-        its acknowledgements tell; "cut its power" only if it may be on."""
-        if not self.ever_enabled:
-            return f"{self.role} drive unreachable; this run never enabled it"
+        """The one-line fault reason for a drive left unreachable that may be on: what it
+        holds, as far as its acknowledgements tell."""
         if self.setpoint_mA is None:
             held = "setpoint unknown"
         else:
