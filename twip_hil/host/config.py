@@ -142,6 +142,10 @@ class ImuConfig:
 class DrivesConfig:
     """The two EPOS lines (or one gateway line reaching both by node id).
 
+    On lines of their own each drive is addressed as node 0 (the drive on the port), and
+    ``left_node``/``right_node`` only check the wiring: drives that hold them the other way
+    round are refused, ids that cannot tell them apart (both at the factory default) pass.
+
     ``timeout_s`` bounds each handshake step while setting up (maxon's 500 ms);
     ``cycle_timeout_s`` bounds it inside the real-time loop, where waiting half a second on
     a silent drive would leave the other one driving a falling robot. ``shutdown_timeout_s``

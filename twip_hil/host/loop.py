@@ -316,7 +316,7 @@ class Runner:
             tau_sent = saturate(params, tau_asked)
             currents = motor_currents_mA(tau_sent, params, self._polarities)
             compute_us = (time.perf_counter() - c0) * 1e6
-            if why := self._wiring.observe(start, theta, theta_dot, phi_dot):
+            if not self.dry_run and (why := self._wiring.observe(start, theta, theta_dot, phi_dot)):
                 raise Fault(why)
 
             read_status = self.cycles % status_every == 0
