@@ -8,12 +8,13 @@ so the lines given as ``imu``, ``left`` and ``right`` may hold other devices tha
 - on lines of their own, each drive's node id (0x2000) is read: drives that hold exactly the
   configured ``[drives] left_node`` and ``right_node`` the other way round are refused. Ids
   that cannot tell the drives apart (both at the factory default, say) pass: then
-- in the first cycles, the pendulum's response to the torque sent is compared with what the
-  model (eqs. 1-2) predicts for that torque and for its negation (``ResponseCheck``). Swapped
-  drive lines (or gateway node ids) send the left command to the mirrored right motor and vice
-  versa: the wheels get -tau, and the velocities read back are swapped too, so phi_dot looks
-  normal while theta_dot answers the torque reversed. The run is refused once the evidence
-  clearly favours the reversed sign, before the robot falls.
+- in the first cycles, the robot's response to torque is checked (``ResponseCheck``).
+  Swapped drive lines (or gateway node ids) send the left command to the mirrored right motor
+  and vice versa: the wheels get -tau, and the velocities read back are swapped too, so the
+  torque -> phi_dot path looks normal while theta_dot answers the torque reversed. Measured
+  against each other, the wheels' and the pendulum's accelerations go the reversed way round
+  of eqs. 1-2. The run is refused once the evidence clearly favours that, before the robot
+  falls.
 """
 
 from __future__ import annotations
