@@ -14,6 +14,7 @@ import math
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 from test_safe_stop import ask_drive, setpoint_mA, start_emulator, stop_emulator
@@ -24,9 +25,10 @@ from twip_hil.clock import SimClock
 from twip_hil.control.model import TwipParams, rk4_step
 from twip_hil.host import config as configuration
 from twip_hil.host import emulated
+from twip_hil.host.drivers import DeviceError, EposLine, NoAnswer, open_port
 from twip_hil.host.run import execute
 from twip_hil.host.shutdown import DISABLED_STATES
-from twip_hil.host.wiring import ResponseCheck
+from twip_hil.host.wiring import ResponseCheck, other_device_named
 from twip_hil.record.logread import read_log
 
 pytestmark = pytest.mark.timeout(120)
@@ -46,6 +48,7 @@ def run_wired(
     push: tuple[float, float, float] | None = None,
     seed: int = 0,
     duration_s: float = 1.5,
+    faults: tuple[str, ...] = (),
 ):
     """An in-process sim-clock run with the roles ``swap`` exchanged between their lines."""
     clock = SimClock()
@@ -55,7 +58,9 @@ def run_wired(
         "drives": drives or {},
     }
     cfg = configuration.load(None, settings)
-    options = emulated.EmulatedOptions(theta0_deg=theta0_deg, gateway=gateway, seed=seed)
+    options = emulated.EmulatedOptions(
+        theta0_deg=theta0_deg, gateway=gateway, seed=seed, faults=faults
+    )
     robot = emulated.build(options, cfg.params, clock, baud_imu=38400, baud_drives=115200)
     if push is not None:
         robot.world.schedule_push(*push)
@@ -134,6 +139,34 @@ def test_an_imu_line_holding_a_drive_is_named(tmp_path: Path, drive: str):
         f"imu: {robot.ports[drive]} answers as an EPOS drive, not a 3DM-GX1: are the imu and "
         f"{drive} lines swapped? {SWAP_HINT}"
     )
+    assert_drives_off_at_zero(robot, clock)
+
+
+def test_a_drive_line_holding_the_imu_is_named(tmp_path: Path):
+    """A drive that does not answer: its line is asked as a 3DM-GX1, at the IMU's baud, and
+    put back at the drives' baud (the shutdown still speaks EPOS on it)."""
+    clock = SimClock()
+    cfg = configuration.load(None, {})
+    options = emulated.EmulatedOptions()
+    robot = emulated.build(options, cfg.params, clock, baud_imu=38400, baud_drives=115200)
+    with robot:
+        port = open_port(robot.ports["imu"], cfg.drives.baud, "left")
+        try:
+            host = SimpleNamespace(exchange=SimpleNamespace(lines=[EposLine(port, "left")]))
+            with pytest.raises(DeviceError) as raised, other_device_named(host, cfg):
+                raise NoAnswer("left", "left: ReadObject 0x2005-00 failed after 3 tries")
+            assert port.baudrate == cfg.drives.baud
+        finally:
+            port.close()
+    assert str(raised.value) == (
+        f"left: {robot.ports['imu']} answers as a 3DM-GX1, not an EPOS drive: are the imu and "
+        f"left lines swapped? {SWAP_HINT}"
+    )
+
+
+def test_a_silent_line_keeps_its_own_reason(tmp_path: Path):
+    result, robot, clock = run_wired(tmp_path, faults=("imu:disconnect=0",))
+    assert result.reason.startswith("imu: no answer to the firmware query"), result.reason
     assert_drives_off_at_zero(robot, clock)
 
 
