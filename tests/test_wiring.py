@@ -185,7 +185,9 @@ def test_swapped_drive_lines_with_equal_node_ids_are_refused_before_a_fall(
     assert result.reason.startswith(
         "wiring: the wheels and the pendulum answer torque the reversed"
     )
-    assert "are the left and right drive lines swapped" in result.reason
+    assert "are the left and right drives swapped (their lines, or behind a gateway" in (
+        result.reason
+    )
     assert result.reason.endswith(SWAP_HINT) and "\n" not in result.reason
     assert max_tilt_deg(result.log_path) < 90.0  # the ground is at 100 degrees
     assert_drives_off_at_zero(robot, clock)
@@ -197,7 +199,7 @@ def test_swapped_gateway_node_ids_are_refused(tmp_path: Path, theta0_deg: float)
         tmp_path, gateway=True, drives={"left_node": 2, "right_node": 1}, theta0_deg=theta0_deg
     )
     assert result.exit_code == 1
-    assert "are [drives] left_node and right_node swapped" in result.reason, result.reason
+    assert "behind a gateway [drives] left_node and right_node)" in result.reason, result.reason
     assert max_tilt_deg(result.log_path) < 90.0
     assert_drives_off_at_zero(robot, clock)
 
@@ -251,7 +253,7 @@ def readings(reversed_: bool, push_Nm: float = 0.0, cycles: int = 40):
 @pytest.mark.parametrize("push_Nm", [0.0, 4.0, -4.0])
 def test_the_check_takes_the_model_sign_and_refuses_the_reversed_one(push_Nm: float):
     for reversed_, wanted in ((False, 1), (True, -1)):
-        check = ResponseCheck(TwipParams(), gateway=False)
+        check = ResponseCheck(TwipParams())
         reasons = [check.observe(*r) for r in readings(reversed_, push_Nm)]
         assert check.decided == wanted, (reversed_, check.log_odds())
         assert any(reasons) == reversed_
@@ -259,7 +261,7 @@ def test_the_check_takes_the_model_sign_and_refuses_the_reversed_one(push_Nm: fl
 
 def test_the_check_waits_for_evidence():
     """A robot at rest (nothing new read) or readings that repeat decide nothing."""
-    check = ResponseCheck(TwipParams(), gateway=True)
+    check = ResponseCheck(TwipParams())
     for k in range(100):
         assert check.observe(0.01 * k, 0.0, 0.0, 0.0) is None
     assert check.decided is None and check.intervals == 0

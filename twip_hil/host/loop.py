@@ -116,7 +116,7 @@ class Runner:
         self._watchdog: Watchdog | None = None
         self._call_deadline_s = 0.0  # the deadline of the controller call under way
         self._hang_stop: tuple[float, list[DriveEnd]] | None = None  # the watchdog's stop
-        self._wiring = ResponseCheck(config.params, gateway=robot.left.line is robot.right.line)
+        self._wiring = ResponseCheck(config.params)
 
     def request_stop(self, reason: str, *, fault: bool = True) -> None:
         """Ask the run to end at its next step (safe from a signal handler); ``fault=False``

@@ -132,9 +132,8 @@ class ResponseCheck:
     Once either side is decisive the check has done its job and stops.
     """
 
-    def __init__(self, params: TwipParams, *, gateway: bool) -> None:
+    def __init__(self, params: TwipParams) -> None:
         self._params = params
-        self._gateway = gateway
         self._misfit = {1: 0.0, -1: 0.0}
         self._last: tuple[float, float, float, float] | None = None  # t, theta, dtheta, dphi
         self.intervals = 0
@@ -179,13 +178,9 @@ class ResponseCheck:
         return (model - reversed_) / (2.0 * spread)
 
     def _reason(self) -> str:
-        swapped = (
-            "[drives] left_node and right_node swapped"
-            if self._gateway
-            else "the left and right drive lines swapped"
-        )
         return (
             f"wiring: the wheels and the pendulum answer torque the reversed way round (odds "
-            f"e^{self.log_odds():.0f} : 1 over {self.intervals} cycles): are {swapped} (or "
-            f"[imu] sign wrong)? {PROBE_HINT}"
+            f"e^{self.log_odds():.0f} : 1 over {self.intervals} cycles): are the left and right "
+            f"drives swapped (their lines, or behind a gateway [drives] left_node and "
+            f"right_node), or [imu] sign wrong? {PROBE_HINT}"
         )
