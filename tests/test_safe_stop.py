@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -87,6 +88,16 @@ def run_in_process(
     return result, robot, clock
 
 
+def was_enabled(log: Path, role: str) -> bool:
+    """Whether the run's setup enabled the drive (its /events say so)."""
+    events = read_log(log, topics=frozenset({"/events"})).messages("/events")
+    return any(
+        m["message"].startswith(f"state: {role}: EPOS")
+        and m["message"].endswith("current mode enabled")
+        for _, m in events
+    )
+
+
 def assert_safe_end(result, robot, clock, dead: set[str]) -> dict:
     """Device side: every drive on a live line disabled at 0 mA; the report agrees (a drive
     reported disabled is off at 0 mA, one left on is reported unreachable)."""
@@ -103,8 +114,11 @@ def assert_safe_end(result, robot, clock, dead: set[str]) -> dict:
                 assert off and held == 0 and end["setpoint_mA"] == 0, (role, end, held)
             else:
                 assert role in dead, (role, end)
-                assert f"{role} drive unreachable" in result.reason
-                assert "cut its power" in result.reason
+                # One this run enabled may be on: the reason says so; one never enabled
+                # holds no current and is left out of it.
+                named = f"{role} drive unreachable" in result.reason
+                if was_enabled(result.log_path, role) or not off or held != 0:
+                    assert named and "cut its power" in result.reason, (role, result.reason)
             if not off:
                 assert end["state"] == "unreachable", (role, end)
     if ends:  # the robot was opened: both drives are reported, the last command is the zero
@@ -157,13 +171,42 @@ def test_a_lost_line_leaves_the_other_drive_disabled_at_zero(tmp_path: Path):
     left = summary["drives_end"]["left"]
     sent = [m["current_mA"] for _, m in read_log(result.log_path).messages("/drive/left/command")]
     loop_sent = sent[:-1]  # the shutdown's zero comes last
-    # It reports the last setpoint sent; the drive holds that one, or the one before if the
-    # line died under that very write.
-    assert left["state"] == "unreachable" and left["setpoint_mA"] == loop_sent[-1]
-    assert setpoint_mA(robot.left, clock.now()) in loop_sent[-2:]
-    assert f"left drive unreachable, last setpoint {left['setpoint_mA']} mA: cut its power" in (
-        result.reason
+    # It reports the last setpoint the drive acknowledged, which is what the drive holds.
+    held = setpoint_mA(robot.left, clock.now())
+    assert left["state"] == "unreachable" and left["setpoint_mA"] == held
+    assert held in loop_sent and held != 0
+    assert f"left drive unreachable, last acknowledged setpoint {held} mA" in result.reason
+    assert "cut its power" in result.reason
+
+
+@pytest.mark.parametrize("at_s", [0.5, 0.73, 1.01])
+def test_a_cut_line_reports_the_setpoint_the_drive_holds(tmp_path: Path, at_s: float):
+    """The reason names the setpoint the drive acknowledged, not the one asked after it: the
+    emulated drive, asked afterwards, holds exactly that value."""
+    result, robot, clock = run_in_process(tmp_path, (f"left:hangup={at_s}",), duration_s=2.0)
+    assert_safe_end(result, robot, clock, {"left"})
+    held = setpoint_mA(robot.left, clock.now())
+    asked = [m["current_mA"] for _, m in read_log(result.log_path).messages("/drive/left/command")]
+    assert held != 0 and held in asked
+    (value,) = re.findall(
+        r"left drive unreachable, last acknowledged setpoint (-?\d+) mA", result.reason
     )
+    assert int(value) == held, (result.reason, held)
+    last_asked = asked[-2]  # the shutdown's zero comes last
+    if last_asked != held:  # the line died under that write (0.73 s and 1.01 s here)
+        assert f"({last_asked} mA asked after it, unconfirmed)" in result.reason
+
+
+def test_a_drive_never_enabled_is_not_said_to_need_its_power_cut(tmp_path: Path):
+    """A line dead from the start: the drive was never enabled, so the reason is the line's
+    failure alone, with no power to cut; the summary still says the drive was not reached."""
+    result, robot, clock = run_in_process(tmp_path, ("left:disconnect=0",), overrides=QUICK)
+    summary = assert_safe_end(result, robot, clock, {"left"})
+    assert robot.left.state is not epos.DriveState.OPERATION_ENABLED
+    assert setpoint_mA(robot.left, clock.now()) == 0
+    assert result.reason.startswith("left: ") and ";" not in result.reason, result.reason
+    assert "unreachable" not in result.reason and "cut its power" not in result.reason
+    assert summary["drives_end"]["left"]["state"] == "unreachable"
 
 
 @pytest.mark.parametrize(
