@@ -13,6 +13,7 @@ With ``hold`` the robot is held at ``theta0_rad``, at rest, until the first curr
 reaches a drive whose power stage is on, as a hand lets go once the motors take over: a host
 that connects late, arms, or enables its drives a while before its first cycle still starts
 its control from the given inclination rather than from wherever the fall had taken it.
+``ground_theta_rad`` is where the plant lies on the ground (``fakes.world``).
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from fakes.faults import FaultSpec, LineFaults, overlay
 from fakes.gx1 import EmulatedGx1
 from fakes.ports import Line
 from fakes.reactor import Reactor
-from fakes.world import Clock, Stepper, World
+from fakes.world import GROUND_THETA_RAD, Clock, Stepper, World
 
 LEFT_NODE_ID = 1
 RIGHT_NODE_ID = 2
@@ -49,11 +50,18 @@ class EmulatedRobot:
         seed: int = 0,
         imu_noise: bool = True,
         hold: bool = False,
+        ground_theta_rad: float = GROUND_THETA_RAD,
     ) -> None:
         specs = _by_role(faults, gateway)
         self.epoch_s = clock.now()
         self.reactor = Reactor("twip-robot")
-        self.world = World(step, clock, (0.0, float(theta0_rad), 0.0, 0.0), reactor=self.reactor)
+        self.world = World(
+            step,
+            clock,
+            (0.0, float(theta0_rad), 0.0, 0.0),
+            reactor=self.reactor,
+            ground_theta_rad=ground_theta_rad,
+        )
         self.lines: dict[str, Line] = {}
         self._started = self._stopped = False
         try:

@@ -10,9 +10,11 @@ A world can be held still, as a hand holds the robot at its initial inclination 
 motors are live: time runs and the actuators are called, but the state stays put until a
 release condition holds (``hold_until``).
 
-Ground contact: beyond |theta| = 100 degrees the pendulum lies on the ground. theta is held at
-+-100 degrees and theta_dot is zeroed while it points further into the ground; a motion back
-towards upright is free. The wheels keep turning (phi is not constrained).
+Ground contact: beyond |theta| = ``ground_theta_rad`` (default 100 degrees) the pendulum lies
+on the ground. theta is held there and theta_dot is zeroed while it points further into the
+ground; a motion back towards upright is free. The wheels keep turning (phi is not
+constrained). Another robot's ground lies elsewhere: its IMU reads it through its own
+quantization, which the ground angle lets an emulated robot reproduce.
 """
 
 from __future__ import annotations
@@ -68,9 +70,13 @@ class World:
         *,
         step_s: float = 0.001,
         reactor: Reactor | None = None,
+        ground_theta_rad: float = GROUND_THETA_RAD,
     ) -> None:
         if not step_s > 0.0:
             raise ValueError(f"step_s must be positive, got {step_s}")
+        if not 0.0 < ground_theta_rad <= math.pi:
+            raise ValueError(f"ground_theta_rad must be within (0, pi], got {ground_theta_rad}")
+        self._ground_rad = float(ground_theta_rad)
         self._step = step
         self._clock = clock
         self._step_s = float(step_s)
@@ -120,7 +126,7 @@ class World:
         with self._lock:
             target = int((t_s - self._t0_s) / self._step_s + 1e-9)
             step, dt, t0 = self._step, self._step_s, self._t0_s
-            actuators, pushes = self._actuators, self._pushes
+            actuators, pushes, ground = self._actuators, self._pushes, self._ground_rad
             snap = self._snap
             state = (snap.phi_rad, snap.theta_rad, snap.phi_dot_rad_s, snap.theta_dot_rad_s)
             n = self._steps
@@ -136,10 +142,10 @@ class World:
                 if self._release is None or self._release():  # else held: a hand takes it all
                     self._release = None
                     phi, theta, phi_dot, theta_dot = step(state, tau, push, dt)
-                    if theta > GROUND_THETA_RAD:
-                        theta, theta_dot = GROUND_THETA_RAD, min(theta_dot, 0.0)
-                    elif theta < -GROUND_THETA_RAD:
-                        theta, theta_dot = -GROUND_THETA_RAD, max(theta_dot, 0.0)
+                    if theta > ground:
+                        theta, theta_dot = ground, min(theta_dot, 0.0)
+                    elif theta < -ground:
+                        theta, theta_dot = -ground, max(theta_dot, 0.0)
                     state = (phi, theta, phi_dot, theta_dot)
                 n += 1
                 snap = Snapshot(t0 + n * dt, *state, tau, push)

@@ -122,6 +122,16 @@ def test_fallen_pendulum_lies_on_the_ground():
     assert backwards.snapshot().theta_rad == -GROUND_THETA_RAD
 
 
+def test_the_ground_lies_where_the_world_is_told():
+    # Another robot's ground: 99.992 deg, which a 3DM-GX1 reads one count below 100 deg.
+    ground = math.radians(99.992)
+    world = World(pendulum_step, SimClock(), (0.0, -1.0, 0.0, 0.0), ground_theta_rad=ground)
+    world.advance_to(3.0)
+    assert world.snapshot().theta_rad == -ground
+    with pytest.raises(ValueError, match="ground_theta_rad"):
+        World(pendulum_step, SimClock(), (0.0, 0.0, 0.0, 0.0), ground_theta_rad=0.0)
+
+
 def test_pendulum_can_be_lifted_off_the_ground():
     clock = SimClock()
     world = World(pendulum_step, clock, (0.0, GROUND_THETA_RAD, 0.0, 0.0))

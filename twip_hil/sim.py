@@ -20,8 +20,15 @@ from twip_hil.clock import SimClock
 from twip_hil.control import loading
 from twip_hil.control.controller import Evaluating, HInfWeights
 from twip_hil.control.guard import ControllerFault, GuardedController
-from twip_hil.control.model import State, TwipParams, control_steps, rk4_step, saturate
-from twip_hil.host.config import RANGES, LoopConfig
+from twip_hil.control.model import (
+    GROUND_DEG,
+    State,
+    TwipParams,
+    control_steps,
+    rk4_step,
+    saturate,
+)
+from twip_hil.host.config import RANGES
 from twip_hil.record.messages import control_message, loop_message, truth_message
 from twip_hil.record.recorder import Recorder
 
@@ -84,7 +91,7 @@ class SimConfig:
     controller: str = "hinf"  # a SPEC (``control.loading``)
     controller_options: dict[str, Any] = field(default_factory=dict)
     scenario: str | None = "fig3"
-    tilt_limit_deg: float = LoopConfig.tilt_limit_deg
+    tilt_limit_deg: float = GROUND_DEG
 
     def __post_init__(self) -> None:
         low_hz, high_hz = RATE_RANGE_HZ

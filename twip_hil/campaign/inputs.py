@@ -15,10 +15,9 @@ from dataclasses import dataclass
 from typing import Any
 
 from twip_hil.control.controller import HInfWeights
-from twip_hil.control.model import TwipParams
-from twip_hil.host.config import LoopConfig
+from twip_hil.control.model import GROUND_DEG, TwipParams
 
-TILT_LIMIT_DEG = LoopConfig.tilt_limit_deg
+TILT_LIMIT_DEG = GROUND_DEG
 """Past this the pendulum is on the ground: the run ends as a fall, as in ``sim``."""
 
 PLANT_ERRORS = {f"err_{name}": name for name in ("m", "Mr", "l", "r", "Ip", "Ir", "k")}

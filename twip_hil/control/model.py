@@ -20,6 +20,10 @@ Matrix2 = tuple[tuple[float, float], tuple[float, float]]
 Vector2 = tuple[float, float]
 Vector3 = tuple[float, float, float]
 
+GROUND_DEG = 100.0
+"""The inclination at which the pendulum lies on the ground: the emulated robot's ground
+contact, and where ``sim`` and ``sweep`` count a run as a fall."""
+
 PLANT_STEP_S = 0.001
 """The longest RK4 step of the simulated plant: the control period is split into steps of at
 most this."""

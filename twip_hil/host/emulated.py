@@ -25,12 +25,12 @@ from fakes import faults as fault_grammar
 from fakes.robot import EmulatedRobot
 from fakes.world import Snapshot
 from twip_hil.clock import Clock, RealClock, SimClock
-from twip_hil.control.model import TwipParams, rk4_step
+from twip_hil.control.model import GROUND_DEG, TwipParams, rk4_step
 from twip_hil.host.lifeline import die_with_parent
 from twip_hil.host.realtime import DEVICES_FIFO_PRIORITY, cut_timer_slack, realtime_requested
 from twip_hil.record.messages import truth_message
 
-THETA0_LIMIT_DEG = 100.0  # beyond it the pendulum lies on the ground
+THETA0_LIMIT_DEG = GROUND_DEG  # beyond it the pendulum lies on the ground
 
 
 @dataclass(frozen=True)
@@ -80,6 +80,7 @@ def build(
         faults=specs,
         seed=options.seed,
         hold=True,
+        ground_theta_rad=math.radians(GROUND_DEG),
     )
     if isinstance(clock, SimClock):
         clock.add_quiet_probe(robot.reactor.quiet)
