@@ -355,6 +355,8 @@ class EposDrive:
             state = S.OPERATION_ENABLED
         self._controlword = controlword
         self._state = state
+        if state not in (S.OPERATION_ENABLED, S.QUICK_STOP_ACTIVE):
+            self._current_mA = 0.0  # the power stage is off: no current from this moment
         return AbortCode.NO_ERROR
 
     def _check_fault(self, t_s: float) -> None:

@@ -232,6 +232,35 @@ def test_current_mode_end_to_end(bench):
     assert b.world.snapshot().tau_Nm == pytest.approx(-300 * WHEEL_NM_PER_MA, rel=1e-6)
 
 
+def test_the_current_is_gone_as_the_power_stage_goes_off():
+    """A read right after the disable, before the plant's next step, finds no current."""
+    from twip_hil.clock import SimClock
+
+    clock = SimClock()
+    world = World(hold, clock, (0.0, 0.0, 0.0, 0.0))
+    drive = EposDrive(world, clock, node_id=1, polarity=1)
+    world.add_actuator(drive)
+    world.start()
+    writes = [
+        (epos.MODES_OF_OPERATION, epos.OperationMode.CURRENT),
+        (epos.CONTROLWORD, Controlword.SHUTDOWN),
+        (epos.CONTROLWORD, Controlword.SWITCH_ON),
+        (epos.CONTROLWORD, Controlword.ENABLE_OPERATION),
+        (epos.CURRENT_SETTING, 300),
+    ]
+    for entry, value in writes:
+        assert drive.write_object(entry.index, 0, entry.dtype.encode(value), clock.now()).ok
+    clock.sleep_until(0.03)
+
+    def actual_mA() -> int:
+        return epos.CURRENT_ACTUAL.decode(drive.read_object(0x6078, 0, clock.now()).data)
+
+    assert actual_mA() == 300
+    shutdown = epos.CONTROLWORD.dtype.encode(Controlword.SHUTDOWN)
+    assert drive.write_object(epos.CONTROLWORD.index, 0, shutdown, clock.now()).ok
+    assert actual_mA() == 0
+
+
 def test_gateway_serves_both_nodes(bench):
     b = bench(gateway=True)
     host = b.hosts[0]
