@@ -12,7 +12,7 @@ def test_defaults_follow_the_design_conventions():
     assert (c.loop.rate_hz, c.imu.baud, c.drives.baud) == (100.0, 38400, 115200)
     assert (c.drives.left_polarity, c.drives.right_polarity) == (1, -1)
     assert (c.drives.left_node, c.drives.right_node) == (1, 2)
-    assert c.loop.tilt_limit_deg == 100.0
+    assert c.loop.tilt_limit_deg == 90.0  # inside the ground contact (100 deg)
 
 
 def test_printed_config_reads_back_identically(tmp_path: Path):

@@ -73,3 +73,19 @@ def test_a_tilt_that_comes_back_inside_the_limit_restarts_the_grace():
     for k in range(100):  # 0.4 s out, 0.2 s well inside, again and again: never 0.5 s out
         theta_deg = 35.0 if (k % 60) < 40 else 20.0
         runner._check_tilt(math.radians(theta_deg), 0.01 * k)
+
+
+@pytest.mark.parametrize(("count", "faults"), [(18204, True), (18203, True), (18202, False)])
+def test_a_limit_at_the_ground_faults_a_reading_a_count_short_of_it(count: int, faults: bool):
+    # 100 deg is 18204.4 counts of 360/65536 deg: a robot lying there reads 18204 (99.9976).
+    from twip_hil.host.loop import Fault
+
+    runner = _runner(tilt_limit_deg=100.0, tilt_grace_s=0.5)
+    theta = count * gx1.ANGLE_RAD_PER_COUNT
+    try:
+        for k in range(100):  # a steady reading for a second
+            runner._check_tilt(theta, 0.01 * k)
+    except Fault as exc:
+        assert faults and "beyond the 100 deg limit for 0.5 s" in str(exc)
+    else:
+        assert not faults

@@ -105,7 +105,7 @@ class LoopConfig:
     duration_s: float | None = None
     controller: str = "hinf"  # a SPEC: hinf, lqr, a plug-in's name, module:ATTR, file.py:ATTR
     phi_dot_ref_rad_s: float = 0.0
-    tilt_limit_deg: float = 100.0
+    tilt_limit_deg: float = 90.0  # inside the ground contact (100 deg), above the 76 deg start
     tilt_grace_s: float = 0.5
     stale_periods: float = 3.0
     realtime: bool = False  # ask for SCHED_FIFO, mlockall and a CPU of its own for the loop

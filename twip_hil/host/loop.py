@@ -51,6 +51,9 @@ from twip_hil.record.messages import (
 )
 
 TILT_HYSTERESIS_DEG = 2.0
+# A robot lying exactly at the tilt limit reads, rounded to the IMU's count, up to half a
+# count short of it; a reading one count more inside still counts as at the limit.
+TILT_SLACK_RAD = 1.5 * gx1.ANGLE_RAD_PER_COUNT
 GC_MARGIN_S = 0.002  # collect in the slack only when this much of it is left
 STOP_CHECK_S = 0.05  # a stop request ends a long wait between cycles within this
 
@@ -432,12 +435,14 @@ class Runner:
     def _check_tilt(self, theta: float, now: float) -> None:
         """Fault once |theta| has been at or beyond the limit for the grace time.
 
+        "At the limit" takes the IMU's quantization in (TILT_SLACK_RAD): a limit set at the
+        ground angle must fault a robot lying there, whatever count its reading rounds to.
         The tilt counts as over only when |theta| is back TILT_HYSTERESIS_DEG inside the
         limit: a robot lying on the ground at the limit, its reading noisy, must not keep
         restarting the grace time.
         """
         cfg = self.config.loop
-        limit = math.radians(cfg.tilt_limit_deg)
+        limit = math.radians(cfg.tilt_limit_deg) - TILT_SLACK_RAD
         if abs(theta) >= limit:
             if self._tilted_since is None:
                 self._tilted_since = now
