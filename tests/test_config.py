@@ -13,18 +13,20 @@ def test_defaults_follow_the_design_conventions():
     assert (c.drives.left_polarity, c.drives.right_polarity) == (1, -1)
     assert (c.drives.left_node, c.drives.right_node) == (1, 2)
     assert c.loop.tilt_limit_deg == 90.0  # inside the ground contact (100 deg)
+    assert (c.loop.arm_below_deg, c.loop.arm_timeout_s) == (80.0, 10.0)  # the paper's 76 arms
 
 
 def test_printed_config_reads_back_identically(tmp_path: Path):
     c = config.load(
         overrides={
-            "loop": {"rate_hz": 50.0},
+            "loop": {"rate_hz": 50.0, "arm_below_deg": 45.5, "arm_timeout_s": 120.0},
             "imu": {"port": "/dev/ttyS0"},
             "drives": {"gateway_port": "/dev/ttyS1"},
         }
     )
     path = tmp_path / "c.toml"
     path.write_text(c.to_toml())
+    assert "arm_below_deg = 45.5\narm_timeout_s = 120.0\n" in c.to_toml()
     assert config.load(path) == c
 
 
@@ -65,6 +67,12 @@ def test_command_line_overrides_file(tmp_path: Path):
         ("[drives]\nshutdown_timeout_s = 0.01", "shutdown_timeout_s must be within 0.1..10 s"),
         ("[drives]\nshutdown_timeout_s = 1e300", "shutdown_timeout_s must be within 0.1..10 s"),
         ("[imu]\ntimeout_s = 1e300", "[imu] timeout_s must be positive, at most 10 s"),
+        ("[loop]\narm_timeout_s = 0", "[loop] arm_timeout_s must be positive, at most 3600 s"),
+        ("[loop]\narm_timeout_s = 1e300", "arm_timeout_s must be positive, at most 3600 s"),
+        ("[loop]\narm_below_deg = -5", "[loop] arm_below_deg must be positive, at most 180 deg"),
+        # armed beyond the tilt limit, the robot would be driven into the tilt fault
+        ("[loop]\narm_below_deg = 90", "arm_below_deg must be below tilt_limit_deg"),
+        ("[loop]\ntilt_limit_deg = 60", "arm_below_deg must be below tilt_limit_deg"),
     ],
 )
 def test_bad_config_names_file_section_and_key(tmp_path: Path, text: str, needle: str):

@@ -180,9 +180,13 @@ def test_faults_end_the_run_with_the_drives_disabled(tmp_path: Path, fault: str,
 
 
 def test_a_tilt_beyond_the_limit_is_a_fault(tmp_path: Path):
-    # 60 degrees with the tilt limit at 30: the robot cannot be back inside within 0.2 s.
+    # Armed at 20 degrees, motors too weak to hold it: past the 30 degree limit it cannot be
+    # back inside within 0.2 s.
     cfg = tmp_path / "c.toml"
-    cfg.write_text("[loop]\ntilt_limit_deg = 30\ntilt_grace_s = 0.2\n")
+    cfg.write_text(
+        "[loop]\ntilt_limit_deg = 30\ntilt_grace_s = 0.2\narm_below_deg = 25\n"
+        "[params]\nmotor_torque_limit_Nm = 0.05\n"
+    )
     log = tmp_path / "tilt.mcap"
     out = twip(
         "run",
@@ -191,7 +195,7 @@ def test_a_tilt_beyond_the_limit_is_a_fault(tmp_path: Path):
         "--config",
         str(cfg),
         "--theta0",
-        "60",
+        "20",
         "--log",
         str(log),
         "--duration",

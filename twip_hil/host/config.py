@@ -60,6 +60,8 @@ RANGES: dict[str, dict[str, Range]] = {
         "phi_dot_ref_rad_s": Range(-50.0, 50.0, "rad/s"),
         "tilt_limit_deg": _positive_up_to(180.0, "deg"),
         "tilt_grace_s": Range(0.0, 60.0, "s"),
+        "arm_below_deg": _positive_up_to(180.0, "deg"),
+        "arm_timeout_s": _positive_up_to(3600.0, "s"),
         "stale_periods": _positive_up_to(1000.0, "periods"),
     },
     "imu": {
@@ -99,7 +101,12 @@ RANGES: dict[str, dict[str, Range]] = {
 
 @dataclass(frozen=True)
 class LoopConfig:
-    """The fixed-rate loop and its safety limits."""
+    """The fixed-rate loop and its safety limits.
+
+    ``run`` enables the drives only once |theta| is at or below ``arm_below_deg``, and ends
+    on a fault if that has not happened within ``arm_timeout_s``: a robot lying on the
+    ground is never swung up by surprise. The paper's largest start is 76 deg.
+    """
 
     rate_hz: float = 100.0
     duration_s: float | None = None
@@ -107,11 +114,18 @@ class LoopConfig:
     phi_dot_ref_rad_s: float = 0.0
     tilt_limit_deg: float = 90.0  # inside the ground contact (100 deg), above the 76 deg start
     tilt_grace_s: float = 0.5
+    arm_below_deg: float = 80.0
+    arm_timeout_s: float = 10.0
     stale_periods: float = 3.0
     realtime: bool = False  # ask for SCHED_FIFO, mlockall and a CPU of its own for the loop
 
     def validate(self) -> None:
         _check_ranges("loop", self)
+        if self.arm_below_deg >= self.tilt_limit_deg:
+            raise ConfigError(
+                "[loop] arm_below_deg must be below tilt_limit_deg: a robot armed beyond the "
+                "tilt limit would be driven into the tilt fault"
+            )
 
 
 @dataclass(frozen=True)

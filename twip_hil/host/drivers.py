@@ -793,8 +793,7 @@ class EposDrive:
         return statusword
 
     def setup(self, exchange: Exchange, *, enable: bool) -> DriveInfo:
-        """Identify the drive, clear a fault, and (``enable``) run the current-mode enable
-        sequence, checking the statusword at each step."""
+        """Identify the drive, clear a fault, and (``enable``) ``enable`` it."""
         hardware = self._read(exchange, epos.HARDWARE_VERSION)
         software = self._read(exchange, epos.SOFTWARE_VERSION)
         if hardware & HARDWARE_VERSION_MASK != EPOS_24_5:
@@ -810,20 +809,23 @@ class EposDrive:
             if statusword & epos.StatuswordBit.FAULT:
                 raise DeviceError(f"{self.role}: {self.fault_reason(exchange)}; reset failed")
         if enable:
-            self._write(exchange, epos.CURRENT_SETTING, 0)
-            self.setpoint_mA = 0
-            self._write(exchange, epos.MODES_OF_OPERATION, epos.OperationMode.CURRENT)
-            self._check_current_mode(exchange)
-            self._write(exchange, epos.CONTROLWORD, epos.Controlword.SHUTDOWN)
-            self._expect_state(exchange, epos.DriveState.READY_TO_SWITCH_ON, "shutdown")
-            self._write(exchange, epos.CONTROLWORD, epos.Controlword.SWITCH_ON)
-            self._expect_state(exchange, epos.DriveState.SWITCHED_ON, "switch on")
-            self._write(exchange, epos.CONTROLWORD, epos.Controlword.ENABLE_OPERATION)
-            self.enabled = True
-            statusword = self._expect_state(
-                exchange, epos.DriveState.OPERATION_ENABLED, "enable operation"
-            )
+            statusword = self.enable(exchange)
         return DriveInfo(hardware, software, statusword)
+
+    def enable(self, exchange: Exchange) -> int:
+        """The current-mode enable sequence at a 0 mA setpoint, checking the statusword at
+        each step; returns the last statusword read (operation enabled)."""
+        self._write(exchange, epos.CURRENT_SETTING, 0)
+        self.setpoint_mA = 0
+        self._write(exchange, epos.MODES_OF_OPERATION, epos.OperationMode.CURRENT)
+        self._check_current_mode(exchange)
+        self._write(exchange, epos.CONTROLWORD, epos.Controlword.SHUTDOWN)
+        self._expect_state(exchange, epos.DriveState.READY_TO_SWITCH_ON, "shutdown")
+        self._write(exchange, epos.CONTROLWORD, epos.Controlword.SWITCH_ON)
+        self._expect_state(exchange, epos.DriveState.SWITCHED_ON, "switch on")
+        self._write(exchange, epos.CONTROLWORD, epos.Controlword.ENABLE_OPERATION)
+        self.enabled = True
+        return self._expect_state(exchange, epos.DriveState.OPERATION_ENABLED, "enable operation")
 
     def _check_current_mode(self, exchange: Exchange) -> None:
         """The mode display (0x6061) must say current mode; a drive without that object is

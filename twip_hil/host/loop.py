@@ -5,6 +5,9 @@ computes the torque, and then, with the two drives served in parallel and the IM
 taken as it comes, writes both current setpoints and reads both velocities back. Deadlines
 are absolute (start + k periods); an overrun skips the missed deadlines rather than bursting.
 
+The drives are enabled only once the robot is within the arming limit (``_arm``): until
+then the IMU is read and logged, and nothing is commanded.
+
 Whatever ends the run (the duration, a fault, a stop request, an exception), ``run`` leaves
 every drive it can reach at zero current with its power stage off (``shutdown``), and makes
 an unreachable drive part of the fault reason, before it returns.
@@ -137,6 +140,7 @@ class Runner:
         reason: str | None = None
         try:
             self._setup()
+            self._arm()
             self._loop()
         except _Stopped:
             pass
@@ -198,14 +202,77 @@ class Runner:
                 )
         for drive in (r.left, r.right):
             self._check_stop()
-            d = drive.setup(r.exchange, enable=not self.dry_run)
+            d = drive.setup(r.exchange, enable=False)
             rec.event(
                 "info",
                 "state",
                 f"{drive.role}: EPOS hardware 0x{d.hardware_version:04X} software "
                 f"0x{d.software_version:04X}, statusword 0x{d.statusword:04X}"
-                + (" (dry run: not enabled)" if self.dry_run else ", current mode enabled"),
+                + (" (dry run: not enabled)" if self.dry_run else ", enabled once armed"),
             )
+
+    def _arm(self) -> None:
+        """Wait, a period at a time, until |theta| is at or below ``arm_below_deg``, then
+        enable the drives (not in a dry run), so that a robot lying on the ground is never
+        swung up at full torque. The IMU is read and logged meanwhile, its silence a fault
+        as in the loop; past ``arm_timeout_s`` the run ends on a fault, nothing commanded."""
+        cfg, clock, rec = self.config.loop, self.clock, self.recorder
+        limit_deg, timeout_s = cfg.arm_below_deg, cfg.arm_timeout_s
+        t0 = deadline = clock.now()
+        theta = self._waiting_sample(t0)
+        if abs(theta) > math.radians(limit_deg):
+            rec.event(
+                "info",
+                "state",
+                f"arming: theta {math.degrees(theta):+.1f} deg; the drives stay off until "
+                f"|theta| <= {limit_deg:g} deg, for {timeout_s:g} s at most",
+            )
+        while abs(theta) > math.radians(limit_deg):
+            waited_s = clock.now() - t0
+            if waited_s >= timeout_s:
+                raise Fault(
+                    f"not armed: |theta| stayed above {limit_deg:g} deg for {timeout_s:g} s "
+                    f"(theta {math.degrees(theta):+.1f} deg); no drive was enabled"
+                )
+            if self.status is not None:
+                self.status.waiting(waited_s, theta, limit_deg)
+            deadline = max(deadline + self.period_s, clock.now())
+            self._sleep_until(deadline)
+            self._check_stop()
+            theta = self._waiting_sample(clock.now())
+        rec.event(
+            "info",
+            "state",
+            f"armed: theta {math.degrees(theta):+.1f} deg after {clock.now() - t0:.2f} s"
+            + ("; dry run: the drives stay off" if self.dry_run else ": enabling the drives"),
+        )
+        if self.dry_run:
+            return
+        r = self.robot
+        for drive in (r.left, r.right):
+            self._check_stop()
+            statusword = drive.enable(r.exchange)
+            rec.event(
+                "info",
+                "state",
+                f"{drive.role}: current mode enabled, statusword 0x{statusword:04X}",
+            )
+
+    def _waiting_sample(self, now: float) -> float:
+        """theta while waiting to arm (``_read_imu``), with the next poll asked for; on a
+        simulated clock its reply is awaited, as in the loop, before time moves on."""
+        r, d = self.robot, self.config.drives
+        theta, _ = self._read_imu(now)
+        if r.imu.mode == "poll":
+            r.imu.poll(now, give_up_s=0.5 * self.period_s)
+            if self.clock.simulated:
+                r.exchange.run(
+                    d.timeout_s,
+                    imu_reply_within_s=self.config.imu.timeout_s,
+                    quiet_after_s=step_timeout_s(d.frame_timeout_ms),
+                )
+        self.recorder.write_held()
+        return theta
 
     def _loop(self) -> None:
         """The cycles, with the run's real-time requests granted (where they are) and garbage

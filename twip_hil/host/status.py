@@ -9,7 +9,8 @@ from typing import TextIO
 
 
 class StatusLine:
-    """A live line on a terminal, a few times a second: theta, tau, achieved rate, overruns."""
+    """A live line on a terminal, a few times a second: theta, tau, achieved rate, overruns;
+    before the drives are armed, theta and what the run waits for."""
 
     def __init__(self, stream: TextIO = sys.stderr, interval_s: float = 0.25) -> None:
         self._stream = stream
@@ -18,14 +19,25 @@ class StatusLine:
         self.enabled = stream.isatty()
 
     def update(self, t_s: float, theta_rad: float, tau_Nm: float, rate_hz: float, overruns: int):
+        self._show(
+            f"\r t {t_s:7.2f} s  theta {math.degrees(theta_rad):+7.2f} deg  "
+            f"tau {tau_Nm:+6.2f} N m  rate {rate_hz:6.1f} Hz  overruns {overruns}  "
+        )
+
+    def waiting(self, t_s: float, theta_rad: float, arm_below_deg: float) -> None:
+        """The drives are off until the robot is within the arming limit (shorter than
+        ``update``'s line, which overwrites it once armed)."""
+        self._show(
+            f"\r t {t_s:7.2f} s  theta {math.degrees(theta_rad):+7.2f} deg  "
+            f"waiting to arm at |theta| <= {arm_below_deg:g} deg  "
+        )
+
+    def _show(self, text: str) -> None:
         now = time.monotonic()
         if not self.enabled or now < self._next:
             return
         self._next = now + self._interval_s
-        self._stream.write(
-            f"\r t {t_s:7.2f} s  theta {math.degrees(theta_rad):+7.2f} deg  "
-            f"tau {tau_Nm:+6.2f} N m  rate {rate_hz:6.1f} Hz  overruns {overruns}  "
-        )
+        self._stream.write(text)
         self._stream.flush()
 
     def close(self) -> None:
