@@ -368,11 +368,12 @@ def test_emulate_in_another_process_is_left_disabled(tmp_path: Path, spec: str):
 
 
 def test_a_freeze_of_the_devices_still_ends_with_both_drives_disabled(tmp_path: Path):
-    """SIGSTOP the emulator mid-run for 0.5 s, then (a second run) for 2 s: the run ends on
-    the silence, and its shutdown waits long enough to reach both drives once they thaw."""
-    proc, ports = start_emulator()
-    try:
-        for n, freeze_s in enumerate((0.5, 2.0)):
+    """SIGSTOP the emulator mid-run for 0.5 s, then (another emulator: the first robot has
+    fallen, and would not arm) for 2 s: the run ends on the silence, and its shutdown waits
+    long enough to reach both drives once they thaw."""
+    for n, freeze_s in enumerate((0.5, 2.0)):
+        proc, ports = start_emulator()
+        try:
             status, summary, err = run_against(
                 ports, tmp_path / f"freeze-{n}.mcap", freeze=(proc, 1.0, freeze_s), duration_s=6
             )
@@ -380,8 +381,8 @@ def test_a_freeze_of_the_devices_still_ends_with_both_drives_disabled(tmp_path: 
             assert "Traceback" not in err
             assert_device_side_disabled(ports, ("left", "right"))
             assert {e["state"] for e in summary["drives_end"].values()} == {"disabled"}, summary
-    finally:
-        stop_emulator(proc)
+        finally:
+            stop_emulator(proc)
 
 
 # --- signals -----------------------------------------------------------------------------------

@@ -246,13 +246,15 @@ class Runner:
             f"armed: theta {math.degrees(theta):+.1f} deg after {clock.now() - t0:.2f} s"
             + ("; dry run: the drives stay off" if self.dry_run else ": enabling the drives"),
         )
-        if self.dry_run:
-            return
+        if not self.dry_run:
+            self._enable_drives()
+
+    def _enable_drives(self) -> None:
         r = self.robot
         for drive in (r.left, r.right):
             self._check_stop()
             statusword = drive.enable(r.exchange)
-            rec.event(
+            self.recorder.event(
                 "info",
                 "state",
                 f"{drive.role}: current mode enabled, statusword 0x{statusword:04X}",
