@@ -140,7 +140,6 @@ class Runner:
         reason: str | None = None
         try:
             self._setup()
-            self._arm()
             self._loop()
         except _Stopped:
             pass
@@ -237,6 +236,7 @@ class Runner:
             if self.status is not None:
                 self.status.waiting(waited_s, theta, limit_deg)
             deadline = max(deadline + self.period_s, clock.now())
+            self.collector.collect()
             self._sleep_until(deadline)
             self._check_stop()
             theta = self._waiting_sample(clock.now())
@@ -277,8 +277,10 @@ class Runner:
         return theta
 
     def _loop(self) -> None:
-        """The cycles, with the run's real-time requests granted (where they are) and garbage
-        collected only in the slack between cycles."""
+        """The arming wait, then the cycles, with the run's real-time requests granted (where
+        they are) and garbage collected only in the slack between cycles. The wait comes
+        after the set-up's full collection, so that a robot found within the arming limit
+        is under control at once, not after it."""
         if not self.clock.simulated:
             cut_timer_slack()
         with contextlib.ExitStack() as stack:
@@ -291,6 +293,7 @@ class Runner:
                         stacklevel=2,
                     )
             stack.enter_context(self.collector.frozen())
+            self._arm()
             if not self.clock.simulated:
                 watchdog = Watchdog(self._stop_hung, self._exit_stuck)
                 self._watchdog = stack.enter_context(watchdog.running())
