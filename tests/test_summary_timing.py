@@ -149,3 +149,23 @@ def test_a_run_of_a_few_cycles_names_no_cause(tmp_path):
     text, beside_failure = report_and_warning(path, as_json=True, failed=True)
     assert beside_failure is None and json.loads(text)["rate_warning"] == warning
     assert report_and_warning(path, as_json=True)[1] == warning  # a short run that ended well
+
+
+@pytest.mark.parametrize(("compute_us", "named"), [(6000.0, True), (4000.0, False)])
+def test_a_controller_taking_half_the_period_is_named(tmp_path, compute_us, named):
+    """The rate holds and nothing overruns: still, a usual step of half the period or more
+    is the controller's to fix, and the warning names it."""
+    from twip_hil.record.summary import rate_warning
+
+    loop = [
+        (k * 0.01, {**_loop(k, io_us=1000.0, overrun=False), "compute_us": compute_us})
+        for k in range(50)
+    ]
+    warning = rate_warning(loop, 100.0, 100.0, 0, controller="lab/pd.py:PD")
+    if named:
+        assert warning == (
+            "controller lab/pd.py:PD takes 6.00 ms a cycle (p50) of the 10.00 ms period: "
+            "lower --rate or make it faster"
+        )
+    else:
+        assert warning is None
