@@ -380,7 +380,7 @@ def test_sim_command_default_log_readable_summary_and_plot(tmp_path, monkeypatch
         (["--push", "5:10"], "--push '5:10': expected T:TORQUE:DURATION"),
         (["--scenario", "fig9"], "unknown scenario 'fig9'"),
         (["--controller", "pid"], "unknown controller 'pid'"),
-        (["--rate", "-5"], "rate must be a positive"),
+        (["--rate", "-5"], "rate must be within 1..10000 Hz, got -5.0"),
         (["--plot", "out.txt"], "cannot plot to 'out.txt'"),
     ],
 )

@@ -32,9 +32,9 @@ from twip_hil.host.config import RANGES
 from twip_hil.record.messages import control_message, loop_message, truth_message
 from twip_hil.record.recorder import Recorder
 
-RATE_RANGE_HZ = (1.0, 10_000.0)
-MAX_DURATION_S = 3600.0
-MAX_PUSH_NM = 1000.0
+RATE_HZ = RANGES["sim"]["rate_hz"]
+DURATION_S = RANGES["sim"]["duration_s"]
+PUSH_NM = RANGES["sim"]["push_Nm"]
 
 FIG4_PUSH_NM = 10.3
 """The fig4 push: 0.2 s of 10.3 N m tips the robot, balancing at 100 Hz under the 8 N m limit,
@@ -53,10 +53,8 @@ class Push:
     def __post_init__(self) -> None:
         if not (math.isfinite(self.start_s) and self.start_s >= 0):
             raise ValueError(f"push start must be a time >= 0 s, got {self.start_s!r}")
-        if not (math.isfinite(self.torque_Nm) and abs(self.torque_Nm) <= MAX_PUSH_NM):
-            raise ValueError(
-                f"push torque must be within +-{MAX_PUSH_NM:g} N m, got {self.torque_Nm!r}"
-            )
+        if not PUSH_NM.contains(self.torque_Nm):
+            raise ValueError(f"push torque must be {PUSH_NM.describe()}, got {self.torque_Nm!r}")
         if not (math.isfinite(self.duration_s) and self.duration_s > 0):
             raise ValueError(f"push duration must be positive, got {self.duration_s!r}")
 
@@ -94,17 +92,10 @@ class SimConfig:
     tilt_limit_deg: float = GROUND_DEG
 
     def __post_init__(self) -> None:
-        low_hz, high_hz = RATE_RANGE_HZ
-        if not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
-            raise ValueError(f"rate must be a positive number of Hz, got {self.rate_hz!r}")
-        if not low_hz <= self.rate_hz <= high_hz:
-            raise ValueError(
-                f"rate must be within {low_hz:g}..{high_hz:g} Hz, got {self.rate_hz!r}"
-            )
-        if not (math.isfinite(self.duration_s) and 0 < self.duration_s <= MAX_DURATION_S):
-            raise ValueError(
-                f"duration must be positive, at most {MAX_DURATION_S:g} s, got {self.duration_s!r}"
-            )
+        if not RATE_HZ.contains(self.rate_hz):
+            raise ValueError(f"rate must be {RATE_HZ.describe()}, got {self.rate_hz!r}")
+        if not DURATION_S.contains(self.duration_s):
+            raise ValueError(f"duration must be {DURATION_S.describe()}, got {self.duration_s!r}")
         if round(self.duration_s * self.rate_hz) < 1:
             raise ValueError("duration is shorter than one control period")
         if not (math.isfinite(self.theta0_deg) and abs(self.theta0_deg) < self.tilt_limit_deg):
