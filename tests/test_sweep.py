@@ -241,6 +241,25 @@ def test_plot_draws_the_workspace_map(tmp_path):
         (["--boundary", "theta0_deg", "--axis", "theta0_deg=0,10"], "cannot be an axis"),
         (["--random", "10"], "give at least one --axis"),
         (["--duration", "0"], "duration must be"),
+        (["--duration", "1e9"], "duration must be positive, at most 3600 s"),
+        (["--axis", "rate_hz=1e9"], "rate_hz=1000000000.0: out of range (within 1..10000 Hz)"),
+        (["--set", "push_Nm=1e300"], "out of range (within -1000..1000 N m)"),
+        (["--set", "phi_dot_ref=1e9"], "out of range (within -50..50 rad/s)"),
+        (["--set", "err_m=1e300"], "m = 3.75 x (1 + error) positive, at most 1000 kg"),
+        (["--axis", "theta0_deg=1:2:1e-12"], "1,000,000,000,001 values, more than the 1,000,000"),
+        (
+            [
+                "--axis",
+                "theta0_deg=0:99:0.01",
+                "--axis",
+                "err_m=0:1:0.01",
+                "--axis",
+                "controller=hinf,lqr",
+            ],
+            "the axes span 2,000,002 samples, more than the 1,000,000",
+        ),
+        (["--random", "1000001", "--axis", "theta0_deg=0:10:1"], "--random takes 1..1,000,000"),
+        (["--seed", "-1"], "--seed must be within 0..2**63-1"),
         (["--resume"], "--resume needs the --out"),
         (["--workers", "0"], "--workers must be at least 1"),
         (["--plot", "map.png"], "--plot maps theta0_deg"),
@@ -252,6 +271,44 @@ def test_bad_input_is_one_line_and_exit_2(args, words):
     assert out.exit_code == 2
     (line,) = out.stderr.strip().splitlines()
     assert line.startswith("twip-hil sweep: ") and words in line
+
+
+@pytest.mark.parametrize(
+    ("name", "sim_field", "inside", "beyond"),
+    [
+        ("rate_hz", "rate_hz", 10_000.0, 10_000.5),
+        ("phi_dot_ref", "phi_dot_ref_rad_s", -50.0, -50.5),
+        ("theta0_deg", "theta0_deg", 99.9, 100.0),
+    ],
+)
+def test_a_sample_takes_the_values_sim_takes_and_refuses_the_others(
+    name, sim_field, inside, beyond
+):
+    from twip_hil.sim import SimConfig
+
+    short = {"duration_s": 0.01}
+    assert inputs.checked(name, inside) == inside
+    SimConfig(**short, **{sim_field: inside})
+    with pytest.raises(ValueError, match="out of range"):
+        inputs.checked(name, beyond)
+    with pytest.raises(ValueError, match="must"):
+        SimConfig(**short, **{sim_field: beyond})
+
+
+def test_the_duration_and_push_ranges_are_sims():
+    from twip_hil.sim import Push, SimConfig
+
+    spec_of(duration_s=3600.0)
+    SimConfig(duration_s=3600.0)
+    with pytest.raises(SpecError, match="at most 3600 s"):
+        spec_of(duration_s=3600.5)
+    with pytest.raises(ValueError, match="at most 3600 s"):
+        SimConfig(duration_s=3600.5)
+    assert inputs.checked("push_Nm", -1000.0) == Push(0.0, -1000.0, 0.2).torque_Nm
+    with pytest.raises(ValueError, match="out of range"):
+        inputs.checked("push_Nm", 1000.5)
+    with pytest.raises(ValueError, match="push torque must be within"):
+        Push(0.0, 1000.5, 0.2)
 
 
 def test_an_existing_out_file_needs_resume(tmp_path):

@@ -16,6 +16,7 @@ from typing import Any
 
 from twip_hil.control.controller import HInfWeights
 from twip_hil.control.model import GROUND_DEG, TwipParams
+from twip_hil.host.config import RANGES, Range
 
 TILT_LIMIT_DEG = GROUND_DEG
 """Past this the pendulum is on the ground: the run ends as a fall, as in ``sim``."""
@@ -44,6 +45,23 @@ def _above(low: float) -> Callable[[float], bool]:
     return lambda value: math.isfinite(value) and value > low
 
 
+def _within(default: float, allowed: Range) -> Input:
+    """An input whose range is the one ``sim`` or the configuration keeps for it."""
+    return Input(float, default, allowed.contains, allowed.describe())
+
+
+def _plant_error(param: str) -> Input:
+    """A relative error whose perturbed parameter stays within the configuration's range."""
+    nominal = getattr(_NOMINAL, param)
+    allowed = RANGES["params"][param]
+    return Input(
+        float,
+        0.0,
+        lambda value: allowed.contains(nominal * (1.0 + value)),
+        f"{param} = {nominal:g} x (1 + error) {allowed.describe()}",
+    )
+
+
 _NOMINAL = TwipParams()
 _WEIGHTS = HInfWeights()
 
@@ -62,21 +80,24 @@ INPUTS: dict[str, Input] = {
     "phi_dot0": Input(float, 0.0, _finite, "finite"),
     # actuation and timing: per motor N m, Hz, measurement delay ms, theta_dot noise std rad/s,
     # theta at the IMU's angle resolution
-    "motor_torque_limit_Nm": Input(float, _NOMINAL.motor_torque_limit_Nm, _above(0.0), "> 0"),
-    "rate_hz": Input(float, 100.0, _above(0.0), "> 0"),
+    "motor_torque_limit_Nm": _within(
+        _NOMINAL.motor_torque_limit_Nm, RANGES["params"]["motor_torque_limit_Nm"]
+    ),
+    "rate_hz": _within(100.0, RANGES["sim"]["rate_hz"]),
     "delay_ms": Input(float, 0.0, lambda v: 0.0 <= v <= 1000.0, "in [0, 1000]"),
     "gyro_noise": Input(float, 0.0, _at_least(0.0), ">= 0"),
     "quantize": Input(bool, False),
-    **{name: Input(float, 0.0, _above(-1.0), "> -1") for name in PLANT_ERRORS},
+    **{name: _plant_error(param) for name, param in PLANT_ERRORS.items()},
     # one push tau_p: N m, start s, duration s; the wheel speed reference rad/s
-    "push_Nm": Input(float, 0.0, _finite, "finite"),
+    "push_Nm": _within(0.0, RANGES["sim"]["push_Nm"]),
     "push_t_s": Input(float, 5.0, _at_least(0.0), ">= 0"),
     "push_s": Input(float, 0.2, _above(0.0), "> 0"),
-    "phi_dot_ref": Input(float, 0.0, _finite, "finite"),
-    **{name: Input(float, getattr(_WEIGHTS, name), _above(0.0), "> 0") for name in WEIGHTS},
+    "phi_dot_ref": _within(0.0, RANGES["loop"]["phi_dot_ref_rad_s"]),
+    **{name: _within(getattr(_WEIGHTS, name), RANGES["weights"][name]) for name in WEIGHTS},
 }
 
 DEFAULT_DURATION_S = 10.0
+DURATION_S = RANGES["sim"]["duration_s"]  # sim's: a sample is a sim run
 RUN_KEYS = ("duration_s", "seed")
 """Besides the inputs, each sample carries the campaign's duration and noise seed."""
 

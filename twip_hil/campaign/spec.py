@@ -39,6 +39,11 @@ BOUNDARIES: dict[str, tuple[float, float, float]] = {
 """Boundary inputs: (low, high, tolerance). The search assumes the low end recovers and the
 high end does not (theta0 at the tilt limit is on the ground by definition)."""
 
+MAX_SAMPLES = 1_000_000
+"""The most samples an axis, the grid or --random may give: a million runs of 10 s take hours
+on a workstation's cores; beyond that a mistyped STEP, not a campaign, is the likely cause."""
+MAX_SEED = 2**63 - 1  # the Parquet column is int64; numpy takes seeds >= 0
+
 
 class SpecError(ValueError):
     """The campaign cannot be run as given: one line for the user."""
@@ -63,6 +68,12 @@ class SweepSpec:
     def base(self) -> dict[str, Any]:
         """A sample's values before the axes: defaults, then the fixed ones."""
         return {**inputs.defaults(), **self.fixed, "duration_s": self.duration_s, "seed": self.seed}
+
+    def count(self) -> int:
+        """How many samples (with a boundary: points) ``points`` gives, without making them."""
+        if self.random is not None:
+            return self.random if self.axes else 1
+        return math.prod(len(axis.values) for axis in self.axes)
 
     def points(self) -> list[dict[str, Any]]:
         """Every sample (or, with a boundary, every point of the other axes), validated."""
@@ -98,7 +109,9 @@ def parse_axis(text: str) -> Axis:
     try:
         if ":" in values and inputs.input_named(name).kind is float:
             return _range_axis(name, values)
-        return Axis(name, tuple(inputs.parse_value(name, v) for v in values.split(",")))
+        listed = values.split(",")
+        _check_size(len(listed))
+        return Axis(name, tuple(inputs.parse_value(name, v) for v in listed))
     except ValueError as exc:
         raise SpecError(f"--axis {text!r}: {exc}") from None
 
@@ -114,9 +127,16 @@ def _range_axis(name: str, text: str) -> Axis:
     if not all(math.isfinite(v) for v in (start, stop, step)) or step <= 0 or stop < start:
         raise ValueError("empty range: it needs START <= STOP and STEP > 0")
     count = math.floor((stop - start) / step + 1e-9) + 1
+    _check_size(count)
     values = tuple(inputs.checked(name, round(start + i * step, 12)) for i in range(count))
     inputs.checked(name, stop)
     return Axis(name, values, (start, stop))
+
+
+def _check_size(count: int) -> None:
+    """Before an axis's values are made: ValueError if there would be too many."""
+    if count > MAX_SAMPLES:
+        raise ValueError(f"{count:,} values, more than the {MAX_SAMPLES:,} an axis may have")
 
 
 def parse_setting(text: str) -> tuple[str, Any]:
@@ -166,24 +186,30 @@ def _spec_value(path: Path, name: str, value: Any) -> Any:
 
 
 def _number(path: Path, key: str, value: Any) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float):
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
         raise SpecError(f"{path}: {key} must be a number, got {value!r}")
     return float(value)
 
 
 def check(spec: SweepSpec) -> None:
     """SpecError for what no sample can show: a bad duration, random count or boundary."""
-    if not (math.isfinite(spec.duration_s) and spec.duration_s > 0):
-        raise SpecError(f"duration must be a positive number of seconds, got {spec.duration_s!r}")
+    if not inputs.DURATION_S.contains(spec.duration_s):
+        raise SpecError(f"duration must be {inputs.DURATION_S.describe()}, got {spec.duration_s!r}")
+    if not 0 <= spec.seed <= MAX_SEED:
+        raise SpecError(f"--seed must be within 0..2**63-1, got {spec.seed}")
     names = [axis.name for axis in spec.axes]
     twice = {n for n in names if names.count(n) > 1}
     if twice:
         raise SpecError(f"axis {', '.join(sorted(twice))} given twice")
     if spec.random is not None:
-        if spec.random < 1:
-            raise SpecError(f"--random needs a positive number of samples, got {spec.random}")
+        if not 1 <= spec.random <= MAX_SAMPLES:
+            raise SpecError(f"--random takes 1..{MAX_SAMPLES:,} samples, got {spec.random:,}")
         if not spec.axes:
             raise SpecError("--random draws over the axes: give at least one --axis")
+    if spec.count() > MAX_SAMPLES:
+        raise SpecError(
+            f"the axes span {spec.count():,} samples, more than the {MAX_SAMPLES:,} a sweep may run"
+        )
     if spec.boundary is not None:
         if spec.boundary not in BOUNDARIES:
             raise SpecError(
