@@ -1,17 +1,23 @@
 """twip-hil sweep: specs and sampling, the boundary search, Parquet, resume, Dask, bad input."""
 
+import contextlib
+import gc
+import http.server
 import json
 import math
 import signal
+import socket
+import socketserver
 import subprocess
 import sys
+import threading
 import time
 
 import pyarrow.parquet as pq
 import pytest
 from typer.testing import CliRunner
 
-from twip_hil.campaign import execute, inputs
+from twip_hil.campaign import execute, inputs, scheduler
 from twip_hil.campaign.engine import run_batch, sample_key
 from twip_hil.campaign.spec import SpecError, SweepSpec, build, latin_hypercube, parse_axis
 from twip_hil.campaign.store import COLUMNS
@@ -203,6 +209,11 @@ def test_a_dask_cluster_gives_the_local_results_sample_by_sample():
         dashboard_address=None,
     ) as cluster:
         remote = run_sweep(spec, scheduler=cluster.scheduler_address)
+        worker = next(iter(cluster.scheduler_info["workers"]))
+        with pytest.raises(
+            scheduler.SchedulerError, match="is a Dask Worker, not a Dask scheduler"
+        ):
+            run_sweep(spec, scheduler=worker)
     assert remote.workers == 2
     assert len(remote.rows) == len(local.rows) == 28
     assert by_key(remote.rows) == by_key(local.rows)
@@ -261,7 +272,8 @@ def test_plot_draws_the_workspace_map(tmp_path):
         (["--random", "1000001", "--axis", "theta0_deg=0:10:1"], "--random takes 1..1,000,000"),
         (["--seed", "-1"], "--seed must be within 0..2**63-1"),
         (["--resume"], "--resume needs the --out"),
-        (["--workers", "0"], "--workers must be at least 1"),
+        (["--workers", "0"], "--workers must be within 1.."),
+        (["--workers", "100000"], "--workers must be within 1.."),
         (["--plot", "map.png"], "--plot maps theta0_deg"),
         (["--spec", "missing.toml"], "cannot read missing.toml"),
     ],
@@ -320,17 +332,117 @@ def test_an_existing_out_file_needs_resume(tmp_path):
     assert second.exit_code == 2 and "not a readable Parquet file" in second.stderr
 
 
-def test_a_scheduler_that_does_not_answer_is_bad_input(monkeypatch):
-    import socket
+def test_the_worker_count_is_capped_at_four_per_core():
+    most = 4 * execute.cpu_count()
+    assert execute.check(most, None) is None
+    with pytest.raises(execute.ExecutorError, match=f"within 1..{most} "):
+        execute.check(most + 1, None)
 
-    monkeypatch.setattr(execute, "CONNECT_TIMEOUT_S", 1.0)
-    with socket.socket() as sock:  # a port nobody listens on
-        sock.bind(("127.0.0.1", 0))
-        port = sock.getsockname()[1]
-    out = runner.invoke(app, ["sweep", "--duration", "1", "--scheduler", f"tcp://127.0.0.1:{port}"])
+
+@pytest.mark.parametrize(
+    ("address", "normal"),
+    [
+        ("tcp://127.0.0.1:8786", "tcp://127.0.0.1:8786"),
+        ("127.0.0.1:8786", "tcp://127.0.0.1:8786"),
+        ("tls://sched.example:08786", "tls://sched.example:8786"),
+        ("[::1]:8786", "tcp://[::1]:8786"),
+    ],
+)
+def test_scheduler_addresses_take_tcp_tls_or_host_port(address, normal):
+    assert scheduler.normalize(address) == normal
+
+
+@pytest.mark.parametrize(
+    "address",
+    ["garbage", "tcp://127.0.0.1", "udp://127.0.0.1:8786", "127.0.0.1:99999", "inproc://x", ""],
+)
+def test_a_malformed_scheduler_address_is_one_line_before_any_connection(address):
+    out = runner.invoke(app, ["sweep", "--duration", "1", "--scheduler", address])
     assert out.exit_code == 2
     (line,) = out.stderr.strip().splitlines()
-    assert "no Dask scheduler answered" in line
+    assert "expected tcp://HOST:PORT, tls://HOST:PORT or HOST:PORT" in line
+
+
+def test_tls_without_a_certificate_is_one_line():
+    out = runner.invoke(app, ["sweep", "--duration", "1", "--scheduler", "tls://127.0.0.1:8786"])
+    assert out.exit_code == 2
+    (line,) = out.stderr.strip().splitlines()
+    assert "tls:// needs the client's certificate" in line
+
+
+class _Silent(socketserver.BaseRequestHandler):
+    """Accepts, then waits for a request line that never comes (an HTTP server's part)."""
+
+    def handle(self):
+        with contextlib.suppress(OSError):
+            self.request.recv(1 << 16)
+            self.request.recv(1 << 16)
+
+
+class _Garbage(socketserver.BaseRequestHandler):
+    """Answers anything with bytes that are not Dask's protocol."""
+
+    def handle(self):
+        with contextlib.suppress(OSError):
+            self.request.sendall(b"HTTP/1.0 400 Bad request\r\n\r\n" + b"\xff" * 64)
+            self.request.recv(1 << 16)
+
+
+class _Http(http.server.SimpleHTTPRequestHandler):
+    """An HTTP server's handler, quiet: it logs on the test's stderr otherwise."""
+
+    def log_message(self, *args):
+        pass
+
+
+@contextlib.contextmanager
+def serving(handler):
+    """``handler`` on a loopback port, in a thread: its address."""
+    server = socketserver.ThreadingTCPServer(("127.0.0.1", 0), handler)
+    server.daemon_threads = True
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    try:
+        yield f"tcp://127.0.0.1:{server.server_address[1]}"
+    finally:
+        server.shutdown()
+        server.server_close()
+
+
+def _unused_port():
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+@pytest.mark.timeout(30)
+@pytest.mark.parametrize(
+    ("handler", "words"),
+    [
+        (None, "no Dask scheduler answered within 1 s"),  # refused
+        (_Silent, "no Dask scheduler answered within 1 s"),
+        (_Http, "Dask scheduler"),  # waits for a line end, or answers 400
+        (_Garbage, "is not a Dask scheduler (its answer is not Dask's protocol)"),
+    ],
+)
+def test_a_peer_that_is_not_a_scheduler_is_one_line_and_leaves_nothing_behind(
+    monkeypatch, handler, words
+):
+    pytest.importorskip("distributed")
+    unraisable = []
+    monkeypatch.setattr(sys, "unraisablehook", unraisable.append)
+    monkeypatch.setattr(scheduler, "CONNECT_TIMEOUT_S", 1.0)
+    with contextlib.ExitStack() as stack:
+        if handler is None:
+            address = f"tcp://127.0.0.1:{_unused_port()}"
+        else:
+            address = stack.enter_context(serving(handler))
+        out = runner.invoke(app, ["sweep", "--duration", "1", "--scheduler", address])
+    assert out.exit_code == 2, out.stderr
+    (line,) = out.stderr.strip().splitlines()
+    assert line.startswith(f"twip-hil sweep: --scheduler {address}: ") and words in line
+    gc.collect()  # a half-made Client would complain here, closing itself
+    assert unraisable == []
 
 
 def test_a_spec_file_is_the_command_line_in_toml(tmp_path):

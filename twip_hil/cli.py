@@ -706,9 +706,10 @@ at the nominal model. Axes: NAME=START:STOP:STEP or NAME=V1,V2,... over the
 inputs theta0_deg, theta_dot0, phi_dot0, motor_torque_limit_Nm, rate_hz,
 delay_ms, gyro_noise, quantize, err_m, err_Mr, err_l, err_r, err_Ip, err_Ir,
 err_k, push_Nm, push_t_s, push_s, phi_dot_ref, controller and the weights w1s,
-w1r, w2r, wus, wur, gamma. Runs on every core, or on a Dask cluster with
---scheduler. Exit status: 0 done, 1 it failed or was interrupted (the --out
-file keeps the finished batches), 2 bad usage or input.
+w1r, w2r, wus, wur, gamma, each within the range sim or the configuration
+gives it; at most 1,000,000 samples. Runs on every core, or on a Dask cluster
+with --scheduler. Exit status: 0 done, 1 it failed or was interrupted
+(the --out file keeps the finished batches, if any), 2 bad usage or input.
 """
 
 
@@ -730,7 +731,8 @@ def sweep(
         list[str] | None, typer.Option("--set", metavar="NAME=VALUE", help="A fixed input.")
     ] = None,
     duration: Annotated[
-        float | None, typer.Option("--duration", help="Simulated seconds per sample [10].")
+        float | None,
+        typer.Option("--duration", help="Simulated seconds per sample, at most 3600 [10]."),
     ] = None,
     boundary: Annotated[
         str | None,
@@ -740,10 +742,14 @@ def sweep(
         Path | None, typer.Option("--out", help="Parquet file, rewritten as batches finish.")
     ] = None,
     workers: Annotated[
-        int | None, typer.Option("--workers", help="Local processes [every core].")
+        int | None,
+        typer.Option("--workers", help="Local processes, 1 to 4 per core (default: one per core)."),
     ] = None,
     scheduler: Annotated[
-        str | None, typer.Option("--scheduler", help="A Dask scheduler, tcp://HOST:8786.")
+        str | None,
+        typer.Option(
+            "--scheduler", help="A Dask scheduler: tcp://HOST:PORT, tls://HOST:PORT or HOST:PORT."
+        ),
     ] = None,
     resume: Annotated[
         bool, typer.Option("--resume", help="Skip the samples already in --out.")

@@ -16,12 +16,15 @@ from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wai
 from contextlib import contextmanager
 from typing import Any, Protocol
 
+from twip_hil.campaign import scheduler as dask_scheduler
 from twip_hil.campaign.engine import run_batch
-from twip_hil.campaign.store import INSTALL_HINT
 from twip_hil.host.lifeline import die_with_parent
 
 Batch = list[dict[str, Any]]
-CONNECT_TIMEOUT_S = 5.0
+WORKERS_PER_CORE = 4
+"""The most local workers per core: one per core is the default and the fastest (a batch keeps
+a core busy in numpy); more only share the cores, and thousands would fork thousands of
+processes."""
 
 
 class ExecutorError(ValueError):
@@ -96,19 +99,31 @@ class DaskCluster:
 
 
 def cpu_count() -> int:
+    """The cores this process may run on."""
     try:
         return len(os.sched_getaffinity(0))
     except AttributeError:
         return os.cpu_count() or 1
 
 
+def check(workers: int | None, scheduler: str | None) -> str | None:
+    """ExecutorError (or SchedulerError) for a worker count out of 1..WORKERS_PER_CORE per
+    core or a malformed scheduler address; the address normalized, before anything starts."""
+    most = WORKERS_PER_CORE * cpu_count()
+    if workers is not None and not 1 <= workers <= most:
+        raise ExecutorError(
+            f"--workers must be within 1..{most} ({WORKERS_PER_CORE} per core of the "
+            f"{cpu_count()} this process may run on), got {workers}"
+        )
+    return None if scheduler is None else dask_scheduler.normalize(scheduler)
+
+
 @contextmanager
 def executor(workers: int | None, scheduler: str | None) -> Iterator[Executor]:
     """The executor for ``--workers`` and ``--scheduler`` (the scheduler wins)."""
-    if workers is not None and workers < 1:
-        raise ExecutorError(f"--workers must be at least 1, got {workers}")
-    if scheduler is not None:
-        with _dask_client(scheduler) as client:
+    address = check(workers, scheduler)
+    if address is not None:
+        with dask_scheduler.client(address) as client:
             yield DaskCluster(client)
         return
     count = workers if workers is not None else cpu_count()
@@ -141,29 +156,3 @@ def _start_worker(parent_pid: int | None) -> None:
     for signum in (signal.SIGINT, signal.SIGHUP):
         signal.signal(signum, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
-
-
-@contextmanager
-def _dask_client(address: str) -> Iterator[Any]:
-    try:
-        from distributed import Client
-    except ImportError:
-        raise ExecutorError(f"--scheduler needs dask.distributed: {INSTALL_HINT}") from None
-    try:
-        client = Client(address, timeout=CONNECT_TIMEOUT_S, set_as_default=False)
-    except (OSError, TimeoutError, ValueError, TypeError) as exc:
-        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise ExecutorError(
-            f"--scheduler {address}: no Dask scheduler answered within "
-            f"{CONNECT_TIMEOUT_S:g} s ({reason})"
-        ) from None
-    try:
-        if not client.scheduler_info()["workers"]:
-            client.wait_for_workers(1, timeout=CONNECT_TIMEOUT_S)
-    except TimeoutError:
-        client.close()
-        raise ExecutorError(f"--scheduler {address}: the scheduler has no workers") from None
-    try:
-        yield client
-    finally:
-        client.close()

@@ -15,7 +15,7 @@ from typing import Any
 
 from twip_hil.campaign import boundary as boundary_search
 from twip_hil.campaign.engine import batch_key, check_controllers, robot_s, sample_key
-from twip_hil.campaign.execute import Batch, Executor, executor
+from twip_hil.campaign.execute import Batch, Executor, check, executor
 from twip_hil.campaign.inputs import INPUTS
 from twip_hil.campaign.progress import SweepProgress
 from twip_hil.campaign.spec import BOUNDARIES, SpecError, SweepSpec
@@ -106,6 +106,7 @@ def run_sweep(
     progress: bool = False,
 ) -> SweepResult:
     """Run the campaign; SpecError, StoreError or ExecutorError before anything runs."""
+    check(workers, scheduler)  # the options first: making the points may take a while
     points = spec.points()
     try:
         check_controllers({p["controller"] for p in points}, {p["rate_hz"] for p in points})
