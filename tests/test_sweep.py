@@ -445,6 +445,43 @@ def test_a_peer_that_is_not_a_scheduler_is_one_line_and_leaves_nothing_behind(
     assert unraisable == []
 
 
+def test_an_interrupt_before_the_first_batch_says_nothing_was_written(tmp_path, monkeypatch):
+    def interrupted(batch):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(execute, "run_batch", interrupted)
+    out_path = tmp_path / "never.parquet"
+    args = ["sweep", "--duration", "1", "--workers", "1", "--out", str(out_path), "--json"]
+    out = runner.invoke(app, args)
+    assert out.exit_code == 1
+    (line,) = out.stderr.strip().splitlines()
+    assert (
+        line
+        == f"twip-hil sweep: interrupted; nothing was written to {out_path} (no batch had finished)"
+    )
+    assert not out_path.exists()
+
+
+def test_an_interrupt_after_a_batch_says_the_file_holds_it(tmp_path, monkeypatch):
+    calls = []
+
+    def second_interrupted(batch):
+        calls.append(batch)
+        if len(calls) > 1:
+            raise KeyboardInterrupt
+        return run_batch(batch)
+
+    monkeypatch.setattr(execute, "run_batch", second_interrupted)
+    out_path = tmp_path / "half.parquet"
+    args = ["sweep", "--axis", "controller=hinf,lqr", "--duration", "1", "--workers", "1",
+            "--out", str(out_path), "--json"]  # fmt: skip
+    out = runner.invoke(app, args)
+    assert out.exit_code == 1
+    (line,) = out.stderr.strip().splitlines()
+    assert line.endswith(f"interrupted; {out_path} holds the finished batches (--resume continues)")
+    assert pq.read_table(out_path).num_rows == 1
+
+
 def test_a_spec_file_is_the_command_line_in_toml(tmp_path):
     path = tmp_path / "spec.toml"
     path.write_text(

@@ -790,7 +790,12 @@ def sweep(
     except (ValueError, PlotUnavailable) as exc:
         raise _fail("sweep", str(exc), 2) from None
     except KeyboardInterrupt:
-        kept = f"; {out} holds the finished batches (--resume continues)" if out else ""
+        if out is None:
+            kept = ""
+        elif out.exists():
+            kept = f"; {out} holds the finished batches (--resume continues)"
+        else:
+            kept = f"; nothing was written to {out} (no batch had finished)"
         raise _fail("sweep", f"interrupted{kept}", 1) from None
     except (BrokenExecutor, OSError) as exc:
         raise _fail("sweep", f"failed: {exc}", 1) from None
