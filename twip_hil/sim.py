@@ -28,13 +28,13 @@ from twip_hil.control.model import (
     rk4_step,
     saturate,
 )
-from twip_hil.host.config import RANGES
+from twip_hil.host.config import RANGES, SIM_RANGES
 from twip_hil.record.messages import control_message, loop_message, truth_message
 from twip_hil.record.recorder import Recorder
 
-RATE_HZ = RANGES["sim"]["rate_hz"]
-DURATION_S = RANGES["sim"]["duration_s"]
-PUSH_NM = RANGES["sim"]["push_Nm"]
+RATE_HZ = SIM_RANGES["rate_hz"]
+DURATION_S = SIM_RANGES["duration_s"]
+PUSH_NM = SIM_RANGES["push_Nm"]
 
 FIG4_PUSH_NM = 10.3
 """The fig4 push: 0.2 s of 10.3 N m tips the robot, balancing at 100 Hz under the 8 N m limit,

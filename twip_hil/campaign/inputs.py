@@ -16,7 +16,7 @@ from typing import Any
 
 from twip_hil.control.controller import HInfWeights
 from twip_hil.control.model import GROUND_DEG, TwipParams
-from twip_hil.host.config import RANGES, Range
+from twip_hil.host.config import RANGES, SIM_RANGES, Range
 
 TILT_LIMIT_DEG = GROUND_DEG
 """Past this the pendulum is on the ground: the run ends as a fall, as in ``sim``."""
@@ -83,13 +83,13 @@ INPUTS: dict[str, Input] = {
     "motor_torque_limit_Nm": _within(
         _NOMINAL.motor_torque_limit_Nm, RANGES["params"]["motor_torque_limit_Nm"]
     ),
-    "rate_hz": _within(100.0, RANGES["sim"]["rate_hz"]),
+    "rate_hz": _within(100.0, SIM_RANGES["rate_hz"]),
     "delay_ms": Input(float, 0.0, lambda v: 0.0 <= v <= 1000.0, "in [0, 1000]"),
     "gyro_noise": Input(float, 0.0, _at_least(0.0), ">= 0"),
     "quantize": Input(bool, False),
     **{name: _plant_error(param) for name, param in PLANT_ERRORS.items()},
     # one push tau_p: N m, start s, duration s; the wheel speed reference rad/s
-    "push_Nm": _within(0.0, RANGES["sim"]["push_Nm"]),
+    "push_Nm": _within(0.0, SIM_RANGES["push_Nm"]),
     "push_t_s": Input(float, 5.0, _at_least(0.0), ">= 0"),
     "push_s": Input(float, 0.2, _above(0.0), "> 0"),
     "phi_dot_ref": _within(0.0, RANGES["loop"]["phi_dot_ref_rad_s"]),
@@ -97,7 +97,7 @@ INPUTS: dict[str, Input] = {
 }
 
 DEFAULT_DURATION_S = 10.0
-DURATION_S = RANGES["sim"]["duration_s"]  # sim's: a sample is a sim run
+DURATION_S = SIM_RANGES["duration_s"]  # sim's: a sample is a sim run
 RUN_KEYS = ("duration_s", "seed")
 """Besides the inputs, each sample carries the campaign's duration and noise seed."""
 

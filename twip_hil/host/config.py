@@ -95,14 +95,17 @@ RANGES: dict[str, dict[str, Range]] = {
     "weights": {
         name: _positive_up_to(1e4) for name in ("w1s", "w1r", "w2r", "wus", "wur", "gamma")
     },
-    "sim": {  # sim and sweep: no serial line bounds the rate, and a run must end in minutes
-        "rate_hz": Range(1.0, 10_000.0, "Hz"),
-        "duration_s": _positive_up_to(3600.0, "s"),
-        "push_Nm": Range(-1000.0, 1000.0, "N m"),
-    },
 }
-"""Every number of the configuration and its range (docs/configuration.md); ``sim`` holds
-the simulated runs' own (``twip-hil sim`` and every sample of ``twip-hil sweep``)."""
+"""Every number of the configuration and its range (docs/configuration.md)."""
+
+SIM_RANGES: dict[str, Range] = {
+    "rate_hz": Range(1.0, 10_000.0, "Hz"),
+    "duration_s": _positive_up_to(3600.0, "s"),
+    "push_Nm": Range(-1000.0, 1000.0, "N m"),
+}
+"""The numbers of a simulated run that no configuration key holds, and their ranges: those
+of ``twip-hil sim`` and of every sample of ``twip-hil sweep`` (no serial line bounds the rate,
+and a run must end in minutes)."""
 
 
 @dataclass(frozen=True)
