@@ -1,17 +1,23 @@
 """twip-hil sweep: specs and sampling, the boundary search, Parquet, resume, Dask, bad input."""
 
+import contextlib
+import gc
+import http.server
 import json
 import math
 import signal
+import socket
+import socketserver
 import subprocess
 import sys
+import threading
 import time
 
 import pyarrow.parquet as pq
 import pytest
 from typer.testing import CliRunner
 
-from twip_hil.campaign import execute, inputs
+from twip_hil.campaign import execute, inputs, scheduler
 from twip_hil.campaign.engine import run_batch, sample_key
 from twip_hil.campaign.spec import SpecError, SweepSpec, build, latin_hypercube, parse_axis
 from twip_hil.campaign.store import COLUMNS
@@ -203,6 +209,11 @@ def test_a_dask_cluster_gives_the_local_results_sample_by_sample():
         dashboard_address=None,
     ) as cluster:
         remote = run_sweep(spec, scheduler=cluster.scheduler_address)
+        worker = next(iter(cluster.scheduler_info["workers"]))
+        with pytest.raises(
+            scheduler.SchedulerError, match="is a Dask Worker, not a Dask scheduler"
+        ):
+            run_sweep(spec, scheduler=worker)
     assert remote.workers == 2
     assert len(remote.rows) == len(local.rows) == 28
     assert by_key(remote.rows) == by_key(local.rows)
@@ -241,8 +252,28 @@ def test_plot_draws_the_workspace_map(tmp_path):
         (["--boundary", "theta0_deg", "--axis", "theta0_deg=0,10"], "cannot be an axis"),
         (["--random", "10"], "give at least one --axis"),
         (["--duration", "0"], "duration must be"),
+        (["--duration", "1e9"], "duration must be positive, at most 3600 s"),
+        (["--axis", "rate_hz=1e9"], "rate_hz=1000000000.0: out of range (within 1..10000 Hz)"),
+        (["--set", "push_Nm=1e300"], "out of range (within -1000..1000 N m)"),
+        (["--set", "phi_dot_ref=1e9"], "out of range (within -50..50 rad/s)"),
+        (["--set", "err_m=1e300"], "m = 3.75 x (1 + error) positive, at most 1000 kg"),
+        (["--axis", "theta0_deg=1:2:1e-12"], "1,000,000,000,001 values, more than the 1,000,000"),
+        (
+            [
+                "--axis",
+                "theta0_deg=0:99:0.01",
+                "--axis",
+                "err_m=0:1:0.01",
+                "--axis",
+                "controller=hinf,lqr",
+            ],
+            "the axes span 2,000,002 samples, more than the 1,000,000",
+        ),
+        (["--random", "1000001", "--axis", "theta0_deg=0:10:1"], "--random takes 1..1,000,000"),
+        (["--seed", "-1"], "--seed must be within 0..2**63-1"),
         (["--resume"], "--resume needs the --out"),
-        (["--workers", "0"], "--workers must be at least 1"),
+        (["--workers", "0"], "--workers must be within 1.."),
+        (["--workers", "100000"], "--workers must be within 1.."),
         (["--plot", "map.png"], "--plot maps theta0_deg"),
         (["--spec", "missing.toml"], "cannot read missing.toml"),
     ],
@@ -254,6 +285,44 @@ def test_bad_input_is_one_line_and_exit_2(args, words):
     assert line.startswith("twip-hil sweep: ") and words in line
 
 
+@pytest.mark.parametrize(
+    ("name", "sim_field", "inside", "beyond"),
+    [
+        ("rate_hz", "rate_hz", 10_000.0, 10_000.5),
+        ("phi_dot_ref", "phi_dot_ref_rad_s", -50.0, -50.5),
+        ("theta0_deg", "theta0_deg", 99.9, 100.0),
+    ],
+)
+def test_a_sample_takes_the_values_sim_takes_and_refuses_the_others(
+    name, sim_field, inside, beyond
+):
+    from twip_hil.sim import SimConfig
+
+    short = {"duration_s": 0.01}
+    assert inputs.checked(name, inside) == inside
+    SimConfig(**short, **{sim_field: inside})
+    with pytest.raises(ValueError, match="out of range"):
+        inputs.checked(name, beyond)
+    with pytest.raises(ValueError, match="must"):
+        SimConfig(**short, **{sim_field: beyond})
+
+
+def test_the_duration_and_push_ranges_are_sims():
+    from twip_hil.sim import Push, SimConfig
+
+    spec_of(duration_s=3600.0)
+    SimConfig(duration_s=3600.0)
+    with pytest.raises(SpecError, match="at most 3600 s"):
+        spec_of(duration_s=3600.5)
+    with pytest.raises(ValueError, match="at most 3600 s"):
+        SimConfig(duration_s=3600.5)
+    assert inputs.checked("push_Nm", -1000.0) == Push(0.0, -1000.0, 0.2).torque_Nm
+    with pytest.raises(ValueError, match="out of range"):
+        inputs.checked("push_Nm", 1000.5)
+    with pytest.raises(ValueError, match="push torque must be within"):
+        Push(0.0, 1000.5, 0.2)
+
+
 def test_an_existing_out_file_needs_resume(tmp_path):
     out = tmp_path / "x.parquet"
     out.write_bytes(b"not parquet")
@@ -263,17 +332,154 @@ def test_an_existing_out_file_needs_resume(tmp_path):
     assert second.exit_code == 2 and "not a readable Parquet file" in second.stderr
 
 
-def test_a_scheduler_that_does_not_answer_is_bad_input(monkeypatch):
-    import socket
+def test_the_worker_count_is_capped_at_four_per_core():
+    most = 4 * execute.cpu_count()
+    assert execute.check(most, None) is None
+    with pytest.raises(execute.ExecutorError, match=f"within 1..{most} "):
+        execute.check(most + 1, None)
 
-    monkeypatch.setattr(execute, "CONNECT_TIMEOUT_S", 1.0)
-    with socket.socket() as sock:  # a port nobody listens on
-        sock.bind(("127.0.0.1", 0))
-        port = sock.getsockname()[1]
-    out = runner.invoke(app, ["sweep", "--duration", "1", "--scheduler", f"tcp://127.0.0.1:{port}"])
+
+@pytest.mark.parametrize(
+    ("address", "normal"),
+    [
+        ("tcp://127.0.0.1:8786", "tcp://127.0.0.1:8786"),
+        ("127.0.0.1:8786", "tcp://127.0.0.1:8786"),
+        ("tls://sched.example:08786", "tls://sched.example:8786"),
+        ("[::1]:8786", "tcp://[::1]:8786"),
+    ],
+)
+def test_scheduler_addresses_take_tcp_tls_or_host_port(address, normal):
+    assert scheduler.normalize(address) == normal
+
+
+@pytest.mark.parametrize(
+    "address",
+    ["garbage", "tcp://127.0.0.1", "udp://127.0.0.1:8786", "127.0.0.1:99999", "inproc://x", ""],
+)
+def test_a_malformed_scheduler_address_is_one_line_before_any_connection(address):
+    out = runner.invoke(app, ["sweep", "--duration", "1", "--scheduler", address])
     assert out.exit_code == 2
     (line,) = out.stderr.strip().splitlines()
-    assert "no Dask scheduler answered" in line
+    assert "expected tcp://HOST:PORT, tls://HOST:PORT or HOST:PORT" in line
+
+
+def test_tls_without_a_certificate_is_one_line():
+    out = runner.invoke(app, ["sweep", "--duration", "1", "--scheduler", "tls://127.0.0.1:8786"])
+    assert out.exit_code == 2
+    (line,) = out.stderr.strip().splitlines()
+    assert "tls:// needs the client's certificate" in line
+
+
+class _Silent(socketserver.BaseRequestHandler):
+    """Accepts, then waits for a request line that never comes (an HTTP server's part)."""
+
+    def handle(self):
+        with contextlib.suppress(OSError):
+            self.request.recv(1 << 16)
+            self.request.recv(1 << 16)
+
+
+class _Garbage(socketserver.BaseRequestHandler):
+    """Answers anything with bytes that are not Dask's protocol."""
+
+    def handle(self):
+        with contextlib.suppress(OSError):
+            self.request.sendall(b"HTTP/1.0 400 Bad request\r\n\r\n" + b"\xff" * 64)
+            self.request.recv(1 << 16)
+
+
+class _Http(http.server.SimpleHTTPRequestHandler):
+    """An HTTP server's handler, quiet: it logs on the test's stderr otherwise."""
+
+    def log_message(self, *args):
+        pass
+
+
+@contextlib.contextmanager
+def serving(handler):
+    """``handler`` on a loopback port, in a thread: its address."""
+    server = socketserver.ThreadingTCPServer(("127.0.0.1", 0), handler)
+    server.daemon_threads = True
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    try:
+        yield f"tcp://127.0.0.1:{server.server_address[1]}"
+    finally:
+        server.shutdown()
+        server.server_close()
+
+
+def _unused_port():
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+@pytest.mark.timeout(30)
+@pytest.mark.parametrize(
+    ("handler", "words"),
+    [
+        (None, "no Dask scheduler answered within 1 s"),  # refused
+        (_Silent, "no Dask scheduler answered within 1 s"),
+        (_Http, "Dask scheduler"),  # waits for a line end, or answers 400
+        (_Garbage, "is not a Dask scheduler (its answer is not Dask's protocol)"),
+    ],
+)
+def test_a_peer_that_is_not_a_scheduler_is_one_line_and_leaves_nothing_behind(
+    monkeypatch, handler, words
+):
+    pytest.importorskip("distributed")
+    unraisable = []
+    monkeypatch.setattr(sys, "unraisablehook", unraisable.append)
+    monkeypatch.setattr(scheduler, "CONNECT_TIMEOUT_S", 1.0)
+    with contextlib.ExitStack() as stack:
+        if handler is None:
+            address = f"tcp://127.0.0.1:{_unused_port()}"
+        else:
+            address = stack.enter_context(serving(handler))
+        out = runner.invoke(app, ["sweep", "--duration", "1", "--scheduler", address])
+    assert out.exit_code == 2, out.stderr
+    (line,) = out.stderr.strip().splitlines()
+    assert line.startswith(f"twip-hil sweep: --scheduler {address}: ") and words in line
+    gc.collect()  # a half-made Client would complain here, closing itself
+    assert unraisable == []
+
+
+def test_an_interrupt_before_the_first_batch_says_nothing_was_written(tmp_path, monkeypatch):
+    def interrupted(batch):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(execute, "run_batch", interrupted)
+    out_path = tmp_path / "never.parquet"
+    args = ["sweep", "--duration", "1", "--workers", "1", "--out", str(out_path), "--json"]
+    out = runner.invoke(app, args)
+    assert out.exit_code == 1
+    (line,) = out.stderr.strip().splitlines()
+    assert (
+        line
+        == f"twip-hil sweep: interrupted; nothing was written to {out_path} (no batch had finished)"
+    )
+    assert not out_path.exists()
+
+
+def test_an_interrupt_after_a_batch_says_the_file_holds_it(tmp_path, monkeypatch):
+    calls = []
+
+    def second_interrupted(batch):
+        calls.append(batch)
+        if len(calls) > 1:
+            raise KeyboardInterrupt
+        return run_batch(batch)
+
+    monkeypatch.setattr(execute, "run_batch", second_interrupted)
+    out_path = tmp_path / "half.parquet"
+    args = ["sweep", "--axis", "controller=hinf,lqr", "--duration", "1", "--workers", "1",
+            "--out", str(out_path), "--json"]  # fmt: skip
+    out = runner.invoke(app, args)
+    assert out.exit_code == 1
+    (line,) = out.stderr.strip().splitlines()
+    assert line.endswith(f"interrupted; {out_path} holds the finished batches (--resume continues)")
+    assert pq.read_table(out_path).num_rows == 1
 
 
 def test_a_spec_file_is_the_command_line_in_toml(tmp_path):
