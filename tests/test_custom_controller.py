@@ -189,3 +189,66 @@ def test_a_sweep_with_a_controller_that_does_not_build_is_bad_usage(tmp_path):
     assert done.returncode == 2
     (line,) = done.stderr.strip().splitlines()
     assert line.startswith(f"twip-hil sweep: controller {tmp_path}/none.py:PD: cannot read")
+
+
+VECTOR_PD = PD + textwrap.dedent(
+    """
+
+    class VectorPD(PD):
+        name = "vector-pd"
+        batch_calls = 0
+
+        def torque_batch(self, theta, theta_dot, phi_dot, phi_dot_ref):
+            VectorPD.batch_calls += 1
+            return self.kp * theta + self.kd * theta_dot + self.kw * (phi_dot - phi_dot_ref)
+    """
+)
+
+
+def test_a_vectorized_form_runs_once_for_the_batch_with_the_scalar_outcomes(tmp_path):
+    from twip_hil.campaign.engine import run_batch
+    from twip_hil.campaign.inputs import defaults
+
+    path = tmp_path / "vpd.py"
+    path.write_text(VECTOR_PD)
+
+    def samples(attr):
+        return [{**defaults(), "controller": f"{path}:{attr}", "theta0_deg": t,
+                 "duration_s": 2.0, "seed": 0} for t in (10.0, 30.0, 50.0)]  # fmt: skip
+
+    vectorized, scalar = run_batch(samples("VectorPD")), run_batch(samples("PD"))
+    assert vectorized == scalar  # the same arithmetic, on arrays or one sample at a time
+    module = next(m for n, m in sys.modules.items() if n.startswith("twip_hil_user.vpd_"))
+    assert module.VectorPD.batch_calls == 200  # one call a cycle for the three samples
+
+
+def test_a_module_and_an_entry_point_run_against_the_emulated_robot_and_in_a_sweep(
+    tmp_path, monkeypatch
+):
+    """The entry-point lookup faked at its boundary (importlib.metadata), in this process:
+    run on the simulated clock (twip_hil.testing) and the sweep's batch engine."""
+    from twip_hil.campaign.engine import check_controllers, run_batch
+    from twip_hil.campaign.inputs import defaults
+    from twip_hil.testing import run_emulated
+
+    (tmp_path / "lab_pd2.py").write_text(PD)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    entry = importlib.metadata.EntryPoint("labpd2", "lab_pd2:PD", loading.ENTRY_POINT_GROUP)
+    real = importlib.metadata.entry_points
+
+    def entry_points(**select):
+        if select.get("group") == loading.ENTRY_POINT_GROUP and select.get("name") == "labpd2":
+            return importlib.metadata.EntryPoints([entry])
+        return real(**select)
+
+    monkeypatch.setattr(importlib.metadata, "entry_points", entry_points)
+    for spec in ("lab_pd2:PD", "labpd2"):
+        result = run_emulated(spec, theta0_deg=15, duration_s=2, log_path=tmp_path / f"{spec}.mcap")
+        assert result.exit_code == 0, result.reason
+        assert abs(result.summary["theta_deg"]["final"]) < 2
+        assert open_log(result.log_path).run["controller_source"]["target"] == "lab_pd2:PD"
+        check_controllers({spec}, {100.0})
+        sample = {**defaults(), "controller": spec, "theta0_deg": 15.0, "duration_s": 2.0,
+                  "seed": 0}  # fmt: skip
+        assert run_batch([sample])["recovered"] == [True]
+    sys.modules.pop("lab_pd2", None)

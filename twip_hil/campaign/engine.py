@@ -21,6 +21,7 @@ from twip_hil.control.batch import (
     BatchPlant,
     BatchRuns,
     BatchScalar,
+    BatchVectorized,
     simulate_batch,
 )
 from twip_hil.control.model import TwipParams
@@ -108,21 +109,26 @@ def run_batch(samples: list[dict[str, Any]]) -> dict[str, list[Any]]:
 
 def batch_controller(
     spec: str, rate_hz: float, samples: list[dict[str, Any]]
-) -> BatchHInf | BatchLqr | BatchScalar:
-    """The built-ins on arrays; any other SPEC as one controller per sample, built as
-    ``run`` builds it (nominal model, the batch's rate, no options) and reset."""
+) -> BatchHInf | BatchLqr | BatchScalar | BatchVectorized:
+    """The built-ins on arrays; any other SPEC built as ``run`` builds it (nominal model, the
+    batch's rate, no options) and reset: one for the batch if it has a vectorized form
+    (``torque_batch``), else one per sample, stepped in turn."""
     if spec == "hinf":
         return BatchHInf(_NOMINAL, [inputs.hinf_weights(s) for s in samples])
     if spec == "lqr":
         return BatchLqr(_NOMINAL)
-    controllers = []
-    for _ in samples:
+
+    def built() -> Any:
         controller, _source = loading.build(spec, _NOMINAL, rate_hz)
         reset = getattr(controller, "reset", None)
         if callable(reset):
             reset()
-        controllers.append(controller)
-    return BatchScalar(controllers)
+        return controller
+
+    first = built()
+    if callable(getattr(first, "torque_batch", None)):
+        return BatchVectorized(first)
+    return BatchScalar([first, *(built() for _ in samples[1:])])
 
 
 def check_controllers(specs: set[str], rate_hz: set[float]) -> None:

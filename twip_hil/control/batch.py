@@ -216,6 +216,37 @@ class BatchScalar:
         return out
 
 
+class BatchVectorized:
+    """A user's controller with a vectorized form: one instance for the batch, whose
+    ``torque_batch(theta, theta_dot, phi_dot, phi_dot_ref)`` takes the samples' arrays and
+    returns their torques; ``take(keep)``, if it has one, is told which samples remain after
+    some fell (a controller with state per sample drops theirs). A call that raises, or a
+    result of the wrong shape, faults the whole batch's samples; a torque that is not finite,
+    its sample's."""
+
+    def __init__(self, controller: Any) -> None:
+        self.controller = controller
+        self.name = controller.name
+
+    def take(self, keep: np.ndarray) -> None:
+        take = getattr(self.controller, "take", None)
+        if callable(take):
+            take(keep)
+
+    def torque(
+        self, theta: np.ndarray, theta_dot: np.ndarray, phi_dot: np.ndarray, ref: np.ndarray
+    ) -> np.ndarray:
+        try:
+            out = np.asarray(
+                self.controller.torque_batch(theta, theta_dot, phi_dot, ref), dtype=float
+            )
+        except Exception:  # the user's code: these samples fault
+            return np.full(theta.shape, math.nan)
+        if out.shape != theta.shape:
+            return np.full(theta.shape, math.nan)
+        return np.where(np.isfinite(out), out, math.nan)
+
+
 @dataclass
 class BatchRuns:
     """What differs per sample besides the plant and the weights (arrays of length n)."""
@@ -357,7 +388,7 @@ class _Sensors:
 
 def simulate_batch(
     plant: BatchPlant,
-    controller: BatchHInf | BatchLqr | BatchScalar,
+    controller: BatchHInf | BatchLqr | BatchScalar | BatchVectorized,
     runs: BatchRuns,
     *,
     rate_hz: float,

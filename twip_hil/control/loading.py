@@ -199,6 +199,9 @@ class _TorqueOnly:
         if callable(reset):
             reset()
 
+    def __getattr__(self, name: str) -> Any:  # its other parts (a vectorized form, ...)
+        return getattr(self.inner, name)
+
 
 def finite_torque(tau: Any) -> float | None:
     """``tau`` as a float if it is a finite number, else None (NaN, infinite, not a number)."""
