@@ -1,5 +1,6 @@
 """The live view's server process: where it cannot serve it says so in one line before the
-run starts, it runs at idle priority, it never outlives its host, and a full socket to it
+run starts, it runs at a lower priority (a positive nice value, not SCHED_IDLE: a busy
+machine never serves that), it never outlives its host, and a full socket to it
 drops and counts batches rather than hold up the recorder.
 
 Waits below are bounded loops on a state (a process ended), never timing assertions.
@@ -139,14 +140,14 @@ def test_a_server_that_cannot_import_the_sdk_says_so(tmp_path, monkeypatch):
     assert str(caught.value) == liveserver.NO_SDK
 
 
-def test_the_server_runs_at_the_lowest_priority():
+def test_the_server_runs_niced_not_at_idle_priority():
     view = LiveView("127.0.0.1", 0)
     try:
         tasks = [int(t) for t in os.listdir(f"/proc/{view.pid}/task")]
         assert len(tasks) > 1  # the SDK's threads too
         for tid in tasks:
-            idle = os.sched_getscheduler(tid) == os.SCHED_IDLE
-            assert idle or os.getpriority(os.PRIO_PROCESS, tid) == 19, tid
+            assert os.sched_getscheduler(tid) == os.SCHED_OTHER, tid
+            assert os.getpriority(os.PRIO_PROCESS, tid) >= liveserver.NICE > 0, tid
     finally:
         view.close()
     assert view._process.returncode == 0

@@ -2,8 +2,8 @@
 written (``run --live``), or a recorded log played back at its own pace (``replay --live``).
 
 foxglove-sdk's server (an optional extra, ``twip-hil[live]``) runs in a process of its own at
-the lowest CPU priority (``liveserver``): in the host's process its threads took CPU, and
-cycles, from the loop. The recorder hands this view each write's messages, already encoded
+a lower CPU priority than the run (nice +10, ``liveserver``): in the host's process its threads took
+CPU, and cycles, from the loop. The recorder hands this view each write's messages, already encoded
 for the log, as one batch; the view gathers them and sends them every SEND_INTERVAL_S as one
 datagram, without waiting: when the socket to the server is full it drops them and counts
 them (``dropped``). Every wake-up costs the server far more than the messages it brings, hence

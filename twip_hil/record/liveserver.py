@@ -1,9 +1,15 @@
 """The live view's server process: foxglove-sdk's WebSocket server, fed by the host over a
-socket pair, at the lowest CPU priority the system grants.
+socket pair, at a lower CPU priority than the run (nice +10).
 
 The SDK's threads cost the host's process hundreds of microseconds of CPU a cycle, and on a
 machine with few cores the loop lost cycles to them. Here they run in a process of their own
-under SCHED_IDLE (else nice 19), so they get only the CPU that the loop and the devices leave.
+at nice +10: where the server and a busy task at nice 0 share a core, the scheduler gives the
+server about a tenth of it (the kernel's CFS weights, 110 against 1024), so the loop keeps
+most of the core and the viewer is throttled, never starved. SCHED_IDLE, which this once was,
+runs a thread only on a core nothing else wants: beside any busy process the server never
+started, and ``run --live`` could not run at all. The server starts (the interpreter, the
+SDK's import) at the run's priority, before the run's loop begins, and lowers every thread
+of its own once it listens.
 
 Started by ``live.LiveView`` as ``python -m twip_hil.record.liveserver FD HOST PORT PPID``.
 FD is one end of an AF_UNIX SOCK_SEQPACKET pair: every datagram is one whole batch (a kind
@@ -33,6 +39,7 @@ MAX_DATAGRAM_BYTES = 1 << 20  # a batch larger than this is dropped by the host
 PARENT_CHECK_S = 1.0  # how often an idle server looks whether its parent still lives
 NO_SDK = "the live view needs foxglove-sdk: pip install 'twip-hil[live]'"
 BACKLOG_MESSAGES = 1024  # per viewer; beyond it the SDK drops that viewer's oldest
+NICE = 10  # the server's threads' nice value: throttled beside busy work, never starved
 
 
 def host_port(host: str, port: int) -> str:
@@ -40,22 +47,21 @@ def host_port(host: str, port: int) -> str:
     return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
 
 
-def lower_priority() -> str:
-    """SCHED_IDLE for this thread and every thread it starts, else nice 19; returns which."""
+def lower_priority() -> None:
+    """Every thread of this process to at least NICE (on Linux a nice value is a thread's
+    own: the SDK's threads, already started, must each be set; threads they start inherit
+    it). A thread that ends meanwhile, or a system that refuses, leaves it as it was."""
     try:
-        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
-        return "SCHED_IDLE"
-    except (AttributeError, OSError):
-        try:
-            os.nice(19 - os.nice(0))
-        except OSError:
-            return "unchanged"
-        return "nice 19"
+        tids = [int(tid) for tid in os.listdir("/proc/self/task")]
+    except OSError:  # no /proc: this thread only, which the rest are started from
+        tids = [0]
+    for tid in tids:
+        with contextlib.suppress(OSError):
+            os.setpriority(os.PRIO_PROCESS, tid, max(NICE, os.getpriority(os.PRIO_PROCESS, tid)))
 
 
 def serve(sock: socket.socket, host: str, port: int, parent_pid: int) -> int:
     """Serve until the host goes; returns the exit status (1 if the server never started)."""
-    lower_priority()  # first: every thread started from here on (the SDK's, numpy's) inherits it
     # Now, not on the first message: this import (numpy with it) takes a CPU-heavy while.
     importlib.import_module("twip_hil.record.schemas")
     try:
@@ -80,6 +86,7 @@ def serve(sock: socket.socket, host: str, port: int, parent_pid: int) -> int:
             FAILED + f"cannot serve the live view on {host_port(host, port)}: {text}".encode()
         )
         return 1
+    lower_priority()  # before the host hears of it: the run's loop starts after that
     try:
         sock.send(LISTENING + str(server.port).encode())
         _relay(sock, _Channels(foxglove, context), parent_pid)
