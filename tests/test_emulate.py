@@ -45,10 +45,11 @@ def exchange(path, baud, request, reply_len):
 # --- the robot in-process, on a simulated clock --------------------------------------------
 
 
-def test_robot_serves_three_lines_and_releases_them():
+def test_robot_serves_three_lines_and_releases_them(hold_ptys):
     clock = SimClock()
     robot = EmulatedRobot(falling_step, clock, theta0_rad=0.1, seed=3)
     ports = robot.ports
+    hold_ptys(ports.values())  # the paths can be gone, not another test's pty
     assert list(ports) == ["imu", "left", "right"]
     assert len(set(ports.values())) == 3
     with robot:
@@ -133,9 +134,10 @@ def test_gateway_rejects_line_faults_for_one_drive_and_leaks_nothing():
     assert open_fds() == before
 
 
-def test_stop_without_start_closes_the_ports():
+def test_stop_without_start_closes_the_ports(hold_ptys):
     robot = EmulatedRobot(falling_step, SimClock())
     paths = list(robot.ports.values())
+    hold_ptys(paths)
     robot.stop()
     robot.stop()
     assert not any(os.path.exists(path) for path in paths)
@@ -169,8 +171,9 @@ def emulate():
         proc.communicate()
 
 
-def test_emulate_serves_the_robot_until_sigint(emulate):
+def test_emulate_serves_the_robot_until_sigint(emulate, hold_ptys):
     proc, ports = emulate("--seed", "4", "--theta0", "10")
+    hold_ptys(ports.values())  # the paths can be gone at the end, not another test's pty
     assert list(ports) == ["imu", "left", "right"]
     reply = exchange(ports["imu"], 38400, GYRO_STABILIZED_VECTORS, 23)
     assert len(reply) == 23 and reply[:1] == GYRO_STABILIZED_VECTORS

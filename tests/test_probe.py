@@ -20,8 +20,9 @@ pytestmark = pytest.mark.timeout(60)
 
 
 @pytest.fixture
-def emulate():
-    """Start ``twip-hil emulate ARGS``; returns its ports; stopped at the end."""
+def emulate(hold_ptys):
+    """Start ``twip-hil emulate ARGS``; returns its ports, held open by the test (their
+    numbers stay its own); stopped at the end."""
     procs = []
 
     def start(*args):
@@ -31,7 +32,9 @@ def emulate():
             text=True,
         )
         procs.append(proc)
-        return json.loads(proc.stdout.readline())
+        ports = json.loads(proc.stdout.readline())
+        hold_ptys(ports.values())
+        return ports
 
     yield start
     for proc in procs:

@@ -242,7 +242,8 @@ def test_print_config_shows_the_effective_values():
 
 
 @pytest.fixture
-def emulator():
+def emulator(hold_ptys):
+    """``twip-hil emulate``'s ports, held open by the test: its ptys' numbers stay its own."""
     proc = subprocess.Popen(
         [*TWIP, "emulate", "--theta0", "15"],
         stdout=subprocess.PIPE,
@@ -252,7 +253,9 @@ def emulator():
     try:
         line = proc.stdout.readline()
         assert line, proc.stderr.read()
-        yield json.loads(line)
+        ports = json.loads(line)
+        hold_ptys(ports.values())
+        yield ports
     finally:
         proc.send_signal(signal.SIGINT)
         try:

@@ -312,12 +312,17 @@ def test_a_dry_run_stops_only_a_drive_it_finds_enabled():
 # --- against `twip-hil emulate` in another process -------------------------------------------
 
 
-def start_emulator(*args: str) -> tuple[subprocess.Popen[str], dict[str, str]]:
+def start_emulator(hold_ptys, *args: str) -> tuple[subprocess.Popen[str], dict[str, str]]:
+    """``twip-hil emulate ARGS`` and its ports, each held open by this test until it ends: a
+    line that hangs up frees its pty, and the run or a fresh client opening that path later
+    must not meet another test's pty of the same number."""
     proc = subprocess.Popen(
         [*TWIP, "emulate", "--theta0", "5", *args], stdout=subprocess.PIPE, text=True
     )
     assert proc.stdout is not None
-    return proc, json.loads(proc.stdout.readline())
+    ports = json.loads(proc.stdout.readline())
+    hold_ptys(ports.values())
+    return proc, ports
 
 
 def stop_emulator(proc: subprocess.Popen[str]) -> None:
@@ -393,16 +398,24 @@ def assert_device_side_disabled(ports: dict[str, str], roles: tuple[str, ...]) -
         assert held == 0, (role, held)
 
 
-@pytest.mark.parametrize("spec", ["left:hangup=3", "right:corrupt=0.02"])
-def test_emulate_in_another_process_is_left_disabled(tmp_path: Path, spec: str):
-    proc, ports = start_emulator("--fault", spec)
+# The emulator's fault times count from its start, and the run's own start (an interpreter
+# and its imports) takes seconds on a loaded machine: the hang-up comes well after that, and
+# the run lasts past it.
+HANGUP_S = 6.0
+
+
+@pytest.mark.parametrize("spec", [f"left:hangup={HANGUP_S:g}", "right:corrupt=0.02"])
+def test_emulate_in_another_process_is_left_disabled(tmp_path: Path, spec: str, hold_ptys):
+    proc, ports = start_emulator(hold_ptys, "--fault", spec)
     try:
-        status, summary, err = run_against(ports, tmp_path / "run.mcap")
+        duration_s = HANGUP_S + 2.0 if "hangup" in spec else 4.0
+        status, summary, err = run_against(ports, tmp_path / "run.mcap", duration_s=duration_s)
         alive = ("right",) if "hangup" in spec else ("left", "right")
         assert_device_side_disabled(ports, alive)
         assert "Traceback" not in err
         if "hangup" in spec:
-            # The hung-up pty is gone (its number may already serve another process).
+            # Its loop ran before the hang-up (else the run could not open the left line)
+            assert summary["cycles"] > 0, err
             assert status == 1 and "left drive unreachable" in err
             assert summary["drives_end"]["left"]["state"] == "unreachable"
         assert all(summary["drives_end"][role]["state"] == "disabled" for role in alive)
@@ -410,10 +423,10 @@ def test_emulate_in_another_process_is_left_disabled(tmp_path: Path, spec: str):
         stop_emulator(proc)
 
 
-def test_a_freeze_of_the_devices_still_ends_with_both_drives_disabled(tmp_path: Path):
+def test_a_freeze_of_the_devices_still_ends_with_both_drives_disabled(tmp_path: Path, hold_ptys):
     """SIGSTOP the emulator mid-run for 0.5 s, then (a second run) for 2 s: the run ends on
     the silence, and its shutdown waits long enough to reach both drives once they thaw."""
-    proc, ports = start_emulator()
+    proc, ports = start_emulator(hold_ptys)
     try:
         for n, freeze_s in enumerate((0.5, 2.0)):
             status, summary, err = run_against(
