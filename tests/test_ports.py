@@ -1,5 +1,6 @@
 import os
 import queue
+import select
 import termios
 import time
 
@@ -144,22 +145,33 @@ def test_host_bytes_written_while_its_earlier_ones_are_on_the_wire_arrive_behind
 
 
 def test_bytes_read_in_one_wake_up_arrive_from_it_not_after_the_lines_served_before():
-    """Two lines of one reactor, both written to before it looks: each device takes 50 ms
-    over the bytes, yet neither line's bytes arrive later than their wire time after the
-    reactor saw them (the one served second used to count from the first one's end)."""
+    """Two lines of one reactor, both readable when it first looks: each device takes 50 ms
+    over the bytes, yet each line's byte arrives its wire time after the reactor's wake-up
+    that saw it (the one served second used to count from the first one's end, 50 ms
+    later). Checked against the reactor's own wake-up, not a clock the machine's speed
+    moves."""
     reactor = Reactor()
     lines = [Line(baud=115200, clock=RealClock(), reactor=reactor) for _ in range(2)]
     hosts = [serial.Serial(line.slave_path, 115200, timeout=1.0) for line in lines]
     served = queue.SimpleQueue()
     try:
-        start = time.monotonic()
         for host in hosts:
             host.write(b"\x10")
+        masters = {line._master for line in lines}
+        deadline_s = time.monotonic() + 5.0  # a pty hands bytes over asynchronously
+        while set(select.select(list(masters), [], [], 0.01)[0]) != masters:
+            assert time.monotonic() < deadline_s, "the host's bytes never reached the lines"
+
+        def on_bytes(data: bytes, line: Line) -> None:
+            served.put((reactor.woke_s, line.arrived_s))
+            time.sleep(0.05)
+
         for line in lines:
-            line.serve(lambda data, line=line: (time.sleep(0.05), served.put(line.arrived_s)))
+            line.serve(lambda data, line=line: on_bytes(data, line))
         reactor.start()
-        arrived = sorted(served.get(timeout=5.0) for _ in lines)
-        assert arrived[1] - start < 0.05
+        (woke_s, first_s), (again_s, second_s) = (served.get(timeout=5.0) for _ in lines)
+        assert woke_s == again_s  # one wake-up saw both
+        assert first_s == second_s == pytest.approx(woke_s + BITS_PER_BYTE / 115200)
     finally:
         for host in hosts:
             host.close()
@@ -294,9 +306,10 @@ def test_hangup_closes_the_pty_under_the_host():
             host.close()
 
 
-def test_close_is_idempotent_and_a_closed_line_is_inert():
+def test_close_is_idempotent_and_a_closed_line_is_inert(hold_ptys):
     line = Line(baud=38400, clock=RealClock())
     path = line.slave_path
+    hold_ptys([path])  # gone once closed, never another test's pty of the same number
     line.close()
     line.close()
     line.send(b"after close")
