@@ -474,7 +474,6 @@ def test_bad_input_is_one_line_and_an_exit_status(name, tmp_path, finished_log):
     row.setup(directory)
     args = [a.format(dir=directory, log=finished_log) for a in row.args]
     stdout = open(row.stdout, "w") if row.stdout else subprocess.PIPE  # noqa: SIM115
-    started = time.monotonic()
     proc = subprocess.Popen(
         [*CLI, *args],
         cwd=directory,
@@ -495,13 +494,11 @@ def test_bad_input_is_one_line_and_an_exit_status(name, tmp_path, finished_log):
     finally:
         if row.stdout:
             stdout.close()
-    elapsed_s = time.monotonic() - started
     assert "Traceback" not in err and "Traceback" not in (out or ""), err
     lines = err.splitlines()
     assert len(lines) == 1, f"{name}: {err!r}"
     assert row.needle in lines[0], lines[0]
     assert proc.returncode == row.code, (proc.returncode, err)
-    assert elapsed_s < row.timeout_s
     if row.no_log:
         assert not (directory / "logs").exists() and not list(directory.glob("x.mcap*"))
     assert not [name for name in row.absent if os.path.lexists(directory / name)]

@@ -113,10 +113,13 @@ def test_a_slow_drive_while_this_process_runs_still_times_out(line):
         exchange.call(epos_line, epos.VELOCITY_ACTUAL.read(0), timeout_s=0.1)
 
 
-def test_idle_runs_once_in_the_silence_a_written_request_guarantees():
-    """At 115200 the request's 11 bytes after its opcode take 0.95 ms on the wire: the
-    exchange's idle() runs there, once, with the ready-ack already answered and the end-ack
-    still to come; a line of unknown baud promises no silence and idle() waits."""
+def test_idle_runs_once_in_the_silence_a_written_request_guarantees(monkeypatch):
+    """At 115200 the request's 7 bytes after its opcode, and the answer's first byte, take
+    0.69 ms on the wire: the exchange's idle() runs there, once, with the ready-ack already
+    answered and the end-ack still to come; a line of unknown baud promises no silence and
+    idle() waits. The silence is the one promised when the ready-ack was read (its time as
+    the exchange saw it), not what is left of it by the time idle() looks: that depends on
+    the machine's speed."""
     host, device = socket.socketpair()
     slow_first_answer(device, delay_s=0.0)
     seen = []
@@ -124,15 +127,19 @@ def test_idle_runs_once_in_the_silence_a_written_request_guarantees():
         line = EposLine(SocketPort(host), "left", retries=0, baud=115200)
         sent = line.port.written
         pending = line.submit(epos.VELOCITY_ACTUAL.read(0))
+        read_at = []
+        receive = line.receive
+        monkeypatch.setattr(line, "receive", lambda now: (read_at.append(now), receive(now)))
 
         def idle() -> None:
-            seen.append(([len(d) for d in sent], line.quiet_until - time.monotonic()))
+            seen.append(([len(d) for d in sent], line.quiet_until - read_at[-1]))
 
         Exchange(RealClock(), [line]).run(0.1, idle=idle)
         assert epos.VELOCITY_ACTUAL.decode(pending.outcome.data) == 1234
-        ((written, ahead_s),) = seen
+        ((written, promised_s),) = seen
         assert written == [1, len(epos.VELOCITY_ACTUAL.read(0).encode()) - 1]
-        assert drivers.IDLE_MIN_S <= ahead_s <= 12 * 10 / 115200
+        assert promised_s == pytest.approx((written[1] + 1) * 10 / 115200)
+        assert promised_s >= drivers.IDLE_MIN_S
 
         unknown = EposLine(SocketPort(host), "left", retries=0)
         unknown.submit(epos.VELOCITY_ACTUAL.read(0))
@@ -162,24 +169,26 @@ def test_an_end_ack_goes_out_with_the_next_transactions_opcode_and_the_last_alon
         device.close()
 
 
-def test_a_quiet_simulated_world_ends_a_steps_wait_past_the_frame_timeout(line):
+def test_a_quiet_simulated_world_ends_a_steps_wait_past_the_frame_timeout(line, monkeypatch):
     """No answer can come once the world is quiet: the step ends ``quiet_after_s`` after it
     began, as it would have at its deadline (20 s here), and fails the same way."""
     epos_line, _silent = line
     clock = SimClock()
-    asked = []
+    asked, expired = [], []
 
     def quiet() -> bool:
         asked.append(time.monotonic())
         return True
 
     clock.add_quiet_probe(quiet)
+    expire = epos_line.expire
+    monkeypatch.setattr(epos_line, "expire", lambda now: (expired.append(now), expire(now)))
     pending = epos_line.submit(epos.VELOCITY_ACTUAL.read(0))
     t0 = time.monotonic()
     Exchange(clock, [epos_line]).run(20.0, quiet_after_s=0.1)
     assert isinstance(pending.outcome, epos.Timeout)
     assert asked and min(asked) - t0 >= 0.1  # asked only once the step was that old
-    assert time.monotonic() - t0 < 10.0  # generous: the deadline was 20 s away
+    assert len(expired) == 1  # ended by the quiet world, not by its deadline
 
 
 def test_a_world_with_something_in_flight_is_waited_for_to_the_deadline(line):
