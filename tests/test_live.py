@@ -23,7 +23,7 @@ import pytest
 from twip_hil.clock import SimClock
 from twip_hil.record import live, liveserver
 from twip_hil.record.live import BATCH_MESSAGES, LiveUnavailable, LiveView
-from twip_hil.record.logread import read_log
+from twip_hil.record.logread import LogError, read_log
 from twip_hil.record.recorder import Recorder
 
 
@@ -200,15 +200,28 @@ def test_ctrl_c_ends_the_run_and_its_server(tmp_path):
                 break
         children = Path(f"/proc/{run.pid}/task/{run.pid}/children").read_text().split()
         assert len(children) == 1  # the live server (the simulated robot runs in the host)
-        time.sleep(0.5)  # some cycles, so the run is in its loop
+        _wait_for_cycles(live_path(tmp_path / "x.mcap"))  # the run is in its loop
         os.killpg(run.pid, signal.SIGINT)
         stdout, stderr = run.communicate(timeout=60)
     finally:
         if run.poll() is None:
             os.killpg(run.pid, signal.SIGKILL)
     assert json.loads(stdout)["cycles"] > 0  # the log was finished and summarised
-    assert "live view:" not in stderr  # the server served to the end: nothing lost
+    # The server served to the end (a busy machine may throttle it: batches dropped, not lost)
+    assert "lost as its server had ended" not in stderr
     assert _ended(int(children[0]), within_s=0)  # gone by the time its host had exited
+
+
+def _wait_for_cycles(active: Path, within_s: float = 30.0) -> None:
+    """Until the unfinished log holds a /loop message (the recorder flushes at least once a
+    second); a bounded wait on a state."""
+    deadline = time.monotonic() + within_s
+    while time.monotonic() < deadline:
+        with contextlib.suppress(LogError, OSError):  # not there yet, no whole chunk yet
+            if read_log(active, topics=frozenset({"/loop"})).counts.get("/loop"):
+                return
+        time.sleep(0.05)
+    pytest.fail(f"no cycle logged within {within_s} s")
 
 
 def _stop(view: LiveView):
