@@ -267,19 +267,41 @@ def time_to_response(host: serial.Serial, request) -> float:
     return elapsed_s
 
 
-def test_a_slow_drive_holds_each_response_for_its_respond_time(bench):
+def held_replies(line, monkeypatch) -> list[float]:
+    """For each reply the device queues on ``line``: how long after the request's arrival
+    it asked it to start on the wire. The device's own schedule: what the host measures
+    also holds the machine's stalls."""
+    held = []
+    send = line.send
+
+    def spy(data, start_s=None):
+        held.append((start_s or 0.0) - line.arrived_s)
+        return send(data, start_s)
+
+    monkeypatch.setattr(line, "send", spy)
+    return held
+
+
+def test_a_slow_drive_holds_each_response_for_its_respond_time(bench, monkeypatch):
     b = bench(left_faults=DeviceFaults(respond_s=RESPOND_S))
     left, right = b.hosts
     assert time_to_response(left, epos.STATUSWORD.read(0)) >= RESPOND_S
     assert time_to_response(left, epos.CURRENT_SETTING.write(0, 0)) >= RESPOND_S
-    assert time_to_response(right, epos.STATUSWORD.read(0)) < RESPOND_S / 2
+    held = held_replies(b.lines[1], monkeypatch)
+    time_to_response(right, epos.STATUSWORD.read(0))
+    assert held and max(held) <= 0.0  # the other drive answers as its request arrives
     assert transact(left, epos.STATUSWORD.read(0), timeout_s=1.0).ok
 
 
-def test_behind_a_gateway_only_the_slow_node_answers_late(bench):
-    host = bench(gateway=True, left_faults=DeviceFaults(respond_s=RESPOND_S)).hosts[0]
+def test_behind_a_gateway_only_the_slow_node_answers_late(bench, monkeypatch):
+    b = bench(gateway=True, left_faults=DeviceFaults(respond_s=RESPOND_S))
+    host = b.hosts[0]
+    held = held_replies(b.lines[0], monkeypatch)
     assert time_to_response(host, epos.STATUSWORD.read(1)) >= RESPOND_S
-    assert time_to_response(host, epos.STATUSWORD.read(2)) < RESPOND_S / 2
+    assert max(held) >= RESPOND_S
+    held.clear()
+    time_to_response(host, epos.STATUSWORD.read(2))
+    assert held and max(held) <= 0.0
 
 
 def test_stop_joins_and_the_line_goes_quiet(bench):
