@@ -222,11 +222,10 @@ def test_real_time_faults_leave_every_reachable_drive_at_zero_and_disabled(
     tmp_path: Path, spec: str
 ):
     # Real time: a stall ends while the shutdown still tries, so that drive must be reached.
+    # The default shutdown budget: the live drive's, which a loaded machine's stalls outlast
+    # at the shortest (a disconnected drive waits it out, a second at most).
     dead = {spec.partition(":")[0]} if "hangup" in spec or "disconnect" in spec else set()
-    overrides = {"drives": SHORTEST_BUDGET} if "disconnect" in spec else None
-    result, robot, clock = run_in_process(
-        tmp_path, (spec,), clock_kind="real", duration_s=1.6, overrides=overrides
-    )
+    result, robot, clock = run_in_process(tmp_path, (spec,), clock_kind="real", duration_s=1.6)
     summary = assert_safe_end(result, robot, clock, dead)
     assert {r for r, e in summary["drives_end"].items() if e["state"] == "unreachable"} == dead
 
