@@ -8,7 +8,6 @@ import signal
 import subprocess
 import sys
 import textwrap
-import time
 from pathlib import Path
 
 import pytest
@@ -549,11 +548,12 @@ def test_a_sigkilled_recording_loses_at_most_the_last_second(tmp_path, capsys):
     proc = subprocess.Popen(
         [sys.executable, "-c", KILLED_WRITER, str(path)], stdout=subprocess.PIPE, text=True
     )
-    assert proc.stdout.readline()
-    time.sleep(2.5)
+    # 250 cycles written (2.5 s at 100 Hz on a quiet machine; counted, not waited for)
+    printed_ns = [int(proc.stdout.readline()) for _ in range(250)]
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=10)
-    last_written_ns = int(proc.stdout.read().split()[-1])
+    printed_ns += map(int, proc.stdout.read().split())
+    last_written_ns = printed_ns[-1]
     active = tmp_path / "killed.mcap.active"
     assert active.exists() and not path.exists()
 
@@ -563,7 +563,8 @@ def test_a_sigkilled_recording_loses_at_most_the_last_second(tmp_path, capsys):
     salvaged = json.loads(captured.out)
     log = read_log(active)
     lost_s = (last_written_ns - log.end_ns) / 1e9
-    assert salvaged["cycles"] >= 100 and 0 <= lost_s <= 1.1
+    kept = sum(ns <= log.end_ns for ns in printed_ns)  # cycles written before the log's end
+    assert kept > 0 and salvaged["cycles"] >= kept and 0 <= lost_s <= 1.1
 
     code = recover_command(active)
     assert code == (3 if log.report.lost else 0)
