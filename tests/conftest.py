@@ -2,10 +2,17 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
+import subprocess
+import time
 from collections.abc import Callable, Iterable, Iterator
+from pathlib import Path
 
 import pytest
+
+from twip_hil.record.logread import LogError, read_log
+from twip_hil.record.recorder import active_path_for
 
 
 @pytest.fixture
@@ -29,3 +36,23 @@ def hold_ptys() -> Iterator[Callable[[Iterable[str]], None]]:
     yield hold
     for fd in fds:
         os.close(fd)
+
+
+@pytest.fixture
+def wait_for_the_loop() -> Callable[..., None]:
+    """``wait_for_the_loop(log, run=None, limit_s=30)``: until the unfinished log of a run
+    (``run``, the process, still alive) holds a /loop message, i.e. its loop has started; the
+    recorder flushes at least once a second. Set-up on a loaded machine can take seconds:
+    a test that sleeps a fixed while instead takes the machine's speed for granted."""
+
+    def wait(log: Path, run: subprocess.Popen | None = None, limit_s: float = 30.0) -> None:
+        active = active_path_for(log)
+        deadline = time.monotonic() + limit_s
+        while time.monotonic() < deadline and (run is None or run.poll() is None):
+            with contextlib.suppress(LogError, OSError):  # not created, no whole chunk yet
+                if read_log(active, topics=frozenset({"/loop"})).counts.get("/loop"):
+                    return
+            time.sleep(0.05)
+        pytest.fail(f"the run's loop did not start within {limit_s} s")
+
+    return wait

@@ -23,7 +23,7 @@ import pytest
 from twip_hil.clock import SimClock
 from twip_hil.record import live, liveserver
 from twip_hil.record.live import BATCH_MESSAGES, LiveUnavailable, LiveView
-from twip_hil.record.logread import LogError, read_log
+from twip_hil.record.logread import read_log
 from twip_hil.record.recorder import Recorder
 
 
@@ -186,7 +186,7 @@ def test_the_server_ends_when_its_host_is_killed(holder):
             os.killpg(host.pid, signal.SIGKILL)  # the forked holder
 
 
-def test_ctrl_c_ends_the_run_and_its_server(tmp_path):
+def test_ctrl_c_ends_the_run_and_its_server(tmp_path, wait_for_the_loop):
     """Ctrl-C reaches the whole process group; the server ignores it, the run finishes its
     log and then closes the view, which waits for the server to end."""
     run = subprocess.Popen(
@@ -200,7 +200,7 @@ def test_ctrl_c_ends_the_run_and_its_server(tmp_path):
                 break
         children = Path(f"/proc/{run.pid}/task/{run.pid}/children").read_text().split()
         assert len(children) == 1  # the live server (the simulated robot runs in the host)
-        _wait_for_cycles(live_path(tmp_path / "x.mcap"))  # the run is in its loop
+        wait_for_the_loop(tmp_path / "x.mcap", run)
         os.killpg(run.pid, signal.SIGINT)
         stdout, stderr = run.communicate(timeout=60)
     finally:
@@ -210,18 +210,6 @@ def test_ctrl_c_ends_the_run_and_its_server(tmp_path):
     # The server served to the end (a busy machine may throttle it: batches dropped, not lost)
     assert "lost as its server had ended" not in stderr
     assert _ended(int(children[0]), within_s=0)  # gone by the time its host had exited
-
-
-def _wait_for_cycles(active: Path, within_s: float = 30.0) -> None:
-    """Until the unfinished log holds a /loop message (the recorder flushes at least once a
-    second); a bounded wait on a state."""
-    deadline = time.monotonic() + within_s
-    while time.monotonic() < deadline:
-        with contextlib.suppress(LogError, OSError):  # not there yet, no whole chunk yet
-            if read_log(active, topics=frozenset({"/loop"})).counts.get("/loop"):
-                return
-        time.sleep(0.05)
-    pytest.fail(f"no cycle logged within {within_s} s")
 
 
 def _stop(view: LiveView):

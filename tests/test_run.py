@@ -12,7 +12,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -308,7 +307,7 @@ def test_wrong_baud_is_reported(tmp_path: Path, emulator: dict):
     assert "imu: no answer" in out.stderr
 
 
-def test_sigint_in_the_background_stops_cleanly(tmp_path: Path):
+def test_sigint_in_the_background_stops_cleanly(tmp_path: Path, wait_for_the_loop):
     log = tmp_path / "int.mcap"
     # A shell starting a background job sets SIGINT to ignored; run must still handle it.
     proc = subprocess.Popen(
@@ -318,11 +317,7 @@ def test_sigint_in_the_background_stops_cleanly(tmp_path: Path):
         text=True,
         start_new_session=True,
     )
-    deadline = time.monotonic() + 20
-    while not any(p.name.startswith("int.mcap") for p in tmp_path.iterdir()):
-        assert time.monotonic() < deadline
-        time.sleep(0.1)
-    time.sleep(1.5)
+    wait_for_the_loop(log, proc)
     os.killpg(proc.pid, signal.SIGINT)
     _, err = proc.communicate(timeout=20)
     # No --duration: it runs "until Ctrl-C", so Ctrl-C is its normal end.
@@ -330,7 +325,7 @@ def test_sigint_in_the_background_stops_cleanly(tmp_path: Path):
     assert "Traceback" not in err
     assert log.exists()
     summary = summarize(log)
-    assert summary["cycles"] > 10  # it was running (the rate is the benchmark's to measure)
+    assert summary["cycles"] > 0  # it was running (the rate is the benchmark's to measure)
     assert summary["faults"] == []
     assert {e["state"] for e in summary["drives_end"].values()} == {"disabled"}
     events = [m["message"] for _, m in read_log(log).messages("/events")]

@@ -28,8 +28,7 @@ from twip_hil.host import emulated
 from twip_hil.host.drivers import EposDrive, EposLine, Exchange, open_port
 from twip_hil.host.run import execute
 from twip_hil.host.shutdown import DISABLED_STATES, stop_drives
-from twip_hil.record.logread import LogError, read_log
-from twip_hil.record.recorder import active_path_for
+from twip_hil.record.logread import read_log
 from twip_hil.record.summary import summarize
 
 pytestmark = pytest.mark.timeout(60)
@@ -351,25 +350,10 @@ def ask_drive(path: str) -> tuple[int, int] | None:
     return values[0], values[1]
 
 
-def wait_for_the_loop(log: Path, run: subprocess.Popen, limit_s: float = 30.0) -> None:
-    """Until the run's log holds a /loop message (its loop has started; the recorder flushes
-    at least once a second): set-up on a loaded machine can take seconds."""
-    active = active_path_for(log)
-    deadline = time.monotonic() + limit_s
-    while time.monotonic() < deadline and run.poll() is None:
-        try:
-            if read_log(active, topics=frozenset({"/loop"})).counts.get("/loop"):
-                return
-        except (LogError, OSError):
-            pass  # not created yet, or no complete chunk yet
-        time.sleep(0.05)
-    pytest.fail(f"the run's loop did not start within {limit_s} s")
-
-
 def run_against(ports: dict[str, str], log: Path, *, freeze=None, duration_s: float = 4.0):
-    """`twip-hil run --port ...` for ``duration_s``; ``freeze`` = (process, after_s, for_s)
-    stops that process for a while, ``after_s`` after the run's loop has started. Returns
-    (exit status, summary, stderr)."""
+    """`twip-hil run --port ...` for ``duration_s``; ``freeze`` = (process, after_s, for_s,
+    wait_for_the_loop) stops that process for a while, ``after_s`` after the run's loop has
+    started. Returns (exit status, summary, stderr)."""
     args = [f"--port={role}={path}" for role, path in ports.items()]
     run = subprocess.Popen(
         [*TWIP, "run", *args, "--duration", str(duration_s), "--json", "--log", str(log)],
@@ -378,7 +362,7 @@ def run_against(ports: dict[str, str], log: Path, *, freeze=None, duration_s: fl
         text=True,
     )
     if freeze is not None:
-        target, after_s, for_s = freeze
+        target, after_s, for_s, wait_for_the_loop = freeze
         wait_for_the_loop(log, run)
         time.sleep(after_s)
         target.send_signal(signal.SIGSTOP)
@@ -422,14 +406,19 @@ def test_emulate_in_another_process_is_left_disabled(tmp_path: Path, spec: str, 
         stop_emulator(proc)
 
 
-def test_a_freeze_of_the_devices_still_ends_with_both_drives_disabled(tmp_path: Path, hold_ptys):
+def test_a_freeze_of_the_devices_still_ends_with_both_drives_disabled(
+    tmp_path: Path, hold_ptys, wait_for_the_loop
+):
     """SIGSTOP the emulator mid-run for 0.5 s, then (a second run) for 2 s: the run ends on
     the silence, and its shutdown waits long enough to reach both drives once they thaw."""
     proc, ports = start_emulator(hold_ptys)
     try:
         for n, freeze_s in enumerate((0.5, 2.0)):
             status, summary, err = run_against(
-                ports, tmp_path / f"freeze-{n}.mcap", freeze=(proc, 1.0, freeze_s), duration_s=6
+                ports,
+                tmp_path / f"freeze-{n}.mcap",
+                freeze=(proc, 1.0, freeze_s, wait_for_the_loop),
+                duration_s=6,
             )
             assert status == 1, err  # the silence is a fault
             assert "Traceback" not in err
