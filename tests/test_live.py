@@ -7,12 +7,15 @@ Waits below are bounded loops on a state (a process ended), never timing asserti
 """
 
 import contextlib
+import fcntl
 import json
 import os
 import signal
 import socket
+import struct
 import subprocess
 import sys
+import termios
 import textwrap
 import time
 from pathlib import Path
@@ -235,8 +238,18 @@ def test_a_full_socket_drops_and_counts_whole_batches():
         assert view.errors == 0
     finally:
         os.kill(view.pid, signal.SIGCONT)
-        view.close()
+    _drained(view)  # a niced server on a busy machine takes its time: waited for, not assumed
+    view.close()
     assert view._process.returncode == 0  # it caught up, then ended on the shut socket
+
+
+def _drained(view: LiveView, within_s: float = 60.0) -> None:
+    """Until the server has read every batch sent to it (the host end's send queue, SIOCOUTQ,
+    is empty); a bounded wait on a state."""
+    deadline = time.monotonic() + within_s
+    while struct.unpack("i", fcntl.ioctl(view._sock, termios.TIOCOUTQ, b"\0" * 4))[0]:
+        assert time.monotonic() < deadline, f"the server read nothing more for {within_s} s"
+        time.sleep(0.05)
 
 
 def test_a_stalled_server_never_holds_up_the_recorder(tmp_path):
