@@ -298,9 +298,12 @@ def _raw(path: Path, topic: str) -> list[tuple[int, int, dict]]:
 
 
 def test_replay_live_plays_the_log(run_log, ws_js):
+    # A live replay waits for no viewer: at a twentieth of the recorded pace its 50 cycles
+    # take 10 s, time for the client (node's start, on a loaded machine seconds) to subscribe
+    # while 10 /control messages are still to come.
     proc = subprocess.Popen(
         [sys.executable, "-m", "twip_hil", "replay", str(run_log), "--live", "127.0.0.1:0",
-         "--speed", "0.5", "--json"],
+         "--speed", "0.05", "--json"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     try:
