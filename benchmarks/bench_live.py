@@ -4,7 +4,7 @@ a viewer that has hung (subscribed, then never reads again); and the hand-over o
 write's batch of messages to the server, timed alone.
 
 The CPU per cycle is the host process's (the loop's, the recorder's and the hand-over's);
-the server's, in its own process at idle priority, is given beside it.
+the server's, in its own process at nice +10, is given beside it.
 
 Each viewer is a separate process speaking the Foxglove WebSocket protocol over a raw socket
 (below), so it takes nothing from this process. Rounds alternate the order of the variants;
