@@ -30,12 +30,17 @@ def hold_ptys() -> Iterator[Callable[[Iterable[str]], None]]:
     fds: list[int] = []
 
     def hold(paths: Iterable[str]) -> None:
-        for path in paths:
-            fds.append(os.open(path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK))
+        fds.extend(map(hold_pty, paths))
 
     yield hold
     for fd in fds:
         os.close(fd)
+
+
+def hold_pty(path: str) -> int:
+    """A client on the pty slave ``path`` that keeps its number taken (see ``hold_ptys``);
+    close the descriptor returned when done."""
+    return os.open(path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
 
 
 @pytest.fixture

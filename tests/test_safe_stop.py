@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import hold_pty
 
 from protocols import epos
 from twip_hil.clock import RealClock, SimClock
@@ -310,16 +311,19 @@ def test_a_dry_run_stops_only_a_drive_it_finds_enabled():
 # --- against `twip-hil emulate` in another process -------------------------------------------
 
 
-def start_emulator(hold_ptys, *args: str) -> tuple[subprocess.Popen[str], dict[str, str]]:
-    """``twip-hil emulate ARGS`` and its ports, each held open by this test until it ends: a
-    line that hangs up frees its pty, and the run or a fresh client opening that path later
-    must not meet another test's pty of the same number."""
+_HELD: dict[int, list[int]] = {}  # an emulator's pid -> its ports, held open until it stops
+
+
+def start_emulator(*args: str) -> tuple[subprocess.Popen[str], dict[str, str]]:
+    """``twip-hil emulate ARGS`` and its ports, each held open (``hold_pty``) until
+    ``stop_emulator``: a line that hangs up frees its pty, and the run or a fresh client
+    opening that path later must not meet another test's pty of the same number."""
     proc = subprocess.Popen(
         [*TWIP, "emulate", "--theta0", "5", *args], stdout=subprocess.PIPE, text=True
     )
     assert proc.stdout is not None
     ports = json.loads(proc.stdout.readline())
-    hold_ptys(ports.values())
+    _HELD[proc.pid] = [hold_pty(path) for path in ports.values()]
     return proc, ports
 
 
@@ -330,6 +334,8 @@ def stop_emulator(proc: subprocess.Popen[str]) -> None:
         proc.wait(10)
     except subprocess.TimeoutExpired:
         proc.kill()
+    for fd in _HELD.pop(proc.pid, []):
+        os.close(fd)
 
 
 def ask_drive(path: str) -> tuple[int, int] | None:
@@ -388,8 +394,8 @@ HANGUP_S = 6.0
 
 
 @pytest.mark.parametrize("spec", [f"left:hangup={HANGUP_S:g}", "right:corrupt=0.02"])
-def test_emulate_in_another_process_is_left_disabled(tmp_path: Path, spec: str, hold_ptys):
-    proc, ports = start_emulator(hold_ptys, "--fault", spec)
+def test_emulate_in_another_process_is_left_disabled(tmp_path: Path, spec: str):
+    proc, ports = start_emulator("--fault", spec)
     try:
         duration_s = HANGUP_S + 2.0 if "hangup" in spec else 4.0
         status, summary, err = run_against(ports, tmp_path / "run.mcap", duration_s=duration_s)
@@ -407,11 +413,11 @@ def test_emulate_in_another_process_is_left_disabled(tmp_path: Path, spec: str, 
 
 
 def test_a_freeze_of_the_devices_still_ends_with_both_drives_disabled(
-    tmp_path: Path, hold_ptys, wait_for_the_loop
+    tmp_path: Path, wait_for_the_loop
 ):
     """SIGSTOP the emulator mid-run for 0.5 s, then (a second run) for 2 s: the run ends on
     the silence, and its shutdown waits long enough to reach both drives once they thaw."""
-    proc, ports = start_emulator(hold_ptys)
+    proc, ports = start_emulator()
     try:
         for n, freeze_s in enumerate((0.5, 2.0)):
             status, summary, err = run_against(
