@@ -1,17 +1,21 @@
 """The live view's server process: where it cannot serve it says so in one line before the
-run starts, it runs at idle priority, it never outlives its host, and a full socket to it
+run starts, it runs at a lower priority (a positive nice value, not SCHED_IDLE: a busy
+machine never serves that), it never outlives its host, and a full socket to it
 drops and counts batches rather than hold up the recorder.
 
 Waits below are bounded loops on a state (a process ended), never timing assertions.
 """
 
 import contextlib
+import fcntl
 import json
 import os
 import signal
 import socket
+import struct
 import subprocess
 import sys
+import termios
 import textwrap
 import time
 from pathlib import Path
@@ -139,14 +143,14 @@ def test_a_server_that_cannot_import_the_sdk_says_so(tmp_path, monkeypatch):
     assert str(caught.value) == liveserver.NO_SDK
 
 
-def test_the_server_runs_at_the_lowest_priority():
+def test_the_server_runs_niced_not_at_idle_priority():
     view = LiveView("127.0.0.1", 0)
     try:
         tasks = [int(t) for t in os.listdir(f"/proc/{view.pid}/task")]
         assert len(tasks) > 1  # the SDK's threads too
         for tid in tasks:
-            idle = os.sched_getscheduler(tid) == os.SCHED_IDLE
-            assert idle or os.getpriority(os.PRIO_PROCESS, tid) == 19, tid
+            assert os.sched_getscheduler(tid) == os.SCHED_OTHER, tid
+            assert os.getpriority(os.PRIO_PROCESS, tid) >= liveserver.NICE > 0, tid
     finally:
         view.close()
     assert view._process.returncode == 0
@@ -185,7 +189,7 @@ def test_the_server_ends_when_its_host_is_killed(holder):
             os.killpg(host.pid, signal.SIGKILL)  # the forked holder
 
 
-def test_ctrl_c_ends_the_run_and_its_server(tmp_path):
+def test_ctrl_c_ends_the_run_and_its_server(tmp_path, wait_for_the_loop):
     """Ctrl-C reaches the whole process group; the server ignores it, the run finishes its
     log and then closes the view, which waits for the server to end."""
     run = subprocess.Popen(
@@ -199,14 +203,15 @@ def test_ctrl_c_ends_the_run_and_its_server(tmp_path):
                 break
         children = Path(f"/proc/{run.pid}/task/{run.pid}/children").read_text().split()
         assert len(children) == 1  # the live server (the simulated robot runs in the host)
-        time.sleep(0.5)  # some cycles, so the run is in its loop
+        wait_for_the_loop(tmp_path / "x.mcap", run)
         os.killpg(run.pid, signal.SIGINT)
         stdout, stderr = run.communicate(timeout=60)
     finally:
         if run.poll() is None:
             os.killpg(run.pid, signal.SIGKILL)
     assert json.loads(stdout)["cycles"] > 0  # the log was finished and summarised
-    assert "live view:" not in stderr  # the server served to the end: nothing lost
+    # The server served to the end (a busy machine may throttle it: batches dropped, not lost)
+    assert "lost as its server had ended" not in stderr
     assert _ended(int(children[0]), within_s=0)  # gone by the time its host had exited
 
 
@@ -233,8 +238,18 @@ def test_a_full_socket_drops_and_counts_whole_batches():
         assert view.errors == 0
     finally:
         os.kill(view.pid, signal.SIGCONT)
-        view.close()
+    _drained(view)  # a niced server on a busy machine takes its time: waited for, not assumed
+    view.close()
     assert view._process.returncode == 0  # it caught up, then ended on the shut socket
+
+
+def _drained(view: LiveView, within_s: float = 60.0) -> None:
+    """Until the server has read every batch sent to it (the host end's send queue, SIOCOUTQ,
+    is empty); a bounded wait on a state."""
+    deadline = time.monotonic() + within_s
+    while struct.unpack("i", fcntl.ioctl(view._sock, termios.TIOCOUTQ, b"\0" * 4))[0]:
+        assert time.monotonic() < deadline, f"the server read nothing more for {within_s} s"
+        time.sleep(0.05)
 
 
 def test_a_stalled_server_never_holds_up_the_recorder(tmp_path):

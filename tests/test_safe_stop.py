@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import hold_pty
 
 from protocols import epos
 from twip_hil.clock import RealClock, SimClock
@@ -28,8 +29,7 @@ from twip_hil.host import emulated
 from twip_hil.host.drivers import EposDrive, EposLine, Exchange, open_port
 from twip_hil.host.run import execute
 from twip_hil.host.shutdown import DISABLED_STATES, stop_drives
-from twip_hil.record.logread import LogError, read_log
-from twip_hil.record.recorder import active_path_for
+from twip_hil.record.logread import read_log
 from twip_hil.record.summary import summarize
 
 pytestmark = pytest.mark.timeout(60)
@@ -222,11 +222,10 @@ def test_real_time_faults_leave_every_reachable_drive_at_zero_and_disabled(
     tmp_path: Path, spec: str
 ):
     # Real time: a stall ends while the shutdown still tries, so that drive must be reached.
+    # The default shutdown budget: the live drive's, which a loaded machine's stalls outlast
+    # at the shortest (a disconnected drive waits it out, a second at most).
     dead = {spec.partition(":")[0]} if "hangup" in spec or "disconnect" in spec else set()
-    overrides = {"drives": SHORTEST_BUDGET} if "disconnect" in spec else None
-    result, robot, clock = run_in_process(
-        tmp_path, (spec,), clock_kind="real", duration_s=1.6, overrides=overrides
-    )
+    result, robot, clock = run_in_process(tmp_path, (spec,), clock_kind="real", duration_s=1.6)
     summary = assert_safe_end(result, robot, clock, dead)
     assert {r for r, e in summary["drives_end"].items() if e["state"] == "unreachable"} == dead
 
@@ -312,12 +311,20 @@ def test_a_dry_run_stops_only_a_drive_it_finds_enabled():
 # --- against `twip-hil emulate` in another process -------------------------------------------
 
 
+_HELD: dict[int, list[int]] = {}  # an emulator's pid -> its ports, held open until it stops
+
+
 def start_emulator(*args: str) -> tuple[subprocess.Popen[str], dict[str, str]]:
+    """``twip-hil emulate ARGS`` and its ports, each held open (``hold_pty``) until
+    ``stop_emulator``: a line that hangs up frees its pty, and the run or a fresh client
+    opening that path later must not meet another test's pty of the same number."""
     proc = subprocess.Popen(
         [*TWIP, "emulate", "--theta0", "5", *args], stdout=subprocess.PIPE, text=True
     )
     assert proc.stdout is not None
-    return proc, json.loads(proc.stdout.readline())
+    ports = json.loads(proc.stdout.readline())
+    _HELD[proc.pid] = [hold_pty(path) for path in ports.values()]
+    return proc, ports
 
 
 def stop_emulator(proc: subprocess.Popen[str]) -> None:
@@ -327,6 +334,8 @@ def stop_emulator(proc: subprocess.Popen[str]) -> None:
         proc.wait(10)
     except subprocess.TimeoutExpired:
         proc.kill()
+    for fd in _HELD.pop(proc.pid, []):
+        os.close(fd)
 
 
 def ask_drive(path: str) -> tuple[int, int] | None:
@@ -347,25 +356,10 @@ def ask_drive(path: str) -> tuple[int, int] | None:
     return values[0], values[1]
 
 
-def wait_for_the_loop(log: Path, run: subprocess.Popen, limit_s: float = 30.0) -> None:
-    """Until the run's log holds a /loop message (its loop has started; the recorder flushes
-    at least once a second): set-up on a loaded machine can take seconds."""
-    active = active_path_for(log)
-    deadline = time.monotonic() + limit_s
-    while time.monotonic() < deadline and run.poll() is None:
-        try:
-            if read_log(active, topics=frozenset({"/loop"})).counts.get("/loop"):
-                return
-        except (LogError, OSError):
-            pass  # not created yet, or no complete chunk yet
-        time.sleep(0.05)
-    pytest.fail(f"the run's loop did not start within {limit_s} s")
-
-
 def run_against(ports: dict[str, str], log: Path, *, freeze=None, duration_s: float = 4.0):
-    """`twip-hil run --port ...` for ``duration_s``; ``freeze`` = (process, after_s, for_s)
-    stops that process for a while, ``after_s`` after the run's loop has started. Returns
-    (exit status, summary, stderr)."""
+    """`twip-hil run --port ...` for ``duration_s``; ``freeze`` = (process, after_s, for_s,
+    wait_for_the_loop) stops that process for a while, ``after_s`` after the run's loop has
+    started. Returns (exit status, summary, stderr)."""
     args = [f"--port={role}={path}" for role, path in ports.items()]
     run = subprocess.Popen(
         [*TWIP, "run", *args, "--duration", str(duration_s), "--json", "--log", str(log)],
@@ -374,7 +368,7 @@ def run_against(ports: dict[str, str], log: Path, *, freeze=None, duration_s: fl
         text=True,
     )
     if freeze is not None:
-        target, after_s, for_s = freeze
+        target, after_s, for_s, wait_for_the_loop = freeze
         wait_for_the_loop(log, run)
         time.sleep(after_s)
         target.send_signal(signal.SIGSTOP)
@@ -393,16 +387,24 @@ def assert_device_side_disabled(ports: dict[str, str], roles: tuple[str, ...]) -
         assert held == 0, (role, held)
 
 
-@pytest.mark.parametrize("spec", ["left:hangup=3", "right:corrupt=0.02"])
+# The emulator's fault times count from its start, and the run's own start (an interpreter
+# and its imports) takes seconds on a loaded machine: the hang-up comes well after that, and
+# the run lasts past it.
+HANGUP_S = 6.0
+
+
+@pytest.mark.parametrize("spec", [f"left:hangup={HANGUP_S:g}", "right:corrupt=0.02"])
 def test_emulate_in_another_process_is_left_disabled(tmp_path: Path, spec: str):
     proc, ports = start_emulator("--fault", spec)
     try:
-        status, summary, err = run_against(ports, tmp_path / "run.mcap")
+        duration_s = HANGUP_S + 2.0 if "hangup" in spec else 4.0
+        status, summary, err = run_against(ports, tmp_path / "run.mcap", duration_s=duration_s)
         alive = ("right",) if "hangup" in spec else ("left", "right")
         assert_device_side_disabled(ports, alive)
         assert "Traceback" not in err
         if "hangup" in spec:
-            # The hung-up pty is gone (its number may already serve another process).
+            # Its loop ran before the hang-up (else the run could not open the left line)
+            assert summary["cycles"] > 0, err
             assert status == 1 and "left drive unreachable" in err
             assert summary["drives_end"]["left"]["state"] == "unreachable"
         assert all(summary["drives_end"][role]["state"] == "disabled" for role in alive)
@@ -410,7 +412,9 @@ def test_emulate_in_another_process_is_left_disabled(tmp_path: Path, spec: str):
         stop_emulator(proc)
 
 
-def test_a_freeze_of_the_devices_still_ends_with_both_drives_disabled(tmp_path: Path):
+def test_a_freeze_of_the_devices_still_ends_with_both_drives_disabled(
+    tmp_path: Path, wait_for_the_loop
+):
     """SIGSTOP the emulator mid-run for 0.5 s, then (another emulator: the first robot has
     fallen, and would not arm) for 2 s: the run ends on the silence, and its shutdown waits
     long enough to reach both drives once they thaw."""
@@ -418,7 +422,10 @@ def test_a_freeze_of_the_devices_still_ends_with_both_drives_disabled(tmp_path: 
         proc, ports = start_emulator()
         try:
             status, summary, err = run_against(
-                ports, tmp_path / f"freeze-{n}.mcap", freeze=(proc, 1.0, freeze_s), duration_s=6
+                ports,
+                tmp_path / f"freeze-{n}.mcap",
+                freeze=(proc, 1.0, freeze_s, wait_for_the_loop),
+                duration_s=6,
             )
             assert status == 1, err  # the silence is a fault
             assert "Traceback" not in err
