@@ -144,7 +144,9 @@ def run_sweep(
 def _terminate_as_interrupt() -> Iterator[None]:
     """SIGTERM and SIGHUP (the terminal closed) end the sweep as Ctrl-C does: workers
     stopped, the finished batches kept, exit 1; by default they would kill this process
-    before it could stop its workers."""
+    before it could stop its workers. SIGINT too, also where it was ignored (as for a
+    process a shell started in the background, which Python then leaves ignored): a sweep
+    sent SIGINT ends, as ``run`` does."""
 
     def interrupt(signum: int, frame: object) -> None:
         raise KeyboardInterrupt
@@ -152,7 +154,7 @@ def _terminate_as_interrupt() -> Iterator[None]:
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    stops = (signal.SIGTERM, signal.SIGHUP)  # SIGINT raises KeyboardInterrupt already
+    stops = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
     previous = {signum: signal.signal(signum, interrupt) for signum in stops}
     try:
         yield
