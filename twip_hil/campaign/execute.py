@@ -143,7 +143,10 @@ def executor(workers: int | None, scheduler: str | None) -> Iterator[Executor]:
             # (The executor has no public way to stop its workers before Python 3.14.)
             for process in list(getattr(pool, "_processes", {}).values()):
                 process.terminate()
-            pool.shutdown(wait=False, cancel_futures=True)
+            # Wait for the executor's manager thread (the workers are ended, so it ends at
+            # once): left running, it races the interpreter's exit, which wakes it through a
+            # pipe the thread may be closing ("Exception ignored ... Bad file descriptor").
+            pool.shutdown(wait=True, cancel_futures=True)
             raise
 
 
