@@ -255,6 +255,8 @@ def test_an_interrupted_sweep_keeps_its_batches_and_ends_its_workers(tmp_path, s
         assert pq.read_table(out).num_rows > 0
         assert_all_end(workers)
     finally:
+        if proc.poll() is None:  # not reaped yet: its pid is still its own
+            proc.kill()
         kill_leftovers(workers)
 
 
@@ -265,6 +267,8 @@ def test_a_sigkilled_sweep_takes_its_workers_with_it(tmp_path: Path):
         proc.communicate(timeout=10)
         assert_all_end(workers)
     finally:
+        if proc.poll() is None:  # not reaped yet: its pid is still its own
+            proc.kill()
         kill_leftovers(workers)
 
 
