@@ -98,20 +98,26 @@ def test_a_module_spec_runs_in_sim(tmp_path):
     assert open_log(tmp_path / "m.mcap").run["controller_source"]["target"] == "lab_pd:PD"
 
 
+def fake_entry_point(monkeypatch, name: str, target: str) -> None:
+    """``name`` registered in the controllers' entry-point group, as an installed package
+    would: the lookup faked at its boundary, importlib.metadata."""
+    entry = importlib.metadata.EntryPoint(name, target, loading.ENTRY_POINT_GROUP)
+    real = importlib.metadata.entry_points
+
+    def entry_points(**select):
+        if select.get("group") == loading.ENTRY_POINT_GROUP and select.get("name") == name:
+            return importlib.metadata.EntryPoints([entry])
+        return real(**select)
+
+    monkeypatch.setattr(importlib.metadata, "entry_points", entry_points)
+
+
 def test_an_entry_point_runs_in_sim(pd_file, tmp_path, monkeypatch):
     """The lookup faked at its boundary: importlib.metadata's entry points."""
     from twip_hil.sim import SimConfig, run_sim
 
     monkeypatch.syspath_prepend(str(pd_file.parent))
-    entry = importlib.metadata.EntryPoint("labpd", "pd:PD", loading.ENTRY_POINT_GROUP)
-    real = importlib.metadata.entry_points
-
-    def entry_points(**select):
-        if select.get("group") == loading.ENTRY_POINT_GROUP and select.get("name") == "labpd":
-            return importlib.metadata.EntryPoints([entry])
-        return real(**select)
-
-    monkeypatch.setattr(importlib.metadata, "entry_points", entry_points)
+    fake_entry_point(monkeypatch, "labpd", "pd:PD")
     config = SimConfig(theta0_deg=10.0, duration_s=1.0, scenario=None, controller="labpd")
     trace, path = run_sim(config, tmp_path / "ep.mcap")
     assert trace.fault is None
@@ -233,15 +239,7 @@ def test_a_module_and_an_entry_point_run_against_the_emulated_robot_and_in_a_swe
 
     (tmp_path / "lab_pd2.py").write_text(PD)
     monkeypatch.syspath_prepend(str(tmp_path))
-    entry = importlib.metadata.EntryPoint("labpd2", "lab_pd2:PD", loading.ENTRY_POINT_GROUP)
-    real = importlib.metadata.entry_points
-
-    def entry_points(**select):
-        if select.get("group") == loading.ENTRY_POINT_GROUP and select.get("name") == "labpd2":
-            return importlib.metadata.EntryPoints([entry])
-        return real(**select)
-
-    monkeypatch.setattr(importlib.metadata, "entry_points", entry_points)
+    fake_entry_point(monkeypatch, "labpd2", "lab_pd2:PD")
     for spec in ("lab_pd2:PD", "labpd2"):
         result = run_emulated(spec, theta0_deg=15, duration_s=2, log_path=tmp_path / f"{spec}.mcap")
         assert result.exit_code == 0, result.reason
