@@ -31,6 +31,7 @@ import threading
 import time
 from collections.abc import Callable
 
+from fakes.errors import EmulationError
 from fakes.faults import DeviceFaults
 from fakes.ports import Line
 from fakes.world import Clock, Snapshot, World
@@ -165,9 +166,9 @@ class EposDrive:
         epoch_s: float | None = None,
     ) -> None:
         if polarity not in (1, -1):
-            raise ValueError(f"polarity must be +1 or -1, got {polarity}")
+            raise EmulationError(f"polarity must be +1 or -1, got {polarity}")
         if not 1 <= node_id <= 127:
-            raise ValueError(f"node id must be 1..127, got {node_id}")
+            raise EmulationError(f"node id must be 1..127, got {node_id}")
         self.node_id = node_id
         self.polarity = polarity
         self._world = world
@@ -388,7 +389,7 @@ class EmulatedEposPort:
 
     def __init__(self, line: Line, drives: dict[int, EposDrive], clock: Clock) -> None:
         if not drives:
-            raise ValueError("a port needs at least one drive")
+            raise EmulationError("a port needs at least one drive")
         self._line = line
         self._drives = dict(drives)
         self._own = next(iter(self._drives.values()))

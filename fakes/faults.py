@@ -54,6 +54,8 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field, fields, replace
 from typing import TypeVar
 
+from fakes.errors import EmulationError
+
 # The grammar as `twip-hil emulate --help` shows it: this text after its first paragraph.
 GRAMMAR = (__doc__ or "").partition("\n\n")[2]
 
@@ -103,7 +105,7 @@ class FaultSpec:
 
 
 def parse_fault(text: str) -> FaultSpec:
-    """Parse one ``--fault`` spec; raise ValueError naming the bad part."""
+    """Parse one ``--fault`` spec; raise EmulationError naming the bad part."""
     role, settings = _parse(text)
     return _apply(FaultSpec(role), settings)
 
@@ -140,13 +142,13 @@ def _parse(text: str) -> tuple[str, list[_Setting]]:
     role, sep, items = text.partition(":")
     role = role.strip().lower()
     if not sep:
-        raise ValueError(f"fault {text!r}: expected ROLE:KEY=VALUE, e.g. imu:corrupt=1e-3")
+        raise EmulationError(f"fault {text!r}: expected ROLE:KEY=VALUE, e.g. imu:corrupt=1e-3")
     if role not in ROLES:
-        raise ValueError(f"fault {text!r}: unknown role {role!r} (one of {', '.join(ROLES)})")
+        raise EmulationError(f"fault {text!r}: unknown role {role!r} (one of {', '.join(ROLES)})")
     try:
         return role, [_parse_item(role, item.strip()) for item in items.split(",")]
     except ValueError as exc:
-        raise ValueError(f"fault {text!r}: {exc}") from None
+        raise EmulationError(f"fault {text!r}: {exc}") from None
 
 
 def _apply(spec: FaultSpec, settings: list[_Setting]) -> FaultSpec:
@@ -160,20 +162,20 @@ def _apply(spec: FaultSpec, settings: list[_Setting]) -> FaultSpec:
 
 def _parse_item(role: str, item: str) -> _Setting:
     if not item:
-        raise ValueError("empty item (a stray comma?)")
+        raise EmulationError("empty item (a stray comma?)")
     key, eq, value = (part.strip() for part in item.partition("="))
     key = key.lower()
     if not eq:
         event, at, when = (part.strip() for part in item.partition("@"))
         if not at:
-            raise ValueError(f"{item!r}: expected KEY=VALUE or EVENT@TIME")
+            raise EmulationError(f"{item!r}: expected KEY=VALUE or EVENT@TIME")
         return _event(role, event.lower(), when)
     if not value:
-        raise ValueError(f"{item!r}: missing value after '='")
+        raise EmulationError(f"{item!r}: missing value after '='")
     if key == "fault":
         event, at, when = (part.strip() for part in value.partition("@"))
         if not at:
-            raise ValueError(f"{item!r}: expected fault=EVENT@TIME, e.g. fault=overcurrent@5s")
+            raise EmulationError(f"{item!r}: expected fault=EVENT@TIME, e.g. fault=overcurrent@5s")
         return _event(role, event.lower(), when)
     if key in _EVENTS:
         return _event(role, key, value)
@@ -184,22 +186,22 @@ def _parse_item(role: str, item: str) -> _Setting:
     if key == "stall":
         start, plus, length = value.partition("+")
         if not plus:
-            raise ValueError(f"stall={value!r}: expected stall=T+DURATION, e.g. stall=3s+0.5s")
+            raise EmulationError(f"stall={value!r}: expected stall=T+DURATION, e.g. stall=3s+0.5s")
         return "line", "stalls", (_duration(key, start), _duration(key, length))
     if key in ("disconnect", "hangup"):
         return "line", f"{key}_at_s", _duration(key, value)
     if key == "respond":
         return "device", "respond_s", _duration(key, value)
     known = ", ".join((*_LINE_KEYS, *_DEVICE_KEYS, *_EVENTS, "fault"))
-    raise ValueError(f"unknown key {key!r} (one of {known})")
+    raise EmulationError(f"unknown key {key!r} (one of {known})")
 
 
 def _event(role: str, event: str, when: str) -> _Setting:
     if event not in _EVENTS:
-        raise ValueError(f"unknown event {event!r} (one of {', '.join(_EVENTS)})")
+        raise EmulationError(f"unknown event {event!r} (one of {', '.join(_EVENTS)})")
     name, roles = _EVENTS[event]
     if role not in roles:
-        raise ValueError(f"event {event!r} applies to {', '.join(roles)}, not {role!r}")
+        raise EmulationError(f"event {event!r} applies to {', '.join(roles)}, not {role!r}")
     return "device", name, _duration(event, when)
 
 
@@ -207,16 +209,16 @@ def _number(key: str, text: str) -> float:
     try:
         value = float(text)
     except ValueError:
-        raise ValueError(f"{key}: {text!r} is not a number") from None
+        raise EmulationError(f"{key}: {text!r} is not a number") from None
     if not math.isfinite(value):
-        raise ValueError(f"{key}: {text!r} is not a finite number")
+        raise EmulationError(f"{key}: {text!r} is not a finite number")
     return value
 
 
 def _probability(key: str, text: str) -> float:
     value = _number(key, text.strip())
     if not 0.0 <= value <= 1.0:
-        raise ValueError(f"{key}={text}: a probability must lie in 0..1")
+        raise EmulationError(f"{key}={text}: a probability must lie in 0..1")
     return value
 
 
@@ -231,9 +233,9 @@ def _duration(key: str, text: str) -> float:
     try:
         value = _number(key, number.strip()) * scale
     except ValueError:
-        raise ValueError(
+        raise EmulationError(
             f"{key}: {text!r} is not a time (a number, optionally with s or ms)"
         ) from None
     if value < 0.0:
-        raise ValueError(f"{key}: {text!r} is negative")
+        raise EmulationError(f"{key}: {text!r} is negative")
     return value

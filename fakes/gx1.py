@@ -37,6 +37,7 @@ import time
 from collections.abc import Mapping
 from dataclasses import dataclass
 
+from fakes.errors import EmulationError
 from fakes.faults import DeviceFaults
 from fakes.ports import Line
 from fakes.reactor import Timer
@@ -137,7 +138,7 @@ class EmulatedGx1:
             e[a.CALC_CYCLE_1], e[a.CALC_CYCLE_2], e[a.CALC_CYCLE_3], e[a.CALC_CYCLE_4]
         )
         if not self.cycle_s > 0.0:
-            raise ValueError("the calculation-cycle EEPROM values give a zero cycle")
+            raise EmulationError("the calculation-cycle EEPROM values give a zero cycle")
         self.gains = GainScales(
             accel=e[a.ACCEL_GAIN_SCALE], gyro=e[a.GYRO_GAIN_SCALE], mag=e[a.MAG_GAIN_SCALE]
         )

@@ -47,6 +47,7 @@ import time
 import tty
 from collections.abc import Callable
 
+from fakes.errors import EmulationError
 from fakes.faults import LineFaults
 from fakes.reactor import Reactor, Timer
 from fakes.world import Clock
@@ -76,7 +77,7 @@ class Line:
         reactor: Reactor | None = None,
     ) -> None:
         if baud <= 0:
-            raise ValueError(f"baud must be positive, got {baud}")
+            raise EmulationError(f"baud must be positive, got {baud}")
         self.baud = baud
         self.faults = faults or LineFaults()
         self._clock = clock

@@ -21,6 +21,7 @@ from __future__ import annotations
 from collections.abc import Iterable
 
 from fakes.epos import EmulatedEposPort, EposDrive
+from fakes.errors import EmulationError
 from fakes.faults import FaultSpec, LineFaults, overlay
 from fakes.gx1 import EmulatedGx1
 from fakes.ports import Line
@@ -191,7 +192,7 @@ def _by_role(faults: Iterable[FaultSpec], gateway: bool) -> dict[str, FaultSpec]
     specs = {role: FaultSpec(role) for role in ("imu", "left", "right", "drives")}
     for spec in faults:
         if spec.role not in specs:
-            raise ValueError(f"unknown fault role {spec.role!r} (one of {', '.join(specs)})")
+            raise EmulationError(f"unknown fault role {spec.role!r} (one of {', '.join(specs)})")
         old = specs[spec.role]
         specs[spec.role] = FaultSpec(
             spec.role, overlay(old.line, spec.line), overlay(old.device, spec.device)
@@ -199,7 +200,7 @@ def _by_role(faults: Iterable[FaultSpec], gateway: bool) -> dict[str, FaultSpec]
     if gateway:
         for role in ("left", "right"):
             if specs[role].line != LineFaults():
-                raise ValueError(
+                raise EmulationError(
                     f"line faults for {role!r} need a line of their own; in gateway mode the "
                     "drives share one, so name it 'drives'"
                 )

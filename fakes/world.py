@@ -26,6 +26,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
+from fakes.errors import EmulationError
 from fakes.reactor import Reactor, Timer
 
 State = tuple[float, float, float, float]  # (phi_rad, theta_rad, phi_dot_rad_s, theta_dot_rad_s)
@@ -73,9 +74,9 @@ class World:
         ground_theta_rad: float = GROUND_THETA_RAD,
     ) -> None:
         if not step_s > 0.0:
-            raise ValueError(f"step_s must be positive, got {step_s}")
+            raise EmulationError(f"step_s must be positive, got {step_s}")
         if not 0.0 < ground_theta_rad <= math.pi:
-            raise ValueError(f"ground_theta_rad must be within (0, pi], got {ground_theta_rad}")
+            raise EmulationError(f"ground_theta_rad must be within (0, pi], got {ground_theta_rad}")
         self._ground_rad = float(ground_theta_rad)
         self._step = step
         self._clock = clock

@@ -27,11 +27,17 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import ClassVar, TypeVar
 
+from protocols.errors import ProtocolError, ProtocolStateError
+
 ACK = 0x4F  # 'O'
 NAK = 0x46  # 'F'
 RESPONSE_OPCODE = 0x00
 DEFAULT_TIMEOUT_S = 0.5  # host wait per handshake step (maxon's library and Avalon use 500 ms)
 DEFAULT_FRAME_TIMEOUT_S = 0.5  # object 0x2005 "RS232 Frame Timeout", 500 ms
+
+
+class EposError(ProtocolError):
+    """A frame, object value or argument that does not fit the EPOS wire format."""
 
 
 class Opcode(enum.IntEnum):
@@ -114,7 +120,7 @@ class Frame:
 def encode_frame(opcode: int, data: bytes) -> bytes:
     """``OpCode, Len-1, data, CRC lo, CRC hi``; data must be 1..256 whole words."""
     if len(data) % 2 or not 2 <= len(data) <= 512:
-        raise ValueError(f"frame data must be 1..256 16-bit words, got {len(data)} bytes")
+        raise EposError(f"frame data must be 1..256 16-bit words, got {len(data)} bytes")
     crc = frame_crc(opcode, data)
     return bytes((opcode, len(data) // 2 - 1)) + data + bytes((crc & 0xFF, crc >> 8))
 
@@ -228,7 +234,7 @@ class WriteObject:
 
     def __post_init__(self) -> None:
         if len(self.data) not in (2, 4):
-            raise ValueError(f"WriteObject data must be 4 (or 2) bytes, got {len(self.data)}")
+            raise EposError(f"WriteObject data must be 4 (or 2) bytes, got {len(self.data)}")
 
     def payload(self) -> bytes:
         return bytes((self.index & 0xFF, self.index >> 8, self.subindex, self.node_id)) + self.data
@@ -432,7 +438,7 @@ class HostTransaction:
 
     def start(self, now: float) -> bytes:
         if self.step is not HostStep.NOT_STARTED:
-            raise RuntimeError("transaction already started")
+            raise ProtocolStateError("transaction already started")
         frame = self.request.encode()
         self.step = HostStep.READY_ACK
         self.deadline = now + self.timeout_s
@@ -448,7 +454,7 @@ class HostTransaction:
             self.unused += data
             return b""
         if step is HostStep.NOT_STARTED:
-            raise RuntimeError("call start() first")
+            raise ProtocolStateError("call start() first")
         out = b""
         pos, n = 0, len(data)
         while pos < n and step is not HostStep.DONE:
@@ -631,7 +637,7 @@ class DeviceConnection:
     def send(self, response: Response, now: float) -> bytes:
         """Start sending the response to the request being executed."""
         if self.step is not DeviceStep.EXECUTING:
-            raise RuntimeError(f"no request awaits a response (device is {self.step.value})")
+            raise ProtocolStateError(f"no request awaits a response (device is {self.step.value})")
         raw = response.encode()
         self._response_rest = raw[1:]
         self.step = DeviceStep.RESPONSE_READY_ACK
@@ -1127,7 +1133,7 @@ class DataType(enum.Enum):
     def encode(self, value: int) -> bytes:
         """The 4 WriteObject data bytes: the value, high bytes zero-filled (as maxon's library)."""
         if not self.min <= value <= self.max:
-            raise ValueError(f"{value} does not fit {self.name}")
+            raise EposError(f"{value} does not fit {self.name}")
         return (value & ((1 << (8 * self.size)) - 1)).to_bytes(4, "little")
 
     def decode(self, data: bytes) -> int:

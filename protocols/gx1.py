@@ -24,6 +24,8 @@ from dataclasses import dataclass
 from enum import IntEnum
 from struct import Struct
 
+from protocols.errors import ProtocolError
+
 STANDARD_GRAVITY_MPS2 = 9.80665
 GAIN_DIVISOR = 32_768_000  # vector = int16 * GainScale / 32 768 000 (in g, rad/s, Gauss)
 ANGLE_RAD_PER_COUNT = 2.0 * math.pi / 65536.0  # Euler angles: 360 deg / 2^16
@@ -172,7 +174,7 @@ def calc_cycle_s(v238: int, v240: int, v242: int, v246: int) -> float:
     return v238 * v240 * v242 * v246 * 100e-9
 
 
-class Gx1Error(ValueError):
+class Gx1Error(ProtocolError):
     """A frame or argument that does not fit the protocol."""
 
 

@@ -1,0 +1,14 @@
+"""The one root of what the wire formats raise, so that a caller catches ``ProtocolError``
+for a frame or value that does not fit, whichever device's codec refused it.
+
+A ``ValueError`` as well: what they refuse is a bad value, as ``json`` and ``struct`` say.
+"""
+
+
+class ProtocolError(ValueError):
+    """A frame, field or argument that does not fit the device's wire format."""
+
+
+class ProtocolStateError(ProtocolError, RuntimeError):
+    """A protocol object driven out of order (a transaction started twice, a response sent
+    with no request waiting): a caller's mistake, not the device's."""
