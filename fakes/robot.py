@@ -53,7 +53,7 @@ class EmulatedRobot:
         hold: bool = False,
         ground_theta_rad: float = GROUND_THETA_RAD,
     ) -> None:
-        specs = _by_role(faults, gateway)
+        specs = faults_by_role(faults, gateway)
         self.epoch_s = clock.now()
         self.reactor = Reactor("twip-robot")
         self.world = World(
@@ -187,7 +187,7 @@ class EmulatedRobot:
             line.close()
 
 
-def _by_role(faults: Iterable[FaultSpec], gateway: bool) -> dict[str, FaultSpec]:
+def faults_by_role(faults: Iterable[FaultSpec], gateway: bool) -> dict[str, FaultSpec]:
     """One spec per role (later specs over earlier ones), every role present."""
     specs = {role: FaultSpec(role) for role in ("imu", "left", "right", "drives")}
     for spec in faults:

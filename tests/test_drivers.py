@@ -11,7 +11,7 @@ import pytest
 from protocols import epos
 from twip_hil.clock import RealClock, SimClock
 from twip_hil.host import drivers
-from twip_hil.host.drivers import DeviceError, EposLine, Exchange
+from twip_hil.host.drivers import DeviceFault, EposLine, Exchange
 
 pytestmark = pytest.mark.timeout(20)
 
@@ -109,7 +109,7 @@ def test_a_slow_drive_while_this_process_runs_still_times_out(line):
     epos_line, device = line
     slow_first_answer(device, delay_s=0.3)
     exchange = Exchange(RealClock(), [epos_line])
-    with pytest.raises(DeviceError, match="timeout waiting for the ready-ack"):
+    with pytest.raises(DeviceFault, match="timeout waiting for the ready-ack"):
         exchange.call(epos_line, epos.VELOCITY_ACTUAL.read(0), timeout_s=0.1)
 
 

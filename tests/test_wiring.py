@@ -25,7 +25,7 @@ from twip_hil.clock import SimClock
 from twip_hil.control.model import TwipParams, rk4_step
 from twip_hil.host import config as configuration
 from twip_hil.host import emulated
-from twip_hil.host.drivers import DeviceError, EposLine, NoAnswer, open_port
+from twip_hil.host.drivers import DeviceFault, EposLine, NoAnswer, open_port
 from twip_hil.host.run import execute
 from twip_hil.host.shutdown import DISABLED_STATES
 from twip_hil.host.wiring import ResponseCheck, other_device_named
@@ -153,7 +153,7 @@ def test_a_drive_line_holding_the_imu_is_named(tmp_path: Path):
         port = open_port(robot.ports["imu"], cfg.drives.baud, "left")
         try:
             host = SimpleNamespace(exchange=SimpleNamespace(lines=[EposLine(port, "left")]))
-            with pytest.raises(DeviceError) as raised, other_device_named(host, cfg):
+            with pytest.raises(DeviceFault) as raised, other_device_named(host, cfg):
                 raise NoAnswer("left", "left: ReadObject 0x2005-00 failed after 3 tries")
             assert port.baudrate == cfg.drives.baud
         finally:

@@ -13,6 +13,8 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING, Any
 
+from twip_hil.errors import RunFault, TwipHilError, UsageError
+
 __version__ = "0.1.0"
 
 _EXPORTS = {
@@ -31,7 +33,10 @@ __all__ = [
     "HInfWeights",
     "LogFile",
     "LqrController",
+    "RunFault",
+    "TwipHilError",
     "TwipParams",
+    "UsageError",
     "__version__",
     "open_log",
 ]

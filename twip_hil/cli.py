@@ -10,6 +10,7 @@ import typer
 
 from fakes import faults
 from twip_hil import __version__
+from twip_hil.errors import UsageError
 from twip_hil.host import signals
 
 app = typer.Typer(
@@ -54,7 +55,7 @@ CONTROLLER_OPT_HELP = "An option of the controller, the value read as TOML. Repe
 
 
 def _controller_options(items: list[str] | None) -> dict[str, Any]:
-    """``--controller-opt KEY=VALUE`` options; ControllerSpecError (a ValueError) if bad."""
+    """``--controller-opt KEY=VALUE`` options; ControllerSpecError (a UsageError) if bad."""
     from twip_hil.control.loading import parse_option
 
     return dict(parse_option(item) for item in items or ())
@@ -117,7 +118,7 @@ def sim(
 ) -> None:
     """Simulate the robot under the controller on simulated time (no serial devices)."""
     from twip_hil import sim as simulation
-    from twip_hil.plot import PlotUnavailable, check_dpi, check_target, parse_size
+    from twip_hil.plot import check_dpi, check_target, parse_size
     from twip_hil.record.recorder import LogWriteError
 
     try:
@@ -135,7 +136,7 @@ def sim(
         if plot is not None:
             check_target(plot)
         trace, log_path = simulation.run_sim(config, log, command_line=_command_line())
-    except (ValueError, PlotUnavailable) as exc:
+    except UsageError as exc:
         raise _fail("sim", str(exc), 2) from None
     except LogWriteError as exc:
         raise _fail("sim", str(exc), 1) from None
@@ -206,9 +207,9 @@ def run(
         ),
     ] = None,
     theta0: Annotated[
-        float,
+        float | None,
         typer.Option("--theta0", help="Emulated robot only: initial inclination, -100..100 deg."),
-    ] = 0.0,
+    ] = None,
     clock: Annotated[
         str,
         typer.Option(
@@ -276,7 +277,7 @@ def run(
     try:
         overrides["controller"] = _controller_options(controller_opt)
         cfg = configuration.load(config_file, overrides)
-    except ValueError as exc:  # ConfigError, or a --controller-opt that is no KEY=VALUE
+    except UsageError as exc:  # ConfigError, or a --controller-opt that is no KEY=VALUE
         raise _fail("run", str(exc), 2) from None
     if print_config:
         typer.echo(cfg.to_toml(), nl=False)
@@ -285,11 +286,15 @@ def run(
         "--clock sim": clock == "sim",
         "--fault": bool(fault),
         "--gateway": gateway,
-        "--theta0": theta0 != 0.0,
+        "--theta0": theta0 is not None,
     }
     if not cfg.emulated and any(emulated_only.values()):
         used = ", ".join(k for k, v in emulated_only.items() if v)
         raise _fail("run", f"{used}: only for the emulated robot (no --port)", 2)
+    try:
+        robot = EmulatedOptions(theta0 or 0.0, gateway, tuple(fault or ()), seed)
+    except UsageError as exc:
+        raise _fail("run", str(exc), 2) from None
     view = _live_view("run", live)
     try:
         probing.check_serial_ports(running.ports_of(cfg))
@@ -302,11 +307,11 @@ def run(
             command_line=_command_line(),
             clock=clock,
             dry_run=dry_run,
-            emulated_robot=EmulatedOptions(theta0, gateway, tuple(fault or ()), seed),
+            emulated_robot=robot,
             warn=lambda message: typer.echo(f"twip-hil run: {message}", err=True),
             live=view,
         )
-    except ValueError as exc:
+    except UsageError as exc:
         raise _fail("run", str(exc), 2) from None
     finally:
         if view is not None:
@@ -331,7 +336,7 @@ def _live_view(command: str, address: str | None):
 
     try:
         view = live.LiveView(*live.parse_address(address))
-    except (ValueError, live.LiveUnavailable) as exc:
+    except UsageError as exc:
         raise _fail(command, str(exc), 2) from None
     typer.echo(f"twip-hil {command}: live view on {view.url} (Foxglove: open connection)", err=True)
     return view
@@ -361,7 +366,7 @@ def _play_live(log: Path, address: str, speed: float) -> None:
         raise _fail("replay", f"bad --speed {speed}: a positive factor, e.g. 1 or 4", 2)
     try:
         host, port = live.parse_address(address)
-    except ValueError as exc:
+    except UsageError as exc:
         raise _fail("replay", str(exc), 2) from None
 
     def ready(view: live.LiveView) -> None:
@@ -480,7 +485,7 @@ def replay(
     try:
         size_in, dpi = parse_size(size), check_dpi(dpi)
         options = _controller_options(controller_opt) if controller_opt else None
-    except ValueError as exc:
+    except UsageError as exc:
         raise _fail("replay", str(exc), 2) from None
 
     if live is not None:
@@ -603,7 +608,7 @@ def emulate(
                 err=True,
             ),
         )
-    except ValueError as exc:
+    except UsageError as exc:
         raise _fail("emulate", str(exc), 2) from None
     except OSError as exc:
         raise _fail("emulate", f"cannot create the ports: {exc}", 1) from None
@@ -667,7 +672,7 @@ def probe(
 
     try:
         node_ids = probing.parse_nodes(nodes)
-    except ValueError as exc:
+    except UsageError as exc:
         raise _fail("probe", str(exc), 2) from None
     if (
         write_config is not None
@@ -764,7 +769,7 @@ def sweep(
 
     from twip_hil.campaign import spec as campaign
     from twip_hil.campaign import sweep as sweeping
-    from twip_hil.plot import PlotUnavailable, check_target
+    from twip_hil.plot import check_target
 
     try:
         spec = campaign.build(
@@ -787,7 +792,7 @@ def sweep(
             scheduler=scheduler,
             progress=not json_out,
         )
-    except (ValueError, PlotUnavailable) as exc:
+    except UsageError as exc:
         raise _fail("sweep", str(exc), 2) from None
     except KeyboardInterrupt:
         if out is None:

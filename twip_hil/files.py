@@ -17,12 +17,14 @@ import tomllib
 from pathlib import Path
 from typing import Any, BinaryIO
 
+from twip_hil.errors import UsageError
+
 TOML_LIMIT_BYTES = 1 << 20  # a config or campaign spec is a few kB; this is generous
 NEW_FILE_ATTEMPTS = 100
 _NO_HARD_LINKS = {errno.EPERM, errno.EOPNOTSUPP, errno.ENOTSUP, errno.EXDEV, errno.EMLINK}
 
 
-class FileError(ValueError):
+class FileError(UsageError):
     """The file cannot be read or written as asked; the message is one line for the user."""
 
 

@@ -12,10 +12,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from twip_hil.errors import UsageError
+
 INSTALL_HINT = "pip install 'twip-hil[plot]'"
 
 
-class PlotUnavailable(RuntimeError):
+class PlotUnavailable(UsageError):
     """matplotlib is not installed."""
 
 
@@ -27,14 +29,14 @@ def check_target(path: Path | str) -> None:
 
     directory = Path(path).parent
     if not directory.is_dir():
-        raise ValueError(f"cannot plot to {str(path)!r}: no directory {str(directory)!r}")
+        raise UsageError(f"cannot plot to {str(path)!r}: no directory {str(directory)!r}")
     if not os.access(directory, os.W_OK):
-        raise ValueError(f"cannot plot to {str(path)!r}: {str(directory)!r} is not writable")
+        raise UsageError(f"cannot plot to {str(path)!r}: {str(directory)!r} is not writable")
     _, canvas = _agg()
     suffix = Path(path).suffix.lstrip(".").lower()
     supported = canvas.get_supported_filetypes()
     if suffix not in supported:
-        raise ValueError(
+        raise UsageError(
             f"cannot plot to {str(path)!r}: the file name must end in one of "
             f"{', '.join('.' + s for s in sorted(supported))}"
         )
@@ -88,15 +90,15 @@ def parse_size(text: str) -> tuple[float, float]:
     try:
         size = (float(width), float(height))
     except ValueError:
-        raise ValueError(f"bad --size {text!r}: WIDTHxHEIGHT in inches, e.g. 11x6.5") from None
+        raise UsageError(f"bad --size {text!r}: WIDTHxHEIGHT in inches, e.g. 11x6.5") from None
     if not sep or not all(math.isfinite(v) and 1 <= v <= 100 for v in size):
-        raise ValueError(f"bad --size {text!r}: WIDTHxHEIGHT in inches, each 1 to 100")
+        raise UsageError(f"bad --size {text!r}: WIDTHxHEIGHT in inches, each 1 to 100")
     return size
 
 
 def check_dpi(dpi: int) -> int:
     if not 20 <= dpi <= 1200:
-        raise ValueError(f"bad --dpi {dpi}: 20 to 1200")
+        raise UsageError(f"bad --dpi {dpi}: 20 to 1200")
     return dpi
 
 
@@ -144,10 +146,10 @@ def panel_figure(
     if extra_tau is not None:
         series[f"extra_tau ({extra_tau[0]})"] = extra_tau[1]
     if n == 0:
-        raise ValueError("nothing to plot: the time series is empty")
+        raise UsageError("nothing to plot: the time series is empty")
     for name, values in series.items():
         if len(values) != n:
-            raise ValueError(f"{name} has {len(values)} samples, t_s has {n}")
+            raise UsageError(f"{name} has {len(values)} samples, t_s has {n}")
 
     Figure, FigureCanvasAgg = _agg()
     fig = Figure(figsize=size_in, layout="constrained")
@@ -266,7 +268,7 @@ def plot_workspace(
     """The workspace map: a panel per controller, side by side on shared axes; recovered
     samples coloured by settling time, failures as grey crosses, the boundary as a line."""
     if not panels or not any(len(p.x) for p in panels):
-        raise ValueError("nothing to plot: no samples")
+        raise UsageError("nothing to plot: no samples")
     check_target(path)
     Figure, FigureCanvasAgg = _agg()
     fig = Figure(figsize=(4.2 * len(panels) + 1.2, 4.2), layout="constrained")

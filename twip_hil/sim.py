@@ -28,6 +28,7 @@ from twip_hil.control.model import (
     rk4_step,
     saturate,
 )
+from twip_hil.errors import UsageError
 from twip_hil.host.config import RANGES, SIM_RANGES
 from twip_hil.record.messages import control_message, loop_message, truth_message
 from twip_hil.record.recorder import Recorder
@@ -52,11 +53,11 @@ class Push:
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.start_s) and self.start_s >= 0):
-            raise ValueError(f"push start must be a time >= 0 s, got {self.start_s!r}")
+            raise UsageError(f"push start must be a time >= 0 s, got {self.start_s!r}")
         if not PUSH_NM.contains(self.torque_Nm):
-            raise ValueError(f"push torque must be {PUSH_NM.describe()}, got {self.torque_Nm!r}")
+            raise UsageError(f"push torque must be {PUSH_NM.describe()}, got {self.torque_Nm!r}")
         if not (math.isfinite(self.duration_s) and self.duration_s > 0):
-            raise ValueError(f"push duration must be positive, got {self.duration_s!r}")
+            raise UsageError(f"push duration must be positive, got {self.duration_s!r}")
 
     def torque_at(self, t_s: float) -> float:
         return self.torque_Nm if self.start_s <= t_s < self.start_s + self.duration_s else 0.0
@@ -66,15 +67,15 @@ def parse_push(text: str) -> Push:
     """``T:TORQUE:DURATION`` (seconds, N m, seconds), e.g. ``5:10.3:0.2``."""
     parts = text.split(":")
     if len(parts) != 3:
-        raise ValueError(f"--push {text!r}: expected T:TORQUE:DURATION, e.g. 5:10.3:0.2")
+        raise UsageError(f"--push {text!r}: expected T:TORQUE:DURATION, e.g. 5:10.3:0.2")
     try:
         start_s, torque_Nm, duration_s = (float(p) for p in parts)
     except ValueError:
-        raise ValueError(f"--push {text!r}: T, TORQUE and DURATION must be numbers") from None
+        raise UsageError(f"--push {text!r}: T, TORQUE and DURATION must be numbers") from None
     try:
         return Push(start_s, torque_Nm, duration_s)
     except ValueError as exc:
-        raise ValueError(f"--push {text!r}: {exc}") from None
+        raise UsageError(f"--push {text!r}: {exc}") from None
 
 
 @dataclass(frozen=True)
@@ -93,22 +94,22 @@ class SimConfig:
 
     def __post_init__(self) -> None:
         if not RATE_HZ.contains(self.rate_hz):
-            raise ValueError(f"rate must be {RATE_HZ.describe()}, got {self.rate_hz!r}")
+            raise UsageError(f"rate must be {RATE_HZ.describe()}, got {self.rate_hz!r}")
         if not DURATION_S.contains(self.duration_s):
-            raise ValueError(f"duration must be {DURATION_S.describe()}, got {self.duration_s!r}")
+            raise UsageError(f"duration must be {DURATION_S.describe()}, got {self.duration_s!r}")
         if round(self.duration_s * self.rate_hz) < 1:
-            raise ValueError("duration is shorter than one control period")
+            raise UsageError("duration is shorter than one control period")
         if not (math.isfinite(self.theta0_deg) and abs(self.theta0_deg) < self.tilt_limit_deg):
-            raise ValueError(
+            raise UsageError(
                 f"theta0 must lie within +-{self.tilt_limit_deg:g} degrees, got {self.theta0_deg!r}"
             )
         phi_dot_ref = RANGES["loop"]["phi_dot_ref_rad_s"]
         if not phi_dot_ref.contains(self.phi_dot_ref_rad_s):
-            raise ValueError(
+            raise UsageError(
                 f"phi_dot_ref must be {phi_dot_ref.describe()}, got {self.phi_dot_ref_rad_s!r}"
             )
         if not (isinstance(self.controller, str) and self.controller.strip()):
-            raise ValueError(f"controller must be a SPEC (e.g. hinf), got {self.controller!r}")
+            raise UsageError(f"controller must be a SPEC (e.g. hinf), got {self.controller!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -331,7 +332,7 @@ def config_for(
     """A scenario with the command line's changes (``pushes`` as T:TORQUE:DURATION texts,
     replacing the scenario's); ValueError for an unknown scenario or a bad value."""
     if scenario not in SCENARIOS:
-        raise ValueError(f"unknown scenario {scenario!r}: choose one of {', '.join(SCENARIOS)}")
+        raise UsageError(f"unknown scenario {scenario!r}: choose one of {', '.join(SCENARIOS)}")
     changes: dict[str, Any] = {
         "rate_hz": rate_hz,
         "phi_dot_ref_rad_s": phi_dot_ref_rad_s,

@@ -18,6 +18,7 @@ from typing import Any, Protocol
 
 from twip_hil.campaign import scheduler as dask_scheduler
 from twip_hil.campaign.engine import run_batch
+from twip_hil.errors import UsageError
 from twip_hil.host.lifeline import die_with_parent
 
 Batch = list[dict[str, Any]]
@@ -27,7 +28,7 @@ a core busy in numpy); more only share the cores, and thousands would fork thous
 processes."""
 
 
-class ExecutorError(ValueError):
+class ExecutorError(UsageError):
     """The executor cannot be had (bad worker count, a scheduler that does not answer)."""
 
 

@@ -16,6 +16,7 @@ from typing import Any
 
 from twip_hil.control.controller import HInfWeights
 from twip_hil.control.model import GROUND_DEG, TwipParams
+from twip_hil.errors import UsageError
 from twip_hil.host.config import RANGES, SIM_RANGES, Range
 
 TILT_LIMIT_DEG = GROUND_DEG
@@ -111,14 +112,14 @@ def parse_value(name: str, text: str) -> Any:
             return True
         if lowered in ("0", "false", "off", "no"):
             return False
-        raise ValueError(f"{name}={text!r}: expected on or off")
+        raise UsageError(f"{name}={text!r}: expected on or off")
     if spec.kind is str:
         value: Any = text.strip()
     else:
         try:
             value = float(text)
         except ValueError:
-            raise ValueError(f"{name}={text!r}: expected a number") from None
+            raise UsageError(f"{name}={text!r}: expected a number") from None
     return checked(name, value)
 
 
@@ -129,13 +130,13 @@ def checked(name: str, value: Any) -> Any:
         value = float(value)
     if not isinstance(value, spec.kind) or not spec.check(value):
         rule = f" ({spec.rule})" if spec.rule else ""
-        raise ValueError(f"{name}={value!r}: out of range{rule}")
+        raise UsageError(f"{name}={value!r}: out of range{rule}")
     return value
 
 
 def input_named(name: str) -> Input:
     if name not in INPUTS:
-        raise ValueError(f"unknown input {name!r}: choose from {', '.join(INPUTS)}")
+        raise UsageError(f"unknown input {name!r}: choose from {', '.join(INPUTS)}")
     return INPUTS[name]
 
 
@@ -164,5 +165,5 @@ def validate(sample: dict[str, Any]) -> None:
     for name in INPUTS:
         checked(name, sample[name])
     if round(sample["duration_s"] * sample["rate_hz"]) < 1:
-        raise ValueError("duration is shorter than one control period")
+        raise UsageError("duration is shorter than one control period")
     hinf_weights(sample)

@@ -20,6 +20,7 @@ from contextlib import contextmanager
 from typing import Any
 
 from twip_hil.campaign.store import INSTALL_HINT
+from twip_hil.errors import UsageError
 
 CONNECT_TIMEOUT_S = 5.0
 FORMS = "tcp://HOST:PORT, tls://HOST:PORT or HOST:PORT"
@@ -28,7 +29,7 @@ _ADDRESS = re.compile(
 )
 
 
-class SchedulerError(ValueError):
+class SchedulerError(UsageError):
     """The scheduler cannot be had: a malformed address, no answer, or not a scheduler."""
 
 

@@ -31,6 +31,7 @@ import numpy as np
 
 from twip_hil import files
 from twip_hil.campaign import inputs
+from twip_hil.errors import UsageError
 
 BOUNDARIES: dict[str, tuple[float, float, float]] = {
     "theta0_deg": (0.0, inputs.TILT_LIMIT_DEG, 0.1),
@@ -45,7 +46,7 @@ on a workstation's cores; beyond that a mistyped STEP, not a campaign, is the li
 MAX_SEED = 2**63 - 1  # the Parquet column is int64; numpy takes seeds >= 0
 
 
-class SpecError(ValueError):
+class SpecError(UsageError):
     """The campaign cannot be run as given: one line for the user."""
 
 
@@ -119,13 +120,13 @@ def parse_axis(text: str) -> Axis:
 def _range_axis(name: str, text: str) -> Axis:
     parts = text.split(":")
     if len(parts) != 3:
-        raise ValueError("a range is START:STOP:STEP")
+        raise UsageError("a range is START:STOP:STEP")
     try:
         start, stop, step = (float(p) for p in parts)
     except ValueError:
-        raise ValueError("START, STOP and STEP must be numbers") from None
+        raise UsageError("START, STOP and STEP must be numbers") from None
     if not all(math.isfinite(v) for v in (start, stop, step)) or step <= 0 or stop < start:
-        raise ValueError("empty range: it needs START <= STOP and STEP > 0")
+        raise UsageError("empty range: it needs START <= STOP and STEP > 0")
     count = math.floor((stop - start) / step + 1e-9) + 1
     _check_size(count)
     values = tuple(inputs.checked(name, round(start + i * step, 12)) for i in range(count))
@@ -136,7 +137,7 @@ def _range_axis(name: str, text: str) -> Axis:
 def _check_size(count: int) -> None:
     """Before an axis's values are made: ValueError if there would be too many."""
     if count > MAX_SAMPLES:
-        raise ValueError(f"{count:,} values, more than the {MAX_SAMPLES:,} an axis may have")
+        raise UsageError(f"{count:,} values, more than the {MAX_SAMPLES:,} an axis may have")
 
 
 def parse_setting(text: str) -> tuple[str, Any]:

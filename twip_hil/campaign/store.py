@@ -15,12 +15,13 @@ from typing import Any
 from twip_hil import files
 from twip_hil.campaign import inputs
 from twip_hil.campaign.engine import OUTCOMES, sample_key
+from twip_hil.errors import UsageError
 
 INSTALL_HINT = "pip install 'twip-hil[sweep]'"
 COLUMNS = (*inputs.INPUTS, *inputs.RUN_KEYS, *OUTCOMES)
 
 
-class StoreError(ValueError):
+class StoreError(UsageError):
     """The file cannot be used: one line for the user."""
 
 

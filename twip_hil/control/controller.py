@@ -15,6 +15,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from twip_hil.control.model import FC, TwipParams, linearized, normalized
+from twip_hil.errors import UsageError
 
 
 @dataclass(frozen=True)
@@ -37,11 +38,11 @@ class HInfWeights:
         for name in ("w1s", "w1r", "w2r", "wus", "wur", "gamma"):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
-                raise ValueError(
+                raise UsageError(
                     f"H-infinity weight {name} must be a positive number, got {value!r}"
                 )
         if not (self.gamma > self.wus and self.gamma > self.wur):
-            raise ValueError(
+            raise UsageError(
                 f"gamma must exceed wus and wur (eqs. 36-39 have no positive solution otherwise): "
                 f"gamma={self.gamma}, wus={self.wus}, wur={self.wur}"
             )
@@ -180,7 +181,7 @@ def solve_care(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray) -> np
     eigvals, eigvecs = np.linalg.eig(h)
     stable = eigvecs[:, eigvals.real < 0]
     if stable.shape[1] != n:
-        raise ValueError("the Hamiltonian has eigenvalues on the imaginary axis: no stabilizing P")
+        raise UsageError("the Hamiltonian has eigenvalues on the imaginary axis: no stabilizing P")
     p = np.real(stable[n:] @ np.linalg.inv(stable[:n]))
     return 0.5 * (p + p.T)
 
@@ -254,4 +255,4 @@ def make_controller(
         return HInfController(params, weights)
     if name == "lqr":
         return LqrController(params)
-    raise ValueError(f"unknown controller {name!r}: choose one of {', '.join(CONTROLLERS)}")
+    raise UsageError(f"unknown controller {name!r}: choose one of {', '.join(CONTROLLERS)}")

@@ -14,9 +14,10 @@ from collections.abc import Callable
 from typing import Any
 
 from twip_hil.control.controller import Evaluating
+from twip_hil.errors import RunFault
 
 
-class ControllerFault(Exception):
+class ControllerFault(RunFault):
     """The controller raised or returned no finite torque; the message is the run's reason."""
 
     def __init__(self, reason: str, details: str | None = None) -> None:

@@ -37,6 +37,7 @@ import twip_hil
 from twip_hil import files
 from twip_hil.control.controller import Controller, HInfWeights
 from twip_hil.control.model import TwipParams
+from twip_hil.errors import UsageError
 
 ENTRY_POINT_GROUP = "twip_hil.controllers"
 SOURCE_LIMIT_BYTES = 16 << 20
@@ -48,7 +49,7 @@ BUILTINS = {
 first, so that no installed package can shadow the paper's law under its name."""
 
 
-class ControllerSpecError(ValueError):
+class ControllerSpecError(UsageError):
     """A controller SPEC that cannot be loaded or built; the message names the SPEC."""
 
 

@@ -17,13 +17,14 @@ from typing import Any, Literal
 from twip_hil import files
 from twip_hil.control.controller import HInfWeights
 from twip_hil.control.model import TwipParams
+from twip_hil.errors import UsageError
 
 EPOS_BAUDS = (9600, 14400, 19200, 38400, 57600, 115200)
 GX1_BAUDS = (9600, 19200, 38400, 57600, 115200)
 EPOS_PEAK_CURRENT_A = 10.0  # the EPOS 24/5's maximal output current
 
 
-class ConfigError(ValueError):
+class ConfigError(UsageError):
     """A configuration value that cannot be used; the message names where it came from."""
 
 

@@ -23,6 +23,7 @@ import serial
 
 from protocols import BITS_PER_BYTE, epos, gx1
 from twip_hil.clock import Clock
+from twip_hil.errors import RunFault
 
 READ_CHUNK = 4096
 IDLE_MIN_S = 0.0005  # silence ahead on every line that an exchange's idle() may use
@@ -30,11 +31,11 @@ STALL_GRACE_S = 0.02  # waking this much later than planned means this process w
 QUIET_POLL_S = 0.005  # on a simulated clock, how often a wait asks whether the world is quiet
 
 
-class DeviceError(Exception):
+class DeviceFault(RunFault):
     """A device that cannot be used; the message is one line and starts with its role."""
 
 
-class NoAnswer(DeviceError):
+class NoAnswer(DeviceFault):
     """The device did not answer in its protocol: the line may hold another device."""
 
     def __init__(self, role: str, message: str) -> None:
@@ -42,11 +43,11 @@ class NoAnswer(DeviceError):
         self.role = role
 
 
-class DeviceRefused(DeviceError):
+class DeviceRefused(DeviceFault):
     """The drive answered, with an abort code: the line works, the request does not."""
 
 
-class LineLost(DeviceError):
+class LineLost(DeviceFault):
     """The port itself failed (a pulled adapter, a closed pty): nothing more passes it."""
 
 
@@ -111,7 +112,7 @@ def open_port(path: str, baud: int, role: str) -> serial.Serial:
         opener = LeanSerial if lean else serial.Serial
         port = opener(path, baud, timeout=0, write_timeout=0.5, exclusive=True)
     except (serial.SerialException, OSError, ValueError) as exc:
-        raise DeviceError(f"{role}: cannot open {path} at {baud} baud: {exc}") from None
+        raise DeviceFault(f"{role}: cannot open {path} at {baud} baud: {exc}") from None
     latency_ms = ftdi_latency_timer_ms(path)
     if latency_ms is not None and latency_ms > 1:
         warnings.warn(
@@ -139,7 +140,7 @@ def _wait_readable(fds: list[int], timeout_s: float) -> list[int]:
     try:
         readable, _, _ = select.select(fds, [], [], timeout_s)
     except (OSError, ValueError) as exc:
-        raise DeviceError(f"serial line failed while waiting: {exc}") from None
+        raise DeviceFault(f"serial line failed while waiting: {exc}") from None
     return readable
 
 
@@ -164,7 +165,7 @@ def _write(port: Port, data: bytes, role: str) -> None:
     try:
         port.write(data)
     except serial.SerialTimeoutException:
-        raise DeviceError(f"{role}: write timed out (line stalled or unplugged)") from None
+        raise DeviceFault(f"{role}: write timed out (line stalled or unplugged)") from None
     except Exception as exc:  # whatever a port raises, the line is gone
         raise LineLost(f"{role}: line lost ({exc})") from None
 
@@ -290,7 +291,7 @@ class Gx1Imu:
         try:
             gains = gx1.GainScales(**scales)
         except gx1.Gx1Error as exc:
-            raise DeviceError(f"imu: implausible gain scales in EEPROM ({exc})") from None
+            raise DeviceFault(f"imu: implausible gain scales in EEPROM ({exc})") from None
         self._parser.gains = gains
         if self._calc_cycle != "keep":
             self._write_calc_cycle(gx1.CALC_CYCLES[self._calc_cycle])
@@ -320,7 +321,7 @@ class Gx1Imu:
                 f"the EEPROM write of address {int(address)}",
             )
             if echo.value != value:
-                raise DeviceError(f"imu: EEPROM {int(address)} took {echo.value}, not {value}")
+                raise DeviceFault(f"imu: EEPROM {int(address)} took {echo.value}, not {value}")
             changed = True
         if changed:
             cycle_ms = gx1.calc_cycle_s(*values) * 1000
@@ -374,7 +375,7 @@ class Gx1Imu:
     def close(self) -> None:
         """Stop the stream (best effort) so the unit is left in polled mode."""
         if self._mode == "stream":
-            with contextlib.suppress(DeviceError):
+            with contextlib.suppress(DeviceFault):
                 _write(self.port, gx1.encode_stop_continuous(), self.role)
 
 
@@ -721,7 +722,7 @@ class Exchange:
     def call(
         self, line: EposLine, request: epos.Request, timeout_s: float, retries: int | None = None
     ) -> epos.Response:
-        """One blocking transaction; a line failure or an abort code is a ``DeviceError``."""
+        """One blocking transaction; a line failure or an abort code is a ``DeviceFault``."""
         pending = line.submit(request, retries)
         self.run(timeout_s)
         outcome = pending.outcome
@@ -800,7 +801,7 @@ class EposDrive:
         statusword = self._read(exchange, epos.STATUSWORD)
         state = epos.decode_statusword(statusword)
         if state is not wanted:
-            raise DeviceError(
+            raise DeviceFault(
                 f"{self.role}: after {after} the drive is {state.name.lower()} "
                 f"(statusword 0x{statusword:04X}), expected {wanted.name.lower()}"
             )
@@ -823,7 +824,7 @@ class EposDrive:
             self._write(exchange, epos.CONTROLWORD, epos.Controlword.FAULT_RESET)
             statusword = self._read(exchange, epos.STATUSWORD)
             if statusword & epos.StatuswordBit.FAULT:
-                raise DeviceError(f"{self.role}: {self.fault_reason(exchange)}; reset failed")
+                raise DeviceFault(f"{self.role}: {self.fault_reason(exchange)}; reset failed")
         if enable:
             statusword = self.enable(exchange)
         return DriveInfo(hardware, software, statusword)
@@ -853,13 +854,13 @@ class EposDrive:
             warnings.warn(f"{self.role}: cannot check the mode ({exc})", stacklevel=2)
             return
         if mode != epos.OperationMode.CURRENT:
-            raise DeviceError(f"{self.role}: refused current mode (mode display {mode})")
+            raise DeviceFault(f"{self.role}: refused current mode (mode display {mode})")
 
     def fault_reason(self, exchange: Exchange) -> str:
         """What the drive's error history says (best effort)."""
         try:
             code = self._read(exchange, epos.ERROR_HISTORY[0])
-        except DeviceError:
+        except DeviceFault:
             return "drive fault"
         return f"drive fault 0x{code & 0xFFFF:04X} {epos.device_error_message(code & 0xFFFF)}"
 

@@ -22,10 +22,12 @@ from dataclasses import astuple, dataclass, field
 from typing import Any
 
 from fakes import faults as fault_grammar
-from fakes.robot import EmulatedRobot
+from fakes.errors import EmulationError
+from fakes.robot import EmulatedRobot, faults_by_role
 from fakes.world import Snapshot
 from twip_hil.clock import Clock, RealClock, SimClock
 from twip_hil.control.model import GROUND_DEG, TwipParams, rk4_step
+from twip_hil.errors import UsageError
 from twip_hil.host.lifeline import die_with_parent
 from twip_hil.host.realtime import DEVICES_FIFO_PRIORITY, cut_timer_slack, realtime_requested
 from twip_hil.record.messages import truth_message
@@ -41,6 +43,18 @@ class EmulatedOptions:
     gateway: bool = False
     faults: tuple[str, ...] = field(default=())
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        """Checked where the options are made, before anything forks: a bad value is a
+        ``UsageError`` here, not an error pickled back from the robot's process."""
+        if not (math.isfinite(self.theta0_deg) and abs(self.theta0_deg) <= THETA0_LIMIT_DEG):
+            raise UsageError(
+                f"bad --theta0 {self.theta0_deg}: within +-{THETA0_LIMIT_DEG:g} degrees"
+            )
+        try:
+            faults_by_role(fault_grammar.parse_faults(self.faults).values(), self.gateway)
+        except EmulationError as exc:
+            raise UsageError(str(exc)) from None
 
     def to_metadata(self) -> dict[str, object]:
         return {
@@ -63,12 +77,8 @@ def build(
     setpoint with its power stage on (the run's first cycle). On a simulated clock, the
     reactor serving its devices tells the clock when they are quiet.
 
-    ValueError for a bad option (theta0 out of range, a fault spec that does not parse).
+    The options were checked when they were made (``EmulatedOptions``).
     """
-    if not (math.isfinite(options.theta0_deg) and abs(options.theta0_deg) <= THETA0_LIMIT_DEG):
-        raise ValueError(
-            f"bad --theta0 {options.theta0_deg}: within +-{THETA0_LIMIT_DEG:g} degrees"
-        )
     specs: Iterable[fault_grammar.FaultSpec] = fault_grammar.parse_faults(options.faults).values()
     robot = EmulatedRobot(
         functools.partial(rk4_step, params),

@@ -30,10 +30,11 @@ from protocols import epos, gx1
 from twip_hil.clock import Clock
 from twip_hil.control.guard import ControllerFault, GuardedController
 from twip_hil.control.model import saturate
+from twip_hil.errors import RunFault
 from twip_hil.host.config import RunConfig
 from twip_hil.host.conventions import Mounting, motor_currents_mA, wheel_speed_rad_s
 from twip_hil.host.drivers import (
-    DeviceError,
+    DeviceFault,
     EposDrive,
     EposLine,
     Exchange,
@@ -62,7 +63,7 @@ GC_MARGIN_S = 0.002  # collect in the slack only when this much of it is left
 STOP_CHECK_S = 0.05  # a stop request ends a long wait between cycles within this
 
 
-class Fault(Exception):
+class Fault(RunFault):
     """Ends the run with exit status 1; the message is the one-line reason."""
 
 
@@ -148,7 +149,7 @@ class Runner:
             pass
         except Fault as exc:
             reason = str(exc)
-        except DeviceError as exc:
+        except DeviceFault as exc:
             reason = str(exc)
         except ControllerFault as exc:
             reason = str(exc)
@@ -609,7 +610,7 @@ class Runner:
                 continue
             try:
                 restore_frame_timeout(r.exchange, line, ms, step_s)
-            except DeviceError as exc:
+            except DeviceFault as exc:
                 rec.event("error", "warning", f"shutdown: {exc}")
         r.imu.close()
         return ends

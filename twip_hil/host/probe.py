@@ -36,9 +36,10 @@ from serial.tools import list_ports
 from protocols import epos
 from twip_hil import files
 from twip_hil.clock import RealClock
+from twip_hil.errors import TwipHilError, UsageError
 from twip_hil.host.config import toml_value
 from twip_hil.host.drivers import (
-    DeviceError,
+    DeviceFault,
     DeviceRefused,
     EposLine,
     Exchange,
@@ -99,7 +100,7 @@ def list_serial_ports() -> list[PortInfo]:
     return found
 
 
-class PortError(ValueError):
+class PortError(UsageError):
     """A ``--port`` that is not a serial device; the message is one line for the user."""
 
 
@@ -185,9 +186,9 @@ def parse_nodes(text: str) -> tuple[int, ...]:
             first, last = int(low), int(high) if dash else int(low)
             ids.update(range(first, last + 1))
     except ValueError:
-        raise ValueError(f"bad --nodes {text!r}: node ids like 1-9 or 1,2,5") from None
+        raise UsageError(f"bad --nodes {text!r}: node ids like 1-9 or 1,2,5") from None
     if not ids or min(ids) < 1 or max(ids) > 127:
-        raise ValueError(f"bad --nodes {text!r}: node ids are 1..127")
+        raise UsageError(f"bad --nodes {text!r}: node ids are 1..127")
     return tuple(sorted(ids))
 
 
@@ -220,7 +221,7 @@ def _probe_into(report: PortReport, nodes: Sequence[int]) -> None:
         warnings.simplefilter("ignore")  # a slow adapter is `ports`' to report
         try:
             port = open_port(report.port, GX1_PROBE_BAUDS[0], "probe")
-        except DeviceError as exc:
+        except DeviceFault as exc:
             report.error = str(exc).removeprefix("probe: ")
             return
     try:
@@ -230,7 +231,7 @@ def _probe_into(report: PortReport, nodes: Sequence[int]) -> None:
         for baud in EPOS_PROBE_BAUDS:
             if _epos_at(port, baud, nodes, report):
                 return
-    except (serial.SerialException, OSError, DeviceError) as exc:
+    except (serial.SerialException, OSError, DeviceFault) as exc:
         report.error = f"line failed while probing: {exc}"
     finally:
         port.close()
@@ -243,7 +244,7 @@ def answers_as(port: serial.Serial, device: str, baud: int) -> PortReport | None
     baud_before = port.baudrate
     try:
         found = _gx1_at(port, baud, report) if device == GX1 else _epos_at(port, baud, (), report)
-    except (serial.SerialException, OSError, DeviceError):
+    except (serial.SerialException, OSError, DeviceFault):
         found = False
     finally:
         port.baudrate = baud_before
@@ -256,7 +257,7 @@ def _gx1_at(port: serial.Serial, baud: int, report: PortReport) -> bool:
     imu = Gx1Imu(port, RealClock(), timeout_s=REPLY_TIMEOUT_S)
     try:
         firmware, serial_number = imu.identify(tries=2)
-    except DeviceError:
+    except DeviceFault:
         return False
     report.device, report.baud, report.firmware, report.serial = (
         GX1,
@@ -284,11 +285,11 @@ def _epos_at(port: serial.Serial, baud: int, nodes: Sequence[int], report: PortR
         read(epos.HARDWARE_VERSION, 0, retries=0)
     except DeviceRefused:
         pass  # it answered with an abort code: an EPOS all the same
-    except DeviceError:
+    except DeviceFault:
         return False
     try:
         own = read(epos.NODE_ID, 0)
-    except DeviceError:
+    except DeviceFault:
         own = None
     found = []
     for node in sorted(set(nodes) | ({own} if own else set())):
@@ -302,7 +303,7 @@ def _epos_at(port: serial.Serial, baud: int, nodes: Sequence[int], report: PortR
                     read(epos.STATUSWORD, node),
                 )
             )
-        except DeviceError:
+        except DeviceFault:
             continue  # no such node on this line (error Node-ID, or no answer)
     report.device, report.baud, report.nodes = EPOS, baud, found
     return True
@@ -311,7 +312,7 @@ def _epos_at(port: serial.Serial, baud: int, nodes: Sequence[int], report: PortR
 # -- a configuration from what was found ------------------------------------------------------
 
 
-class RolesUnclear(ValueError):
+class RolesUnclear(TwipHilError):
     """The reports do not make one IMU and two drives."""
 
 

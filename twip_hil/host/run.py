@@ -23,7 +23,7 @@ from twip_hil.control import loading
 from twip_hil.control.controller import Evaluating
 from twip_hil.host import emulated, signals
 from twip_hil.host.config import RunConfig
-from twip_hil.host.drivers import DeviceError, EposDrive, EposLine, Exchange, Gx1Imu, open_port
+from twip_hil.host.drivers import DeviceFault, EposDrive, EposLine, Exchange, Gx1Imu, open_port
 from twip_hil.host.loop import HostRobot, Runner
 from twip_hil.host.status import StatusLine
 from twip_hil.record.live import LiveView
@@ -159,7 +159,7 @@ def execute(
                 warnings.warn(message, stacklevel=1)
             try:
                 robot = open_host_robot(config, clock, recorder, ports, opened)
-            except DeviceError as exc:
+            except DeviceFault as exc:
                 recorder.event("error", "fault", str(exc))
                 return RunResult(recorder.close(), str(exc))
             runner = Runner(

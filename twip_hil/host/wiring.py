@@ -27,7 +27,7 @@ from protocols import epos
 from twip_hil.control.model import TwipParams, accelerations
 from twip_hil.host import probe
 from twip_hil.host.config import RunConfig
-from twip_hil.host.drivers import DeviceError, DeviceRefused, EposDrive, Exchange, NoAnswer
+from twip_hil.host.drivers import DeviceFault, DeviceRefused, EposDrive, Exchange, NoAnswer
 
 PROBE_HINT = "(twip-hil probe lists what each port holds)"
 
@@ -46,7 +46,7 @@ def path_of(port: Any, role: str) -> str:
 
 
 def check_node_ids(exchange: Exchange, left: EposDrive, right: EposDrive, config: RunConfig) -> str:
-    """Read each drive's node id on its own line; DeviceError if they are the configured ids
+    """Read each drive's node id on its own line; DeviceFault if they are the configured ids
     swapped. Returns what was found, for the log. Behind a gateway the ids are what address
     the drives, and tell nothing about the wiring."""
     d = config.drives
@@ -61,7 +61,7 @@ def check_node_ids(exchange: Exchange, left: EposDrive, right: EposDrive, config
         ids.append(epos.NODE_ID.decode(response.data))  # type: ignore[union-attr]
     where = [f"{dr.role}: {path_of(dr.line.port, dr.role)}" for dr in (left, right)]
     if d.left_node != d.right_node and (ids[0], ids[1]) == (d.right_node, d.left_node):
-        raise DeviceError(
+        raise DeviceFault(
             f"{where[0]} holds drive node {ids[0]} and {where[1]} node {ids[1]}, the reverse of "
             f"[drives] left_node = {d.left_node}, right_node = {d.right_node}: are the left "
             f"and right lines swapped? {PROBE_HINT}"
@@ -82,7 +82,7 @@ def other_device_named(robot: Any, config: RunConfig) -> Iterator[None]:
         found = _what_answers(robot, config, exc.role)
         if found is None:
             raise
-        raise DeviceError(found) from None
+        raise DeviceFault(found) from None
 
 
 def _what_answers(robot: Any, config: RunConfig, role: str) -> str | None:

@@ -30,6 +30,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from twip_hil.errors import UsageError
 from twip_hil.record import liveserver
 from twip_hil.record.schemas import schema_for_topic
 
@@ -44,7 +45,7 @@ STOP_TIMEOUT_S = 5.0
 Message = tuple[str, bytes, int]  # topic, JSON bytes, log time (ns)
 
 
-class LiveUnavailable(RuntimeError):
+class LiveUnavailable(UsageError):
     """foxglove-sdk is not installed, or the server cannot listen where asked."""
 
 
@@ -58,10 +59,10 @@ def parse_address(text: str) -> tuple[str, int]:
             raise ValueError
         port = int(port_text)
     except ValueError:
-        raise ValueError(f"bad --live {text!r}: expected [HOST:]PORT, e.g. 8765") from None
+        raise UsageError(f"bad --live {text!r}: expected [HOST:]PORT, e.g. 8765") from None
     host = host[1:-1] if all(bracketed) else host if sep else DEFAULT_HOST
     if not 0 <= port <= 65535 or (sep and not host):
-        raise ValueError(f"bad --live {text!r}: expected [HOST:]PORT with PORT 0..65535")
+        raise UsageError(f"bad --live {text!r}: expected [HOST:]PORT with PORT 0..65535")
     return host, port
 
 

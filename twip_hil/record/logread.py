@@ -40,6 +40,7 @@ from mcap.records import (
 )
 
 from twip_hil import files
+from twip_hil.errors import TwipHilError
 from twip_hil.record.mcapwrite import MAGIC
 from twip_hil.record.recorder import CHANNELS_METADATA, RUN_METADATA
 from twip_hil.record.schemas import schema_data
@@ -102,7 +103,7 @@ def message_json(data: bytes) -> Any:
     return json.loads(data)
 
 
-class LogError(Exception):
+class LogError(TwipHilError):
     """The file cannot be replayed; the message is one line for the user."""
 
 

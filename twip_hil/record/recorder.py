@@ -31,6 +31,7 @@ from typing import Any, BinaryIO
 
 from twip_hil import __version__
 from twip_hil.clock import Clock
+from twip_hil.errors import RunFault, UsageError
 from twip_hil.record.mcapwrite import ChunkedWriter
 from twip_hil.record.messages import encode_message, event_message
 from twip_hil.record.schemas import schema_data, schema_for_topic
@@ -61,11 +62,11 @@ def default_versions() -> dict[str, str]:
     return found
 
 
-class LogPathError(ValueError):
+class LogPathError(UsageError):
     """The log cannot be created where asked; the message is one line for the user."""
 
 
-class LogWriteError(OSError):
+class LogWriteError(RunFault, OSError):
     """Writing the log failed mid-run; the message says what the file keeps."""
 
 

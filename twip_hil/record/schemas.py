@@ -13,6 +13,7 @@ import re
 from typing import Any
 
 from twip_hil.control.controller import HINF_TERMS, LQR_TERMS
+from twip_hil.errors import UsageError
 
 
 def _obj(
@@ -218,4 +219,4 @@ def schema_for_topic(topic: str) -> str:
     for pattern, name in _TOPIC_KINDS:
         if pattern.fullmatch(topic):
             return name
-    raise ValueError(f"topic {topic!r} is not a twip-hil log topic")
+    raise UsageError(f"topic {topic!r} is not a twip-hil log topic")

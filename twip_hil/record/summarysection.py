@@ -44,7 +44,7 @@ _SUMMARY_OPCODES = frozenset(
 )
 
 
-class Untrusted(Exception):
+class _Untrusted(Exception):
     """The summary section fails a check; the message says which, for the user."""
 
 
@@ -97,7 +97,7 @@ def read_summary(fh: BinaryIO, size: int) -> tuple[Summary | None, str | None]:
         return None, "its CRC does not match"
     try:
         return _checked(section, summary_start, offsets_start or footer_at), None
-    except Untrusted as error:
+    except _Untrusted as error:
         return None, str(error)
 
 
@@ -109,7 +109,7 @@ def _records(section: bytes, start: int, end: int, base: int) -> list[tuple[int,
     while pos < end:
         length = _RECORD_HEAD.unpack_from(section, pos)[1] if pos + 9 <= end else end
         if pos + 9 + length > end:
-            raise Untrusted(f"the record at byte {base + pos} runs past its section")
+            raise _Untrusted(f"the record at byte {base + pos} runs past its section")
         records.append((base + pos, section[pos], section[pos + 9 : pos + 9 + length]))
         pos += 9 + length
     return records
@@ -117,33 +117,33 @@ def _records(section: bytes, start: int, end: int, base: int) -> list[tuple[int,
 
 def _checked(section: bytes, summary_start: int, offsets_start: int) -> Summary:
     """The summary of ``section`` (the bytes from ``summary_start`` to the footer), or
-    Untrusted naming the first check it fails."""
+    _Untrusted naming the first check it fails."""
     split = offsets_start - summary_start
     if not 0 <= split <= len(section):
-        raise Untrusted("the footer's summary offset start is outside the summary")
+        raise _Untrusted("the footer's summary offset start is outside the summary")
     summary = Summary([], None, {}, {}, {}, summary_start)
     records = _records(section, 0, split, summary_start)
     for at, opcode, body in records:
         if opcode >= 0x80:
             continue
         if opcode not in _SUMMARY_OPCODES:
-            raise Untrusted(f"a {opcode_name(opcode)} record at byte {at}")
+            raise _Untrusted(f"a {opcode_name(opcode)} record at byte {at}")
         try:
             _add(summary, opcode, body)
-        except Untrusted:
+        except _Untrusted:
             raise
         except Exception:
             what = opcode_name(opcode)
-            raise Untrusted(f"the {what} record at byte {at} does not read") from None
+            raise _Untrusted(f"the {what} record at byte {at} does not read") from None
     starts = {at: opcode for at, opcode, _ in records}
     for at, opcode, body in _records(section, split, len(section), summary_start):
         if opcode != Opcode.SUMMARY_OFFSET:
             what = opcode_name(opcode)
-            raise Untrusted(f"a {what} record among the summary offsets, at byte {at}")
+            raise _Untrusted(f"a {what} record among the summary offsets, at byte {at}")
         try:
             offset = SummaryOffset.read(body_stream(body))
         except Exception:
-            raise Untrusted(f"the summary offset record at byte {at} does not read") from None
+            raise _Untrusted(f"the summary offset record at byte {at} does not read") from None
         _check_group(offset, starts, offsets_start)
     _check_indexes(summary)
     if summary.statistics is not None:
@@ -159,7 +159,7 @@ def _add(summary: Summary, opcode: int, body: bytes) -> None:
         summary.records.append(Channel.read(stream))
     elif opcode == Opcode.STATISTICS:
         if summary.statistics is not None:
-            raise Untrusted("two statistics records")
+            raise _Untrusted("two statistics records")
         summary.statistics = Statistics.read(stream)
     elif opcode == Opcode.CHUNK_INDEX:
         index = ChunkIndex.read(stream)
@@ -179,10 +179,10 @@ def _check_group(offset: SummaryOffset, starts: dict[int, int], offsets_start: i
     if offset.group_length == 0:
         return
     if start not in starts or not (end in starts or end == offsets_start):
-        raise Untrusted(f"{what} does not point at whole records")
+        raise _Untrusted(f"{what} does not point at whole records")
     opcodes = {op for at, op in starts.items() if start <= at < end}
     if opcodes != {offset.group_opcode}:
-        raise Untrusted(f"{what} points at {', '.join(sorted(map(opcode_name, opcodes)))} records")
+        raise _Untrusted(f"{what} points at {', '.join(sorted(map(opcode_name, opcodes)))} records")
 
 
 def _check_indexes(summary: Summary) -> None:
@@ -192,12 +192,12 @@ def _check_indexes(summary: Summary) -> None:
     for start in sorted(summary.chunks):
         index = summary.chunks[start]
         if start < previous_end or start + index.chunk_length > data_end:
-            raise Untrusted(f"the chunk index of byte {start} points outside the data section")
+            raise _Untrusted(f"the chunk index of byte {start} points outside the data section")
         previous_end = start + index.chunk_length
     for kind, entries in (("metadata", summary.metadata), ("attachment", summary.attachments)):
         for offset, entry in entries.items():
             if offset < len(MAGIC) or offset + entry.length > data_end:
-                raise Untrusted(
+                raise _Untrusted(
                     f"the {kind} index of byte {offset} points outside the data section"
                 )
 
@@ -208,16 +208,16 @@ def _check_statistics(summary: Summary) -> None:
     assert stats is not None
     per_channel = stats.channel_message_counts
     if per_channel and sum(per_channel.values()) != stats.message_count:
-        raise Untrusted(
+        raise _Untrusted(
             f"the statistics count {stats.message_count} messages, their channels "
             f"{sum(per_channel.values())}"
         )
     channels = {r.id for r in summary.records if isinstance(r, Channel)}
     if channels and (len(channels) != stats.channel_count or not set(per_channel) <= channels):
-        raise Untrusted("the statistics disagree with the summary's channels")
+        raise _Untrusted("the statistics disagree with the summary's channels")
     chunks = summary.chunks.values()
     if chunks and len(chunks) != stats.chunk_count:
-        raise Untrusted(
+        raise _Untrusted(
             f"the statistics count {stats.chunk_count} chunks, the summary indexes {len(chunks)}"
         )
     if (
@@ -228,14 +228,14 @@ def _check_statistics(summary: Summary) -> None:
             and max(c.message_end_time for c in chunks) <= stats.message_end_time
         )
     ):
-        raise Untrusted("the statistics' time span does not cover the indexed chunks")
+        raise _Untrusted("the statistics' time span does not cover the indexed chunks")
     if summary.attachments and len(summary.attachments) != stats.attachment_count:
-        raise Untrusted(
+        raise _Untrusted(
             f"the statistics count {stats.attachment_count} attachments, the summary "
             f"indexes {len(summary.attachments)}"
         )
     if summary.metadata and len(summary.metadata) != stats.metadata_count:
-        raise Untrusted(
+        raise _Untrusted(
             f"the statistics count {stats.metadata_count} metadata records, the summary "
             f"indexes {len(summary.metadata)}"
         )
