@@ -69,7 +69,9 @@ def test_command_line_overrides_file(tmp_path: Path):
         ("[imu]\ntimeout_s = 1e300", "[imu] timeout_s must be positive, at most 10 s"),
         ("[loop]\narm_timeout_s = 0", "[loop] arm_timeout_s must be positive, at most 3600 s"),
         ("[loop]\narm_timeout_s = 1e300", "arm_timeout_s must be positive, at most 3600 s"),
-        ("[loop]\narm_below_deg = -5", "[loop] arm_below_deg must be positive, at most 180 deg"),
+        ("[loop]\narm_below_deg = -5", "[loop] arm_below_deg must be positive, at most 100 deg"),
+        # a limit beyond the ground never trips on a fallen robot (its reading stays below)
+        ("[loop]\ntilt_limit_deg = 120", "[loop] tilt_limit_deg must be positive, at most 100 deg"),
         # armed beyond the tilt limit, the robot would be driven into the tilt fault
         ("[loop]\narm_below_deg = 90", "arm_below_deg must be below tilt_limit_deg"),
         ("[loop]\ntilt_limit_deg = 60", "arm_below_deg must be below tilt_limit_deg"),

@@ -16,7 +16,7 @@ from typing import Any, Literal
 
 from twip_hil import files
 from twip_hil.control.controller import HInfWeights
-from twip_hil.control.model import TwipParams
+from twip_hil.control.model import GROUND_DEG, TwipParams
 from twip_hil.errors import UsageError
 
 EPOS_BAUDS = (9600, 14400, 19200, 38400, 57600, 115200)
@@ -59,9 +59,9 @@ RANGES: dict[str, dict[str, Range]] = {
         "rate_hz": Range(1.0, 1000.0, "Hz"),
         "duration_s": _positive_up_to(1e6, "s"),
         "phi_dot_ref_rad_s": Range(-50.0, 50.0, "rad/s"),
-        "tilt_limit_deg": _positive_up_to(180.0, "deg"),
+        "tilt_limit_deg": _positive_up_to(GROUND_DEG, "deg"),  # beyond the ground: no fault
         "tilt_grace_s": Range(0.0, 60.0, "s"),
-        "arm_below_deg": _positive_up_to(180.0, "deg"),
+        "arm_below_deg": _positive_up_to(GROUND_DEG, "deg"),
         "arm_timeout_s": _positive_up_to(3600.0, "s"),
         "stale_periods": _positive_up_to(1000.0, "periods"),
     },
