@@ -27,17 +27,13 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import ClassVar, TypeVar
 
-from protocols.errors import ProtocolError, ProtocolStateError
+from protocols.errors import EposError, ProtocolStateError
 
 ACK = 0x4F  # 'O'
 NAK = 0x46  # 'F'
 RESPONSE_OPCODE = 0x00
 DEFAULT_TIMEOUT_S = 0.5  # host wait per handshake step (maxon's library and Avalon use 500 ms)
 DEFAULT_FRAME_TIMEOUT_S = 0.5  # object 0x2005 "RS232 Frame Timeout", 500 ms
-
-
-class EposError(ProtocolError):
-    """A frame, object value or argument that does not fit the EPOS wire format."""
 
 
 class Opcode(enum.IntEnum):

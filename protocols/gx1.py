@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from enum import IntEnum
 from struct import Struct
 
-from protocols.errors import ProtocolError
+from protocols.errors import Gx1Error
 
 STANDARD_GRAVITY_MPS2 = 9.80665
 GAIN_DIVISOR = 32_768_000  # vector = int16 * GainScale / 32 768 000 (in g, rad/s, Gauss)
@@ -172,10 +172,6 @@ def calc_cycle_s(v238: int, v240: int, v242: int, v246: int) -> float:
     4/10/250/10 -> 10 ms, 4/10/250/3 -> 3 ms); the manual text defining it is not available.
     """
     return v238 * v240 * v242 * v246 * 100e-9
-
-
-class Gx1Error(ProtocolError):
-    """A frame or argument that does not fit the protocol."""
 
 
 @dataclass(frozen=True, slots=True)
