@@ -10,8 +10,8 @@ import pytest
 
 from protocols import epos
 from twip_hil.clock import RealClock, SimClock
-from twip_hil.host import drivers
 from twip_hil.host.drivers import DeviceFault, EposLine, Exchange
+from twip_hil.host.drivers import exchange as exchanging
 
 pytestmark = pytest.mark.timeout(20)
 
@@ -89,7 +89,7 @@ def line():
 def test_a_deadline_missed_while_this_process_was_stalled_is_not_a_dead_drive(line, monkeypatch):
     epos_line, device = line
     slow_first_answer(device, delay_s=0.16)  # stalled with the host, it answers just after
-    real_wait = drivers._wait_readable
+    real_wait = exchanging.wait_readable
     stalled = []
 
     def wait(fds, timeout_s):
@@ -99,7 +99,7 @@ def test_a_deadline_missed_while_this_process_was_stalled_is_not_a_dead_drive(li
             return []
         return real_wait(fds, timeout_s)
 
-    monkeypatch.setattr(drivers, "_wait_readable", wait)
+    monkeypatch.setattr(exchanging, "wait_readable", wait)
     exchange = Exchange(RealClock(), [epos_line])
     response = exchange.call(epos_line, epos.VELOCITY_ACTUAL.read(0), timeout_s=0.1)
     assert epos.VELOCITY_ACTUAL.decode(response.data) == 1234
@@ -139,7 +139,7 @@ def test_idle_runs_once_in_the_silence_a_written_request_guarantees(monkeypatch)
         ((written, promised_s),) = seen
         assert written == [1, len(epos.VELOCITY_ACTUAL.read(0).encode()) - 1]
         assert promised_s == pytest.approx((written[1] + 1) * 10 / 115200)
-        assert promised_s >= drivers.IDLE_MIN_S
+        assert promised_s >= exchanging.IDLE_MIN_S
 
         unknown = EposLine(SocketPort(host), "left", retries=0)
         unknown.submit(epos.VELOCITY_ACTUAL.read(0))

@@ -13,13 +13,19 @@ from typing import Protocol
 
 
 class Clock(Protocol):
-    """What the loop, the recorder and the drivers read: seconds, and whether simulated."""
+    """What the loop, the recorder and the drivers read: seconds, whether simulated, and
+    whether the world is quiet (nothing in flight that a waiting host could receive)."""
 
     simulated: bool
 
     def now(self) -> float: ...
 
     def sleep_until(self, t_s: float) -> None: ...
+
+    def quiet(self) -> bool:
+        """True only when the world can tell that nothing is in flight, so that a wait for
+        an answer is in vain; a real world never can (False)."""
+        ...
 
 
 class RealClock:
@@ -37,6 +43,10 @@ class RealClock:
 
     def __init__(self, spin_s: float = 0.0) -> None:
         self._spin_s = spin_s
+
+    def quiet(self) -> bool:
+        """The wire's far end is hardware: something may always be in flight."""
+        return False
 
     def sleep_until(self, t_s: float) -> None:
         remaining = t_s - time.monotonic()

@@ -1,0 +1,217 @@
+"""One RS-232 line to an EPOS (or to the gateway EPOS reaching the others): its queue of
+requests, each run as a handshake transaction, retried on a failure of the line."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+from typing import Any
+
+from protocols import BITS_PER_BYTE, epos
+from twip_hil.host.drivers.errors import LineLost
+from twip_hil.host.drivers.ports import Port, drain, read_available, write
+
+
+class Pending:
+    """One request queued on a line; ``outcome`` is set when it is answered or given up.
+
+    It is tried ``retries + 1`` times, or, with ``budget_s``, again and again until that
+    long has passed since its first try.
+    """
+
+    __slots__ = ("budget_s", "failures", "give_up_s", "outcome", "request", "retries")
+
+    def __init__(self, request: epos.Request, retries: int, budget_s: float | None = None):
+        self.request = request
+        self.retries = retries
+        self.budget_s = budget_s
+        self.give_up_s = -math.inf  # monotonic time after which no try begins (budget_s)
+        self.outcome: epos.Outcome | None = None
+        self.failures: list[str] = []
+
+    @property
+    def done(self) -> bool:
+        return self.outcome is not None
+
+
+class EposLine:
+    """One RS-232 line to an EPOS, or to the gateway EPOS that reaches the others by node id.
+
+    Runs the queued transactions one after another. A transaction that fails on the line
+    (negative ack, rejected frame, bad CRC, timeout) is retried ``retries`` times, then its
+    ``outcome`` is the failure. Each failure is reported through ``on_error``. A port that
+    raises loses the line (``lost`` says why): everything queued fails at once, and the
+    ``on_lost`` callback (the exchange serving the line) stops watching it.
+    """
+
+    def __init__(
+        self,
+        port: Port,
+        role: str,
+        *,
+        retries: int = 2,
+        on_error: Any = None,
+        pipelined: bool = False,
+        baud: int | None = None,
+    ):
+        self.port = port
+        self.role = role
+        self.retries = retries
+        self.pipelined = pipelined
+        self._byte_s = BITS_PER_BYTE / baud if baud else 0.0
+        # (time.monotonic) no answer to the bytes last written can be in before then: they
+        # take their wire time, and so does the first byte back. 0: unknown baud.
+        self.quiet_until = 0.0
+        self.on_error = on_error
+        self.errors = 0
+        self.lost: str | None = None
+        self.on_lost: Any = None
+        self._queue: deque[Pending] = deque()
+        self._current: Pending | None = None
+        self._tx: epos.HostTransaction | None = None
+        self._timeout_s = epos.DEFAULT_TIMEOUT_S
+        # A transaction's end-ack, written with the next one's opcode: on the wire they go
+        # back to back either way (the UART is still sending the one when the other comes),
+        # and one write less is a system call less here and a wake-up less on the device's side.
+        self._end_ack = b""
+
+    def fileno(self) -> int:
+        return self.port.fileno()
+
+    @property
+    def busy(self) -> bool:
+        return self._current is not None or bool(self._queue)
+
+    def __len__(self) -> int:
+        """Transactions not yet settled."""
+        return len(self._queue) + (self._current is not None)
+
+    @property
+    def deadline(self) -> float | None:
+        return self._tx.deadline if self._tx is not None else None
+
+    @property
+    def step_began_s(self) -> float | None:
+        """When the current handshake step began (its deadline less its timeout)."""
+        tx = self._tx
+        return tx.deadline - tx.timeout_s if tx is not None and tx.deadline is not None else None
+
+    def expire(self, now: float) -> None:
+        """End the current handshake step's wait now, as its deadline would have."""
+        if self._tx is not None and self._tx.deadline is not None:
+            self._tx.deadline = min(self._tx.deadline, now)
+            self.feed(b"", now)
+
+    def postpone(self, deadline: float) -> None:
+        """Move the current handshake step's deadline to no earlier than ``deadline``."""
+        if self._tx is not None and self._tx.deadline is not None:
+            self._tx.deadline = max(self._tx.deadline, deadline)
+
+    def submit(
+        self, request: epos.Request, retries: int | None = None, *, budget_s: float | None = None
+    ) -> Pending:
+        """Queue ``request``: tried ``retries + 1`` times (default: the line's), or, with
+        ``budget_s``, until that long after its first try."""
+        if budget_s is not None:
+            retries = 0
+        pending = Pending(request, self.retries if retries is None else retries, budget_s)
+        self._queue.append(pending)
+        return pending
+
+    def start(self, now: float, timeout_s: float) -> None:
+        """Begin the next queued transaction if the line is free."""
+        self._timeout_s = timeout_s
+        if self._current is None and self._queue:
+            self._current = self._queue.popleft()
+            try:
+                self._begin(now)
+            except LineLost as exc:
+                self._lose(exc)
+
+    def _begin(self, now: float) -> None:
+        pending = self._current
+        assert pending is not None
+        if pending.budget_s is not None and not pending.failures:
+            pending.give_up_s = now + pending.budget_s
+        self._tx = epos.HostTransaction(
+            pending.request, timeout_s=self._timeout_s, pipelined=self.pipelined
+        )
+        self._send(self._tx.start(now), now)
+
+    def _send(self, data: bytes, now: float) -> None:
+        if self._end_ack:
+            data, self._end_ack = self._end_ack + data, b""
+        write(self.port, data, self.role)
+        self.quiet_until = now + (len(data) + 1) * self._byte_s
+
+    def receive(self, now: float) -> None:
+        """The port is readable: read what came and advance the transaction with it."""
+        try:
+            data = read_available(self.port, self.role)
+        except LineLost as exc:
+            self._lose(exc)
+            return
+        self.feed(data, now)
+
+    def feed(self, data: bytes, now: float) -> None:
+        """Bytes arrived (or, with ``b""``, time passed): advance the transaction."""
+        tx = self._tx
+        if tx is None:
+            return  # stray bytes between transactions; the next one resynchronises
+        out = tx.receive_data(data, now)
+        try:
+            settled_ok = tx.done and not isinstance(tx.outcome, epos.TransactionFailure)
+            if out and settled_ok and self._queue:
+                self._end_ack = out  # the next transaction begins at once: its opcode with it
+            elif out:
+                self._send(out, now)
+            if tx.done:
+                self._settle(tx.outcome, now)
+        except LineLost as exc:
+            self._lose(exc)
+
+    def _settle(self, outcome: epos.Outcome | None, now: float) -> None:
+        pending = self._current
+        assert pending is not None and outcome is not None
+        if isinstance(outcome, epos.TransactionFailure):
+            self.errors += 1
+            pending.failures.append(str(outcome))
+            if self.on_error is not None:
+                self.on_error(self.role, f"{describe_request(pending.request)}: {outcome}")
+            if len(pending.failures) <= pending.retries or now < pending.give_up_s:
+                # A late answer to the try given up must not be read as the retry's.
+                drain(self.port, self.role, quiet_s=0.01, limit_s=self._timeout_s)
+                self._begin(time.monotonic())
+                return
+        pending.outcome = outcome
+        self._current = None
+        self._tx = None
+        self.start(now, self._timeout_s)
+
+    def abandon(self, reason: str) -> None:
+        """Give up the transaction under way and the queue (the cycle ran out of time)."""
+        for pending in ([self._current] if self._current else []) + list(self._queue):
+            pending.failures.append(reason)
+            pending.outcome = epos.Timeout(self._tx.step if self._tx else epos.HostStep.NOT_STARTED)
+        self._queue.clear()
+        self._current = None
+        self._tx = None
+
+    def _lose(self, exc: LineLost) -> None:
+        first = self.lost is None
+        self.lost = str(exc)
+        if self.busy and self.on_error is not None:
+            self.on_error(self.role, self.lost)
+        self.abandon(self.lost)
+        if first and self.on_lost is not None:
+            self.on_lost(self)
+
+
+def describe_request(request: epos.Request) -> str:
+    entry = epos.OBJECTS.get((getattr(request, "index", -1), getattr(request, "subindex", -1)))
+    name = f" {entry.name}" if entry else ""
+    kind = type(request).__name__
+    if hasattr(request, "index"):
+        return f"{kind} 0x{request.index:04X}-{request.subindex:02X}{name}"
+    return kind
