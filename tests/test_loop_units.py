@@ -46,33 +46,30 @@ def test_mounting_axis_sign_and_offset():
     assert theta_dot == -0.01
 
 
-def _runner(**loop):
+def _tilt(**loop):
     import dataclasses
 
-    from twip_hil.control.controller import HInfController
-    from twip_hil.host.config import RunConfig
-    from twip_hil.host.loop import Runner
+    from twip_hil.host.config import LoopConfig
+    from twip_hil.host.loop.monitor import TiltWatch
 
-    config = RunConfig()
-    config = dataclasses.replace(config, loop=dataclasses.replace(config.loop, **loop))
-    return Runner(config, clock=None, robot=None, controller=HInfController(), recorder=None)
+    return TiltWatch(dataclasses.replace(LoopConfig(), **loop))
 
 
 def test_a_robot_lying_at_the_tilt_limit_faults_despite_a_noisy_reading():
     from twip_hil.host.loop import Fault
 
-    runner = _runner(tilt_limit_deg=100.0, tilt_grace_s=0.5)
+    tilt = _tilt(tilt_limit_deg=100.0, tilt_grace_s=0.5)
     readings = [100.05, 99.9, 100.1, 99.8, 100.0, 99.95]  # noise around the ground angle
     with pytest.raises(Fault, match=r"beyond the 100 deg limit for 0\.5 s"):
         for k in range(100):
-            runner._check_tilt(math.radians(readings[k % len(readings)]), 0.01 * k)
+            tilt.check(math.radians(readings[k % len(readings)]), 0.01 * k)
 
 
 def test_a_tilt_that_comes_back_inside_the_limit_restarts_the_grace():
-    runner = _runner(tilt_limit_deg=30.0, tilt_grace_s=0.5)
+    tilt = _tilt(tilt_limit_deg=30.0, tilt_grace_s=0.5)
     for k in range(100):  # 0.4 s out, 0.2 s well inside, again and again: never 0.5 s out
         theta_deg = 35.0 if (k % 60) < 40 else 20.0
-        runner._check_tilt(math.radians(theta_deg), 0.01 * k)
+        tilt.check(math.radians(theta_deg), 0.01 * k)
 
 
 @pytest.mark.parametrize(("count", "faults"), [(18204, True), (18203, True), (18202, False)])
@@ -80,11 +77,11 @@ def test_a_limit_at_the_ground_faults_a_reading_a_count_short_of_it(count: int, 
     # 100 deg is 18204.4 counts of 360/65536 deg: a robot lying there reads 18204 (99.9976).
     from twip_hil.host.loop import Fault
 
-    runner = _runner(tilt_limit_deg=100.0, tilt_grace_s=0.5)
+    tilt = _tilt(tilt_limit_deg=100.0, tilt_grace_s=0.5)
     theta = count * gx1.ANGLE_RAD_PER_COUNT
     try:
         for k in range(100):  # a steady reading for a second
-            runner._check_tilt(theta, 0.01 * k)
+            tilt.check(theta, 0.01 * k)
     except Fault as exc:
         assert faults and "beyond the 100 deg limit for 0.5 s" in str(exc)
     else:

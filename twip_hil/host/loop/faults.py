@@ -1,0 +1,13 @@
+"""What ends a run from inside the loop."""
+
+from __future__ import annotations
+
+from twip_hil.errors import RunFault
+
+
+class Fault(RunFault):
+    """Ends the run with exit status 1; the message is the one-line reason."""
+
+
+class Stopped(Exception):
+    """A stop was requested while setting up or arming."""
