@@ -4,6 +4,7 @@ CRC-16/XMODEM in one ``binascii.crc_hqx`` call, which the codec uses.
 
 from __future__ import annotations
 
+from array import array
 from binascii import crc_hqx
 from collections.abc import Iterable
 
@@ -35,20 +36,20 @@ def frame_words(opcode: int, data: bytes) -> list[int]:
     return words
 
 
-def _swap16(data: bytes | bytearray) -> bytearray:
-    """Each 16-bit word's bytes swapped: wire order (low first) to CRC order (high first)."""
-    swapped = bytearray(data)
-    swapped[0::2] = data[1::2]
-    swapped[1::2] = data[0::2]
-    return swapped
+def words_crc(data: bytes | bytearray, crc: int = 0) -> int:
+    """``crc`` carried on over ``data``'s 16-bit words, each high byte first as CalcFieldCRC
+    takes them (the wire sends them low byte first): the bytes swapped in one C call."""
+    words = array("H", data)  # the bytes as they are, whatever the machine's byte order
+    words.byteswap()
+    return crc_hqx(words, crc)
 
 
 def frame_crc(opcode: int, data: bytes) -> int:
     """The frame CRC: CRC-16/XMODEM (``binascii.crc_hqx``) over OpCode, Len-1, then each data
     word high byte first. Equal to CalcFieldCRC with its trailing zero word."""
-    return crc_hqx(_swap16(data), crc_hqx(bytes((opcode, len(data) // 2 - 1)), 0))
+    return words_crc(data, crc_hqx(bytes((opcode, len(data) // 2 - 1)), 0))
 
 
 def crc_residue(raw: bytes | bytearray) -> int:
     """CalcFieldCRC over a whole received frame, its CRC in place of the zero word: 0 iff valid."""
-    return crc_hqx(_swap16(raw[2:]), crc_hqx(raw[:2], 0))
+    return words_crc(raw[2:], crc_hqx(raw[:2], 0))
