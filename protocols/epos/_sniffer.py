@@ -6,8 +6,7 @@ from __future__ import annotations
 
 import enum
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
-from typing import TypeVar
+from typing import NamedTuple, TypeVar
 
 from protocols.epos._frames import ACK, NAK, RESPONSE_OPCODE, Frame, frame_length, parse_frame
 from protocols.epos._messages import Request, Response, WriteObject, decode_request
@@ -16,14 +15,17 @@ from protocols.epos._objects import DEFAULT_FRAME_TIMEOUT_S, RS232_FRAME_TIMEOUT
 _ACKS = frozenset({ACK, NAK})
 T = TypeVar("T")  # what a caller tags each chunk with
 Chunk = tuple[T, str, float | None, bytes]  # (tag, "tx" or "rx", t_s, data)
+# What a host writes last in a transaction: the response's end-ack, alone or with one more byte
+# (the next request's opcode).
+_LAST_TX = frozenset({b"O", *(bytes((ACK, byte)) for byte in range(256))})
 
 
-@dataclass(frozen=True, slots=True)
-class SniffedFrame:
+class SniffedFrame(NamedTuple):
     """A request (``direction`` "tx", host to device) or response ("rx") seen on the line.
 
     ``message`` is the decoded request or response, None when the CRC is bad or the layout
-    does not fit; ``t_s`` is the time given with the chunk that completed it.
+    does not fit; ``t_s`` is the time given with the chunk that completed it. A named tuple,
+    as a line at 100 Hz makes 24,000 of them a minute: a third of a frozen dataclass's cost.
     """
 
     direction: str
@@ -34,6 +36,27 @@ class SniffedFrame:
     @property
     def crc_ok(self) -> bool:
         return self.frame.crc_ok
+
+
+_new_tuple = tuple.__new__  # builds a SniffedFrame without NamedTuple's Python-level __new__
+
+
+class _RequestEntry(NamedTuple):
+    """A request frame's bytes, decoded once: what the line's later copies of it need."""
+
+    frame: Frame
+    request: Request | None  # None: bad CRC
+    expects_response: bool
+    sets_timeout_s: float | None  # a write of this drive's RS232 frame timeout: the new value
+    responses: dict[bytes, _ResponseEntry]  # responses decoded as answers to its type
+
+
+class _ResponseEntry(NamedTuple):
+    """A response frame's bytes after its opcode, decoded once against a request type."""
+
+    frame: Frame
+    response: Response | None
+    ok: bool
 
 
 class _RxExpect(enum.Enum):
@@ -71,12 +94,12 @@ class Sniffer:
         self._tx = bytearray()  # partial request frame
         self._tx_t: float | None = None
         self._host_acks_due = 0  # host acks of the current response still to come
-        self._request: Request | None = None  # the request the device is answering
+        self._request: _RequestEntry | None = None  # the request the device is answering
         self._rx_expect: _RxExpect | None = None
         self._rx = bytearray()  # partial response frame
         self._rx_t: float | None = None
-        self._requests: dict[bytes, tuple[Frame, Request | None]] = {}
-        self._responses: dict[tuple[type, bytes], tuple[Frame, Response | None]] = {}
+        self._requests: dict[bytes, _RequestEntry] = {}
+        self._responses: dict[type, dict[bytes, _ResponseEntry]] = {}
 
     def feed_tx(self, data: bytes, t_s: float | None = None) -> list[SniffedFrame]:
         """Host bytes: the frames they complete."""
@@ -101,15 +124,15 @@ class Sniffer:
             if len(data) == 2 and self._host_acks_due == 1 and not self._tx and data[0] == ACK:
                 # a response's end-ack written with the next request's opcode
                 self._host_acks_due, data = 0, data[1:]
-            if len(data) == 1 and not self._tx and i + 6 <= count and data[0] not in _ACKS:
-                taken = self._transaction(t_s, data, chunks, i, out)
-                if taken:
-                    i += taken
+            if len(data) == 1 and not self._tx and data[0] not in _ACKS:
+                went_on = self._transactions(t_s, data, chunks, i - 1, out)
+                if went_on != i - 1:
+                    i = went_on
                     continue
             self._host_chunk(tag, t_s, data, out)
         return out
 
-    def _transaction(
+    def _transactions(
         self,
         t_s: float | None,
         opcode: bytes,
@@ -117,43 +140,57 @@ class Sniffer:
         i: int,
         out: list[tuple[T, SniffedFrame]],
     ) -> int:
-        """The fast path: a whole transaction after its ``opcode`` chunk, chunked as a host
-        reads and writes it (ready-ack, the rest, end-ack and 0x00, ack, the response, ack,
-        or that ack with the next opcode). The chunks it took, 0 if they have another shape
-        (then nothing has changed)."""
-        (_, d1, _, b1), (tag2, d2, t2, b2), (_, d3, t3, b3) = chunks[i : i + 3]
-        (_, d4, _, b4), (tag5, d5, t5, b5), (_, d6, _, b6) = chunks[i + 3 : i + 6]
-        if not (
-            b1 == b"O"
-            and d1 == "rx"
-            and d2 == "tx"
-            and b2
-            and len(b2) == frame_length(b2[0]) - 1
-            and b3 == b"O\x00"
-            and d3 == "rx"
-            and b4 == b"O"
-            and d4 == "tx"
-            and d5 == "rx"
-            and b5
-            and len(b5) == frame_length(b5[0]) - 1
-            and b6[:1] == b"O"
-            and len(b6) <= 2
-            and d6 == "tx"
-            and (t_s is None or t2 is None or t2 - t_s <= self.frame_timeout_s)
-            and (t3 is None or t5 is None or t5 - t3 <= self.frame_timeout_s)
-        ):
-            return 0
-        frame, asked = self._request_frame(opcode + b2)
-        if asked is None or not asked.expects_response:
-            return 0
-        out.append((tag2, SniffedFrame("tx", frame, asked, t2)))
-        frame, response = self._response_frame(asked, b"\x00" + b5)
-        out.append((tag5, SniffedFrame("rx", frame, response, t5)))
-        if response is not None and response.ok:
-            self._frame_timeout_written(asked)
-        self._tx_t, self._rx_t, self._request, self._rx_expect = t_s, t3, None, None
-        self._host_acks_due = len(b6) - 1  # 1: the last chunk is the ack and an opcode
-        return 6 - self._host_acks_due  # that chunk is then taken again, for its opcode
+        """The fast path: whole transactions one after another, from the ``opcode`` (at
+        ``t_s``) of chunk ``i``, each chunked as a host reads and writes it (opcode, ready-ack,
+        the rest, end-ack and 0x00, ack, the response, ack or that ack with the next opcode).
+        The chunk to go on from: ``i`` if the first has another shape (then nothing changed),
+        else the one after the last ack, or the last ack's own when an opcode came with it and
+        starts no whole transaction (the host's ack then counted, the opcode still to take)."""
+        requests, timeout_s, count = self._requests, self.frame_timeout_s, len(chunks)
+        while i + 7 <= count:
+            (
+                (_, d1, _, b1),
+                (tag2, d2, t2, b2),
+                (_, d3, t3, b3),
+                (_, d4, _, b4),
+                (tag5, d5, t5, b5),
+                (_, d6, t6, b6),
+            ) = chunks[i + 1 : i + 7]
+            if (
+                b1 != b"O"
+                or b3 != b"O\x00"
+                or b4 != b"O"
+                or b6 not in _LAST_TX
+                or d1 != "rx"
+                or d2 != "tx"
+                or d3 != "rx"
+                or d4 != "tx"
+                or d5 != "rx"
+                or d6 != "tx"
+                or (t_s is not None and t2 is not None and t2 - t_s > timeout_s)
+                or (t3 is not None and t5 is not None and t5 - t3 > timeout_s)
+            ):
+                break
+            raw = opcode + b2  # a frame seen before was whole; else its length is checked
+            asked = requests.get(raw) or (_whole_rest(b2) and self._new_request(raw))
+            if not asked or not asked.expects_response:
+                break
+            answer = asked.responses.get(b5) or (_whole_rest(b5) and self._new_response(asked, b5))
+            if not answer:
+                break
+            out.append((tag2, _new_tuple(SniffedFrame, ("tx", asked.frame, asked.request, t2))))
+            out.append((tag5, _new_tuple(SniffedFrame, ("rx", answer.frame, answer.response, t5))))
+            if answer.ok and asked.sets_timeout_s:
+                self.frame_timeout_s = timeout_s = asked.sets_timeout_s
+            self._tx_t, self._rx_t, self._request, self._rx_expect = t_s, t3, None, None
+            if len(b6) == 1:
+                self._host_acks_due = 0
+                return i + 7
+            self._host_acks_due = 1  # the ack is counted once chunk i + 6 is taken again
+            i, t_s, opcode = i + 6, t6, b6[1:]
+            if opcode[0] in _ACKS:
+                break
+        return i
 
     def _host_chunk(
         self, tag: T, t_s: float | None, data: bytes, out: list[tuple[T, SniffedFrame]]
@@ -165,10 +202,8 @@ class Sniffer:
         n = len(data)
         if not tx and n >= 6 and data[0] not in _ACKS and n == frame_length(data[1]):
             # the fast path: just a whole request frame
-            frame, request = self._request_frame(data)
-            self._host_request(request)
+            self._host_request(tag, t_s, bytes(data), out)
             self._rx_expect, self._tx_t = _RxExpect.READY_ACK, t_s
-            out.append((tag, SniffedFrame("tx", frame, request, t_s)))
             return
         pos = 0
         while pos < n:
@@ -179,9 +214,7 @@ class Sniffer:
                 tx += data[pos : pos + total - have]
                 pos += total - have
                 if len(tx) == total:
-                    frame, request = self._request_frame(bytes(tx))
-                    self._host_request(request)
-                    out.append((tag, SniffedFrame("tx", frame, request, t_s)))
+                    self._host_request(tag, t_s, bytes(tx), out)
                     tx.clear()
                 continue
             byte = data[pos]
@@ -195,10 +228,14 @@ class Sniffer:
             else:
                 self.skipped_tx += 1
 
-    def _host_request(self, request: Request | None) -> None:
+    def _host_request(
+        self, tag: T, t_s: float | None, raw: bytes, out: list[tuple[T, SniffedFrame]]
+    ) -> None:
         """A whole request frame seen: the device's answer to it comes next."""
-        self._request = request
-        self._host_acks_due = 2 if request is not None and request.expects_response else 0
+        asked = self._requests.get(raw) or self._new_request(raw)
+        out.append((tag, _new_tuple(SniffedFrame, ("tx", asked.frame, asked.request, t_s))))
+        self._request = asked
+        self._host_acks_due = 2 if asked.expects_response else 0
 
     def _device_chunk(
         self, tag: T, t_s: float | None, data: bytes, out: list[tuple[T, SniffedFrame]]
@@ -215,12 +252,7 @@ class Sniffer:
                 rx += data[pos : pos + total - have]
                 pos += total - have
                 if len(rx) == total:
-                    request = self._request
-                    frame, response = self._response_frame(request, bytes(rx))
-                    out.append((tag, SniffedFrame("rx", frame, response, t_s)))
-                    if response is not None and response.ok:
-                        self._frame_timeout_written(request)
-                    self._rx_expect, self._request = None, None
+                    self._device_response(tag, t_s, bytes(rx[1:]), out)
                 continue
             byte = data[pos]
             pos += 1
@@ -231,6 +263,21 @@ class Sniffer:
                 self._device_ack(expect, byte)
             else:
                 self.skipped_rx += 1
+
+    def _device_response(
+        self, tag: T, t_s: float | None, rest: bytes, out: list[tuple[T, SniffedFrame]]
+    ) -> None:
+        """A whole response frame seen (``rest``: after its opcode), as an answer to the
+        request in hand, if any."""
+        asked = self._request
+        if asked is None:
+            answer = self._new_response(None, rest)
+        else:
+            answer = asked.responses.get(rest) or self._new_response(asked, rest)
+        out.append((tag, _new_tuple(SniffedFrame, ("rx", answer.frame, answer.response, t_s))))
+        if answer.ok and asked is not None and asked.sets_timeout_s:
+            self.frame_timeout_s = asked.sets_timeout_s
+        self._rx_expect, self._request = None, None
 
     def _device_ack(self, expect: _RxExpect, byte: int) -> None:
         """The device's ready-ack or end-ack: 'F' to the first ends the transaction, 'O' to
@@ -251,41 +298,50 @@ class Sniffer:
         self.stale_drops += stale
         return stale
 
-    def _request_frame(self, raw: bytes | bytearray) -> tuple[Frame, Request | None]:
-        """A whole request frame's bytes, parsed and decoded (None when the CRC is bad)."""
-        raw = bytes(raw)
-        cached = self._requests.get(raw)
-        if cached is None:
-            frame = parse_frame(raw)
-            assert frame is not None  # the length was checked
-            cached = (frame, decode_request(frame) if frame.crc_ok else None)
-            if len(self._requests) >= self.CACHE_FRAMES:
-                self._requests.clear()
-            self._requests[raw] = cached
-        return cached
+    def _new_request(self, raw: bytes) -> _RequestEntry:
+        """A request frame not seen before (or no longer cached), parsed and decoded."""
+        frame = parse_frame(raw)
+        assert frame is not None  # the length was checked
+        request = decode_request(frame) if frame.crc_ok else None
+        if len(self._requests) >= self.CACHE_FRAMES:
+            self._requests.clear()
+        entry = self._requests[raw] = _RequestEntry(
+            frame,
+            request,
+            request is not None and request.expects_response,
+            _timeout_written_s(request),
+            self._responses.setdefault(type(request), {}),
+        )
+        return entry
 
-    def _response_frame(self, request: Request | None, raw: bytes) -> tuple[Frame, Response | None]:
-        """A whole response frame's bytes, parsed and decoded against ``request``."""
-        key = (type(request), raw)
-        cached = self._responses.get(key)
-        if cached is None:
-            frame = parse_frame(raw)
-            assert frame is not None  # the length was checked
-            message = request.decode_response(frame) if frame.crc_ok and request else None
-            cached = (frame, message)
-            if len(self._responses) >= self.CACHE_FRAMES:
-                self._responses.clear()
-            self._responses[key] = cached
-        return cached
+    def _new_response(self, asked: _RequestEntry | None, rest: bytes) -> _ResponseEntry:
+        """A response frame not seen before as an answer to ``asked``'s type, decoded so."""
+        frame = parse_frame(bytes((RESPONSE_OPCODE,)) + rest)
+        assert frame is not None  # the length was checked
+        request = asked.request if asked is not None else None
+        response = request.decode_response(frame) if frame.crc_ok and request else None
+        entry = _ResponseEntry(frame, response, response is not None and response.ok)
+        if asked is not None:
+            if len(asked.responses) >= self.CACHE_FRAMES:
+                asked.responses.clear()
+            asked.responses[rest] = entry
+        return entry
 
-    def _frame_timeout_written(self, request: Request | None) -> None:
-        """After an acknowledged request: a write of this drive's RS232 frame timeout."""
-        if (
-            isinstance(request, WriteObject)
-            and request.node_id == 0
-            and request.index == RS232_FRAME_TIMEOUT.index
-            and request.subindex == RS232_FRAME_TIMEOUT.subindex
-        ):
-            ms = RS232_FRAME_TIMEOUT.dtype.decode_written(request.data)
-            if ms:
-                self.frame_timeout_s = ms / 1000.0
+
+def _whole_rest(rest: bytes) -> bool:
+    """Whether ``rest``, a frame after its opcode, is as long as its Len-1 byte says."""
+    return bool(rest) and len(rest) == 2 * rest[0] + 5
+
+
+def _timeout_written_s(request: Request | None) -> float | None:
+    """The RS232 frame timeout a request writes to the drive it reaches directly, if it does."""
+    if (
+        isinstance(request, WriteObject)
+        and request.node_id == 0
+        and request.index == RS232_FRAME_TIMEOUT.index
+        and request.subindex == RS232_FRAME_TIMEOUT.subindex
+    ):
+        ms = RS232_FRAME_TIMEOUT.dtype.decode_written(request.data)
+        if ms:
+            return ms / 1000.0
+    return None
