@@ -273,6 +273,38 @@ def test_parse_and_decode_never_raise(raw):
             request.decode_response(frame)
 
 
+# --- prebuilt frames: the encoder's bytes, built once -------------------------------------------
+
+
+def test_write_frame_gives_the_worked_setpoint_frame():
+    setpoint = epos.WriteFrame(epos.CURRENT_SETTING, 0)
+    assert setpoint.with_value(500) == bytes.fromhex("11 03 30 20 00 00 F4 01 00 00 54 BD")
+    negative = setpoint.with_value(-500)  # zero-filled, its CRC by the bit-serial routine
+    crc = epos.calc_field_crc([0x1103, 0x2030, 0x0000, 0xFE0C, 0x0000, 0])
+    assert negative == bytes.fromhex("11 03 30 20 00 00 0C FE 00 00") + crc.to_bytes(2, "little")
+    assert setpoint.template == epos.CURRENT_SETTING.write(0, 0)
+
+
+@given(entries, u8, st.data())
+def test_write_frame_is_the_encoders_frame(entry, node_id, data):
+    value = data.draw(st.integers(entry.dtype.min, entry.dtype.max))
+    frame = epos.WriteFrame(entry, node_id)
+    assert frame.with_value(value) == entry.write(value, node_id).encode()
+    assert frame.with_value(entry.dtype.max) == entry.write(entry.dtype.max, node_id).encode()
+
+
+@given(entries, st.integers(-(2**40), 2**40))
+def test_write_frame_refuses_what_the_encoder_refuses(entry, value):
+    frame = epos.WriteFrame(entry, 1)
+    try:
+        expected = entry.write(value, 1).encode()
+    except epos.EposError:
+        with pytest.raises(epos.EposError, match="does not fit"):
+            frame.with_value(value)
+    else:
+        assert frame.with_value(value) == expected
+
+
 # --- host and device wired together in memory -----------------------------------------------
 
 Transform = Callable[[bytes], bytes]
@@ -312,9 +344,15 @@ class Wire:
         self.trace: list[tuple[str, bytes]] = []
 
     def run(
-        self, request, *, timeout_s: float = 0.5, t_s: float = 0.0, pipelined: bool = False
+        self,
+        request,
+        *,
+        timeout_s: float = 0.5,
+        t_s: float = 0.0,
+        pipelined: bool = False,
+        frame: bytes | None = None,
     ) -> HostTransaction:
-        host = HostTransaction(request, timeout_s=timeout_s, pipelined=pipelined)
+        host = HostTransaction(request, timeout_s=timeout_s, pipelined=pipelined, frame=frame)
         to_device = host.start(t_s)
         for _ in range(1000):
             device_out = self._device_side(self.to_device(to_device), t_s)
@@ -406,6 +444,17 @@ def test_pipelined_host_sees_a_rejected_frame():
 def test_write_object_succeeds():
     host = Wire().run(epos.CURRENT_SETTING.write(-300, 2))
     assert host.outcome == WriteObjectResponse(0)
+
+
+@pytest.mark.parametrize("pipelined", [False, True])
+def test_a_prebuilt_frame_is_sent_as_the_request_it_equals(pipelined):
+    setpoint = epos.WriteFrame(epos.CURRENT_SETTING, 2)
+    built, prebuilt = Wire(), Wire()
+    by_request = built.run(epos.CURRENT_SETTING.write(-300, 2), pipelined=pipelined)
+    by_frame = prebuilt.run(setpoint.template, pipelined=pipelined, frame=setpoint.with_value(-300))
+    assert by_frame.outcome == by_request.outcome == WriteObjectResponse(0)
+    assert prebuilt.trace == built.trace
+    assert RequestReceived(epos.CURRENT_SETTING.write(-300, 2)) in prebuilt.events
 
 
 def test_abort_code_is_a_response_not_a_failure():

@@ -27,6 +27,7 @@ from here, the package's face:
     _objects       the object-dictionary entries used
     _abort_codes   response error codes, the device error table
     _cia402        controlword, statusword, device states, modes
+    _prebuilt      request frames built once, the value patched in per use
     _host          one transaction, host side
     _device        the device side of the handshake
     _sniffer       both directions of recorded traffic
@@ -172,6 +173,7 @@ from protocols.epos._objects import (
     VENDOR_ID,
     ObjectEntry,
 )
+from protocols.epos._prebuilt import WriteFrame
 from protocols.epos._sniffer import SniffedFrame, Sniffer
 from protocols.errors import EposError
 
@@ -294,6 +296,7 @@ __all__ = (
     "Timeout",
     "TransactionFailure",
     "UnexpectedByte",
+    "WriteFrame",
     "WriteObject",
     "WriteObjectResponse",
     "abort_message",

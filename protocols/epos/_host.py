@@ -110,9 +110,13 @@ class HostTransaction:
     instead of waiting for each turn (as one published client does): two turnarounds fewer
     per transaction. Whether EPOS firmware tolerates it is UNCONFIRMED; the emulated drive
     does, so that a host can be tried with it.
+
+    ``frame``: the request's bytes if they are built already (``WriteFrame.with_value``, a
+    setpoint), instead of ``request.encode()``; the answer is decoded against ``request``.
     """
 
     __slots__ = (
+        "_frame",
         "_rest",
         "_rx",
         "deadline",
@@ -125,9 +129,15 @@ class HostTransaction:
     )
 
     def __init__(
-        self, request: Request, *, timeout_s: float = DEFAULT_TIMEOUT_S, pipelined: bool = False
+        self,
+        request: Request,
+        *,
+        timeout_s: float = DEFAULT_TIMEOUT_S,
+        pipelined: bool = False,
+        frame: bytes | None = None,
     ) -> None:
         self.request = request
+        self._frame = frame
         self.timeout_s = timeout_s
         self.pipelined = pipelined
         self.step = HostStep.NOT_STARTED
@@ -144,7 +154,7 @@ class HostTransaction:
     def start(self, now: float) -> bytes:
         if self.step is not HostStep.NOT_STARTED:
             raise ProtocolStateError("transaction already started")
-        frame = self.request.encode()
+        frame = self.request.encode() if self._frame is None else self._frame
         self.step = HostStep.READY_ACK
         self.deadline = now + self.timeout_s
         if self.pipelined:
