@@ -1,7 +1,9 @@
 """3DM-GX1 codec speed: 0x31 stream decoding, 0x31 encoding, checksum; medians over repeats.
 
 The hot path is the host decoding a continuous 0x31 stream (at most 167 frames/s at 38400 and
-501 at 115200 on the wire), so everything here is in frames (or bytes) per second of one core.
+501 at 115200 on the wire), so everything here is in frames (or bytes) per second of one core;
+``replay --verify`` decodes a log's IMU line again, read as the host read it (37 bytes a read
+at 38400 and 100 Hz, 1.6 frames).
 Run: ``python -m benchmarks gx1``.
 """
 
@@ -48,8 +50,19 @@ def _report(label: str, value: float, unit: str) -> None:
 def main() -> None:
     data = _stream(FRAMES)
     print(f"3DM-GX1 codec, median of {REPEATS} repeats")
-    for chunk, what in ((len(data), "one buffer"), (230, "10-frame chunks"), (23, "one frame")):
-        _report(f"0x31 stream decode, {what}:", median_rate(_decode(data, chunk)), "frames/s")
+    rates = {
+        what: median_rate(_decode(data, chunk))
+        for chunk, what in (
+            (len(data), "one buffer"),
+            (230, "10-frame chunks"),
+            (37, "37-byte reads"),
+            (23, "one frame"),
+        )
+    }
+    for what, rate in rates.items():
+        _report(f"0x31 stream decode, {what}:", rate, "frames/s")
+    minute = 167 * 60  # the stream at 38400 baud: the most frames a 60 s log holds
+    _report("a 60 s log's IMU line, as logged:", 1e3 * minute / rates["37-byte reads"], "ms")
 
     samples = [
         EulerAccelRate(0.0, 0.1 * i, 0.0, (1.0, 0.0, -9.7), (0.0, 0.5, 0.0), i & 0xFFFF)
