@@ -21,6 +21,7 @@ from twip_hil.control.model import TwipParams
 EPOS_BAUDS = (9600, 14400, 19200, 38400, 57600, 115200)
 GX1_BAUDS = (9600, 19200, 38400, 57600, 115200)
 EPOS_PEAK_CURRENT_A = 10.0  # the EPOS 24/5's maximal output current
+LEFT_NODE_ID, RIGHT_NODE_ID = 1, 2  # the robot's convention: the drives' ids behind a gateway
 
 
 class ConfigError(ValueError):
@@ -184,8 +185,8 @@ class DrivesConfig:
     right_port: str | None = None
     gateway_port: str | None = None
     baud: int = 115200
-    left_node: int = 1
-    right_node: int = 2
+    left_node: int = LEFT_NODE_ID
+    right_node: int = RIGHT_NODE_ID
     left_polarity: int = 1
     right_polarity: int = -1
     retries: int = 2

@@ -36,7 +36,7 @@ from serial.tools import list_ports
 from protocols import epos
 from twip_hil import files
 from twip_hil.clock import RealClock
-from twip_hil.host.config import toml_value
+from twip_hil.host.config import LEFT_NODE_ID, RIGHT_NODE_ID, toml_value
 from twip_hil.host.drivers import (
     DeviceError,
     DeviceRefused,
@@ -54,7 +54,6 @@ DEFAULT_NODES = tuple(range(1, 10))
 REPLY_TIMEOUT_S = 0.1  # GX1 clients wait at most 50 ms for a reply; one EPOS handshake step
 EPOS_QUIET_S = epos.DEFAULT_FRAME_TIMEOUT_S
 GX1, EPOS = "3DM-GX1", "EPOS"  # the devices probing tells apart
-LEFT_NODE, RIGHT_NODE = 1, 2  # the robot's convention behind a gateway
 LATENCY_WARN_MS = 1
 
 
@@ -328,7 +327,9 @@ def config_toml(reports: Sequence[PortReport]) -> str:
     if gateways:
         line = gateways[0]
         ids = [n.node_id for n in line.nodes]
-        left, right = (LEFT_NODE, RIGHT_NODE) if {LEFT_NODE, RIGHT_NODE} <= set(ids) else ids[:2]
+        left, right = (
+            (LEFT_NODE_ID, RIGHT_NODE_ID) if {LEFT_NODE_ID, RIGHT_NODE_ID} <= set(ids) else ids[:2]
+        )
         sections["drives"] = {
             "gateway_port": line.port,
             "baud": line.baud,
@@ -337,12 +338,12 @@ def config_toml(reports: Sequence[PortReport]) -> str:
         }
     elif len(drives) == 2:
         by_id = {r.nodes[0].node_id: r for r in drives}
-        if set(by_id) == {LEFT_NODE, RIGHT_NODE}:
-            left, right = by_id[LEFT_NODE], by_id[RIGHT_NODE]
+        if set(by_id) == {LEFT_NODE_ID, RIGHT_NODE_ID}:
+            left, right = by_id[LEFT_NODE_ID], by_id[RIGHT_NODE_ID]
         else:
             raise RolesUnclear(
                 f"two drive lines with node ids {sorted(by_id)}: which is left cannot be told "
-                f"(the convention is node {LEFT_NODE} = left, {RIGHT_NODE} = right)"
+                f"(the convention is node {LEFT_NODE_ID} = left, {RIGHT_NODE_ID} = right)"
             )
         if left.baud != right.baud:
             raise RolesUnclear(f"the drive lines run at {left.baud} and {right.baud} baud")
