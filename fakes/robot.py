@@ -3,7 +3,9 @@ all served by one reactor thread (``fakes.reactor``): the plant's steps, the pac
 every device's answers, with nothing to hand over between threads on the way to a reply.
 
 Separate lines by default (``imu``, ``left``, ``right``), as on the vehicle; with ``gateway``
-one line (``drives``) reaches both drives by node id, the left drive being the gateway.
+one line (``drives``) reaches both drives by node id, the left drive being the gateway. The
+drives' node ids and polarities (``Wiring``) are handed in by whoever builds the robot, as
+the plant's dynamics are: the host's configuration holds them.
 Faults are placed by role: ``imu`` on the IMU and its line; ``left`` and ``right`` on a drive
 and its line; ``drives`` on both drives and on their line(s), beneath any ``left``/``right``
 values. In gateway mode the drives have no lines of their own, so line faults must name
@@ -19,6 +21,7 @@ its control from the given inclination rather than from wherever the fall had ta
 from __future__ import annotations
 
 from collections.abc import Iterable
+from dataclasses import dataclass
 
 from fakes.epos import EmulatedEposPort, EposDrive
 from fakes.errors import EmulationError
@@ -28,8 +31,17 @@ from fakes.ports import Line
 from fakes.reactor import Reactor
 from fakes.world import GROUND_THETA_RAD, Clock, Stepper, World
 
-LEFT_NODE_ID = 1
-RIGHT_NODE_ID = 2
+
+@dataclass(frozen=True)
+class Wiring:
+    """How the two drives are wired: the node id each answers to (behind a gateway, the one
+    that reaches it) and the polarity of its motor (+1: a positive current turns the wheels
+    forward; the motors face each other, so one of them is usually -1)."""
+
+    left_node: int
+    right_node: int
+    left_polarity: int
+    right_polarity: int
 
 
 class EmulatedRobot:
@@ -43,6 +55,7 @@ class EmulatedRobot:
         step: Stepper,
         clock: Clock,
         *,
+        wiring: Wiring,
         theta0_rad: float = 0.0,
         baud_imu: int = 38400,
         baud_drives: int = 115200,
@@ -54,6 +67,10 @@ class EmulatedRobot:
         ground_theta_rad: float = GROUND_THETA_RAD,
     ) -> None:
         specs = _by_role(faults, gateway)
+        if gateway and wiring.left_node == wiring.right_node:
+            raise EmulationError(
+                f"behind a gateway each drive needs its own node id, not both {wiring.left_node}"
+            )
         self.epoch_s = clock.now()
         self.reactor = Reactor("twip-robot")
         self.world = World(
@@ -66,7 +83,7 @@ class EmulatedRobot:
         self.lines: dict[str, Line] = {}
         self._started = self._stopped = False
         try:
-            self._build(clock, specs, baud_imu, baud_drives, gateway, seed, imu_noise)
+            self._build(clock, specs, wiring, baud_imu, baud_drives, gateway, seed, imu_noise)
         except BaseException:
             self._close_lines()
             raise
@@ -77,6 +94,7 @@ class EmulatedRobot:
         self,
         clock: Clock,
         specs: dict[str, FaultSpec],
+        wiring: Wiring,
         baud_imu: int,
         baud_drives: int,
         gateway: bool,
@@ -115,13 +133,16 @@ class EmulatedRobot:
                 faults=overlay(specs["drives"].device, specs[role].device),
                 epoch_s=self.epoch_s,
             )
-            for role, node_id, polarity in (("left", LEFT_NODE_ID, 1), ("right", RIGHT_NODE_ID, -1))
+            for role, node_id, polarity in (
+                ("left", wiring.left_node, wiring.left_polarity),
+                ("right", wiring.right_node, wiring.right_polarity),
+            )
         )
         self.world.add_actuator(self.left)
         self.world.add_actuator(self.right)
         if gateway:
             line = add_line("drives", baud_drives, shared)
-            nodes = {LEFT_NODE_ID: self.left, RIGHT_NODE_ID: self.right}
+            nodes = {self.left.node_id: self.left, self.right.node_id: self.right}
             self.drive_ports = [EmulatedEposPort(line, nodes, clock)]
         else:
             self.drive_ports = [

@@ -17,11 +17,13 @@ from fakes.robot import EmulatedRobot
 from protocols import epos, gx1
 from protocols.epos import Controlword, DriveState
 from twip_hil.clock import SimClock
+from twip_hil.host import emulated
 
 pytestmark = pytest.mark.timeout(30)
 
 GYRO_STABILIZED_VECTORS = b"\x02"  # 3DM-GX1 polled command; a 23-byte reply
 EPOS_READ_OBJECT = b"\x10"  # EPOS opcode; the drive acknowledges with 'O'
+WIRING = emulated.wiring(emulated.DEFAULT_DRIVES)  # as ``run`` wires it by default
 
 
 def falling_step(state, tau_Nm, tau_push_Nm, dt_s):
@@ -47,7 +49,7 @@ def exchange(path, baud, request, reply_len):
 
 def test_robot_serves_three_lines_and_releases_them(hold_ptys):
     clock = SimClock()
-    robot = EmulatedRobot(falling_step, clock, theta0_rad=0.1, seed=3)
+    robot = EmulatedRobot(falling_step, clock, wiring=WIRING, theta0_rad=0.1, seed=3)
     ports = robot.ports
     hold_ptys(ports.values())  # the paths can be gone, not another test's pty
     assert list(ports) == ["imu", "left", "right"]
@@ -65,7 +67,7 @@ def test_robot_serves_three_lines_and_releases_them(hold_ptys):
 
 
 def test_gateway_robot_has_one_drive_line():
-    with EmulatedRobot(falling_step, SimClock(), gateway=True) as robot:
+    with EmulatedRobot(falling_step, SimClock(), wiring=WIRING, gateway=True) as robot:
         assert list(robot.ports) == ["imu", "drives"]
         assert exchange(robot.ports["drives"], 115200, EPOS_READ_OBJECT, 1) == b"O"
 
@@ -80,7 +82,7 @@ def test_faults_land_on_their_lines_and_devices():
         parse_fault("drives:respond=1ms"),
         parse_fault("right:respond=3ms"),
     ]
-    with EmulatedRobot(falling_step, clock, faults=faults) as robot:
+    with EmulatedRobot(falling_step, clock, wiring=WIRING, faults=faults) as robot:
         assert (robot.left.respond_s, robot.right.respond_s) == (0.001, 0.003)
         assert robot.lines["imu"].faults == LineFaults(corrupt_p=1e-3)
         assert robot.lines["left"].faults == LineFaults(drop_p=0.5, latency_s=0.001)
@@ -114,7 +116,7 @@ def test_a_held_robot_keeps_its_inclination_until_an_enabled_drive_takes_a_setpo
     """The setup's zero before enabling, and enabling itself, leave it held; the first
     setpoint to an enabled drive (the host's first cycle) lets it go."""
     clock = SimClock()
-    with EmulatedRobot(falling_step, clock, theta0_rad=0.2, hold=True) as robot:
+    with EmulatedRobot(falling_step, clock, wiring=WIRING, theta0_rad=0.2, hold=True) as robot:
         write_setpoint(robot.right, 0, clock.now())
         clock.sleep_until(0.5)
         enable(robot.right, clock.now())
@@ -130,12 +132,18 @@ def test_a_held_robot_keeps_its_inclination_until_an_enabled_drive_takes_a_setpo
 def test_gateway_rejects_line_faults_for_one_drive_and_leaks_nothing():
     before = open_fds()
     with pytest.raises(ValueError, match="'drives'"):
-        EmulatedRobot(falling_step, SimClock(), gateway=True, faults=[parse_fault("left:drop=0.1")])
+        EmulatedRobot(
+            falling_step,
+            SimClock(),
+            wiring=WIRING,
+            gateway=True,
+            faults=[parse_fault("left:drop=0.1")],
+        )
     assert open_fds() == before
 
 
 def test_stop_without_start_closes_the_ports(hold_ptys):
-    robot = EmulatedRobot(falling_step, SimClock())
+    robot = EmulatedRobot(falling_step, SimClock(), wiring=WIRING)
     paths = list(robot.ports.values())
     hold_ptys(paths)
     robot.stop()

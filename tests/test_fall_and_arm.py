@@ -100,6 +100,7 @@ def run_robot(
     robot = EmulatedRobot(
         functools.partial(rk4_step, cfg.params),
         clock,
+        wiring=emulated.wiring(cfg.drives),
         theta0_rad=math.radians(theta0_deg),
         imu_noise=False,
         hold=True,

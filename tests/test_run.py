@@ -344,11 +344,13 @@ def test_a_drive_without_the_optional_objects_still_runs(tmp_path: Path):
     from twip_hil.clock import SimClock
     from twip_hil.control.model import rk4_step
     from twip_hil.host import config as configuration
+    from twip_hil.host import emulated
     from twip_hil.host.run import execute
 
     clock = SimClock()
     cfg = configuration.load(None, {"loop": {"duration_s": 1.0}, "imu": {"mode": "poll"}})
-    robot = EmulatedRobot(functools.partial(rk4_step, cfg.params), clock, hold=True)
+    step = functools.partial(rk4_step, cfg.params)
+    robot = EmulatedRobot(step, clock, wiring=emulated.wiring(cfg.drives), hold=True)
     missing = {(0x2005, 0), (0x6061, 0)}
     for drive in (robot.left, robot.right):
         read, write = drive.read_object, drive.write_object

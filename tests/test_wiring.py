@@ -19,12 +19,13 @@ from types import SimpleNamespace
 import pytest
 from test_safe_stop import ask_drive, setpoint_mA, start_emulator, stop_emulator
 
-import fakes.robot
+from fakes.errors import EmulationError
 from protocols import epos
 from twip_hil.clock import SimClock
 from twip_hil.control.model import TwipParams, rk4_step
 from twip_hil.host import config as configuration
 from twip_hil.host import emulated
+from twip_hil.host import run as running
 from twip_hil.host.drivers import DeviceError, EposLine, NoAnswer, open_port
 from twip_hil.host.run import execute
 from twip_hil.host.shutdown import DISABLED_STATES
@@ -44,13 +45,15 @@ def run_wired(
     theta0_deg: float = 10.0,
     gateway: bool = False,
     drives: dict | None = None,
+    robot_drives: dict | None = None,
     controller: str = "hinf",
     push: tuple[float, float, float] | None = None,
     seed: int = 0,
     duration_s: float = 1.5,
     faults: tuple[str, ...] = (),
 ):
-    """An in-process sim-clock run with the roles ``swap`` exchanged between their lines."""
+    """An in-process sim-clock run with the roles ``swap`` exchanged between their lines; the
+    host configured with ``drives``, the emulated robot wired as ``robot_drives`` says."""
     clock = SimClock()
     settings = {
         "loop": {"duration_s": duration_s, "controller": controller},
@@ -61,7 +64,10 @@ def run_wired(
     options = emulated.EmulatedOptions(
         theta0_deg=theta0_deg, gateway=gateway, seed=seed, faults=faults
     )
-    robot = emulated.build(options, cfg.params, clock, baud_imu=38400, baud_drives=115200)
+    wired = configuration.DrivesConfig(**(robot_drives or {}))
+    robot = emulated.build(
+        options, cfg.params, clock, baud_imu=38400, baud_drives=115200, drives=wired
+    )
     if push is not None:
         robot.world.schedule_push(*push)
     with robot:
@@ -92,11 +98,9 @@ def max_tilt_deg(log: Path) -> float:
     return max(abs(math.degrees(m["theta_rad"])) for _, m in truth)
 
 
-@pytest.fixture
-def same_node_ids(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Both emulated drives at node id 1, the factory default: the ids cannot tell them
-    apart, so only the first cycles' response can."""
-    monkeypatch.setattr(fakes.robot, "RIGHT_NODE_ID", fakes.robot.LEFT_NODE_ID)
+# Both emulated drives at node id 1, the factory default: the ids cannot tell them apart, so
+# only the first cycles' response can.
+SAME_NODE_IDS = {"right_node": configuration.LEFT_NODE_ID}
 
 
 # --- set-up ---------------------------------------------------------------------------------
@@ -121,8 +125,8 @@ def test_swapped_drive_lines_are_refused_by_their_node_ids(tmp_path: Path):
     )
 
 
-def test_node_ids_that_cannot_tell_the_drives_apart_pass(tmp_path: Path, same_node_ids: None):
-    result, robot, clock = run_wired(tmp_path)
+def test_node_ids_that_cannot_tell_the_drives_apart_pass(tmp_path: Path):
+    result, robot, clock = run_wired(tmp_path, robot_drives=SAME_NODE_IDS)
     assert result.reason is None
     events = read_log(result.log_path).messages("/events")
     assert any(
@@ -176,10 +180,14 @@ def test_a_silent_line_keeps_its_own_reason(tmp_path: Path):
 @pytest.mark.parametrize("theta0_deg", [0.0, 10.0, -30.0, 76.0])
 @pytest.mark.parametrize("controller", ["hinf", "lqr"])
 def test_swapped_drive_lines_with_equal_node_ids_are_refused_before_a_fall(
-    tmp_path: Path, same_node_ids: None, theta0_deg: float, controller: str
+    tmp_path: Path, theta0_deg: float, controller: str
 ):
     result, robot, clock = run_wired(
-        tmp_path, swap=("left", "right"), theta0_deg=theta0_deg, controller=controller
+        tmp_path,
+        swap=("left", "right"),
+        robot_drives=SAME_NODE_IDS,
+        theta0_deg=theta0_deg,
+        controller=controller,
     )
     assert result.exit_code == 1
     assert result.reason.startswith(
@@ -218,8 +226,8 @@ CORRECT = [
 
 
 @pytest.mark.parametrize("case", CORRECT, ids=lambda c: ",".join(f"{k}={v}" for k, v in c.items()))
-def test_a_correctly_wired_robot_is_never_refused(tmp_path: Path, same_node_ids: None, case):
-    result, robot, clock = run_wired(tmp_path, **case)
+def test_a_correctly_wired_robot_is_never_refused(tmp_path: Path, case):
+    result, robot, clock = run_wired(tmp_path, robot_drives=SAME_NODE_IDS, **case)
     assert result.reason is None, result.reason
     assert_drives_off_at_zero(robot, clock)
 
@@ -228,6 +236,92 @@ def test_the_gateway_with_its_configured_node_ids_runs(tmp_path: Path):
     result, robot, clock = run_wired(tmp_path, gateway=True, theta0_deg=-10.0)
     assert result.reason is None, result.reason
     assert_drives_off_at_zero(robot, clock)
+
+
+# --- the configured wiring reaches the emulated robot ---------------------------------------
+
+
+def run_configured(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, drives: dict, **options):
+    """``run`` in-process on the simulated clock against the emulated robot, ``[drives]`` set
+    as ``drives`` says and nothing else told the robot: the result, the robot ``run`` built
+    and the wheel torque (N m) each of its drives applied at every plant step."""
+    built: list = []
+    torques: dict[str, list[float]] = {"left": [], "right": []}
+    build = emulated.build
+
+    def spy(*args, **kwargs):
+        robot = build(*args, **kwargs)
+        built.append(robot)
+        for role, drive in (("left", robot.left), ("right", robot.right)):
+            applied = drive.torque_Nm  # what the world calls once per step
+            drive.torque_Nm = lambda *a, applied=applied, role=role: _kept(
+                torques[role], applied(*a)
+            )
+        return robot
+
+    monkeypatch.setattr(emulated, "build", spy)
+    settings = {"loop": {"duration_s": 1.0}, "imu": {"mode": "poll"}, "drives": drives}
+    result = running.run(
+        configuration.load(None, settings),
+        tmp_path / "run.mcap",
+        command_line="test",
+        clock="sim",
+        emulated_robot=emulated.EmulatedOptions(theta0_deg=5.0, **options),
+    )
+    (robot,) = built
+    return result, robot, torques
+
+
+def _kept(kept: list[float], value: float) -> float:
+    kept.append(value)
+    return value
+
+
+@pytest.mark.parametrize("polarities", [(1, -1), (-1, 1), (1, 1), (-1, -1)])
+def test_the_configured_polarities_wire_the_emulated_drives(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, polarities: tuple[int, int]
+):
+    """Whatever ``[drives] left_polarity``/``right_polarity`` say, the emulated motors are
+    mounted that way: each drive turns its wheel with half of the host's torque, the same
+    way as the other, and the robot balances from 5 degrees."""
+    drives = {"left_polarity": polarities[0], "right_polarity": polarities[1]}
+    result, robot, torques = run_configured(tmp_path, monkeypatch, drives)
+    assert result.reason is None, result.reason
+    assert (robot.left.polarity, robot.right.polarity) == polarities
+    left, right = torques["left"], torques["right"]
+    assert len(left) == len(right) > 900 and max(map(abs, left)) > 0.01
+    assert left == pytest.approx(right, abs=1e-9)
+    truth = read_log(result.log_path).messages("/plant/truth")
+    assert abs(math.degrees(truth[-1][1]["theta_rad"])) < 2.0
+
+
+@pytest.mark.parametrize("gateway", [False, True])
+def test_the_configured_node_ids_are_the_emulated_drives(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, gateway: bool
+):
+    """The emulated drives answer to ``[drives] left_node``/``right_node``: behind a gateway
+    they are reached by them, on lines of their own they read them back at set-up."""
+    result, robot, _ = run_configured(
+        tmp_path, monkeypatch, {"left_node": 7, "right_node": 3}, gateway=gateway
+    )
+    assert result.reason is None, result.reason
+    assert (robot.left.node_id, robot.right.node_id) == (7, 3)
+    events = [m["message"] for _, m in read_log(result.log_path).messages("/events")]
+    found = (
+        "drives: behind a gateway, left node 7, right node 3"
+        if gateway
+        else "drives: left line node 7, right line node 3"
+    )
+    assert any(found in message for message in events), events
+
+
+def test_one_node_id_for_both_drives_behind_a_gateway_is_refused_before_a_port_opens():
+    options = emulated.EmulatedOptions(gateway=True)
+    same = configuration.DrivesConfig(right_node=configuration.LEFT_NODE_ID)
+    with pytest.raises(EmulationError, match="each drive needs its own node id"):
+        emulated.build(
+            options, TwipParams(), SimClock(), baud_imu=38400, baud_drives=115200, drives=same
+        )
 
 
 # --- the check alone, on the model ----------------------------------------------------------

@@ -22,15 +22,17 @@ from dataclasses import astuple, dataclass, field
 from typing import Any
 
 from fakes import faults as fault_grammar
-from fakes.robot import EmulatedRobot
+from fakes.robot import EmulatedRobot, Wiring
 from fakes.world import Snapshot
 from twip_hil.clock import Clock, RealClock, SimClock
 from twip_hil.control.model import GROUND_DEG, TwipParams, rk4_step
+from twip_hil.host.config import LEFT_NODE_ID, RIGHT_NODE_ID, DrivesConfig
 from twip_hil.host.lifeline import die_with_parent
 from twip_hil.host.realtime import DEVICES_FIFO_PRIORITY, cut_timer_slack, realtime_requested
 from twip_hil.record.messages import truth_message
 
 THETA0_LIMIT_DEG = GROUND_DEG  # beyond it the pendulum lies on the ground
+DEFAULT_DRIVES = DrivesConfig()
 
 
 @dataclass(frozen=True)
@@ -51,6 +53,17 @@ class EmulatedOptions:
         }
 
 
+def wiring(drives: DrivesConfig) -> Wiring:
+    """The emulated drives wired as ``drives`` configures the robot: their polarities and node
+    ids, where a node id 0 (the drive on the port, whatever its id) keeps the convention's."""
+    return Wiring(
+        left_node=drives.left_node or LEFT_NODE_ID,
+        right_node=drives.right_node or RIGHT_NODE_ID,
+        left_polarity=drives.left_polarity,
+        right_polarity=drives.right_polarity,
+    )
+
+
 def build(
     options: EmulatedOptions,
     params: TwipParams,
@@ -58,12 +71,15 @@ def build(
     *,
     baud_imu: int,
     baud_drives: int,
+    drives: DrivesConfig = DEFAULT_DRIVES,
 ) -> EmulatedRobot:
-    """The emulated robot on ``clock``, held at theta0 until a drive first takes a current
-    setpoint with its power stage on (the run's first cycle). On a simulated clock, the
-    reactor serving its devices tells the clock when they are quiet.
+    """The emulated robot on ``clock``, its drives wired as ``drives`` says, held at theta0
+    until a drive first takes a current setpoint with its power stage on (the run's first
+    cycle). On a simulated clock, the reactor serving its devices tells the clock when they
+    are quiet.
 
-    ValueError for a bad option (theta0 out of range, a fault spec that does not parse).
+    ValueError for a bad option (theta0 out of range, a fault spec that does not parse, one
+    node id for both drives behind a gateway).
     """
     if not (math.isfinite(options.theta0_deg) and abs(options.theta0_deg) <= THETA0_LIMIT_DEG):
         raise ValueError(
@@ -73,6 +89,7 @@ def build(
     robot = EmulatedRobot(
         functools.partial(rk4_step, params),
         clock,
+        wiring=wiring(drives),
         theta0_rad=math.radians(options.theta0_deg),
         baud_imu=baud_imu,
         baud_drives=baud_drives,
@@ -124,13 +141,24 @@ class RobotProcess:
         *,
         baud_imu: int,
         baud_drives: int,
+        drives: DrivesConfig = DEFAULT_DRIVES,
         realtime: bool = False,
     ) -> None:
         context = multiprocessing.get_context("fork")  # the ptys and the pipe, nothing else
         self._conn, child = context.Pipe()
         self._process = context.Process(
             target=_serve_child,
-            args=(options, params, baud_imu, baud_drives, realtime, child, self._conn, os.getpid()),
+            args=(
+                options,
+                params,
+                baud_imu,
+                baud_drives,
+                drives,
+                realtime,
+                child,
+                self._conn,
+                os.getpid(),
+            ),
             name="twip-hil-emulated-robot",
             daemon=True,
         )
@@ -173,6 +201,7 @@ def _serve_child(
     params: TwipParams,
     baud_imu: int,
     baud_drives: int,
+    drives: DrivesConfig,
     realtime: bool,
     conn: Any,
     host_end: Any,
@@ -183,7 +212,9 @@ def _serve_child(
     for signum in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(signum, signal.SIG_IGN)
     try:
-        robot = build(options, params, RealClock(), baud_imu=baud_imu, baud_drives=baud_drives)
+        robot = build(
+            options, params, RealClock(), baud_imu=baud_imu, baud_drives=baud_drives, drives=drives
+        )
     except (ValueError, OSError) as exc:
         conn.send(exc)
         return

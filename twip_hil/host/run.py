@@ -259,7 +259,9 @@ def run(
         # [loop] realtime asks for the emulated devices too: they stand for hardware, which
         # answers whatever else the machine is doing.
         realtime = config.loop.realtime
-        with emulated.RobotProcess(options, config.params, **bauds, realtime=realtime) as child:
+        with emulated.RobotProcess(
+            options, config.params, **bauds, drives=config.drives, realtime=realtime
+        ) as child:
             metadata["ports"] = child.ports
             refused = (
                 [
@@ -283,7 +285,7 @@ def run(
                 early_warnings=refused,
             )
     # On the simulated clock the devices step with the loop: one process, deterministic.
-    robot = emulated.build(options, config.params, ticker, **bauds)
+    robot = emulated.build(options, config.params, ticker, **bauds, drives=config.drives)
     emulated.serve_promptly()
     with robot:
         metadata["ports"] = robot.ports
