@@ -1,4 +1,4 @@
-"""Fixtures shared by the tests."""
+"""Fixtures shared by the tests; the test doubles they share are in ``doubles.py``."""
 
 from __future__ import annotations
 

@@ -7,6 +7,7 @@ import threading
 import time
 
 import pytest
+from doubles import ScriptedPort
 
 from protocols import epos
 from twip_hil.clock import RealClock, SimClock
@@ -14,37 +15,6 @@ from twip_hil.host import drivers
 from twip_hil.host.drivers import DeviceError, EposLine, Exchange
 
 pytestmark = pytest.mark.timeout(20)
-
-
-class SocketPort:
-    """The host end, shaped like the part of a pyserial port the drivers use; ``written``
-    keeps each write's bytes."""
-
-    def __init__(self, sock: socket.socket) -> None:
-        self.sock = sock
-        self.written: list[bytes] = []
-        sock.setblocking(False)
-
-    def read(self, size: int = 1) -> bytes:
-        try:
-            return self.sock.recv(size)
-        except BlockingIOError:
-            return b""
-
-    def write(self, data: bytes) -> int:
-        self.written.append(data)
-        self.sock.sendall(data)
-        return len(data)
-
-    def fileno(self) -> int:
-        return self.sock.fileno()
-
-    def reset_input_buffer(self) -> None:
-        while self.read(4096):
-            pass
-
-    def close(self) -> None:
-        self.sock.close()
 
 
 def slow_first_answer(sock: socket.socket, delay_s: float) -> threading.Thread:
@@ -81,7 +51,7 @@ def slow_first_answer(sock: socket.socket, delay_s: float) -> threading.Thread:
 @pytest.fixture
 def line():
     host, device = socket.socketpair()
-    yield EposLine(SocketPort(host), "left", retries=0), device
+    yield EposLine(ScriptedPort(sock=host), "left", retries=0), device
     host.close()
     device.close()
 
@@ -124,8 +94,8 @@ def test_idle_runs_once_in_the_silence_a_written_request_guarantees(monkeypatch)
     slow_first_answer(device, delay_s=0.0)
     seen = []
     try:
-        line = EposLine(SocketPort(host), "left", retries=0, baud=115200)
-        sent = line.port.written
+        line = EposLine(ScriptedPort(sock=host), "left", retries=0, baud=115200)
+        sent = line.port.writes
         pending = line.submit(epos.VELOCITY_ACTUAL.read(0))
         read_at = []
         receive = line.receive
@@ -141,7 +111,7 @@ def test_idle_runs_once_in_the_silence_a_written_request_guarantees(monkeypatch)
         assert promised_s == pytest.approx((written[1] + 1) * 10 / 115200)
         assert promised_s >= drivers.IDLE_MIN_S
 
-        unknown = EposLine(SocketPort(host), "left", retries=0)
+        unknown = EposLine(ScriptedPort(sock=host), "left", retries=0)
         unknown.submit(epos.VELOCITY_ACTUAL.read(0))
         Exchange(RealClock(), [unknown]).run(0.1, idle=lambda: seen.append("unknown"))
         assert "unknown" not in seen
@@ -156,8 +126,8 @@ def test_an_end_ack_goes_out_with_the_next_transactions_opcode_and_the_last_alon
     host, device = socket.socketpair()
     slow_first_answer(device, delay_s=0.0)
     try:
-        line = EposLine(SocketPort(host), "left", retries=0, baud=115200)
-        sent = line.port.written
+        line = EposLine(ScriptedPort(sock=host), "left", retries=0, baud=115200)
+        sent = line.port.writes
         request = epos.VELOCITY_ACTUAL.read(0).encode()
         first, second = (line.submit(epos.VELOCITY_ACTUAL.read(0)) for _ in range(2))
         Exchange(RealClock(), [line]).run(0.1)

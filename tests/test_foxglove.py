@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 import pytest
+from doubles import ScriptedPort
 
 from twip_hil.clock import SimClock
 from twip_hil.record.live import LiveView
@@ -195,7 +196,7 @@ def test_a_foxglove_client_sees_the_channels_and_decodes_control(tmp_path, ws_js
             rec.write("/control", _control(k))
             rec.write("/loop", {"cycle": k, "period_us": 1e4, "compute_us": 1.0, "io_us": 2.0,
                                 "overrun": False, "missed": 0})  # fmt: skip
-            rec.tap(_Port(bytes([k % 256])), "imu").read()
+            rec.tap(ScriptedPort(repeat=bytes([k % 256])), "imu").read()
             k += 1
             time.sleep(0.002)
         out = json.loads(client.communicate(timeout=30)[0])
@@ -215,14 +216,6 @@ def test_a_foxglove_client_sees_the_channels_and_decodes_control(tmp_path, ws_js
         assert m["message"] == _control(k)
         assert int(m["log_time"]) == rec.log_time_ns(k * 0.01)  # the log's time
     assert view.errors == 0
-
-
-class _Port:
-    def __init__(self, data: bytes) -> None:
-        self.data = data
-
-    def read(self, size: int = 1) -> bytes:
-        return self.data
 
 
 def test_a_hung_or_vanished_viewer_does_not_hold_up_the_recorder(tmp_path, ws_js):

@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 import pytest
+from doubles import ScriptedPort
 from mcap.reader import make_reader
 
 from twip_hil.clock import RealClock, SimClock
@@ -119,42 +120,6 @@ def conforms(value, schema) -> bool:
     return not number or schema.get("minimum", value) <= value <= schema.get("maximum", value)
 
 
-class FakePort:
-    """A pyserial-like port with canned input."""
-
-    def __init__(self, incoming: list[bytes]) -> None:
-        self.incoming = list(incoming)
-        self.written = bytearray()
-        self.timeout = 1.0
-        self.closed = False
-
-    def read(self, size=1):
-        return self.incoming.pop(0) if self.incoming else b""
-
-    def read_until(self, expected=b"\n", size=None):
-        return self.read()
-
-    def write(self, data):
-        self.written += data
-        return len(data)
-
-    @property
-    def in_waiting(self):
-        return len(self.incoming[0]) if self.incoming else 0
-
-    def fileno(self):
-        return 42
-
-    def reset_input_buffer(self):
-        self.incoming.clear()
-
-    def close(self):
-        self.closed = True
-
-    def flush(self):
-        self.flushed = True
-
-
 def read_back(path: Path):
     with path.open("rb") as fh:
         reader = make_reader(fh)
@@ -176,7 +141,7 @@ def test_every_topic_is_written_with_its_schema_and_read_back(tmp_path):
         rec.write(topic, message, t_s=5.0 + 0.001 * i)
     clock.sleep_until(6.0)
     rec.event("error", "fault", "tilt beyond the limit")
-    port = rec.tap(FakePort([b"\x31\x00", b"", b"\xff"]), "imu")
+    port = rec.tap(ScriptedPort([b"\x31\x00", b"", b"\xff"]), "imu")
     port.write(b"\x10\x00\x31")
     assert port.read(2) == b"\x31\x00" and port.read() == b"" and port.read() == b"\xff"
     assert rec.close() == path
@@ -232,7 +197,7 @@ def test_foreign_topic_is_refused_and_the_log_stays_usable(tmp_path):
     with pytest.raises(ValueError, match="not a twip-hil log topic"):
         rec.write("/camera", {"a": 1})
     with pytest.raises(ValueError):
-        rec.tap(FakePort([]), "bad role")
+        rec.tap(ScriptedPort([]), "bad role")
     rec.write("/loop", MESSAGES["/loop"])
     assert rec.close() == tmp_path / "x.mcap"
     assert read_log(tmp_path / "x.mcap").counts == {"/loop": 1}
@@ -251,7 +216,7 @@ def test_non_finite_floats_are_written_as_null(tmp_path):
 
 def test_the_tap_passes_everything_else_through(tmp_path):
     rec = Recorder(tmp_path / "x.mcap", SimClock(), {})
-    raw = FakePort([b"abc", b"de"])
+    raw = ScriptedPort([b"abc", b"de"])
     with rec.tap(raw, "left") as port:
         assert port.in_waiting == 3 and port.fileno() == 42
         port.timeout = 0.25  # attribute writes reach the port
@@ -271,7 +236,7 @@ def _held_or_not(path: Path, hold: bool) -> list:
     at the same moments: chunks before and after the cycle's messages, then an event."""
     clock = SimClock()
     with Recorder(path, clock, {}) as rec:
-        port = rec.tap(FakePort([b"O", b"O\x00", b"late"]), "left")
+        port = rec.tap(ScriptedPort([b"O", b"O\x00", b"late"]), "left")
         port.write(b"\x10")
         port.read()
         cycle = [("/drive/left/state", MESSAGES["/drive/left/state"]), ("/loop", MESSAGES["/loop"])]
@@ -528,7 +493,7 @@ def test_the_typescript_reference_reader_reads_the_log(tmp_path, tmp_path_factor
         clock.sleep_until(k * 0.01)
         for topic, message in MESSAGES.items():
             rec.write(topic, message)
-        rec.tap(FakePort([bytes(range(k % 40))]), "imu").read()
+        rec.tap(ScriptedPort([bytes(range(k % 40))]), "imu").read()
     rec.event("info", "state", "done")
     rec.close()
     ours = read_log(tmp_path / "x.mcap")

@@ -11,6 +11,7 @@ import textwrap
 from pathlib import Path
 
 import pytest
+from doubles import ScriptedPort
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
@@ -304,20 +305,6 @@ def test_verify_reports_the_same_first_mismatch_on_one_core_or_several(
     assert two.mismatch.topic == "/drive/left/command" and two.mismatch.logged == 12345
 
 
-class ScriptedPort:
-    """The host end of an EPOS line whose answers the test hands out."""
-
-    def __init__(self) -> None:
-        self.answer = b""
-
-    def read(self, size: int = 1) -> bytes:
-        data, self.answer = self.answer, b""
-        return data
-
-    def write(self, data: bytes) -> int:
-        return len(data)
-
-
 def epos_log(path: Path, *, slow_ready_ack_cycle=None, garbled_cycle=None, report_error=True):
     """Five cycles of a left drive: the byte-level handshakes (setpoint, velocity) through a
     tap, then /drive/left/command and state, as the loop records them. The frame timeout is
@@ -333,13 +320,13 @@ def epos_log(path: Path, *, slow_ready_ack_cycle=None, garbled_cycle=None, repor
             port.write(frame[:1])
             if late:
                 clock.sleep_until(clock.now() + 0.030)
-            raw.answer = b"O"
+            raw.feed(b"O")
             port.read()
             port.write(frame[1:])
-            raw.answer = b"O" + answer[:1]
+            raw.feed(b"O" + answer[:1])
             port.read()
             port.write(b"O")
-            raw.answer = answer[1:-1] + bytes([answer[-1] ^ 0xFF]) if garble else answer[1:]
+            raw.feed(answer[1:-1] + bytes([answer[-1] ^ 0xFF]) if garble else answer[1:])
             port.read()
             port.write(b"O")
 
@@ -508,16 +495,14 @@ def test_recover_exit_codes(sim_log, tmp_path, capsys):
 KILLED_WRITER = textwrap.dedent(
     """
     import sys, time
+    sys.path.insert(0, sys.argv[2])  # the tests' own modules
+    from doubles import ScriptedPort
     from twip_hil.clock import RealClock
     from twip_hil.record.recorder import Recorder
     clock = RealClock()
     rec = Recorder(sys.argv[1], clock, {"rate_hz": "100"})
-    class Line:
-        def read(self, size=1):
-            return bytes(range(23))
-        def write(self, data):
-            return len(data)
-    ports = {role: rec.tap(Line(), role) for role in ("imu", "left", "right")}
+    ports = {role: rec.tap(ScriptedPort(repeat=bytes(range(23))), role)
+             for role in ("imu", "left", "right")}
     k = 0
     while True:
         t = clock.now()
@@ -546,7 +531,9 @@ KILLED_WRITER = textwrap.dedent(
 def test_a_sigkilled_recording_loses_at_most_the_last_second(tmp_path, capsys):
     path = tmp_path / "killed.mcap"
     proc = subprocess.Popen(
-        [sys.executable, "-c", KILLED_WRITER, str(path)], stdout=subprocess.PIPE, text=True
+        [sys.executable, "-c", KILLED_WRITER, str(path), str(Path(__file__).parent)],
+        stdout=subprocess.PIPE,
+        text=True,
     )
     # 250 cycles written (2.5 s at 100 Hz on a quiet machine; counted, not waited for)
     printed_ns = [int(proc.stdout.readline()) for _ in range(250)]

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import pytest
 from conftest import hold_pty
+from doubles import ScriptedPort
 
 from protocols import epos
 from twip_hil.clock import RealClock, SimClock
@@ -230,28 +231,6 @@ def test_real_time_faults_leave_every_reachable_drive_at_zero_and_disabled(
     assert {r for r, e in summary["drives_end"].items() if e["state"] == "unreachable"} == dead
 
 
-class RaisingPort:
-    """A port that fails in a way no serial library documents."""
-
-    def __init__(self, fd: int) -> None:
-        self._fd = fd
-
-    def read(self, size: int = 1) -> bytes:
-        raise RuntimeError("adapter driver bug")
-
-    def write(self, data: bytes) -> int:
-        raise RuntimeError("adapter driver bug")
-
-    def fileno(self) -> int:
-        return self._fd
-
-    def reset_input_buffer(self) -> None:
-        raise RuntimeError("adapter driver bug")
-
-    def close(self) -> None:
-        pass
-
-
 def default_robot(clock: SimClock):
     """The emulated robot as ``run`` builds it by default, at its default bauds."""
     return emulated.build(
@@ -267,7 +246,8 @@ def test_a_port_that_raises_anything_does_not_stop_the_other_drive():
         good = open_port(robot.ports["right"], 115200, "right")
         bad_fd = os.open(os.devnull, os.O_RDONLY)
         try:
-            lines = [EposLine(RaisingPort(bad_fd), "left"), EposLine(good, "right")]
+            broken = ScriptedPort(fd=bad_fd, broken=True)  # fails as no serial library says
+            lines = [EposLine(broken, "left"), EposLine(good, "right")]
             left, right = (EposDrive(line, line.role, node_id=0) for line in lines)
             exchange = Exchange(clock, lines)
             right.setup(exchange, enable=True)

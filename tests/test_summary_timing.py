@@ -6,21 +6,12 @@ from __future__ import annotations
 import json
 
 import pytest
+from doubles import ScriptedPort
 
 from twip_hil.clock import SimClock
 from twip_hil.record.messages import loop_message
 from twip_hil.record.recorder import Recorder
 from twip_hil.record.summary import report, report_and_warning, summarize
-
-
-class Line:
-    """A drive line that answers every read with one byte."""
-
-    def read(self, size: int = 1) -> bytes:
-        return b"O"
-
-    def write(self, data: bytes) -> int:
-        return len(data)
 
 
 def _loop(cycle: int, *, io_us: float, overrun: bool, late_us: float = 0.0) -> dict:
@@ -45,7 +36,7 @@ def _record(
     if baud is not None:
         metadata["config"] = json.dumps({"drives": {"baud": baud}})
     with Recorder(path, clock, metadata) as rec:
-        port = rec.tap(Line(), "left")
+        port = rec.tap(ScriptedPort(repeat=b"O"), "left")  # every read: one byte
         for k in range(cycles):
             t = k * every_s
             clock.sleep_until(t)
