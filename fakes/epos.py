@@ -34,6 +34,7 @@ from collections.abc import Callable
 from fakes.errors import EmulationError
 from fakes.faults import DeviceFaults
 from fakes.ports import Line
+from fakes.reactor import Timer
 from fakes.world import Clock, Snapshot, World
 from protocols import epos
 from protocols.epos import (
@@ -385,6 +386,10 @@ class EmulatedEposPort:
     host's bytes have arrived (``Line.arrived_s``): acks and response go out in one paced
     send, as fast as the wire allows, unless the addressed drive's ``respond_s`` holds the
     response.
+
+    The handshake's timeouts (0x2005: a half-received frame, the host's acks of a
+    response) are about the wire: on a real clock they run on real time; on a simulated
+    one ``SimulatedWait`` decides them.
     """
 
     def __init__(self, line: Line, drives: dict[int, EposDrive], clock: Clock) -> None:
@@ -395,6 +400,7 @@ class EmulatedEposPort:
         self._own = next(iter(self._drives.values()))
         self._clock = clock
         self._device = DeviceConnection(frame_timeout_s=self._own.frame_timeout_s)
+        self._wait = SimulatedWait(line, self._device) if clock.simulated else None
         self._serving = False
         self.error: BaseException | None = None  # what ended the service, if anything
 
@@ -408,36 +414,45 @@ class EmulatedEposPort:
         if self._serving:
             return
         self._serving = True
+        if self._wait is not None:
+            self._line.reactor.add_quiet_hook(self._wait.on_quiet)
         self._line.serve(self._on_bytes)
 
     def stop(self) -> None:
         """Stop serving; idempotent. The line stays open."""
         self._serving = False
+        if self._wait is not None:
+            self._line.reactor.remove_quiet_hook(self._wait.on_quiet)
+            self._wait.stop()
         self._line.unserve()
 
     def _on_bytes(self, data: bytes) -> None:
         """The host's bytes, on the reactor's thread: answer what they complete."""
-        line, clock = self._line, self._clock
+        line, clock, wait = self._line, self._clock, self._wait
         start_s = line.arrived_s  # the earliest start on the wire of what ``out`` holds
         out = bytearray()
-        slower = not clock.simulated  # a drive's respond_s is real time
 
         def respond_time(delay_s: float) -> float:
-            """A slower drive sends what it has acked so far, then takes ``delay_s``."""
+            """The handshake's time; a slower drive (real time: its respond_s is) sends what
+            it has acked so far, then takes ``delay_s``."""
             nonlocal start_s
-            if delay_s > 0.0 and slower:
+            if wait is not None:
+                return wait.now_s
+            if delay_s > 0.0:
                 start_s = line.send(bytes(out), start_s) + delay_s
                 out.clear()
             return max(start_s, time.monotonic())
 
-        # The handshake and its frame timeout (0x2005) run on real time: they are about the
-        # wire, and a simulated clock stands still while the host waits for an answer. The
-        # drive itself (its current, the plant it reads) follows the injected clock.
+        # The drive itself (its current, the plant it reads) follows the injected clock.
         try:
-            out += self._device.receive_data(data, max(start_s, time.monotonic()))
+            if wait is not None:
+                wait.before_bytes()
+            out += self._device.receive_data(data, respond_time(0.0))
             self._serve(out, respond_time, clock.now)
             if out:
                 line.send(bytes(out), start_s)
+                if wait is not None:
+                    wait.sent()
         except OSError as exc:  # the line went away under us
             self.error = exc
             self.stop()
@@ -485,3 +500,69 @@ class EmulatedEposPort:
             return list(self._drives.values())
         drive = self._drives.get(node_id)
         return [drive] if drive else []
+
+
+class SimulatedWait:
+    """When a drive's handshake stops waiting for the host (0x2005: the rest of a frame, the
+    host's acks of a response), on a simulated clock.
+
+    Simulated time stands still while the host waits for an answer, and real time is the
+    machine's: a host that a loaded machine holds up between the drive's ready-ack and the
+    rest of its frame must find the frame kept, or the run depends on the machine. So the
+    handshake's own time (``now_s``) stands still, and a wait ends, as on its timeout, only
+    once the host has read every byte the drive sent and sends nothing more:
+
+    - when the host finds the world quiet (``Reactor.quiet``: it waits, and nothing is in
+      flight), at once: it gives its step up then, and its retry must find the frame gone;
+    - for a host that waits on real time instead (a probe, a world never quiet), when its
+      next bytes come a frame timeout of real time after the wait began (the drive's last
+      bytes sent), as on the wire, but counted from the last moment the host had those
+      bytes unread: a host held up before it reads loses nothing.
+    """
+
+    WATCH_S = 0.001  # real seconds between looks at a host with the drive's bytes unread
+
+    def __init__(self, line: Line, device: DeviceConnection) -> None:
+        self.now_s = 0.0  # the handshake's time: moved on only to a deadline that it ends
+        self._line = line
+        self._device = device
+        self._unread_s = 0.0  # real time at which the host last had the drive's bytes unread
+        self._watch: Timer | None = None
+
+    def before_bytes(self) -> None:
+        """The host's bytes come: a wait over by real time ends first, and they begin anew."""
+        device = self._device
+        waited_s = time.monotonic() - self._unread_s
+        if device.deadline is not None and waited_s >= device.frame_timeout_s:
+            self._end()
+
+    def sent(self) -> None:
+        """The drive has sent the host bytes: while the handshake waits, watch them read."""
+        self._unread_s = time.monotonic()
+        self.stop()
+        if self._device.deadline is not None:
+            self._watch = self._line.reactor.call_at(self._unread_s + self.WATCH_S, self._look)
+
+    def on_quiet(self) -> None:
+        """The host has found the world quiet (a reactor quiet hook)."""
+        if self._device.deadline is not None and not self._line.host_has_unread():
+            self._end()
+
+    def stop(self) -> None:
+        if self._watch is not None:
+            self._line.reactor.cancel(self._watch)
+            self._watch = None
+
+    def _look(self) -> None:
+        self._watch = None
+        if self._device.deadline is None or not self._line.host_has_unread():
+            return
+        self._unread_s = time.monotonic()
+        self._watch = self._line.reactor.call_at(self._unread_s + self.WATCH_S, self._look)
+
+    def _end(self) -> None:
+        device = self._device
+        assert device.deadline is not None
+        self.now_s = device.deadline
+        device.receive_data(b"", self.now_s)  # nothing is buffered while a wait runs
+        device.events()  # FrameTimedOut or ResponseAborted: nothing to answer

@@ -41,6 +41,7 @@ import collections
 import errno
 import os
 import random
+import select
 import termios
 import threading
 import time
@@ -117,6 +118,14 @@ class Line:
         self._release_armed = False  # a reactor call is due for the first pending chunk
         self._on_bytes: Callable[[bytes], None] | None = None
         self._hangup_watch: Timer | None = None
+
+    def host_has_unread(self) -> bool:
+        """Bytes sent to the host wait in its input unread. The poll of the pty's slave end
+        takes in what the kernel still carries to it, so bytes just sent count."""
+        with self._lock:
+            if self._closed or self._hung_up:
+                return False
+            return bool(select.select([self._spare_slave], [], [], 0)[0])
 
     @property
     def wire_free_s(self) -> float:

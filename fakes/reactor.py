@@ -60,6 +60,7 @@ class Reactor:
         self._name = name
         self._readers: dict[int, Callable[[], None]] = {}
         self._timers: list[tuple[float, int, Timer]] = []
+        self._quiet_hooks: list[Callable[[], None]] = []
         self._order = itertools.count()  # equal due times run in the order they were asked
         self._lock = threading.RLock()
         self._wake_r, self._wake_w = os.pipe()
@@ -104,15 +105,31 @@ class Reactor:
     def quiet(self) -> bool:
         """Nothing in flight: no callback running (the lock waits for it), no timed call due
         to come, no reader with bytes unread. Then the devices send nothing until bytes
-        come: what a simulated clock tells a host that waits for an answer."""
+        come: what a simulated clock tells a host that waits for an answer. Found quiet, the
+        quiet hooks run before it answers."""
         with self._lock:
             if any(timer.callback is not None for _, _, timer in self._timers):
                 return False
             fds = list(self._readers)
             try:
-                return not fds or not select.select(fds, [], [], 0)[0]
+                if fds and select.select(fds, [], [], 0)[0]:
+                    return False
             except OSError:  # a line closed under us: look again later
                 return False
+            for hook in list(self._quiet_hooks):
+                hook()
+            return True
+
+    def add_quiet_hook(self, hook: Callable[[], None]) -> None:
+        """Call ``hook()`` (lock held, as a callback) whenever ``quiet()`` finds nothing in
+        flight: a device waiting for bytes that the host will not send now (the host asks
+        when it waits in vain) can give up there, as its timeout would have on the wire."""
+        with self._lock:
+            self._quiet_hooks.append(hook)
+
+    def remove_quiet_hook(self, hook: Callable[[], None]) -> None:
+        with self._lock, contextlib.suppress(ValueError):  # never added, or removed already
+            self._quiet_hooks.remove(hook)
 
     def start(self) -> None:
         with self._lock:

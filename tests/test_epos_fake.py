@@ -340,3 +340,107 @@ def test_stop_joins_and_the_line_goes_quiet(bench):
     port.stop()  # idempotent
     host.write(b"\x10")
     assert silent(host, 0.1)
+
+
+# --- the handshake's timeouts on a simulated clock ------------------------------------------
+
+
+@pytest.fixture
+def sim_line():
+    """A drive on a line served on a simulated clock, its frame timeout 20 ms, and pyserial
+    as the host; ``(host, line, port)``."""
+    from twip_hil.clock import SimClock
+
+    clock = SimClock()
+    world = World(hold, clock, (0.0, 0.0, 0.0, 0.0))
+    drive = EposDrive(world, clock, node_id=1, polarity=1)
+    line = Line(baud=BAUD, clock=clock, pace=False)
+    port = EmulatedEposPort(line, {1: drive}, clock)
+    host = serial.Serial(line.slave_path, BAUD, timeout=1.0)
+    port.start()
+    assert handshake(host, epos.RS232_FRAME_TIMEOUT.write(20, 0).encode()) == WRITE_OK
+    yield host, line, port
+    port.stop()
+    host.close()
+    line.close()
+    assert port.error is None
+
+
+def until_quiet(line: Line) -> bool:
+    """Ask the world whether it is quiet, as a waiting host does, until it is (5 s at most):
+    the drive's reactor may not have read every byte the host wrote yet."""
+    deadline = time.monotonic() + 5.0
+    while not line.reactor.quiet() and time.monotonic() < deadline:
+        time.sleep(0.001)
+    return line.reactor.quiet()
+
+
+STATUSWORD = ReadObject(0x6041, 0, 0).encode()
+STATUSWORD_RESPONSE = ReadObjectResponse(0, bytes.fromhex("40010000")).encode()
+
+
+def test_on_a_simulated_clock_a_host_held_up_before_the_ready_ack_keeps_its_frame(sim_line):
+    """The host is held up (a loaded machine) with the ready-ack unread, far past the frame
+    timeout in real time: the simulated world has not moved, so the frame goes on."""
+    host, _line, _port = sim_line
+    host.write(STATUSWORD[:1])
+    time.sleep(0.1)  # five frame timeouts of real time
+    assert host.read(1) == b"O"
+    host.write(STATUSWORD[1:])
+    time.sleep(0.1)  # the end-ack and the response's opcode unread as long
+    assert host.read(2) == b"O\x00"
+    host.write(b"O")
+    assert host.read(len(STATUSWORD_RESPONSE) - 1) == STATUSWORD_RESPONSE[1:]
+    host.write(b"O")
+    assert silent(host)
+
+
+def test_on_a_simulated_clock_a_host_on_real_time_finds_its_broken_frame_gone(sim_line):
+    """A host that waits on real time, not for the world to be quiet (a probe): a frame
+    timeout after it has read the ready-ack and sent nothing more, the frame is dropped."""
+    host, _line, _port = sim_line
+    host.write(STATUSWORD[:4])
+    assert host.read(1) == b"O"
+    time.sleep(0.03)  # the frame timeout is 20 ms
+    assert handshake(host, STATUSWORD) == STATUSWORD_RESPONSE
+
+
+def test_on_a_simulated_clock_a_half_frame_ends_once_the_host_finds_the_world_quiet(sim_line):
+    """The rest of the frame was lost: once the host has read the ready-ack and finds the
+    world quiet, the drive has dropped the frame, and the retry's opcode starts a new one."""
+    host, line, _port = sim_line
+    host.write(STATUSWORD[:4])  # the opcode and part of the rest: the remainder lost
+    assert host.read(1) == b"O"
+    assert until_quiet(line)
+    assert handshake(host, STATUSWORD) == STATUSWORD_RESPONSE
+
+
+def test_on_a_simulated_clock_a_half_frame_is_kept_while_its_ack_is_unread(sim_line):
+    """Quiet found before the host has read the ready-ack: the host goes on with the frame
+    (it has an answer to read), so the drive must not drop it."""
+    host, line, _port = sim_line
+    host.write(STATUSWORD[:1])
+    deadline = time.monotonic() + 5.0
+    while not (line.host_has_unread() and line.reactor.quiet()) and time.monotonic() < deadline:
+        time.sleep(0.001)  # the drive acks once its reactor has read the opcode
+    assert line.host_has_unread()
+    assert host.read(1) == b"O"
+    host.write(STATUSWORD[1:])
+    assert host.read(2) == b"O\x00"
+    host.write(b"O")
+    assert host.read(len(STATUSWORD_RESPONSE) - 1) == STATUSWORD_RESPONSE[1:]
+    host.write(b"O")
+
+
+def test_on_a_simulated_clock_a_response_ends_once_its_ack_is_lost_and_the_world_quiet(
+    sim_line,
+):
+    """The host's ack of the response's first byte was lost: found quiet, the drive gives the
+    response up, and the next request is answered."""
+    host, line, _port = sim_line
+    host.write(STATUSWORD[:1])
+    assert host.read(1) == b"O"
+    host.write(STATUSWORD[1:])
+    assert host.read(2) == b"O\x00"  # end-ack, the response's opcode: its 'O' never sent
+    assert until_quiet(line)
+    assert handshake(host, STATUSWORD) == STATUSWORD_RESPONSE

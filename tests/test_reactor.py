@@ -147,3 +147,25 @@ def test_quiet_only_with_nothing_timed_nothing_unread_and_no_callback_running(re
         release.set()
         os.close(r)
         os.close(w)
+
+
+def test_the_quiet_hooks_run_when_quiet_is_found_and_only_then(reactor):
+    r, w = os.pipe()
+    calls: list[str] = []
+
+    def hook() -> None:
+        calls.append("hook")
+
+    try:
+        reactor.add_reader(r, lambda: os.read(r, 16))
+        reactor.add_quiet_hook(hook)
+        os.write(w, b"x")
+        assert not reactor.quiet() and calls == []  # bytes unread: not quiet, no hook
+        os.read(r, 16)
+        assert reactor.quiet() and calls == ["hook"]
+        reactor.remove_quiet_hook(hook)
+        reactor.remove_quiet_hook(hook)  # idempotent
+        assert reactor.quiet() and calls == ["hook"]
+    finally:
+        os.close(r)
+        os.close(w)

@@ -12,6 +12,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -116,6 +117,52 @@ def test_sim_clock_runs_are_deterministic(tmp_path: Path, faults: tuple[str, ...
     a, b = control_values(first), control_values(second)
     assert len(a) == 200
     assert a == b
+
+
+def sim_run_in_process(tmp_path: Path, name: str) -> Path:
+    """A short closed-loop run on the simulated clock, in this process; its log."""
+    from twip_hil.clock import SimClock
+    from twip_hil.host import config as configuration
+    from twip_hil.host import emulated
+    from twip_hil.host.run import execute
+
+    clock = SimClock()
+    cfg = configuration.load(None, {"loop": {"duration_s": 0.3}, "imu": {"mode": "poll"}})
+    options = emulated.EmulatedOptions(theta0_deg=10.0)
+    robot = emulated.build(options, cfg.params, clock, baud_imu=38400, baud_drives=115200)
+    with robot:
+        result = execute(cfg, clock, robot.ports, tmp_path / name, {"rate_hz": 100.0})
+    assert result.reason is None, result.reason
+    return result.log_path
+
+
+def test_a_host_held_up_mid_handshake_on_the_sim_clock_runs_the_same(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+):
+    """A loaded machine holds the host up while a drive's ready-ack or response waits to be
+    read, for longer than the drive's frame timeout (50 ms) of real time: on the simulated
+    clock nothing has moved, the drive keeps the frame, and every byte on the drive lines is
+    the same as in a run that nothing held up."""
+    from twip_hil.host import drivers
+
+    calm = sim_run_in_process(tmp_path, "calm.mcap")
+    read = drivers._read_available
+    reads = iter(range(1_000_000))
+
+    def held_up(port, role: str) -> bytes:
+        if role != "imu" and next(reads) % 25 == 5:
+            time.sleep(0.08)
+        return read(port, role)
+
+    monkeypatch.setattr(drivers, "_read_available", held_up)
+    slow = sim_run_in_process(tmp_path, "slow.mcap")
+    assert next(reads) > 100  # a few holds
+    for topic in ("/serial/left/tx", "/serial/left/rx", "/serial/right/tx", "/serial/right/rx"):
+        a, b = (read_log(log, topics=frozenset({topic})).messages(topic) for log in (calm, slow))
+        sent = [b"".join(base64.b64decode(m["data"]) for _, m in run) for run in (a, b)]
+        assert sent[0] == sent[1], topic
+    assert control_values(calm) == control_values(slow)
+    assert not any(summarize(slow)["serial_errors"].values())
 
 
 def test_fig3_start_settles_within_5_s_under_the_motor_limit(tmp_path: Path):
