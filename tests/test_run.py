@@ -143,10 +143,10 @@ def test_a_host_held_up_mid_handshake_on_the_sim_clock_runs_the_same(
     read, for longer than the drive's frame timeout (50 ms) of real time: on the simulated
     clock nothing has moved, the drive keeps the frame, and every byte on the drive lines is
     the same as in a run that nothing held up."""
-    from twip_hil.host import drivers
+    from twip_hil.host.drivers import line
 
     calm = sim_run_in_process(tmp_path, "calm.mcap")
-    read = drivers._read_available
+    read = line.read_available
     reads = iter(range(1_000_000))
 
     def held_up(port, role: str) -> bytes:
@@ -154,7 +154,7 @@ def test_a_host_held_up_mid_handshake_on_the_sim_clock_runs_the_same(
             time.sleep(0.08)
         return read(port, role)
 
-    monkeypatch.setattr(drivers, "_read_available", held_up)
+    monkeypatch.setattr(line, "read_available", held_up)
     slow = sim_run_in_process(tmp_path, "slow.mcap")
     assert next(reads) > 100  # a few holds
     for topic in ("/serial/left/tx", "/serial/left/rx", "/serial/right/tx", "/serial/right/rx"):

@@ -19,10 +19,10 @@ from types import SimpleNamespace
 import pytest
 from test_safe_stop import ask_drive, setpoint_mA, start_emulator, stop_emulator
 
-from fakes.errors import EmulationError
 from protocols import epos
 from twip_hil.clock import SimClock
 from twip_hil.control.model import TwipParams, rk4_step
+from twip_hil.errors import UsageError
 from twip_hil.host import config as configuration
 from twip_hil.host import emulated
 from twip_hil.host import run as running
@@ -318,7 +318,7 @@ def test_the_configured_node_ids_are_the_emulated_drives(
 def test_one_node_id_for_both_drives_behind_a_gateway_is_refused_before_a_port_opens():
     options = emulated.EmulatedOptions(gateway=True)
     same = configuration.DrivesConfig(right_node=configuration.LEFT_NODE_ID)
-    with pytest.raises(EmulationError, match="each drive needs its own node id"):
+    with pytest.raises(UsageError, match="each drive needs its own node id"):
         emulated.build(
             options, TwipParams(), SimClock(), baud_imu=38400, baud_drives=115200, drives=same
         )
