@@ -2,9 +2,11 @@
 
 The host opens ``slave_path`` with pyserial exactly as it would open a USB adapter. A pty
 delivers bytes instantly, so bytes to the host are paced at the line rate (10 bits per byte,
-8N1), in chunks of about a millisecond of wire time, each released only once its last byte
-would have left a real UART: the host never sees them faster than the wire allows. Timing bugs
-then show against the fakes, not first on the hardware.
+8N1): each send is released in one write once its last byte would have left a real UART (a
+send longer than 10 ms of wire time in chunks of that much), so the host never sees bytes
+faster than the wire allows, and a device's reply costs one wake-up of this thread and one
+pty write, not one a millisecond. Timing bugs then show against the fakes, not first on the
+hardware.
 
 A line is served by a ``fakes.reactor.Reactor`` (its own, or one shared by every line of the
 robot): ``serve(on_bytes)`` hands the host's bytes to the device on the reactor's thread as
@@ -54,7 +56,7 @@ from fakes.reactor import Reactor, Timer
 from fakes.world import Clock
 from protocols import BITS_PER_BYTE
 
-_CHUNK_WIRE_S = 0.001  # bytes to the host are released in chunks of about this much wire time
+_CHUNK_WIRE_S = 0.01  # a longer send is released in chunks of this much wire time
 _HANGUP_WATCH_S = 0.05  # a served line notices a due hang-up at least this often
 _READ_SIZE = 4096
 
