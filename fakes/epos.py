@@ -257,11 +257,13 @@ class EposDrive:
         value = entry.dtype.decode_written(data)
         if value is None:
             return WriteObjectResponse(AbortCode.LENGTH_TOO_HIGH)
+        self._world.catch_up()  # the steps until now see the drive as it was
         with self._lock:
             self._check_fault(now)
             return WriteObjectResponse(self._write(entry, value))
 
     def nmt(self, command: int) -> None:
+        self._world.catch_up()
         with self._lock:
             if command == NmtCommand.START_REMOTE_NODE:
                 self._operational = True

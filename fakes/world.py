@@ -2,9 +2,14 @@
 
 The emulated devices read the plant's true state through ``snapshot()`` and act on it as
 actuators (the drives), so every device sees one consistent world. With a real clock the world
-steps as timed calls of a ``fakes.reactor.Reactor`` (the one serving the devices, or its own),
-one at each step's end, and catches up when late; with a simulated clock it advances
-synchronously whenever the clock does, which makes runs deterministic.
+is stepped up to the clock's time when it is read (``snapshot()``) and before an actuator's
+input changes (``catch_up()``, which a drive calls before it applies a write): every step
+still sees the torques it would have seen stepped on time, and the world costs the devices'
+thread no wake-up of its own, where a timed call at each 1 ms step was ten a control cycle.
+A timed call of a ``fakes.reactor.Reactor`` (the one serving the devices, or its own) every
+``BACKSTOP_S`` steps a world that nobody reads, so that a read never has more than that to
+catch up. With a simulated clock it advances synchronously whenever the clock does, which
+makes runs deterministic.
 
 A world can be held still, as a hand holds the robot at its initial inclination until the
 motors are live: time runs and the actuators are called, but the state stays put until a
@@ -34,6 +39,7 @@ Stepper = Callable[[State, float, float, float], State]  # (state, tau_Nm, tau_p
 
 GROUND_THETA_RAD = math.radians(100.0)
 MAX_LAG_S = 0.5  # a real-time world further behind than this skips ahead instead of catching up
+BACKSTOP_S = 0.05  # a real-time world unread this long is stepped by a timed call
 _CATCH_UP_STEPS = 10  # steps per timed call when late: the devices' turns come in between
 
 
@@ -88,7 +94,8 @@ class World:
         self._actuators: list[Actuator] = []
         self._pushes: list[tuple[float, float, float]] = []  # (start_s, end_s, torque_Nm)
         self._release: Callable[[], bool] | None = None  # set while held
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()
+        self._stepping = False  # a step's actuator or release check is running (lock held)
         self._running = False
         self._shared_reactor = reactor
         self._reactor: Reactor | None = None  # serving the real-time steps while running
@@ -120,7 +127,31 @@ class World:
         return self._release is not None
 
     def snapshot(self) -> Snapshot:
+        """The plant now: on a real-time clock, stepped up to the clock's time first."""
+        self.catch_up()
         return self._snap  # replaced whole after each step, so always consistent
+
+    def catch_up(self, max_steps: int | None = None) -> None:
+        """Real-time clock, while running: step up to the clock's time (at most
+        ``max_steps``), skipping ahead if more than ``MAX_LAG_S`` behind. A stepper's failure
+        stops the world and is kept in ``error``. Nothing on a simulated clock (its advance
+        steps the world) or when asked from within a step."""
+        if self._clock.simulated or not self._running:
+            return
+        with self._lock:
+            if self._stepping or not self._running:
+                return
+            try:
+                now = self._clock.now()
+                if now - self._snap.t_s > MAX_LAG_S:
+                    self.skips += 1
+                    self.skipped_s += self._skip_to(now - self._step_s)
+                if max_steps is not None:
+                    now = min(now, self._snap.t_s + max_steps * self._step_s)
+                self.advance_to(now)
+            except Exception as exc:  # a stepper failure ends the plant; the owner reads .error
+                self.error = exc
+                self._running = False
 
     def advance_to(self, t_s: float) -> None:
         """Integrate whole steps until the next one would pass ``t_s``."""
@@ -131,27 +162,31 @@ class World:
             snap = self._snap
             state = (snap.phi_rad, snap.theta_rad, snap.phi_dot_rad_s, snap.theta_dot_rad_s)
             n = self._steps
-            while n < target:
-                t = t0 + n * dt
-                tau = 0.0
-                for actuator in actuators:
-                    tau += actuator.torque_Nm(t, dt, snap)
-                push = 0.0
-                for start_s, end_s, torque in pushes:
-                    if start_s <= t < end_s:
-                        push += torque
-                if self._release is None or self._release():  # else held: a hand takes it all
-                    self._release = None
-                    phi, theta, phi_dot, theta_dot = step(state, tau, push, dt)
-                    if theta > ground:
-                        theta, theta_dot = ground, min(theta_dot, 0.0)
-                    elif theta < -ground:
-                        theta, theta_dot = -ground, max(theta_dot, 0.0)
-                    state = (phi, theta, phi_dot, theta_dot)
-                n += 1
-                snap = Snapshot(t0 + n * dt, *state, tau, push)
-                self._snap = snap
-            self._steps = n
+            self._stepping = True
+            try:
+                while n < target:
+                    t = t0 + n * dt
+                    tau = 0.0
+                    for actuator in actuators:
+                        tau += actuator.torque_Nm(t, dt, snap)
+                    push = 0.0
+                    for start_s, end_s, torque in pushes:
+                        if start_s <= t < end_s:
+                            push += torque
+                    if self._release is None or self._release():  # else held: a hand takes it all
+                        self._release = None
+                        phi, theta, phi_dot, theta_dot = step(state, tau, push, dt)
+                        if theta > ground:
+                            theta, theta_dot = ground, min(theta_dot, 0.0)
+                        elif theta < -ground:
+                            theta, theta_dot = -ground, max(theta_dot, 0.0)
+                        state = (phi, theta, phi_dot, theta_dot)
+                    n += 1
+                    snap = Snapshot(t0 + n * dt, *state, tau, push)
+                    self._snap = snap
+            finally:
+                self._stepping = False
+                self._steps = n
 
     def start(self) -> None:
         """Run: subscribe to a simulated clock, or step on the reactor (started here if the
@@ -204,23 +239,16 @@ class World:
             return missed * self._step_s
 
     def _schedule_step(self) -> None:
-        """The next timed call: at the end of the step under way, or at once when late."""
+        """The next timed call: at once while the world is behind by more than a step (it
+        catches up ``_CATCH_UP_STEPS`` a call, the devices' turns in between), else
+        ``BACKSTOP_S`` after its latest step."""
         if self._reactor is None:
             return
-        wait_s = self._snap.t_s + self._step_s - self._clock.now()
-        self._timer = self._reactor.call_at(time.monotonic() + max(0.0, wait_s), self._on_step)
+        behind_s = self._clock.now() - self._snap.t_s
+        wait_s = 0.0 if behind_s > self._step_s else BACKSTOP_S - behind_s
+        self._timer = self._reactor.call_at(time.monotonic() + wait_s, self._on_step)
 
     def _on_step(self) -> None:
-        if not self._running:
-            return
-        try:
-            now = self._clock.now()
-            if now - self._snap.t_s > MAX_LAG_S:
-                self.skips += 1
-                self.skipped_s += self._skip_to(now - self._step_s)
-            self.advance_to(min(now, self._snap.t_s + _CATCH_UP_STEPS * self._step_s))
-        except Exception as exc:  # a stepper failure ends the plant; the owner reads .error
-            self.error = exc
-            self._running = False
-            return
-        self._schedule_step()
+        self.catch_up(_CATCH_UP_STEPS)
+        if self._running:
+            self._schedule_step()
