@@ -7,7 +7,11 @@ it is answered. Continuous mode sends the ack, then one frame per cycle, never t
 same cycle, one after the other on the line (so never faster than the wire either). On a
 real-time clock a late device skips the cycles it missed; on a simulated clock it samples the
 plant at each cycle as the clock advances and, when it wakes, sends the frames of every cycle
-that has passed (spaced by at least their wire time in simulated time). The plant is sampled
+that has passed (spaced by at least their wire time in simulated time). On a real-time clock
+a frame that would end on the wire less than ``MERGE_S`` before the next cycle's instant
+starts late enough to end at it (0.55 ms later for 0x31 at 38400 and the default cycle): its
+release to the host and the next cycle's sample then take one wake-up of the devices' thread,
+not two, which a busy machine would delay each. The plant is sampled
 exactly at each cycle when the IMU is started before the world (its clock subscription then
 runs first and advances the world to each cycle's time); started after, the cycles passed in
 one clock advance all see the plant as at the end of that advance.
@@ -24,10 +28,11 @@ from fakes.gx1.sensor import SAMPLES_KEPT, SensorModel
 from fakes.ports import Line
 from fakes.reactor import Timer
 from fakes.world import Clock, World
-from protocols import gx1
+from protocols import BITS_PER_BYTE, gx1
 from protocols.gx1 import Command
 
 _SIM_POLL_S = 0.001  # real seconds between looks at a simulated clock
+MERGE_S = 0.001  # a frame is held this long at most to end at the next cycle's instant
 
 
 @dataclass(frozen=True)
@@ -178,11 +183,23 @@ class Gx1Service:
         try:
             out = self._device.poll(self._now())
             if out:
-                self._line.send(out)
+                self._line.send(out, self._merged_start_s(len(out)))
         except Exception as exc:  # a broken line ends the device; the owner reads .error
             self._fail(exc)
             return
         self._schedule_poll()
+
+    def _merged_start_s(self, n_bytes: int) -> float | None:
+        """When (time.monotonic) what ``poll`` gave starts on the wire: so as to end at the
+        next cycle's instant if it would end less than ``MERGE_S`` before it, else as soon
+        as the wire is free (None)."""
+        if self._clock.simulated:
+            return None
+        now_s = time.monotonic()
+        wire_s = n_bytes * BITS_PER_BYTE / self._line.baud
+        next_s = now_s + self._device.next_due_s() - self._now()
+        end_s = max(now_s, self._line.wire_free_s) + wire_s
+        return next_s - wire_s if end_s < next_s <= end_s + MERGE_S else None
 
     def _on_bytes(self, data: bytes) -> None:
         if not self._running:
