@@ -11,7 +11,7 @@ hardware.
 A line is served by a ``fakes.reactor.Reactor`` (its own, or one shared by every line of the
 robot): ``serve(on_bytes)`` hands the host's bytes to the device on the reactor's thread as
 they come, and ``send(reply, start_s)`` queues the reply's chunks, which the reactor releases
-when each is due (a precise call: to the microsecond, not a timer's wake-up later). Bytes from
+when each is due (or up to ``fakes.reactor.COALESCE_S`` later, with another line's). Bytes from
 the host reach the pty at once; ``arrived_s`` says when the last ones read would have arrived
 on a real wire, counted from the reactor's wake-up on them, and a device answers them with
 ``send(reply, start_s=line.arrived_s)``. What a device turn still costs beyond the wire is the
@@ -186,7 +186,7 @@ class Line:
             self._release_armed = True
             first_due_s = pending[0][0]
         if arm:
-            self.reactor.call_at(first_due_s, self._release, precise=True)
+            self.reactor.call_at(first_due_s, self._release)
             self._start_own_reactor()
         return wire_free_s
 
@@ -244,7 +244,7 @@ class Line:
             next_due_s = pending[0][0] if pending else None
             self._release_armed = next_due_s is not None
         if next_due_s is not None:
-            self.reactor.call_at(next_due_s, self._release, precise=True)
+            self.reactor.call_at(next_due_s, self._release)
 
     def _watch_hangup(self) -> None:
         """Reactor call while served: a hang-up comes on time even on a silent line."""

@@ -9,11 +9,15 @@ the device at once, and what it sends is released by the same thread when the wi
 Within one turn of the loop the readable lines are served before the timed calls that are
 due, so a device's answer never waits behind a plant step.
 
-A call the host sees the time of (a chunk released to it, ``precise=True``) is not left to
-the timer alone: a sleep in select() wakes tens of microseconds late on a machine whose idle
-CPUs sleep deeply (p50 56 us, p99 126 us for a 0.9 ms wait on one here), and a device turn
-has one such wake-up. The loop wakes ``SPIN_S`` before such a call and polls its lines until
-it is due (then p50 0.1 us, p99 28 us), at the cost of that much CPU a call.
+Every sleep of this thread is a round trip through the scheduler, which a busy machine
+delays (a 0.5 ms select() beside two busy loops on two cores here: p50 31 us late, p99
+3.7 ms). So timed calls due within ``COALESCE_S`` of the first one due share its wake-up:
+the loop sleeps until the last of them and runs them all, each no sooner than due; the two
+drive lines' releases, a few tens of microseconds apart, become one wake-up (and one of the
+host's). Nothing is polled either: spinning before a due call (this loop spun 0.1 ms a call,
+to be on time to the microsecond on an idle machine) is CPU that a busy machine's scheduler
+answers with preemptions; the calls now come tens of microseconds late instead (p50 about
+50 us here), well within a real device's turn.
 
 Callbacks run with the reactor's lock held; another thread's call (registering, cancelling,
 ``stop``) waits for the callback running, so once it returns that callback is over and no
@@ -33,18 +37,16 @@ import time
 from collections.abc import Callable
 
 _IDLE_S = 1.0  # with nothing timed, the loop still looks around this often
-SPIN_S = 0.0001  # a precise call's wake-up this much early, the rest polled
+COALESCE_S = 0.0002  # a timed call waits this long at most for later ones to share a wake-up
 
 
 class Timer:
     """A timed call; ``cancel()`` before it runs drops it."""
 
-    __slots__ = ("callback", "due_s", "wake_s")
+    __slots__ = ("callback",)
 
-    def __init__(self, callback: Callable[[], None], due_s: float, precise: bool) -> None:
+    def __init__(self, callback: Callable[[], None]) -> None:
         self.callback: Callable[[], None] | None = callback
-        self.due_s = due_s
-        self.wake_s = due_s - SPIN_S if precise else due_s  # the loop's select() ends here
 
     def cancel(self) -> None:
         self.callback = None
@@ -84,15 +86,13 @@ class Reactor:
         with self._lock:
             self._readers.pop(fd, None)
 
-    def call_at(
-        self, due_s: float, callback: Callable[[], None], *, precise: bool = False
-    ) -> Timer:
-        """Call ``callback()`` once at ``due_s`` (time.monotonic) or as soon after as it can;
-        ``precise``: within microseconds of it, polling the lines for the last ``SPIN_S``."""
-        timer = Timer(callback, due_s, precise)
+    def call_at(self, due_s: float, callback: Callable[[], None]) -> Timer:
+        """Call ``callback()`` once at ``due_s`` (time.monotonic) or after it: as soon as it
+        can, or with the calls due up to ``COALESCE_S`` after it."""
+        timer = Timer(callback)
         with self._lock:
-            first = not self._timers or timer.wake_s < self._timers[0][0]
-            heapq.heappush(self._timers, (timer.wake_s, next(self._order), timer))
+            first = not self._timers or due_s < self._timers[0][0]
+            heapq.heappush(self._timers, (due_s, next(self._order), timer))
             if first:
                 self._wake()
         return timer
@@ -168,8 +168,8 @@ class Reactor:
                 while timers and timers[0][2].callback is None:
                     heapq.heappop(timers)
                 timeout_s = _IDLE_S
-                if timers:  # a precise call in its last SPIN_S: 0, a poll
-                    timeout_s = min(_IDLE_S, max(0.0, timers[0][2].wake_s - time.monotonic()))
+                if timers:
+                    timeout_s = min(_IDLE_S, max(0.0, _coalesced_s(timers) - time.monotonic()))
                 readers = self._readers
                 fds = [wake_r, *readers]
                 lock.release()
@@ -189,14 +189,10 @@ class Reactor:
                     elif (callback := readers.get(fd)) is not None:
                         callback()
                 now_s = time.monotonic()
-                due = []
+                due = []  # those asked for meanwhile wait for the next turn, after the lines
                 while timers and timers[0][0] <= now_s:
-                    _, order, timer = heapq.heappop(timers)
-                    if timer.due_s > now_s:  # woken early for it: polled from now on
-                        heapq.heappush(timers, (timer.due_s, order, timer))
-                    else:
-                        due.append((timer.due_s, order, timer))
-                for _, _, timer in sorted(due):  # in due order, whatever their wake-ups
+                    due.append(heapq.heappop(timers)[2])
+                for timer in due:
                     if self._stopping:
                         break
                     if timer.callback is not None:
@@ -205,6 +201,13 @@ class Reactor:
             self.error = exc
         finally:
             lock.release()
+
+
+def _coalesced_s(timers: list[tuple[float, int, Timer]]) -> float:
+    """When the loop's select() ends for ``timers`` (a heap, the first one live): the last due
+    time within ``COALESCE_S`` of the first."""
+    until_s = timers[0][0] + COALESCE_S
+    return max(due_s for due_s, _, t in timers if due_s <= until_s and t.callback is not None)
 
 
 def _drain(fd: int) -> bool:

@@ -7,7 +7,7 @@ import time
 
 import pytest
 
-from fakes.reactor import SPIN_S, Reactor
+from fakes.reactor import COALESCE_S, Reactor
 
 pytestmark = pytest.mark.timeout(20)
 
@@ -34,18 +34,17 @@ def test_timed_calls_run_in_due_order_and_equal_times_in_the_order_asked(reactor
     assert calls == ["first", "second", "late"]
 
 
-def test_a_precise_call_runs_no_sooner_than_due_and_in_due_order_with_the_rest(reactor):
+def test_calls_due_close_together_share_one_wake_up_none_sooner_than_due(reactor):
     calls, done = [], threading.Event()
     due_s = time.monotonic() + 0.02
-    reactor.call_at(due_s, lambda: calls.append(("precise", time.monotonic())), precise=True)
-    # due after the precise call's early wake-up but before the call itself: it runs first
-    # whether the reactor wakes early enough to poll or (an idle thread, often) late for both
-    reactor.call_at(due_s - SPIN_S / 2, lambda: calls.append(("plain", time.monotonic())))
+    reactor.call_at(due_s, lambda: calls.append(("first", time.monotonic())))
+    reactor.call_at(due_s + COALESCE_S / 2, lambda: calls.append(("second", time.monotonic())))
     reactor.call_at(due_s + 0.01, done.set)
     reactor.start()
     wait_for(done)
-    assert [name for name, _ in calls] == ["plain", "precise"]
-    assert calls[1][1] >= due_s
+    assert [name for name, _ in calls] == ["first", "second"]
+    # the loop slept until the second was due and ran both then
+    assert calls[0][1] >= due_s + COALESCE_S / 2
 
 
 def test_a_readable_fd_is_served_before_the_timed_calls_then_due(reactor):
