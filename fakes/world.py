@@ -94,6 +94,7 @@ class World:
         self._actuators: list[Actuator] = []
         self._pushes: list[tuple[float, float, float]] = []  # (start_s, end_s, torque_Nm)
         self._release: Callable[[], bool] | None = None  # set while held
+        self._observer: Callable[[Snapshot], None] | None = None
         self._lock = threading.RLock()
         self._stepping = False  # a step's actuator or release check is running (lock held)
         self._running = False
@@ -122,6 +123,13 @@ class World:
         with self._lock:
             self._release = release
 
+    def observe(self, observer: Callable[[Snapshot], None]) -> None:
+        """Hand ``observer`` each new state a real-time world is stepped to (on the thread
+        that stepped it, lock held): a process of its own can publish the plant's state
+        without being asked for it."""
+        with self._lock:
+            self._observer = observer
+
     @property
     def held(self) -> bool:
         return self._release is not None
@@ -141,9 +149,10 @@ class World:
         with self._lock:
             if self._stepping or not self._running:
                 return
+            before = self._snap
             try:
                 now = self._clock.now()
-                if now - self._snap.t_s > MAX_LAG_S:
+                if now - before.t_s > MAX_LAG_S:
                     self.skips += 1
                     self.skipped_s += self._skip_to(now - self._step_s)
                 if max_steps is not None:
@@ -152,6 +161,8 @@ class World:
             except Exception as exc:  # a stepper failure ends the plant; the owner reads .error
                 self.error = exc
                 self._running = False
+            if self._observer is not None and self._snap is not before:
+                self._observer(self._snap)
 
     def advance_to(self, t_s: float) -> None:
         """Integrate whole steps until the next one would pass ``t_s``."""

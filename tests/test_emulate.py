@@ -142,6 +142,22 @@ def test_gateway_rejects_line_faults_for_one_drive_and_leaks_nothing():
     assert open_fds() == before
 
 
+def test_the_shared_plant_state_reads_the_latest_write_and_survives_a_torn_one():
+    from fakes.world import Snapshot
+
+    state = emulated.SharedPlantState()
+    try:
+        first, second = Snapshot(1.0, 2, 3, 4, 5, 6, 7), Snapshot(1.001, 2, 3.5, 4, 5, 6, 0)
+        state.write(first)
+        assert state.read() == first
+        state.write(second)
+        assert state.read() == second
+        state._memory[20] ^= 0xFF  # slot 0, the second write's, as if it were half done
+        assert state.read() == first
+    finally:
+        state.close()
+
+
 def test_stop_without_start_closes_the_ports(hold_ptys):
     robot = EmulatedRobot(falling_step, SimClock(), wiring=WIRING)
     paths = list(robot.ports.values())

@@ -165,6 +165,22 @@ def test_real_time_world_follows_the_clock_and_stops():
     assert world.error is None
 
 
+def test_a_real_time_world_is_stepped_when_read_and_tells_its_observer():
+    clock = SettableClock()
+    world = World(pendulum_step, clock, (0.0, 0.1, 0.0, 0.0))
+    seen = []
+    world.observe(seen.append)
+    world.start()
+    try:
+        clock.t_s += 0.02  # long before the backstop's timed call
+        snap = world.snapshot()
+        assert snap.t_s == pytest.approx(clock.t_s)
+        assert seen == [snap]
+        assert world.snapshot() is snap and seen == [snap]  # no step, nothing new to tell
+    finally:
+        world.stop()
+
+
 def test_real_time_world_catches_up_then_skips_when_far_behind():
     assert MAX_LAG_S < 2.0
     clock = SettableClock()

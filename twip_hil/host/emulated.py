@@ -11,14 +11,17 @@ import contextlib
 import functools
 import gc
 import math
+import mmap
 import multiprocessing
 import os
 import signal
+import struct
 import sys
 import threading
 import time
+import zlib
 from collections.abc import Callable, Iterable, Iterator
-from dataclasses import astuple, dataclass, field
+from dataclasses import dataclass, field
 from typing import Any
 
 from fakes import faults as fault_grammar
@@ -134,15 +137,66 @@ def _truth(s: Snapshot) -> dict[str, float]:
     )
 
 
+class SharedPlantState:
+    """The emulated plant's latest state in memory that the robot's process shares (made
+    before it forks): the robot writes each state its world is stepped to, the host reads
+    the latest when a cycle logs it, and neither process wakes the other. Asked over a pipe,
+    each read was a round trip through both processes' wake-ups (beside two busy loops: p50
+    0.3 ms, p90 1.1-2.6 ms, p99 4-12 ms) inside the cycle's time. Two slots written in turn,
+    each with its sequence number and checksum: a read that meets a write half done takes
+    the other slot."""
+
+    _FIELDS = struct.Struct("<Q7d")  # sequence number, then the Snapshot's fields in order
+    _CRC = struct.Struct("<I")  # CRC-32 of the fields' bytes
+    _SLOT_BYTES = _FIELDS.size + _CRC.size
+
+    def __init__(self) -> None:
+        self._memory = mmap.mmap(-1, 2 * self._SLOT_BYTES)  # anonymous, shared with a fork
+        self._sequence = 0  # the writer's
+
+    def write(self, s: Snapshot) -> None:
+        self._sequence += 1
+        fields = self._FIELDS.pack(
+            self._sequence,
+            s.t_s,
+            s.phi_rad,
+            s.theta_rad,
+            s.phi_dot_rad_s,
+            s.theta_dot_rad_s,
+            s.tau_Nm,
+            s.tau_push_Nm,
+        )
+        at = self._sequence % 2 * self._SLOT_BYTES
+        self._memory[at : at + self._SLOT_BYTES] = fields + self._CRC.pack(zlib.crc32(fields))
+
+    def read(self) -> Snapshot:
+        """The latest state written whole (a state must have been written)."""
+        while True:
+            memory = self._memory[:]
+            slots = []
+            for at in (0, self._SLOT_BYTES):
+                fields = memory[at : at + self._FIELDS.size]
+                (crc,) = self._CRC.unpack_from(memory, at + self._FIELDS.size)
+                if crc == zlib.crc32(fields):
+                    slots.append(self._FIELDS.unpack(fields))
+            if slots:
+                _, *values = max(slots)
+                return Snapshot(*values)
+
+    def close(self) -> None:
+        self._memory.close()
+
+
 class RobotProcess:
     """The emulated robot on the real clock, served by a process of its own.
 
     In the host's process the devices' thread would share its interpreter, and every paced
     byte and handshake turn would wait for the loop (or the loop for them). The child builds
-    the robot, hands back its ports, and answers each ``truth()`` with the plant's state over
-    a pipe; it ignores the terminal's signals (the host must still be able to disable the
-    drives through it) and ends when asked or when the host is gone, even killed with
-    SIGKILL: the kernel's parent-death signal on Linux, and everywhere the EOF on the pipe.
+    the robot, hands back its ports, and publishes the plant's state for ``truth()`` in a
+    ``SharedPlantState``; it ignores the terminal's signals (the host must still be able to
+    disable the drives through it) and ends when asked or when the host is gone, even killed
+    with SIGKILL: the kernel's parent-death signal on Linux, and everywhere the EOF on the
+    pipe.
     Start it from a thread that lives as long as it (``lifeline.die_with_parent``).
     """
 
@@ -158,8 +212,9 @@ class RobotProcess:
         drives: DrivesConfig = DEFAULT_DRIVES,
         realtime: bool = False,
     ) -> None:
-        context = multiprocessing.get_context("fork")  # the ptys and the pipe, nothing else
+        context = multiprocessing.get_context("fork")  # the ptys, the pipe, the shared state
         self._conn, child = context.Pipe()
+        self._state = SharedPlantState()
         self._process = context.Process(
             target=_serve_child,
             args=(
@@ -171,6 +226,7 @@ class RobotProcess:
                 realtime,
                 child,
                 self._conn,
+                self._state,
                 os.getpid(),
             ),
             name="twip-hil-emulated-robot",
@@ -190,9 +246,9 @@ class RobotProcess:
         self.ports, self.refused = reply  # type: ignore[misc]
 
     def truth(self) -> dict[str, float]:
-        """A /plant/truth message of the emulated plant's state, now."""
-        self._conn.send_bytes(b"t")
-        return _truth(Snapshot(*self._conn.recv()))
+        """A /plant/truth message of the emulated plant's state as the robot last stepped
+        it (when a device last read it: within a few milliseconds while a host runs)."""
+        return _truth(self._state.read())
 
     def stop(self) -> None:
         with contextlib.suppress(OSError, EOFError):
@@ -202,6 +258,7 @@ class RobotProcess:
             self._process.terminate()
             self._process.join(2.0)
         self._conn.close()
+        self._state.close()
 
     def __enter__(self) -> RobotProcess:
         return self
@@ -219,6 +276,7 @@ def _serve_child(
     realtime: bool,
     conn: Any,
     host_end: Any,
+    state: SharedPlantState,
     host_pid: int,
 ) -> None:
     die_with_parent(host_pid)
@@ -232,13 +290,14 @@ def _serve_child(
     except (ValueError, OSError) as exc:
         conn.send(exc)
         return
+    state.write(robot.world.snapshot())
+    robot.world.observe(state.write)
     serve_promptly()
     with devices_realtime(realtime) as refused, robot:
         gc.freeze()  # the heap forked from the host too: a full collection would walk it all
         with contextlib.suppress(EOFError, OSError):  # the host is gone
             conn.send((robot.ports, refused))
-            while conn.recv_bytes():  # empty: the host asks to stop
-                conn.send(astuple(robot.world.snapshot()))
+            conn.recv_bytes()  # empty: the host asks to stop
 
 
 def serve_promptly() -> None:
