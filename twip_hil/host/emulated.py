@@ -302,11 +302,11 @@ def _serve_child(
 
 def serve_promptly() -> None:
     """The emulated devices are served by one thread of this process (``fakes.reactor``)
-    that paces bytes in ~0.1 ms steps: hand it the interpreter within 0.5 ms (not the
-    default 5 ms) when another thread holds it (the loop on a simulated clock, the truth
-    requests), and on Linux cut the timer slack of this and every thread started after it
-    from 50 us to 1 us, or each paced byte and handshake turn overshoots by that much
-    (about 10 % of a transaction)."""
+    whose turns take a fraction of a millisecond: hand it the interpreter within 0.5 ms
+    (not the default 5 ms) when another thread holds it (the loop on a simulated clock),
+    and on Linux cut the timer slack of this and every thread started after it from 50 us
+    to 1 us, or each paced reply and handshake turn overshoots by that much (about 10 % of
+    a transaction)."""
     sys.setswitchinterval(0.0005)
     cut_timer_slack()
 
