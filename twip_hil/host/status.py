@@ -19,24 +19,32 @@ class StatusLine:
         self.enabled = stream.isatty()
 
     def update(self, t_s: float, theta_rad: float, tau_Nm: float, rate_hz: float, overruns: int):
-        self._show(
-            f"\r t {t_s:7.2f} s  theta {math.degrees(theta_rad):+7.2f} deg  "
-            f"tau {tau_Nm:+6.2f} N m  rate {rate_hz:6.1f} Hz  overruns {overruns}  "
-        )
+        if self._due():  # called every cycle: the line is made only when it is shown
+            self._show(
+                f"\r t {t_s:7.2f} s  theta {math.degrees(theta_rad):+7.2f} deg  "
+                f"tau {tau_Nm:+6.2f} N m  rate {rate_hz:6.1f} Hz  overruns {overruns}  "
+            )
 
     def waiting(self, t_s: float, theta_rad: float, arm_below_deg: float) -> None:
         """The drives are off until the robot is within the arming limit (shorter than
         ``update``'s line, which overwrites it once armed)."""
-        self._show(
-            f"\r t {t_s:7.2f} s  theta {math.degrees(theta_rad):+7.2f} deg  "
-            f"waiting to arm at |theta| <= {arm_below_deg:g} deg  "
-        )
+        if self._due():
+            self._show(
+                f"\r t {t_s:7.2f} s  theta {math.degrees(theta_rad):+7.2f} deg  "
+                f"waiting to arm at |theta| <= {arm_below_deg:g} deg  "
+            )
+
+    def _due(self) -> bool:
+        """On a terminal, and the interval since the last line is over (it starts now)."""
+        if not self.enabled:
+            return False
+        now = time.monotonic()
+        if now < self._next:
+            return False
+        self._next = now + self._interval_s
+        return True
 
     def _show(self, text: str) -> None:
-        now = time.monotonic()
-        if not self.enabled or now < self._next:
-            return
-        self._next = now + self._interval_s
         self._stream.write(text)
         self._stream.flush()
 

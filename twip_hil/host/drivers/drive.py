@@ -57,6 +57,10 @@ class EposDrive:
         # The last current setpoint the drive acknowledged: what it holds; None: not known.
         self.setpoint_mA: int | None = None
         self._last_write: tuple[Pending, int] | None = None  # the last setpoint queued, its value
+        # The cycle's reads, made once: requests are immutable, and the cycle asks them anew.
+        self._velocity = epos.VELOCITY_ACTUAL.read(node_id)
+        self._status = epos.STATUSWORD.read(node_id)
+        self._current = epos.CURRENT_ACTUAL.read(node_id)
 
     def _read(self, exchange: Exchange, entry: epos.ObjectEntry) -> int:
         response = exchange.call(self.line, entry.read(self.node_id), self.timeout_s)
@@ -147,10 +151,10 @@ class EposDrive:
             write = line.submit(epos.CURRENT_SETTING.write(current_mA, node))
             self._last_write = (write, current_mA)
         if read_status:
-            return write, None, line.submit(epos.STATUSWORD.read(node)), None
+            return write, None, line.submit(self._status), None
         if read_current:
-            return write, None, None, line.submit(epos.CURRENT_ACTUAL.read(node))
-        return write, line.submit(epos.VELOCITY_ACTUAL.read(node)), None, None
+            return write, None, None, line.submit(self._current)
+        return write, line.submit(self._velocity), None, None
 
     def settle_setpoint(self) -> None:
         """Take the last setpoint queued as held once the drive has acknowledged it."""

@@ -106,6 +106,7 @@ class Exchange:
         wait = _Wait(now, within_s, imu_reply_within_s or 0.0, idle, quiet, quiet_after_s or 0.0)
         for line in self.lines:
             line.start(now, step_timeout_s)
+            line.flush(now)
         while self._turn(wait):
             pass
 
@@ -162,6 +163,7 @@ class Exchange:
         if (old or imu_lost) and w.quiet() and not wait_readable(fds, 0.0):
             for line in old:
                 line.expire(now)
+                line.flush(now)
             if imu_lost:
                 w.imu_end = now
 
@@ -192,6 +194,8 @@ class Exchange:
             deadline = line.deadline
             if deadline is not None and now >= deadline:
                 line.feed(b"", now)
+        for line in self.lines:  # every line's next bytes at once, back to back on the wires
+            line.flush(now)
 
     def call(
         self, line: EposLine, request: epos.Request, timeout_s: float, retries: int | None = None

@@ -71,10 +71,12 @@ class EposLine:
         self._current: Pending | None = None
         self._tx: epos.HostTransaction | None = None
         self._timeout_s = epos.DEFAULT_TIMEOUT_S
-        # A transaction's end-ack, written with the next one's opcode: on the wire they go
-        # back to back either way (the UART is still sending the one when the other comes),
-        # and one write less is a system call less here and a wake-up less on the device's side.
-        self._end_ack = b""
+        # What the handshake has for the device, written by ``flush``: the exchange writes
+        # every line's at once. A transaction's end-ack goes with the next one's opcode: on the
+        # wire they go back to back either way (the UART is still sending the one when the
+        # other comes), and one write less is a system call less here and a wake-up less on
+        # the device's side.
+        self._out = b""
 
     def fileno(self) -> int:
         return self.port.fileno()
@@ -119,15 +121,18 @@ class EposLine:
         self._queue.append(pending)
         return pending
 
+    @property
+    def output(self) -> bool:
+        """Bytes for the device wait for ``flush``."""
+        return bool(self._out)
+
     def start(self, now: float, timeout_s: float) -> None:
-        """Begin the next queued transaction if the line is free."""
+        """Begin the next queued transaction if the line is free (its first bytes wait for
+        ``flush``)."""
         self._timeout_s = timeout_s
         if self._current is None and self._queue:
             self._current = self._queue.popleft()
-            try:
-                self._begin(now)
-            except LineLost as exc:
-                self._lose(exc)
+            self._begin(now)
 
     def _begin(self, now: float) -> None:
         pending = self._current
@@ -137,13 +142,26 @@ class EposLine:
         self._tx = epos.HostTransaction(
             pending.request, timeout_s=self._timeout_s, pipelined=self.pipelined
         )
-        self._send(self._tx.start(now), now)
+        self._out += self._tx.start(now)
 
-    def _send(self, data: bytes, now: float) -> None:
-        if self._end_ack:
-            data, self._end_ack = self._end_ack + data, b""
+    def flush(self, now: float) -> None:
+        """Write the bytes the handshake has for the device (if any)."""
+        if self._out:
+            try:
+                self._flush(now)
+            except LineLost as exc:
+                self._lose(exc)
+
+    def _flush(self, now: float) -> None:
+        data = self._out
+        if not data:
+            return
+        self._out = b""
         write(self.port, data, self.role)
         self.quiet_until = now + (len(data) + 1) * self._byte_s
+        tx = self._tx
+        if tx is not None and tx.deadline is not None:  # the step's wait starts as it goes out
+            tx.deadline = max(tx.deadline, now + tx.timeout_s)
 
     def receive(self, now: float) -> None:
         """The port is readable: read what came and advance the transaction with it."""
@@ -155,21 +173,19 @@ class EposLine:
         self.feed(data, now)
 
     def feed(self, data: bytes, now: float) -> None:
-        """Bytes arrived (or, with ``b""``, time passed): advance the transaction."""
+        """Bytes arrived (or, with ``b""``, time passed): advance the transaction; what it has
+        to send waits for ``flush``."""
         tx = self._tx
         if tx is None:
             return  # stray bytes between transactions; the next one resynchronises
         out = tx.receive_data(data, now)
-        try:
-            settled_ok = tx.done and not isinstance(tx.outcome, epos.TransactionFailure)
-            if out and settled_ok and self._queue:
-                self._end_ack = out  # the next transaction begins at once: its opcode with it
-            elif out:
-                self._send(out, now)
-            if tx.done:
+        if out:
+            self._out += out
+        if tx.done:
+            try:
                 self._settle(tx.outcome, now)
-        except LineLost as exc:
-            self._lose(exc)
+            except LineLost as exc:
+                self._lose(exc)
 
     def _settle(self, outcome: epos.Outcome | None, now: float) -> None:
         pending = self._current
@@ -179,6 +195,7 @@ class EposLine:
             pending.failures.append(str(outcome))
             if self.on_error is not None:
                 self.on_error(self.role, f"{describe_request(pending.request)}: {outcome}")
+            self._flush(now)  # a failed try's last bytes go alone, before anything else
             if len(pending.failures) <= pending.retries or now < pending.give_up_s:
                 # A late answer to the try given up must not be read as the retry's.
                 drain(self.port, self.role, quiet_s=0.01, limit_s=self._timeout_s)
@@ -197,6 +214,7 @@ class EposLine:
         self._queue.clear()
         self._current = None
         self._tx = None
+        self._out = b""
 
     def _lose(self, exc: LineLost) -> None:
         first = self.lost is None
