@@ -159,9 +159,6 @@ class EposLine:
         self._out = b""
         write(self.port, data, self.role)
         self.quiet_until = now + (len(data) + 1) * self._byte_s
-        tx = self._tx
-        if tx is not None and tx.deadline is not None:  # the step's wait starts as it goes out
-            tx.deadline = max(tx.deadline, now + tx.timeout_s)
 
     def receive(self, now: float) -> None:
         """The port is readable: read what came and advance the transaction with it."""
