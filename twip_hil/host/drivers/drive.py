@@ -38,6 +38,7 @@ class DriveInfo:
     statusword: int
 
 
+_CYCLE_READS = (epos.VELOCITY_ACTUAL, epos.STATUSWORD, epos.CURRENT_ACTUAL)
 EPOS_24_5 = 0x6210
 HARDWARE_VERSION_MASK = 0xFFF0
 
@@ -57,10 +58,12 @@ class EposDrive:
         # The last current setpoint the drive acknowledged: what it holds; None: not known.
         self.setpoint_mA: int | None = None
         self._last_write: tuple[Pending, int] | None = None  # the last setpoint queued, its value
-        # The cycle's reads, made once: requests are immutable, and the cycle asks them anew.
-        self._velocity = epos.VELOCITY_ACTUAL.read(node_id)
-        self._status = epos.STATUSWORD.read(node_id)
-        self._current = epos.CURRENT_ACTUAL.read(node_id)
+        # The cycle's requests, built once: its reads whole, its setpoint but for the value.
+        self._setpoint = epos.WriteFrame(epos.CURRENT_SETTING, node_id)
+        self._velocity, self._status, self._current = (
+            (request, request.encode())
+            for request in (entry.read(node_id) for entry in _CYCLE_READS)
+        )
 
     def _read(self, exchange: Exchange, entry: epos.ObjectEntry) -> int:
         response = exchange.call(self.line, entry.read(self.node_id), self.timeout_s)
@@ -144,17 +147,18 @@ class EposDrive:
         ``read_status`` (``read_current``), the statusword (the actual current, 0x6078) in its
         place: a third would not fit a 100 Hz cycle at 115200 baud. Returns (write, velocity,
         status, current) with None for what is not queued."""
-        line, node = self.line, self.node_id
+        line = self.line
         write = None
         if current_mA is not None:
             self.settle_setpoint()
-            write = line.submit(epos.CURRENT_SETTING.write(current_mA, node))
+            setpoint = self._setpoint
+            write = line.submit(setpoint.template, frame=setpoint.with_value(current_mA))
             self._last_write = (write, current_mA)
         if read_status:
-            return write, None, line.submit(self._status), None
+            return write, None, line.submit(self._status[0], frame=self._status[1]), None
         if read_current:
-            return write, None, None, line.submit(self._current)
-        return write, line.submit(self._velocity), None, None
+            return write, None, None, line.submit(self._current[0], frame=self._current[1])
+        return write, line.submit(self._velocity[0], frame=self._velocity[1]), None, None
 
     def settle_setpoint(self) -> None:
         """Take the last setpoint queued as held once the drive has acknowledged it."""

@@ -20,10 +20,17 @@ class Pending:
     long has passed since its first try.
     """
 
-    __slots__ = ("budget_s", "failures", "give_up_s", "outcome", "request", "retries")
+    __slots__ = ("budget_s", "failures", "frame", "give_up_s", "outcome", "request", "retries")
 
-    def __init__(self, request: epos.Request, retries: int, budget_s: float | None = None):
+    def __init__(
+        self,
+        request: epos.Request,
+        retries: int,
+        budget_s: float | None = None,
+        frame: bytes | None = None,
+    ):
         self.request = request
+        self.frame = frame  # the request's bytes, if built already (a cycle's, built once)
         self.retries = retries
         self.budget_s = budget_s
         self.give_up_s = -math.inf  # monotonic time after which no try begins (budget_s)
@@ -111,13 +118,19 @@ class EposLine:
             self._tx.deadline = max(self._tx.deadline, deadline)
 
     def submit(
-        self, request: epos.Request, retries: int | None = None, *, budget_s: float | None = None
+        self,
+        request: epos.Request,
+        retries: int | None = None,
+        *,
+        budget_s: float | None = None,
+        frame: bytes | None = None,
     ) -> Pending:
-        """Queue ``request``: tried ``retries + 1`` times (default: the line's), or, with
-        ``budget_s``, until that long after its first try."""
+        """Queue ``request`` (sent as ``frame`` if its bytes are built already): tried
+        ``retries + 1`` times (default: the line's), or, with ``budget_s``, until that long
+        after its first try."""
         if budget_s is not None:
             retries = 0
-        pending = Pending(request, self.retries if retries is None else retries, budget_s)
+        pending = Pending(request, self.retries if retries is None else retries, budget_s, frame)
         self._queue.append(pending)
         return pending
 
@@ -140,7 +153,10 @@ class EposLine:
         if pending.budget_s is not None and not pending.failures:
             pending.give_up_s = now + pending.budget_s
         self._tx = epos.HostTransaction(
-            pending.request, timeout_s=self._timeout_s, pipelined=self.pipelined
+            pending.request,
+            timeout_s=self._timeout_s,
+            pipelined=self.pipelined,
+            frame=pending.frame,
         )
         self._out += self._tx.start(now)
 
