@@ -3,6 +3,7 @@ thread, so the drives' handshakes overlap and a cycle costs the slowest line's t
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 
@@ -19,25 +20,22 @@ QUIET_POLL_S = 0.005  # on a simulated clock, how often a wait asks whether the 
 
 
 class _Wait:
-    """One ``Exchange.run``: its bounds in time, the time it last looked, and its ``idle``
-    work while not yet done."""
+    """What one ``Exchange.run`` has to wait for beyond its lines' deadlines: its end, the
+    IMU's poll replies, and on a simulated clock the world's quiet."""
 
-    __slots__ = ("after_s", "budget_s", "end", "idle", "imu_began", "imu_end", "now", "quiet")
+    __slots__ = ("after_s", "budget_s", "end", "imu_began", "imu_end", "quiet")
 
     def __init__(
         self,
         now: float,
         budget_s: float,
         imu_within_s: float,
-        idle: Callable[[], None] | None,
         quiet: Callable[[], bool] | None,
         after_s: float,
     ) -> None:
-        self.now = now
         self.budget_s = budget_s
         self.end = now + budget_s
         self.imu_began, self.imu_end = now, now + imu_within_s
-        self.idle = idle
         self.quiet = quiet
         self.after_s = after_s
 
@@ -58,14 +56,16 @@ class Exchange:
         self.lines = lines
         self.imu = imu
         self.imu_samples: list[gx1.EulerAccelRate] = []
-        self._by_fd = {line.fileno(): line for line in lines}
-        self._line_fds = list(self._by_fd)
+        self._fd_lines = [(line.fileno(), line) for line in lines]  # the lines still watched
+        self._line_fds = [fd for fd, _ in self._fd_lines]
+        self._imu_fd = imu.fileno() if imu is not None else None
         for line in lines:
             line.on_lost = self._forget
 
     def _forget(self, line: EposLine) -> None:
         """Stop watching a lost line: a hung-up port stays readable, and would spin select."""
-        self._line_fds = [fd for fd in self._line_fds if self._by_fd[fd] is not line]
+        self._fd_lines = [(fd, ln) for fd, ln in self._fd_lines if ln is not line]
+        self._line_fds = [fd for fd, _ in self._fd_lines]
 
     def take_imu_samples(self) -> list[gx1.EulerAccelRate]:
         """Samples that came with awaited poll replies since the last call."""
@@ -103,60 +103,58 @@ class Exchange:
             within_s = step_timeout_s * 4 * tries * max(queued, 1)
         # Only a simulated clock (its world) can tell that nothing is in flight.
         quiet = self._clock.quiet if quiet_after_s is not None else None
-        wait = _Wait(now, within_s, imu_reply_within_s or 0.0, idle, quiet, quiet_after_s or 0.0)
-        for line in self.lines:
+        w = _Wait(now, within_s, imu_reply_within_s or 0.0, quiet, quiet_after_s or 0.0)
+        lines, imu = self.lines, self.imu
+        for line in lines:
             line.start(now, step_timeout_s)
             line.flush(now)
-        while self._turn(wait):
-            pass
-
-    def _turn(self, w: _Wait) -> bool:
-        """One wait on the lines (and an awaited IMU poll), and what came of it; False once
-        nothing is left to wait for."""
-        # One pass over the lines a turn: which are busy, and the earliest deadline.
-        now, imu = w.now, self.imu
-        waiting_imu = imu is not None and imu.polls_outstanding > 0 and now < w.imu_end
-        wake = w.imu_end if waiting_imu and w.imu_end < w.end else w.end
-        busy = []
-        for line in self.lines:
-            if line.busy:
-                busy.append(line)
-                deadline = line.deadline
-                if deadline is not None and deadline < wake:
-                    wake = deadline
-        if not busy and not waiting_imu:
-            return False
-        if w.idle is not None and busy and min(ln.quiet_until for ln in busy) - now >= IDLE_MIN_S:
-            w.idle()
-            w.idle = None
-        fds = [*self._line_fds, imu.fileno()] if waiting_imu else self._line_fds
-        wait_s = wake - time.monotonic()
-        if w.quiet is not None:
-            wait_s = min(wait_s, QUIET_POLL_S)
-        readable = wait_readable(fds, wait_s)
-        w.now = now = time.monotonic()
-        if w.quiet is not None and not readable and now < wake:
-            self._unless_quiet(w, busy, waiting_imu, fds)
-            return True
-        if now - wake > STALL_GRACE_S and not readable:
-            readable = self._after_stall(w, busy, fds, wake)
-            if not readable:
-                return True
-        self._take(readable, busy, w.now)
-        if w.now >= w.end:
-            for line in self.lines:
+        while True:
+            # One pass over the lines a turn: which are busy, the earliest deadline, and the
+            # earliest time an answer can be in.
+            waiting_imu = imu is not None and imu.polls_outstanding > 0 and now < w.imu_end
+            wake = w.imu_end if waiting_imu and w.imu_end < w.end else w.end
+            busy = []
+            quiet_until = math.inf
+            for line in lines:
                 if line.busy:
-                    line.abandon(f"no answer within {w.budget_s * 1000:.0f} ms")
-            return False
-        return True
+                    busy.append(line)
+                    deadline = line.deadline
+                    if deadline is not None and deadline < wake:
+                        wake = deadline
+                    if line.quiet_until < quiet_until:
+                        quiet_until = line.quiet_until
+            if not busy and not waiting_imu:
+                return
+            if idle is not None and busy and quiet_until - now >= IDLE_MIN_S:
+                idle()
+                idle = None
+            fds = [*self._line_fds, self._imu_fd] if waiting_imu else self._line_fds
+            wait_s = wake - time.monotonic()
+            if quiet is not None:
+                wait_s = min(wait_s, QUIET_POLL_S)
+            readable = wait_readable(fds, wait_s)
+            now = time.monotonic()
+            if not readable and quiet is not None and now < wake:
+                self._unless_quiet(w, now, busy, waiting_imu, fds)
+                continue
+            if not readable and now - wake > STALL_GRACE_S:
+                readable, now = self._after_stall(w, now, busy, fds, wake)
+                if not readable:
+                    continue
+            self._take(readable, now)
+            if now >= w.end:
+                for line in lines:
+                    if line.busy:
+                        line.abandon(f"no answer within {w.budget_s * 1000:.0f} ms")
+                return
 
     def _unless_quiet(
-        self, w: _Wait, busy: list[EposLine], waiting_imu: bool, fds: list[int]
+        self, w: _Wait, now: float, busy: list[EposLine], waiting_imu: bool, fds: list[int]
     ) -> None:
         """Nothing came in a poll's time on a simulated clock: only a wait old enough asks;
         then the world must be quiet and nothing arrived meanwhile: what it waits for was
         lost, and the wait ends now, as its deadline would have ended it."""
-        now, after_s = w.now, w.after_s
+        after_s = w.after_s
         old = [ln for ln in busy if (t := ln.step_began_s) is not None and now - t >= after_s]
         imu_lost = waiting_imu and now - w.imu_began >= after_s
         assert w.quiet is not None
@@ -168,33 +166,32 @@ class Exchange:
                 w.imu_end = now
 
     def _after_stall(
-        self, w: _Wait, busy: list[EposLine], fds: list[int], wake: float
-    ) -> list[int]:
+        self, w: _Wait, now: float, busy: list[EposLine], fds: list[int], wake: float
+    ) -> tuple[list[int], float]:
         """This process woke well after it meant to: the machine stalled it, and the device
         may have been stalled with it. A deadline that passed unseen is no evidence against
-        the device: look once more, briefly, before judging; what is readable then."""
-        w.end += w.now - wake
+        the device: look once more, briefly, before judging. What is readable then, and
+        when the look ended."""
+        w.end += now - wake
         readable = wait_readable(fds, STALL_GRACE_S)
-        w.now = time.monotonic()
+        now = time.monotonic()
         if not readable:
             for line in busy:
-                line.postpone(w.now + STALL_GRACE_S)
-        return readable
+                line.postpone(now + STALL_GRACE_S)
+        return readable, now
 
-    def _take(self, readable: list[int], busy: list[EposLine], now: float) -> None:
-        """Feed each readable line (or the IMU) what came, and the others' passed deadlines."""
-        imu, by_fd = self.imu, self._by_fd
-        for fd in readable:
-            line = by_fd.get(fd)
-            if line is not None:
+    def _take(self, readable: list[int], now: float) -> None:
+        """Feed each readable line (or the IMU) what came, and the others' passed deadlines
+        (a line's bytes are checked against its deadline as they are fed); then write every
+        line's next bytes at once, back to back on the wires."""
+        for fd, line in self._fd_lines:
+            if fd in readable:
                 line.receive(now)
-            elif imu is not None:
-                self.imu_samples += imu.pump(self._clock.now())
-        for line in busy:
-            deadline = line.deadline
-            if deadline is not None and now >= deadline:
+            elif line.busy and (deadline := line.deadline) is not None and now >= deadline:
                 line.feed(b"", now)
-        for line in self.lines:  # every line's next bytes at once, back to back on the wires
+        if self.imu is not None and self._imu_fd in readable:
+            self.imu_samples += self.imu.pump(self._clock.now())
+        for line in self.lines:
             line.flush(now)
 
     def call(

@@ -85,33 +85,34 @@ class DriveCycle:
 
 
 def settle(drive: EposDrive, queued: Queued) -> tuple[int | None, int | None, int | None]:
-    """Check a drive's transactions of this cycle; return (rpm, statusword, current_mA),
-    None for what was not read."""
+    """Check a drive's transactions of this cycle, in the order queued; return (rpm,
+    statusword, current_mA), None for what was not read."""
     write, velocity, status, current = queued
-    values = []
-    for pending, entry in (
-        (write, None),
-        (velocity, epos.VELOCITY_ACTUAL),
-        (status, epos.STATUSWORD),
-        (current, epos.CURRENT_ACTUAL),
-    ):
-        if pending is None:
-            values.append(None)
-            continue
-        outcome = pending.outcome
-        if outcome is None or isinstance(outcome, epos.TransactionFailure):
-            if drive.line.lost is not None:
-                raise Fault(drive.line.lost)
-            tries = len(pending.failures)
-            last = pending.failures[-1] if pending.failures else "not answered"
-            raise Fault(f"{drive.role}: line failure after {tries} tries: {last}")
-        if not outcome.ok:
-            raise Fault(
-                f"{drive.role}: drive refused a request: 0x{outcome.error_code:08X} "
-                f"{epos.abort_message(outcome.error_code)}"
-            )
-        values.append(entry.decode(outcome.data) if entry is not None else None)
-    return values[1], values[2], values[3]
+    if write is not None:
+        answer(drive, write)
+    return (
+        None if velocity is None else epos.VELOCITY_ACTUAL.decode(answer(drive, velocity).data),
+        None if status is None else epos.STATUSWORD.decode(answer(drive, status).data),
+        None if current is None else epos.CURRENT_ACTUAL.decode(answer(drive, current).data),
+    )
+
+
+def answer(drive: EposDrive, pending: Pending) -> Any:
+    """The drive's answer to ``pending`` (a response without an abort code); ``Fault`` if
+    the line failed it or the drive refused it."""
+    outcome = pending.outcome
+    if outcome is None or isinstance(outcome, epos.TransactionFailure):
+        if drive.line.lost is not None:
+            raise Fault(drive.line.lost)
+        tries = len(pending.failures)
+        last = pending.failures[-1] if pending.failures else "not answered"
+        raise Fault(f"{drive.role}: line failure after {tries} tries: {last}")
+    if not outcome.ok:
+        raise Fault(
+            f"{drive.role}: drive refused a request: 0x{outcome.error_code:08X} "
+            f"{epos.abort_message(outcome.error_code)}"
+        )
+    return outcome
 
 
 def state_message(rpm: int | None, current_mA: int | None, statusword: int | None) -> dict:
