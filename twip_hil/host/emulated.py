@@ -23,16 +23,18 @@ from typing import Any
 
 from fakes import faults as fault_grammar
 from fakes.errors import EmulationError
-from fakes.robot import EmulatedRobot, faults_by_role
+from fakes.robot import EmulatedRobot, Wiring, faults_by_role
 from fakes.world import Snapshot
 from twip_hil.clock import Clock, RealClock, SimClock
 from twip_hil.control.model import GROUND_DEG, TwipParams, rk4_step
 from twip_hil.errors import UsageError
+from twip_hil.host.config import LEFT_NODE_ID, RIGHT_NODE_ID, DrivesConfig
 from twip_hil.host.lifeline import die_with_parent
 from twip_hil.host.realtime import DEVICES_FIFO_PRIORITY, cut_timer_slack, realtime_requested
 from twip_hil.record.messages import truth_message
 
 THETA0_LIMIT_DEG = GROUND_DEG  # beyond it the pendulum lies on the ground
+DEFAULT_DRIVES = DrivesConfig()
 
 
 @dataclass(frozen=True)
@@ -65,6 +67,17 @@ class EmulatedOptions:
         }
 
 
+def wiring(drives: DrivesConfig) -> Wiring:
+    """The emulated drives wired as ``drives`` configures the robot: their polarities and node
+    ids, where a node id 0 (the drive on the port, whatever its id) keeps the convention's."""
+    return Wiring(
+        left_node=drives.left_node or LEFT_NODE_ID,
+        right_node=drives.right_node or RIGHT_NODE_ID,
+        left_polarity=drives.left_polarity,
+        right_polarity=drives.right_polarity,
+    )
+
+
 def build(
     options: EmulatedOptions,
     params: TwipParams,
@@ -72,26 +85,34 @@ def build(
     *,
     baud_imu: int,
     baud_drives: int,
+    drives: DrivesConfig = DEFAULT_DRIVES,
 ) -> EmulatedRobot:
-    """The emulated robot on ``clock``, held at theta0 until a drive first takes a current
-    setpoint with its power stage on (the run's first cycle). On a simulated clock, the
-    reactor serving its devices tells the clock when they are quiet.
+    """The emulated robot on ``clock``, its drives wired as ``drives`` says, held at theta0
+    until a drive first takes a current setpoint with its power stage on (the run's first
+    cycle). On a simulated clock, the reactor serving its devices tells the clock when they
+    are quiet.
 
-    The options were checked when they were made (``EmulatedOptions``).
+    The options were checked when they were made (``EmulatedOptions``); what the devices
+    still refuse (one node id for both drives behind a gateway, a bad baud) is a
+    ``UsageError``, as it is the user's request.
     """
     specs: Iterable[fault_grammar.FaultSpec] = fault_grammar.parse_faults(options.faults).values()
-    robot = EmulatedRobot(
-        functools.partial(rk4_step, params),
-        clock,
-        theta0_rad=math.radians(options.theta0_deg),
-        baud_imu=baud_imu,
-        baud_drives=baud_drives,
-        gateway=options.gateway,
-        faults=specs,
-        seed=options.seed,
-        hold=True,
-        ground_theta_rad=math.radians(GROUND_DEG),
-    )
+    try:
+        robot = EmulatedRobot(
+            functools.partial(rk4_step, params),
+            clock,
+            wiring=wiring(drives),
+            theta0_rad=math.radians(options.theta0_deg),
+            baud_imu=baud_imu,
+            baud_drives=baud_drives,
+            gateway=options.gateway,
+            faults=specs,
+            seed=options.seed,
+            hold=True,
+            ground_theta_rad=math.radians(GROUND_DEG),
+        )
+    except EmulationError as exc:
+        raise UsageError(str(exc)) from None
     if isinstance(clock, SimClock):
         clock.add_quiet_probe(robot.reactor.quiet)
     return robot
@@ -134,13 +155,24 @@ class RobotProcess:
         *,
         baud_imu: int,
         baud_drives: int,
+        drives: DrivesConfig = DEFAULT_DRIVES,
         realtime: bool = False,
     ) -> None:
         context = multiprocessing.get_context("fork")  # the ptys and the pipe, nothing else
         self._conn, child = context.Pipe()
         self._process = context.Process(
             target=_serve_child,
-            args=(options, params, baud_imu, baud_drives, realtime, child, self._conn, os.getpid()),
+            args=(
+                options,
+                params,
+                baud_imu,
+                baud_drives,
+                drives,
+                realtime,
+                child,
+                self._conn,
+                os.getpid(),
+            ),
             name="twip-hil-emulated-robot",
             daemon=True,
         )
@@ -183,6 +215,7 @@ def _serve_child(
     params: TwipParams,
     baud_imu: int,
     baud_drives: int,
+    drives: DrivesConfig,
     realtime: bool,
     conn: Any,
     host_end: Any,
@@ -193,7 +226,9 @@ def _serve_child(
     for signum in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(signum, signal.SIG_IGN)
     try:
-        robot = build(options, params, RealClock(), baud_imu=baud_imu, baud_drives=baud_drives)
+        robot = build(
+            options, params, RealClock(), baud_imu=baud_imu, baud_drives=baud_drives, drives=drives
+        )
     except (ValueError, OSError) as exc:
         conn.send(exc)
         return
