@@ -182,17 +182,16 @@ class Exchange:
 
     def _take(self, readable: list[int], now: float) -> None:
         """Feed each readable line (or the IMU) what came, and the others' passed deadlines
-        (a line's bytes are checked against its deadline as they are fed); then write every
-        line's next bytes at once, back to back on the wires."""
+        (a line's bytes are checked against its deadline as they are fed); each line's next
+        bytes go out as soon as it has them, not held up by another line's read."""
         for fd, line in self._fd_lines:
             if fd in readable:
                 line.receive(now)
             elif line.busy and (deadline := line.deadline) is not None and now >= deadline:
                 line.feed(b"", now)
+            line.flush(now)
         if self.imu is not None and self._imu_fd in readable:
             self.imu_samples += self.imu.pump(self._clock.now())
-        for line in self.lines:
-            line.flush(now)
 
     def call(
         self, line: EposLine, request: epos.Request, timeout_s: float, retries: int | None = None

@@ -78,11 +78,11 @@ class EposLine:
         self._current: Pending | None = None
         self._tx: epos.HostTransaction | None = None
         self._timeout_s = epos.DEFAULT_TIMEOUT_S
-        # What the handshake has for the device, written by ``flush``: the exchange writes
-        # every line's at once. A transaction's end-ack goes with the next one's opcode: on the
-        # wire they go back to back either way (the UART is still sending the one when the
-        # other comes), and one write less is a system call less here and a wake-up less on
-        # the device's side.
+        # What the handshake has for the device, written by ``flush`` once the exchange has
+        # fed the line: a transaction's end-ack goes with the next one's opcode. On the wire
+        # they go back to back either way (the UART is still sending the one when the other
+        # comes), and one write less is a system call less here and a wake-up less on the
+        # device's side.
         self._out = b""
 
     def fileno(self) -> int:
