@@ -13,6 +13,13 @@ Line faults (any role; on the serial line, both directions unless said):
     drop=P        each byte is lost, probability P (0..1)
     latency=DUR   bytes to the host arrive DUR later: a pure delay, on a
                   real-time clock only
+    latency_timer=DUR
+                  the line is a USB-serial adapter with this latency timer
+                  (FTDI: 16ms by default, 1ms at best): bytes to the host
+                  wait in it until the timer expires (it restarts whenever
+                  the adapter passes bytes on) or 62 of them fill a USB
+                  packet, so a short reply waits up to DUR; real-time
+                  clock only
     stall=T+DUR   from T, for DUR, every byte is lost (may be repeated)
     disconnect=T  from T on the line is dead: the device neither reads nor
                   writes; the host sees silence, its port stays open
@@ -44,7 +51,7 @@ across specs for the same role; stalls accumulate.
 
 Examples: imu:corrupt=1e-3, left:fault=overcurrent@5s, imu:silent@10s,
 right:drop=0.01,latency=2ms, imu:stall=3s+0.5s, drives:disconnect=20,
-left:respond=2ms.
+left:respond=2ms, drives:latency_timer=16ms.
 """
 
 from __future__ import annotations
@@ -60,7 +67,8 @@ GRAMMAR = (__doc__ or "").partition("\n\n")[2]
 ROLES = ("imu", "left", "right", "drives")
 DRIVE_ROLES = ("left", "right", "drives")
 _EVENTS = {"overcurrent": ("overcurrent_at_s", DRIVE_ROLES), "silent": ("silent_at_s", ("imu",))}
-_LINE_KEYS = ("corrupt", "drop", "latency", "stall", "disconnect", "hangup")
+_LINE_KEYS = ("corrupt", "drop", "latency", "latency_timer", "stall", "disconnect", "hangup")
+LATENCY_TIMER_MAX_S = 0.255  # an FTDI latency timer is 1..255 ms
 _DEVICE_KEYS = ("respond",)
 
 
@@ -71,6 +79,7 @@ class LineFaults:
     corrupt_p: float = 0.0
     drop_p: float = 0.0
     latency_s: float = 0.0
+    latency_timer_s: float = 0.0  # a USB adapter's (fakes.ports.UsbAdapter); 0: no adapter
     stalls: tuple[tuple[float, float], ...] = ()  # (start_s, duration_s)
     disconnect_at_s: float | None = None
     hangup_at_s: float | None = None
@@ -181,6 +190,11 @@ def _parse_item(role: str, item: str) -> _Setting:
         return "line", f"{key}_p", _probability(key, value)
     if key == "latency":
         return "line", "latency_s", _duration(key, value)
+    if key == "latency_timer":
+        timer_s = _duration(key, value)
+        if not 0.0 < timer_s <= LATENCY_TIMER_MAX_S:
+            raise ValueError(f"latency_timer={value}: positive, at most 255 ms (FTDI: 1..255)")
+        return "line", "latency_timer_s", timer_s
     if key == "stall":
         start, plus, length = value.partition("+")
         if not plus:

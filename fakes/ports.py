@@ -21,6 +21,10 @@ the injected clock from ``epoch_s`` (the robot's start):
 - corruption and drop act per byte on both directions;
 - latency delays bytes to the host without lowering the throughput (the reactor holds them
   in flight; real-time clock only: a simulated clock has no real time to wait);
+- a latency timer makes the line a USB-serial adapter's (``UsbAdapter``): bytes to the host
+  are held until the adapter passes them on, when its timer expires or a USB packet fills
+  (real-time clock only, as latency). The host's bytes to the device are not held: the
+  adapter sends those on as they come;
 - during a stall and after a disconnect every byte either way is lost (the device's writes
   still take their wire time), so the host sees silence on a port that stays open;
 - a hang-up releases the pty: the host's next read raises ``serial.SerialException`` ("device
@@ -39,6 +43,7 @@ from __future__ import annotations
 
 import collections
 import errno
+import math
 import os
 import random
 import termios
@@ -46,15 +51,57 @@ import threading
 import time
 import tty
 from collections.abc import Callable
+from typing import Any
 
 from fakes.faults import LineFaults
 from fakes.reactor import Reactor, Timer
 from fakes.world import Clock
 from protocols import BITS_PER_BYTE
 
+USB_PACKET_BYTES = 62  # an FTDI full-speed packet: 64 bytes, of them 2 modem-status bytes
 _CHUNK_WIRE_S = 0.001  # bytes to the host are released in chunks of about this much wire time
 _HANGUP_WATCH_S = 0.05  # a served line notices a due hang-up at least this often
 _READ_SIZE = 4096
+
+
+class UsbAdapter:
+    """What an FTDI USB-serial adapter does to the bytes it receives from the device: it holds
+    them and passes them to the host in one USB packet when its latency timer expires, or at
+    once when they fill a packet (62 bytes). The timer counts from the last packet passed on
+    and, with nothing to pass, the adapter still sends an empty packet at each expiry, so
+    expiries fall every ``timer_s`` after the last packet that filled (FTDI AN232B-04).
+
+    That is why a handshake slows to one turn per timer: the host answers a packet at once,
+    the device's reply is in the adapter well before the next expiry, and waits for it.
+
+    Pure: fed the times (any monotonic scale) at which the device's bytes have fully arrived,
+    in order, it says when each reaches the host.
+    """
+
+    def __init__(self, timer_s: float, anchor_s: float = 0.0) -> None:
+        if not timer_s > 0.0:
+            raise ValueError(f"timer_s must be positive, got {timer_s}")
+        self.timer_s = timer_s
+        self.anchor_s = anchor_s  # the last expiry known, or a packet that filled: timer restart
+        self._open_release_s: float | None = None  # when the packet being filled goes
+        self._open_bytes = 0
+
+    def receive(self, arrived_s: float) -> tuple[float, float | None]:
+        """One byte in at ``arrived_s``: (when it reaches the host, and, if it filled the packet,
+        the release time promised to that packet's earlier bytes, which now go with it)."""
+        release_s = self._open_release_s
+        if release_s is not None and arrived_s > release_s:  # that packet has gone
+            self.anchor_s, release_s = release_s, None
+        if release_s is None:
+            expiries = max(1, math.ceil((arrived_s - self.anchor_s) / self.timer_s))
+            release_s = self.anchor_s + expiries * self.timer_s
+            self._open_bytes = 0
+        self._open_bytes += 1
+        if self._open_bytes < USB_PACKET_BYTES:
+            self._open_release_s = release_s
+            return release_s, None
+        self.anchor_s, self._open_release_s = arrived_s, None  # full: it goes now
+        return arrived_s, release_s
 
 
 class Line:
@@ -114,6 +161,9 @@ class Line:
         self.arrived_s = 0.0  # when the bytes last read would have arrived on a real wire
         self._pending: collections.deque[tuple[float, bytes]] = collections.deque()
         self._release_armed = False  # a reactor call is due for the first pending chunk
+        self._release_timer: Timer | None = None
+        timer_s = self.faults.latency_timer_s
+        self.adapter = UsbAdapter(timer_s, time.monotonic()) if timer_s > 0 and pace else None
         self._on_bytes: Callable[[bytes], None] | None = None
         self._hangup_watch: Timer | None = None
 
@@ -166,17 +216,46 @@ class Line:
             self._wire_free_s = wire_free_s = begin_s + len(data) * self._byte_s
             latency_s = self.faults.latency_s
             pending = self._pending
-            for first in range(0, len(data), self._chunk_bytes):
-                chunk = self._mangle(payload[first : first + self._chunk_bytes], self._tx_rng)
-                last = min(first + self._chunk_bytes, len(data))
-                pending.append((begin_s + last * self._byte_s + latency_s, chunk))
-            arm = not self._release_armed
+            head_due_s = pending[0][0] if pending else None
+            if self.adapter is not None:
+                self._queue_through_adapter(payload, len(data), begin_s)
+            else:
+                for first in range(0, len(data), self._chunk_bytes):
+                    chunk = self._mangle(payload[first : first + self._chunk_bytes], self._tx_rng)
+                    last = min(first + self._chunk_bytes, len(data))
+                    pending.append((begin_s + last * self._byte_s + latency_s, chunk))
+            arm = not self._release_armed or pending[0][0] != head_due_s  # new, or sooner
             self._release_armed = True
             first_due_s = pending[0][0]
+            if arm and self._release_timer is not None:
+                self._release_timer.cancel()
         if arm:
-            self.reactor.call_at(first_due_s, self._release, precise=True)
+            self._release_timer = self.reactor.call_at(first_due_s, self._release, precise=True)
             self._start_own_reactor()
         return wire_free_s
+
+    def _queue_through_adapter(self, payload: bytes, sent: int, begin_s: float) -> None:
+        """Queue ``sent`` bytes starting on the wire at ``begin_s`` as the adapter passes
+        them on (lock held): one chunk per packet. A packet that fills takes along the bytes
+        of it queued earlier (moved up to its new time). ``payload`` is what is left of the
+        bytes after the line's faults (empty on a silenced line: they still take the wire)."""
+        assert self.adapter is not None
+        pending, latency_s, byte_s = self._pending, self.faults.latency_s, self._byte_s
+        groups: list[list[Any]] = []  # [release_s, first, last]
+        for i in range(sent):
+            release_s, moved_s = self.adapter.receive(begin_s + (i + 1) * byte_s)
+            if moved_s is not None:
+                _move_up(pending, moved_s + latency_s, release_s + latency_s)
+                for group in groups:
+                    if group[0] == moved_s:
+                        group[0] = release_s
+            if groups and groups[-1][0] == release_s:
+                groups[-1][2] = i + 1
+            else:
+                groups.append([release_s, i, i + 1])
+        for release_s, first, last in groups:
+            chunk = self._mangle(payload[first:last], self._tx_rng)
+            pending.append((release_s + latency_s, chunk))
 
     def close(self) -> None:
         """Release the pty; idempotent."""
@@ -232,7 +311,9 @@ class Line:
             next_due_s = pending[0][0] if pending else None
             self._release_armed = next_due_s is not None
         if next_due_s is not None:
-            self.reactor.call_at(next_due_s, self._release, precise=True)
+            timer = self.reactor.call_at(next_due_s, self._release, precise=True)
+            with self._lock:
+                self._release_timer = timer
 
     def _watch_hangup(self) -> None:
         """Reactor call while served: a hang-up comes on time even on a silent line."""
@@ -307,3 +388,11 @@ class Line:
         except OSError:  # EAGAIN: the host's buffer is full
             written = 0
         self.overflowed += len(chunk) - written
+
+
+def _move_up(pending: collections.deque[tuple[float, bytes]], due_s: float, now_s: float) -> None:
+    """Give the chunks at the end of ``pending`` due at ``due_s`` the sooner time ``now_s``."""
+    i = len(pending)
+    while i and pending[i - 1][0] == due_s:
+        i -= 1
+        pending[i] = (now_s, pending[i][1])

@@ -8,7 +8,7 @@ import pytest
 import serial
 
 from fakes.faults import LineFaults
-from fakes.ports import BITS_PER_BYTE, Line
+from fakes.ports import BITS_PER_BYTE, USB_PACKET_BYTES, Line, UsbAdapter
 from fakes.reactor import Reactor
 from twip_hil.clock import RealClock, SimClock
 
@@ -332,3 +332,62 @@ def test_a_host_at_the_wrong_speed_gets_garbage_both_ways():
         host.baudrate = 38400
         host.write(b"\x0e")
         assert device.read(0.5) == b"\x0e"
+
+
+# -- a USB adapter's latency timer ------------------------------------------------------------
+
+
+def test_an_adapter_holds_a_short_reply_until_its_timer_expires():
+    adapter = UsbAdapter(0.016, anchor_s=10.0)
+    assert adapter.receive(10.001) == (10.016, None)  # the 1 ms reply waits out the 16 ms
+    assert adapter.receive(10.002) == (10.016, None)  # and takes the next byte along
+    assert adapter.receive(10.017) == (10.032, None)  # after an expiry: the next one
+    assert adapter.receive(10.1) == (10.112, None)  # idle expiries kept the beat
+
+
+def test_an_adapter_passes_a_full_packet_on_at_once_and_restarts_its_timer():
+    adapter = UsbAdapter(0.016)
+    byte_s = BITS_PER_BYTE / 115200
+    releases = [adapter.receive((i + 1) * byte_s) for i in range(USB_PACKET_BYTES + 1)]
+    full_s = USB_PACKET_BYTES * byte_s
+    assert releases[: USB_PACKET_BYTES - 1] == [(0.016, None)] * (USB_PACKET_BYTES - 1)
+    assert releases[USB_PACKET_BYTES - 1] == (full_s, 0.016)  # the packet's bytes go with it
+    assert releases[-1] == (full_s + 0.016, None)  # the timer restarted when it went
+
+
+def test_an_adapter_line_queues_one_chunk_per_packet():
+    """On the line's own schedule (nothing sent: the reactor is never started), a reply that
+    fills a packet in two sends moves its first part up to the packet's time."""
+    reactor = Reactor()
+    timer_s = 0.016
+    line = Line(baud=115200, clock=RealClock(), reactor=reactor,
+                faults=LineFaults(latency_timer_s=timer_s))  # fmt: skip
+    try:
+        byte_s = BITS_PER_BYTE / 115200
+        assert line.adapter is not None
+        start_s = line.adapter.anchor_s + 1000 * timer_s  # on an expiry, well in the future
+        line.send(b"a" * 40, start_s=start_s)
+        ((due_s, chunk),) = line._pending
+        assert (due_s, chunk) == (pytest.approx(start_s + timer_s, abs=1e-9), b"a" * 40)
+        line.send(b"b" * 40, start_s=start_s + 40 * byte_s)
+        full_s = start_s + USB_PACKET_BYTES * byte_s
+        due_s, chunks = zip(*line._pending, strict=True)
+        assert chunks == (b"a" * 40, b"b" * 22, b"b" * 18)
+        assert due_s == pytest.approx((full_s, full_s, full_s + timer_s), abs=1e-9)
+    finally:
+        line.close()
+        reactor.stop()
+
+
+def test_an_adapter_line_hands_every_byte_over_in_order(open_line):
+    device, host = open_line(baud=115200, faults=LineFaults(latency_timer_s=0.002))
+    data = bytes(range(200))
+    for first in range(0, len(data), 7):
+        device.send(data[first : first + 7])
+    assert host.read(len(data)) == data
+
+
+def test_a_simulated_clock_has_no_adapter():
+    with Line(baud=115200, clock=SimClock(), pace=False,
+              faults=LineFaults(latency_timer_s=0.016)) as line:  # fmt: skip
+        assert line.adapter is None
