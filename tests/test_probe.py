@@ -12,6 +12,7 @@ from fakes.robot import EmulatedRobot
 from protocols.epos import DriveState
 from twip_hil.clock import RealClock
 from twip_hil.control.model import TwipParams
+from twip_hil.host import budget
 from twip_hil.host import config as configuration
 from twip_hil.host import probe as probing
 from twip_hil.host.emulated import EmulatedOptions, build
@@ -69,6 +70,7 @@ def test_probe_tells_the_imu_from_the_drives_and_an_empty_line(emulate, tmp_path
     assert isinstance(imu["serial"], int) and imu["firmware"].count(".") == 2
     for report, node_id in ((left, 1), (right, 2)):
         assert (report["device"], report["baud"]) == ("EPOS", 115200)
+        assert report["transaction_ms"] > 0  # its ReadObjects timed
         (node,) = report["nodes"]
         assert node["node_id"] == node_id
         assert node["hardware_version"] & 0xFFF0 == 0x6210  # EPOS 24/5
@@ -99,6 +101,11 @@ def test_probe_finds_a_gateway_and_devices_at_other_bauds(emulate, tmp_path):
     d = cfg.drives
     assert (d.gateway_port, d.baud, d.left_node, d.right_node) == (ports["drives"], 38400, 1, 2)
     assert (cfg.imu.port, cfg.imu.baud) == (ports["imu"], 115200)
+    # Four transactions a cycle on one line at 38400: below what its bytes alone allow,
+    # with the documented handshake (pipelining cannot make 100 Hz possible there either).
+    wire_only = budget.line_rates(gateway=True, baud=38400)
+    assert 1 <= cfg.loop.rate_hz <= budget.round_down_hz(wire_only.documented_hz)
+    assert wire_only.pipelined_hz < 100 and d.pipeline is False
 
 
 def test_write_config_keeps_an_existing_file_unless_force(emulate, tmp_path):
@@ -161,6 +168,50 @@ def test_roles_that_cannot_be_told_write_no_config():
         probing.config_toml([imu, *both_node_1])
     with pytest.raises(probing.RolesUnclear, match="IMU"):
         probing.config_toml(both_node_1)
+
+
+def _written(reports, tmp_path):
+    path = tmp_path / "robot.toml"
+    path.write_text(probing.config_toml(reports))
+    return configuration.load(path), path.read_text()
+
+
+IMU_REPORT = probing.PortReport("/dev/a", "3DM-GX1", 38400, "3.1.05", 7)
+NODES = [probing.NodeInfo(n, 0x6210, 0x2033, n, 0x140) for n in (1, 2)]
+
+
+def test_the_config_for_a_gateway_holds_its_rate_by_the_timed_turns(tmp_path):
+    """A gateway whose ReadObject took 2.5 ms: each turn 0.17 ms beyond its wire time, so 12
+    turns a cycle need 10.3 ms, which 70 % of a 14.7 ms period holds: 68 Hz, written 65."""
+    gateway = probing.PortReport("/dev/b", "EPOS", 115200, nodes=NODES, transaction_ms=2.5)
+    cfg, text = _written([IMU_REPORT, gateway], tmp_path)
+    turn_s = budget.allowance_s(0.0025, 115200)
+    rates = budget.line_rates(gateway=True, baud=115200, allowance_s=turn_s)
+    assert (cfg.loop.rate_hz, cfg.drives.pipeline) == budget.choose(rates, 100.0) == (65.0, False)
+    assert "holds 65 Hz with the documented handshake, 80 Hz with pipelined requests" in text
+
+
+def test_the_config_pipelines_where_only_that_makes_the_rate_possible(tmp_path):
+    """Drives on lines of their own through 1 ms adapters: a ReadObject takes 4 ms (three
+    turns, two of them a timer each, one two), the documented handshake holds 85 Hz."""
+    lines = [
+        probing.PortReport(port, "EPOS", 115200, nodes=[node], transaction_ms=4.0)
+        for port, node in zip(("/dev/b", "/dev/c"), NODES, strict=True)
+    ]
+    cfg, text = _written([IMU_REPORT, *lines], tmp_path)
+    assert (cfg.loop.rate_hz, cfg.drives.pipeline) == (100.0, True)
+    assert "pipeline = false, rate_hz = 85" in text
+
+
+def test_an_epos_behind_a_slow_adapter_is_flagged_with_the_rates_it_holds():
+    report = probing.PortReport("/dev/ttyUSB1", "EPOS", 115200, nodes=NODES[:1])
+    assert "warning" not in report.line()
+    report.latency_timer_ms = 16
+    head, warning = report.line().split("\n")
+    assert head.startswith("/dev/ttyUSB1: EPOS at 115200 baud, node 1")
+    assert warning.startswith("  warning: /dev/ttyUSB1: its USB adapter's 16 ms latency timer")
+    assert "holds 7 Hz with the documented handshake, 20 Hz pipelined" in warning
+    assert report.to_json()["latency_timer_ms"] == 16
 
 
 def test_ports_lists_what_pyserial_finds():

@@ -14,6 +14,11 @@ EPOS answers about itself, and stops at the first answer that decodes:
   asked (1-9 by default) that answers is a drive on that line: one on a line of its own, two
   or more behind a gateway.
 
+Each ReadObject that an EPOS answers is timed: its median says what a handshake turn costs on
+that line beyond its wire time (the drive's reaction, the gateway's CAN hop, a USB adapter's
+latency timer), from which ``--write-config`` picks a rate and handshake the line holds
+(``twip_hil.host.budget``).
+
 Bytes meant for the other device, or sent at a wrong baud, can leave an EPOS inside a frame it
 will not finish; it drops it after its RS-232 frame timeout (0x2005, 500 ms: "EPOS will reset
 communication after 500ms of inactivity", libEPOS; docs/protocols.md), so each EPOS attempt
@@ -22,8 +27,11 @@ first waits for that much quiet on the line.
 
 from __future__ import annotations
 
+import contextlib
 import os
+import statistics
 import threading
+import time
 import warnings
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field
@@ -36,7 +44,8 @@ from serial.tools import list_ports
 from protocols import epos
 from twip_hil import files
 from twip_hil.clock import RealClock
-from twip_hil.host.config import toml_value
+from twip_hil.host import budget
+from twip_hil.host.config import LoopConfig, toml_value
 from twip_hil.host.drivers import (
     DeviceError,
     DeviceRefused,
@@ -56,6 +65,7 @@ EPOS_QUIET_S = epos.DEFAULT_FRAME_TIMEOUT_S
 GX1, EPOS = "3DM-GX1", "EPOS"  # the devices probing tells apart
 LEFT_NODE, RIGHT_NODE = 1, 2  # the robot's convention behind a gateway
 LATENCY_WARN_MS = 1
+TIMING_READS = 8  # statusword reads per drive found, timed beside the identity reads
 
 
 # -- ports ------------------------------------------------------------------------------------
@@ -148,6 +158,27 @@ class PortReport:
     serial: int | None = None
     nodes: list[NodeInfo] = field(default_factory=list)
     error: str | None = None  # the port could not be opened
+    transaction_ms: float | None = None  # EPOS: the median ReadObject, documented handshake
+    latency_timer_ms: int | None = None  # FTDI adapters only
+
+    @property
+    def gateway(self) -> bool:
+        """An EPOS line reaching two drives or more by node id."""
+        return len(self.nodes) >= 2
+
+    def adapter_warning(self) -> str | None:
+        """For an EPOS line: when its adapter's latency timer leaves the default rate out of
+        reach with the documented handshake."""
+        if self.device != EPOS or self.baud is None:
+            return None
+        return budget.adapter_warning(
+            self.port,
+            self.latency_timer_ms,
+            gateway=self.gateway,
+            baud=self.baud,
+            rate_hz=LoopConfig().rate_hz,
+            pipelined=False,
+        )
 
     def to_json(self) -> dict[str, Any]:
         out: dict[str, Any] = {"port": self.port, "device": self.device, "baud": self.baud}
@@ -155,6 +186,9 @@ class PortReport:
             out |= {"firmware": self.firmware, "serial": self.serial}
         elif self.device == EPOS:
             out["nodes"] = [asdict(n) for n in self.nodes]
+            out["transaction_ms"] = self.transaction_ms
+        if self.latency_timer_ms is not None:
+            out["latency_timer_ms"] = self.latency_timer_ms
         if self.error is not None:
             out["error"] = self.error
         return out
@@ -173,7 +207,9 @@ class PortReport:
             f"0x{n.statusword:04X} ({epos.decode_statusword(n.statusword).name.lower()})"
             for n in self.nodes
         )
-        return f"{head}, {nodes}"
+        timed = f"; ReadObject {self.transaction_ms:.2f} ms" if self.transaction_ms else ""
+        warning = self.adapter_warning()
+        return f"{head}, {nodes}{timed}" + (f"\n  warning: {warning}" if warning else "")
 
 
 def parse_nodes(text: str) -> tuple[int, ...]:
@@ -216,6 +252,7 @@ def probe_port(path: str, nodes: Sequence[int] = DEFAULT_NODES) -> PortReport:
 
 
 def _probe_into(report: PortReport, nodes: Sequence[int]) -> None:
+    report.latency_timer_ms = ftdi_latency_timer_ms(report.port)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # a slow adapter is `ports`' to report
         try:
@@ -273,8 +310,12 @@ def _epos_at(port: serial.Serial, baud: int, nodes: Sequence[int], report: PortR
     line = EposLine(port, "probe", retries=1)
     exchange = Exchange(RealClock(), [line])
 
+    took_s: list[float] = []
+
     def read(entry: epos.ObjectEntry, node: int, retries: int | None = None) -> int:
+        started_s = time.monotonic()
         response = exchange.call(line, entry.read(node), REPLY_TIMEOUT_S, retries)
+        took_s.append(time.monotonic() - started_s)
         assert isinstance(response, epos.ReadObjectResponse)
         return entry.decode(response.data)
 
@@ -304,7 +345,12 @@ def _epos_at(port: serial.Serial, baud: int, nodes: Sequence[int], report: PortR
             )
         except DeviceError:
             continue  # no such node on this line (error Node-ID, or no answer)
+    for node in found:
+        for _ in range(TIMING_READS):
+            with contextlib.suppress(DeviceError):
+                read(epos.STATUSWORD, node.node_id)
     report.device, report.baud, report.nodes = EPOS, baud, found
+    report.transaction_ms = 1000 * statistics.median(took_s) if took_s else None
     return True
 
 
@@ -323,10 +369,11 @@ def config_toml(reports: Sequence[PortReport]) -> str:
     if len(imus) != 1:
         raise RolesUnclear(f"found {len(imus)} 3DM-GX1 IMUs, need exactly one")
     imu = imus[0]
-    sections = {"imu": {"port": imu.port, "baud": imu.baud}}
-    gateways = [r for r in drives if len(r.nodes) >= 2]
+    sections: dict[str, dict[str, Any]] = {"imu": {"port": imu.port, "baud": imu.baud}}
+    gateways = [r for r in drives if r.gateway]
     if gateways:
         line = gateways[0]
+        drive_lines = [line]
         ids = [n.node_id for n in line.nodes]
         left, right = (LEFT_NODE, RIGHT_NODE) if {LEFT_NODE, RIGHT_NODE} <= set(ids) else ids[:2]
         sections["drives"] = {
@@ -347,14 +394,53 @@ def config_toml(reports: Sequence[PortReport]) -> str:
         if left.baud != right.baud:
             raise RolesUnclear(f"the drive lines run at {left.baud} and {right.baud} baud")
         sections["drives"] = {"left_port": left.port, "right_port": right.port, "baud": left.baud}
+        drive_lines = [left, right]
     else:
         raise RolesUnclear(f"found {len(drives)} EPOS lines and no gateway, need two drives")
-    lines = ["# written by twip-hil probe: check the roles before the first run", ""]
+    rate_hz, pipelined, notes = plan_rate(drive_lines)
+    sections = {"loop": {"rate_hz": rate_hz}, **sections}
+    sections["drives"]["pipeline"] = pipelined
+    lines = ["# written by twip-hil probe: check the roles before the first run", *notes, ""]
     for name, values in sections.items():
         lines.append(f"[{name}]")
         lines += [f"{key} = {toml_value(value)}" for key, value in values.items()]
         lines.append("")
     return "\n".join(lines)
+
+
+def plan_rate(drive_lines: Sequence[PortReport]) -> tuple[float, bool, list[str]]:
+    """(rate_hz, pipelined, comment lines) for the drive lines found: the default rate with
+    the documented handshake where the line holds it (``budget.choose``), from the
+    slowest line's timed ReadObject (or, untimed, its wire and adapter timer alone)."""
+    line = max(drive_lines, key=lambda r: r.transaction_ms or 0.0)
+    assert line.baud is not None
+    if line.transaction_ms is not None:
+        turn_allowance_s, timer_s = budget.allowance_s(line.transaction_ms / 1000, line.baud), 0.0
+        measured = f"a ReadObject took {line.transaction_ms:.2f} ms (median)"
+    else:
+        turn_allowance_s, timer_s = 0.0, (line.latency_timer_ms or 0) / 1000
+        measured = "no ReadObject timed: from the wire alone"
+    rates = budget.line_rates(
+        gateway=line.gateway, baud=line.baud, latency_timer_s=timer_s, allowance_s=turn_allowance_s
+    )
+    target_hz = LoopConfig().rate_hz
+    rate_hz, pipelined = budget.choose(rates, target_hz)
+    documented, piped = (
+        budget.round_down_hz(rates.documented_hz),
+        budget.round_down_hz(rates.pipelined_hz),
+    )
+    notes = [
+        f"# {line.port} at {line.baud} baud{' (a gateway)' if line.gateway else ''}: {measured};",
+        f"# the line holds {documented:g} Hz with the documented handshake, {piped:g} Hz with "
+        f"pipelined requests",
+        f"# (the serial I/O of a cycle in {100 * budget.IO_SHARE:.0f} % of its period)",
+    ]
+    if pipelined:
+        notes.append(
+            f"# pipeline = true makes {target_hz:g} Hz possible; whether EPOS firmware takes "
+            f"pipelined requests is unconfirmed: if not, pipeline = false, rate_hz = {documented:g}"
+        )
+    return rate_hz, pipelined, notes
 
 
 def write_config(path: Path, reports: Sequence[PortReport], *, overwrite: bool) -> None:
