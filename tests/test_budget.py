@@ -4,7 +4,10 @@ import pytest
 
 from protocols import epos
 from twip_hil.host import budget
+from twip_hil.host import config as configuration
 from twip_hil.host.budget import LineRates, Turn
+from twip_hil.host.run import adapter_warnings
+from twip_hil.record.summary import HOLD_SHARE
 
 BYTE_115200_S = 10 / 115200
 
@@ -100,3 +103,22 @@ def test_an_adapter_warning_names_the_rates_each_handshake_holds():
         )
         is None
     )
+
+
+def test_the_summary_judges_a_rate_held_by_the_same_share():
+    assert HOLD_SHARE == budget.IO_SHARE
+
+
+def test_run_warns_of_each_drive_adapter_whose_timer_the_rate_outruns():
+    ports = {"imu": "/dev/ttyUSB0", "left": "/dev/ttyUSB1", "right": "/dev/ttyUSB2"}
+    config = configuration.load(
+        None,
+        {
+            "imu": {"port": ports["imu"]},
+            "drives": {"left_port": ports["left"], "right_port": ports["right"]},
+        },
+    )
+    timers_ms = {"/dev/ttyUSB0": 16, "/dev/ttyUSB1": 16}  # the IMU's streams: no turns
+    (warning,) = adapter_warnings(config, ports, timers_ms.get)
+    assert warning.startswith("left: /dev/ttyUSB1: its USB adapter's 16 ms latency timer")
+    assert adapter_warnings(config, ports, lambda path: None) == []

@@ -21,9 +21,17 @@ from typing import Any
 from twip_hil.clock import Clock, RealClock, SimClock
 from twip_hil.control import loading
 from twip_hil.control.controller import Evaluating
-from twip_hil.host import emulated, signals
+from twip_hil.host import budget, emulated, signals
 from twip_hil.host.config import RunConfig
-from twip_hil.host.drivers import DeviceError, EposDrive, EposLine, Exchange, Gx1Imu, open_port
+from twip_hil.host.drivers import (
+    DeviceError,
+    EposDrive,
+    EposLine,
+    Exchange,
+    Gx1Imu,
+    ftdi_latency_timer_ms,
+    open_port,
+)
 from twip_hil.host.loop import HostRobot, Runner
 from twip_hil.host.status import StatusLine
 from twip_hil.record.live import LiveView
@@ -52,6 +60,30 @@ def ports_of(config: RunConfig) -> dict[str, str]:
     return {role: path for role, path in ports.items() if path}
 
 
+def adapter_warnings(
+    config: RunConfig,
+    ports: dict[str, str],
+    timer_ms_of: Callable[[str], int | None] = ftdi_latency_timer_ms,
+) -> list[str]:
+    """One line per drive line whose USB adapter's latency timer leaves the configured rate
+    out of reach with the configured handshake (``budget.adapter_warning``)."""
+    d = config.drives
+    found = []
+    for role in ("drives", "left", "right"):
+        if role in ports:
+            warning = budget.adapter_warning(
+                ports[role],
+                timer_ms_of(ports[role]),
+                gateway=role == "drives",
+                baud=d.baud,
+                rate_hz=config.loop.rate_hz,
+                pipelined=d.pipeline,
+            )
+            if warning is not None:
+                found.append(f"{role}: {warning}")
+    return found
+
+
 def open_host_robot(
     config: RunConfig, clock: Clock, recorder: Recorder, ports: dict[str, str], opened: list[Any]
 ) -> HostRobot:
@@ -61,6 +93,8 @@ def open_host_robot(
     whatever fails later.
     """
     d = config.drives
+    for warning in adapter_warnings(config, ports):
+        warnings.warn(warning, stacklevel=2)
 
     def serial_error(role: str, message: str) -> None:
         recorder.event("warning", f"serial_error/{role}", message)
