@@ -38,12 +38,19 @@ def _loop(cycle: int, *, io_us: float, overrun: bool, late_us: float = 0.0) -> d
 
 
 def _record(
-    path, cycles: int, *, clock_name: str, io_us: float, every_s: float, baud: int | None = None
+    path,
+    cycles: int,
+    *,
+    clock_name: str,
+    io_us: float,
+    every_s: float,
+    baud: int | None = None,
+    pipeline: bool = False,
 ) -> None:
     clock = SimClock()
     metadata = {"rate_hz": "100", "clock": clock_name}
     if baud is not None:
-        metadata["config"] = json.dumps({"drives": {"baud": baud}})
+        metadata["config"] = json.dumps({"drives": {"baud": baud, "pipeline": pipeline}})
     with Recorder(path, clock, metadata) as rec:
         port = rec.tap(Line(), "left")
         for k in range(cycles):
@@ -101,6 +108,16 @@ def test_slow_io_is_put_down_to_the_wire_or_to_the_turns_by_the_bytes_at_the_bau
     _record(path, 50, clock_name="real", io_us=19000.0, every_s=0.02, baud=baud)
     warning = summarize(path)["rate_warning"]
     assert "serial I/O takes 19.00 ms of the 10.00 ms period, " + cause in warning
+
+
+@pytest.mark.parametrize("pipeline", [False, True])
+def test_slow_io_names_the_rate_the_line_holds_and_pipelining(tmp_path, pipeline):
+    """19 ms of I/O a cycle fills 70 % of a 27 ms period: 37 Hz."""
+    path = tmp_path / f"slow-{pipeline}.mcap"
+    _record(path, 50, clock_name="real", io_us=19000.0, every_s=0.02, baud=2400, pipeline=pipeline)
+    warning = summarize(path)["rate_warning"]
+    assert "(too low a baud for this rate); the line holds about 37 Hz" in warning
+    assert ("[drives] pipeline = true" in warning) is not pipeline
 
 
 def test_an_on_time_run_has_no_warning_and_a_simulated_clock_no_turn_latency(tmp_path):

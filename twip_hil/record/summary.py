@@ -63,6 +63,7 @@ RATE_SHORTFALL = 0.99  # below this fraction of the target rate, the run says wh
 OVERRUN_LIMIT = 0.01  # above this fraction of overrunning cycles, too
 LATE_WAKE_US = 1000.0  # a cycle that starts this late after an on-time one: a machine stall
 USUAL_SHARE = 0.8  # a median I/O or CPU time this share of the period: the rate is too high
+HOLD_SHARE = 0.7  # a rate holds whose period keeps the usual I/O in this share (host.budget's)
 LONG_IO = 1.5  # a cycle's serial I/O this many times the median: a stall set off its overrun
 SLOW_CONTROLLER_SHARE = 0.5  # a controller's usual step this share of the period: named
 CAUSE_MIN_CYCLES = 20  # fewer cycles have no usual one to judge a cause by
@@ -187,6 +188,7 @@ def summary_of(log: Log, window: Window | None = None) -> dict[str, Any]:
             overruns,
             wire=drive_wire(log, cycles, window),
             controller=log.run.get("controller"),
+            pipelined=_drives_setting(log, "pipeline"),
         ),
         "dry_run": log.run.get("dry_run") == "true",
     }
@@ -207,6 +209,14 @@ def drive_line_bytes_per_cycle(log: Log, cycles: int, window: Window | None = No
         default=0,
     )
     return busiest / cycles if cycles else 0.0
+
+
+def _drives_setting(log: Log, key: str) -> Any:
+    """A ``[drives]`` value of the run's recorded configuration, None if it has none."""
+    try:
+        return json.loads(log.run["config"])["drives"][key]
+    except (KeyError, TypeError, ValueError):
+        return None
 
 
 def drive_wire(log: Log, cycles: int, window: Window | None = None) -> tuple[float, int] | None:
@@ -249,11 +259,14 @@ def rate_warning(
     *,
     wire: tuple[float, int] | None = None,
     controller: str | None = None,
+    pipelined: bool | None = None,
 ) -> str | None:
     """One line when the run fell short of its rate or overran too often, or its controller
     (named by its SPEC, ``controller``) usually took half the period or more, with the
     likeliest cause in the /loop timing; ``wire`` (``drive_wire``) tells an I/O time the wire
-    needs (too low a baud for the rate) from one the devices' or the host's turns make long.
+    needs (too low a baud for the rate) from one the devices' or the host's turns make long;
+    either way it names the rate at which that I/O would hold, and ``[drives] pipeline``
+    where the run did not pipeline (``pipelined`` False).
 
     Below CAUSE_MIN_CYCLES cycles no cause is named: a run that a fault ended in its first
     cycles, which were its retries, has no usual cycle. A cycle's usual (median) serial I/O
@@ -304,6 +317,9 @@ def rate_warning(
                     f"the wire at {wire[1]} baud (the devices answer slowly, or this machine "
                     "wakes them or the host late)"
                 )
+            cause += f"; the line holds about {HOLD_SHARE * 1e6 / io:.0f} Hz"
+            if pipelined is False:
+                cause += " (more with [drives] pipeline = true: two turns fewer a transaction)"
         else:
             cause = f"the host's own CPU time is {cpu / 1000:.2f} ms a cycle"
         return "; ".join(what) + f": likeliest cause, {cause}"
