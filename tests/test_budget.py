@@ -90,6 +90,8 @@ def test_an_adapter_warning_names_the_rates_each_handshake_holds():
         "/dev/ttyUSB1", 1, gateway=False, baud=115200, rate_hz=100, pipelined=False
     )
     assert one_ms is not None and "over 70 % of the 10.0 ms period" in one_ms
+    # with half a millisecond a turn, most turns take two timers: 10 ms, 6 ms pipelined
+    assert "holds 70 Hz with the documented handshake, 115 Hz pipelined" in one_ms
     assert "echo" not in one_ms  # 1 ms is as low as it goes
     assert (
         budget.adapter_warning(

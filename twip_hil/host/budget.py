@@ -27,6 +27,9 @@ from protocols import BITS_PER_BYTE, epos
 
 IO_SHARE = 0.7  # the cycle's serial I/O may fill this share of the period: the rest is the
 # host's own work (the IMU, the law, the log: 1-3 ms a cycle on a 2-core PC) and its noise
+NOMINAL_TURN_S = 0.0005  # a turn's cost beyond its wire time where none was measured: the
+# device's reaction and both sides' wake-ups (the emulated robot here: p50 0.1 ms, p90 0.4 ms;
+# a real EPOS's is unmeasured). Through a 1 ms timer it decides whether a turn takes one or two.
 _SETPOINT = epos.CURRENT_SETTING.write(0, 0)
 _READ_BACK = epos.VELOCITY_ACTUAL.read(0)
 _RESPONSES = {
@@ -157,8 +160,9 @@ def adapter_warning(
     pipelined: bool,
 ) -> str | None:
     """One line when ``port``'s adapter's latency timer alone leaves ``rate_hz`` out of reach
-    with the handshake asked (its turns a cycle, each at least a timer, fill more than
-    ``IO_SHARE`` of the period), naming the rates each handshake holds; None otherwise."""
+    with the handshake asked (its turns a cycle, each whole timers of its wire time, fill
+    more than ``IO_SHARE`` of the period), naming the rates each handshake holds with turns
+    of ``NOMINAL_TURN_S`` beyond their wire time; None otherwise."""
     if not latency_timer_ms:
         return None
     timer_s = latency_timer_ms / 1000
@@ -167,7 +171,9 @@ def adapter_warning(
     period_s = 1.0 / rate_hz
     if io_s <= IO_SHARE * period_s:
         return None
-    rates = line_rates(gateway=gateway, baud=baud, latency_timer_s=timer_s)
+    rates = line_rates(
+        gateway=gateway, baud=baud, latency_timer_s=timer_s, allowance_s=NOMINAL_TURN_S
+    )
     handshake = "pipelined requests'" if pipelined else "the documented handshake's"
     fill = (
         f"more than the {1000 * period_s:.1f} ms period of {rate_hz:g} Hz"

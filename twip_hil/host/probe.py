@@ -411,15 +411,15 @@ def config_toml(reports: Sequence[PortReport]) -> str:
 def plan_rate(drive_lines: Sequence[PortReport]) -> tuple[float, bool, list[str]]:
     """(rate_hz, pipelined, comment lines) for the drive lines found: the default rate with
     the documented handshake where the line holds it (``budget.choose``), from the
-    slowest line's timed ReadObject (or, untimed, its wire and adapter timer alone)."""
+    slowest line's timed ReadObject (or, untimed, a nominal turn and its adapter's timer)."""
     line = max(drive_lines, key=lambda r: r.transaction_ms or 0.0)
     assert line.baud is not None
     if line.transaction_ms is not None:
         turn_allowance_s, timer_s = budget.allowance_s(line.transaction_ms / 1000, line.baud), 0.0
         measured = f"a ReadObject took {line.transaction_ms:.2f} ms (median)"
     else:
-        turn_allowance_s, timer_s = 0.0, (line.latency_timer_ms or 0) / 1000
-        measured = "no ReadObject timed: from the wire alone"
+        turn_allowance_s, timer_s = budget.NOMINAL_TURN_S, (line.latency_timer_ms or 0) / 1000
+        measured = f"no ReadObject timed: {1000 * turn_allowance_s:g} ms a turn assumed"
     rates = budget.line_rates(
         gateway=line.gateway, baud=line.baud, latency_timer_s=timer_s, allowance_s=turn_allowance_s
     )
