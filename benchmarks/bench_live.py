@@ -29,7 +29,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from benchmarks.bench_loop import emulator, noise_floor
+from benchmarks.bench_emulator import emulator
+from benchmarks.bench_loop import noise_floor
 from twip_hil.clock import RealClock
 from twip_hil.host import config as configuration
 from twip_hil.host.run import execute

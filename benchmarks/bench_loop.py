@@ -1,14 +1,25 @@
-"""The control loop against the emulated robot in real time, beside this machine's noise
-floor: the host's CPU time per cycle and turn latency, the logging cost, the highest rate
-sustained beside the rate the wires allow (and the wires with this machine's wake-ups: each
-device turn of the handshake is a handoff between the host's process and the emulator's, two
-wake-ups that only a CPU kept spinning avoids), and how fast ``replay --verify`` reads the log.
+"""Issue 22's goals for the control loop against the emulated robot, in real time.
 
-The emulated robot runs in its own process (``twip-hil emulate``), so the CPU time measured
-here is the host side alone: drivers, codecs, controller and recorder.
+Each is printed beside the noise floor measured in the same run (a bare 100 Hz sleep loop,
+the handoff floor of a byte to another process over a pty and back, the system-call floor of
+a handshake turn), and where a goal changes the machine, the floor measured under it.
 
-    python -m benchmarks loop    (or: python -m benchmarks.bench_loop [--seconds S]
-                                     [--rates 100,150,...] [--main-seconds S])
+1. A busy machine: a busy loop per core at normal priority beside ``twip-hil run --theta0 20
+   --duration 10`` (the emulated robot), without and with ``[loop] realtime = true``.
+2. A Pi-class host: the host confined to 1 ms of CPU in every 3 ms (a CPU cgroup) against
+   ``twip-hil emulate`` in its own process; skipped, saying why, where no cgroup can be made.
+3. Host CPU per cycle (the run's process, loop phase) against the kernel's floor of the
+   cycle's handshake turns, as a ratio; logging cost; host turn latency.
+4. The ceiling: the highest rate sustained against ``emulate`` beside the wire-limited rate.
+5. A gateway: ``probe --write-config`` on ``emulate --gateway``, then ``run --config`` of it.
+6. USB adapters: the rate each handshake holds through a 1 ms and a 16 ms latency timer
+   (``--fault ...:latency_timer=``), beside what the timer's turns allow.
+7. ``replay --verify`` speed of goal 3's log, on one core.
+
+The emulated robot runs in its own process, so the CPU time measured is the host's alone.
+
+    python -m benchmarks loop                  (every goal: about five minutes)
+    python -m benchmarks loop --goals 1,5 [--seconds S] [--main-seconds S] [--rates R1,R2,...]
 """
 
 from __future__ import annotations
@@ -17,21 +28,22 @@ import argparse
 import json
 import os
 import select
-import signal
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from itertools import pairwise
 from pathlib import Path
 from typing import Any
 
-from benchmarks import handoff
+from benchmarks import handoff, machine
+from benchmarks.bench_emulator import emulator, stop
 from protocols import BITS_PER_BYTE
 from twip_hil.clock import RealClock
+from twip_hil.host import budget
 from twip_hil.host import config as configuration
 from twip_hil.host.loop import Runner
 from twip_hil.host.realtime import cut_timer_slack
@@ -44,18 +56,10 @@ from twip_hil.record.verify import verify
 
 IMU_FRAME_RATE_HZ = 1 / 0.0065536  # one 0x31 frame per calculation cycle at the defaults
 SUSTAINED = (0.99, 0.01)  # achieved fraction of the target, overrun fraction
-
-
-def emulator(realtime: bool = False) -> tuple[subprocess.Popen[str], dict[str, str]]:
-    """``twip-hil emulate`` in its own process (with ``--realtime`` where the loop is too,
-    as ``run`` starts its emulated robot under ``[loop] realtime``)."""
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "twip_hil", "emulate", *(["--realtime"] if realtime else [])],
-        stdout=subprocess.PIPE,
-        text=True,
-    )
-    assert proc.stdout is not None
-    return proc, json.loads(proc.stdout.readline())
+ROOT = Path(__file__).resolve().parent.parent
+CLI = [sys.executable, "-m", "twip_hil"]
+GOALS = (1, 2, 3, 4, 5, 6, 7)
+TRIAL_CYCLES = 100  # a trial runs at least this many cycles, however low its rate
 
 
 @contextmanager
@@ -110,17 +114,15 @@ def loop_phase_cpu() -> Iterator[list[float]]:
         Runner._loop = original  # type: ignore[method-assign]
 
 
-def device_turns_per_cycle(log: Log, cycles: int) -> float:
-    """Device turns a cycle on the busiest drive line: a chunk read after a chunk written, the
-    host's bytes answered. Each is a handoff to the emulator's process and back."""
-    busiest = max(
-        (
-            sum(a[1] == "tx" and b[1] == "rx" for a, b in pairwise(log.serial(role)))
-            for role in DRIVE_ROLES
-        ),
-        default=0,
-    )
-    return busiest / cycles if cycles else 0.0
+def device_turns_per_cycle(log: Log, cycles: int) -> dict[str, float]:
+    """Device turns a cycle on each drive line (0 for a role the run had not): a chunk read
+    after a chunk written, the host's bytes answered. Each is a handoff to the emulator's
+    process and back, and costs the host a write, a select and a read."""
+    return {
+        role: sum(a[1] == "tx" and b[1] == "rx" for a, b in pairwise(log.serial(role)))
+        / max(cycles, 1)
+        for role in DRIVE_ROLES
+    }
 
 
 def run_metadata(config: configuration.RunConfig) -> dict[str, Any]:
@@ -143,8 +145,11 @@ def trial(
     *,
     realtime: bool = False,
     warn: list[str] | None = None,
+    emulate_args: tuple[str, ...] = (),
 ) -> dict[str, Any]:
-    proc, ports = emulator(realtime)
+    """The host in this process against ``twip-hil emulate EMULATE_ARGS`` in its own, for
+    ``seconds`` at ``rate_hz``: the summary and the host's figures per cycle."""
+    proc, ports = emulator(*emulate_args, *(["--realtime"] if realtime else []))
     try:
         config = configuration.load(
             None,
@@ -167,7 +172,7 @@ def trial(
                 },
             },
         )
-        log = workdir / f"loop-{rate_hz:g}-{pipeline}-{seconds:g}-{realtime}.mcap"
+        log = workdir / f"loop-{len(list(workdir.iterdir()))}.mcap"
         with logging_cost() as logging_s, loop_phase_cpu() as loop_s:
             result = execute(
                 config,
@@ -178,8 +183,7 @@ def trial(
                 warn=None if warn is None else warn.append,
             )
     finally:
-        proc.send_signal(signal.SIGINT)
-        proc.wait(10)
+        stop(proc)
     recorded = read_log(result.log_path)
     summary = summary_of(recorded)
     loop = [m for _, m in recorded.messages("/loop")]
@@ -192,7 +196,8 @@ def trial(
         "overrun_fraction": summary["overruns"] / cycles,
         "period_p99_us": summary["period_us"]["p99"],
         "bytes_per_cycle": per_cycle,
-        "device_turns": device_turns_per_cycle(recorded, cycles),
+        "device_turns": max(device_turns_per_cycle(recorded, cycles).values(), default=0.0),
+        "all_turns": sum(device_turns_per_cycle(recorded, cycles).values()),
         "drive_wire_limit_hz": config.drives.baud / BITS_PER_BYTE / per_cycle,
         "process_cpu_us": 1e6 * loop_s[0] / cycles,
         "user_cpu_us": 1e6 * loop_s[1] / cycles,
@@ -268,29 +273,46 @@ def verify_speed(log: Path, *, one_core: bool = False) -> tuple[float, float]:
     return recorded.span_s / spent, recorded.span_s
 
 
-def sweep(rates: list[float], seconds: float, workdir: Path, pipeline: bool) -> float | None:
-    """Each rate for ``seconds``; the highest sustained. The handoff floor is measured again
-    first: a machine's wake-ups change over minutes, and the ceiling is set by this one."""
+def sustained(r: dict[str, Any], rate_hz: float) -> bool:
+    """Held: >= 99 % of the rate achieved, < 1 % of the cycles overrun, no fault."""
+    return (
+        r["achieved_hz"] >= SUSTAINED[0] * rate_hz
+        and r["overrun_fraction"] < SUSTAINED[1]
+        and not r["fault"]
+    )
+
+
+def trial_seconds(rate_hz: float, seconds: float) -> float:
+    """At least TRIAL_CYCLES cycles: a percentage of fewer says little."""
+    return max(seconds, TRIAL_CYCLES / rate_hz)
+
+
+def sweep(
+    rates: list[float],
+    seconds: float,
+    workdir: Path,
+    pipeline: bool,
+    emulate_args: tuple[str, ...] = (),
+) -> tuple[float | None, dict[str, Any] | None]:
+    """Each rate, lowest first, for ``seconds`` (TRIAL_CYCLES at least), until two in a row
+    are not held; (the highest held, its trial). The handoff floor is measured again first:
+    a machine's wake-ups change over minutes, and the ceiling is set by this one."""
     handshake = "pipelined requests" if pipeline else "the documented handshake"
     trips_us = handoff.round_trips_us()
     handoff_us = trips_us[len(trips_us) // 2]
-    print(f"-- EPOS transactions with {handshake}; {handoff.describe(trips_us)}")
+    print(f"EPOS transactions with {handshake}; {handoff.describe(trips_us)}")
     print(
         f"{'rate Hz':>8} {'achieved':>9} {'overruns':>9} {'p99 us':>8} {'B/cycle':>8} "
         f"{'drive wire Hz':>14} {'+ handoffs Hz':>14} {'CPU us/cycle':>13} "
         f"{'I/O p50 us':>11} {'of it wire':>11}"
     )
-    sustained = None
-    for rate in rates:
-        r = trial(rate, seconds, workdir, pipeline)
-        if (
-            r["achieved_hz"] >= SUSTAINED[0] * rate
-            and r["overrun_fraction"] < SUSTAINED[1]
-            and not r["fault"]
-        ):
-            sustained = rate
-        turns = r["device_turns"]
-        handed_hz = 1e6 / (r["wire_us"] + turns * handoff_us)
+    best: tuple[float | None, dict[str, Any] | None] = (None, None)
+    misses = 0
+    for rate in sorted(rates):
+        r = trial(rate, trial_seconds(rate, seconds), workdir, pipeline, emulate_args=emulate_args)
+        held = sustained(r, rate)
+        best, misses = ((rate, r), 0) if held else (best, misses + 1)
+        handed_hz = 1e6 / (r["wire_us"] + r["device_turns"] * handoff_us)
         print(
             f"{rate:8.0f} {r['achieved_hz']:9.1f} {100 * r['overrun_fraction']:8.1f}% "
             f"{r['period_p99_us']:8.0f} {r['bytes_per_cycle']:8.1f} "
@@ -298,89 +320,328 @@ def sweep(rates: list[float], seconds: float, workdir: Path, pipeline: bool) -> 
             f"{r['io_p50_us']:11.0f} {r['wire_us']:11.0f}"
             + (f"  fault: {r['fault']}" if r["fault"] else "")
         )
-        wire = r["drive_wire_limit_hz"]
-    # Three bounds, all printed: the drive line's bytes per cycle at its baud (what the issue
-    # calls wire-limited); those bytes with a handoff floor's p50 for each device turn (the
-    # least a cycle against an emulator in another process costs on this machine, no Python
-    # run on either side); and the IMU's own sample rate, above which a cycle reuses a sample.
-    handed = f"{handed_hz:.0f} Hz: {turns:.1f} device turns a cycle, {handoff_us:.0f} us each"
-    print(
-        "highest rate sustained (>= 99 % achieved, < 1 % overruns): "
-        + (f"{sustained:g} Hz" if sustained else "none of those tried")
-        + f", {(sustained or 0) / wire:.2f} x the drive line's wire-limited rate ({wire:.0f} Hz)"
-        + f", {(sustained or 0) / handed_hz:.2f} x that with the handoffs ({handed})"
-        + f", {(sustained or 0) / IMU_FRAME_RATE_HZ:.2f} x the IMU's sample rate"
+        if misses == 2:
+            break
+    return best
+
+
+# -- the goals --------------------------------------------------------------------------------
+
+
+def percent(part: float, whole: float) -> str:
+    return f"{100 * part / whole:.1f} %" if whole else "n/a"
+
+
+def floor_line(floor: dict[str, float], what: str) -> str:
+    return (
+        f"noise floor, {what}: {floor['hz']:.1f} Hz achieved, {100 * floor['overruns']:.1f} % "
+        f"overruns, wakes late p50 {floor['late_p50_us']:.0f} us p99 {floor['late_p99_us']:.0f} us"
     )
-    return sustained
+
+
+def cli_run(
+    args: list[str], workdir: Path, *, cgroup: machine.Cgroup | None = None, limit_s: float = 120
+) -> tuple[dict[str, Any] | None, list[str], Path]:
+    """``twip-hil run ARGS --json`` as a user runs it (its own process, ``cgroup`` joined at
+    once): its summary (None if it printed none), its stderr lines, its log."""
+    log = workdir / f"cli-{len(list(workdir.iterdir()))}.mcap"
+    proc = subprocess.Popen(
+        [*CLI, "run", *args, "--json", "--log", str(log)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+    )
+    if cgroup is not None:
+        cgroup.add(proc.pid)
+    out, err = proc.communicate(timeout=limit_s)
+    summary = json.loads(out) if out.strip() else None
+    return summary, err.splitlines(), log
+
+
+def run_line(summary: dict[str, Any] | None, expected: int, errors: list[str], log: Path) -> str:
+    """Cycles of those asked, overruns, serial I/O p50: one line of a CLI run."""
+    if summary is None:
+        return f"no summary: {' '.join(errors[-1:]) or 'the run printed nothing'}"
+    cycles, overruns = summary["cycles"], summary["overruns"]
+    loop = [m for _, m in read_log(log, topics=frozenset({"/loop"})).messages("/loop")]
+    io_ms = statistics.median(m["io_us"] for m in loop) / 1000 if loop else float("nan")
+    faults = "; ".join(f["message"] for f in summary["faults"])
+    return (
+        f"{cycles} of {expected} cycles ({percent(cycles, expected)}), {overruns} overruns "
+        f"({percent(overruns, cycles)}), serial I/O p50 {io_ms:.2f} ms"
+        + (f", fault: {faults}" if faults else "")
+    )
+
+
+def goal_busy(workdir: Path, seconds: float) -> None:
+    """Goal 1: a busy loop per core at normal priority beside ``run --theta0 20``."""
+    duration_s = 10.0
+    cores = os.cpu_count() or 1
+    print(
+        f"-- goal 1, a busy machine: {cores} busy loops at normal priority (one per core) beside "
+        f"`twip-hil run --theta0 20 --duration {duration_s:g}` (the emulated robot)"
+    )
+    realtime = workdir / "realtime.toml"
+    realtime.write_text("[loop]\nrealtime = true\n")
+    with machine.busy_loops(cores):
+        print(floor_line(noise_floor(100.0, seconds), "a bare 100 Hz sleep loop beside them"))
+        for label, extra, goal in (
+            ("without realtime", [], ">= 99 % of cycles, < 5 % overruns"),
+            ("[loop] realtime = true", ["--config", str(realtime)], ">= 99.5 %, < 1 %"),
+        ):
+            summary, errors, log = cli_run(
+                ["--theta0", "20", "--duration", f"{duration_s:g}", *extra], workdir
+            )
+            refused = [e.split("warning: ", 1)[-1] for e in errors if "realtime:" in e]
+            granted = (
+                f" ({'; '.join(refused)})"
+                if refused
+                else " (granted: SCHED_FIFO, mlockall, a CPU, for the loop and the devices)"
+                if extra
+                else ""
+            )
+            print(f"{label}{granted}: {run_line(summary, int(100 * duration_s), errors, log)}")
+            print(f"  goal: {goal}")
+
+
+def emulated_ports_config(workdir: Path, ports: dict[str, str], **loop: Any) -> Path:
+    """A ``run --config`` file for the ports ``emulate`` printed (``loop``: [loop] keys)."""
+    path = workdir / f"ports-{len(list(workdir.iterdir()))}.toml"
+    lines = ["[loop]", *(f"{k} = {configuration.toml_value(v)}" for k, v in loop.items())]
+    lines += ["[imu]", f"port = {configuration.toml_value(ports['imu'])}", "[drives]"]
+    lines += [
+        f"{role}_port = {configuration.toml_value(ports[role])}" for role in ("left", "right")
+    ]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def goal_confined(workdir: Path, seconds: float) -> None:
+    """Goal 2: the host in a CPU cgroup of 1 ms every 3 ms against ``emulate``."""
+    duration_s = 10.0
+    print(
+        "-- goal 2, a Pi-class host: the host confined to 1 ms of CPU in every 3 ms (a CPU "
+        f"cgroup) against `twip-hil emulate` in its own process, {duration_s:g} s at 100 Hz"
+    )
+    try:
+        with machine.cpu_cgroup(quota_us=1000, period_us=3000) as group:
+            print(f"cgroup {group.path}: {group.setting}")
+            code = (
+                "import json; from benchmarks.bench_loop import cut_timer_slack, noise_floor; "
+                "cut_timer_slack(); "
+                f"print(json.dumps(noise_floor(100.0, {seconds!r})))"
+            )
+            floor_proc = subprocess.Popen(
+                [sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, cwd=ROOT
+            )
+            group.add(floor_proc.pid)
+            out, _ = floor_proc.communicate(timeout=60 + seconds)
+            print(floor_line(json.loads(out), "a bare 100 Hz sleep loop confined alike"))
+            proc, ports = emulator()
+            try:
+                config = emulated_ports_config(workdir, ports)
+                summary, errors, log = cli_run(
+                    ["--config", str(config), "--duration", f"{duration_s:g}"],
+                    workdir,
+                    cgroup=group,
+                )
+            finally:
+                stop(proc)
+            print(f"confined: {run_line(summary, int(100 * duration_s), errors, log)}")
+            print("  goal: >= 99.5 % of cycles, < 1 % overruns")
+    except machine.Unavailable as exc:
+        print(f"skipped: no CPU cgroup can be made here: {exc}")
+
+
+def goal_host_cpu(r: dict[str, Any], seconds: float, floor_turn_us: float) -> None:
+    """Goal 3: the main run's host CPU per cycle against the kernel floor of its turns."""
+    s = r["summary"]
+    print(
+        f"-- goal 3, host CPU per cycle against the kernel's floor: {seconds:g} s at 100 Hz, "
+        "the documented handshake, against `twip-hil emulate` in its own process"
+    )
+    print(
+        f"achieved {r['achieved_hz']:.2f} Hz, {100 * r['overrun_fraction']:.2f} % overruns, "
+        f"{s['cycles']} cycles" + (f", fault: {r['fault']}" if r["fault"] else "")
+    )
+    floor_us = r["all_turns"] * floor_turn_us
+    print(
+        f"host CPU per cycle in the loop phase: {r['process_cpu_us']:.0f} us (the process: "
+        f"{r['user_cpu_us']:.0f} us user, {r['system_cpu_us']:.0f} us system), "
+        f"{r['loop_cpu_us']:.0f} us (the loop's thread, median of /loop cpu_us)"
+    )
+    print(
+        f"kernel floor: {r['all_turns']:.1f} handshake turns a cycle on the drive lines (a read "
+        f"after a write, from the log) x {floor_turn_us:.1f} us = {floor_us:.0f} us"
+    )
+    print(
+        f"host CPU / floor = {r['process_cpu_us'] / floor_us:.1f} x  (goal: <= 2 x)"
+        if floor_us
+        else "no turns in the log"
+    )
+    turn = s["host_turn_latency_us"]
+    print(
+        f"host turn latency (last byte read to next byte written): p50 {turn['p50']:.1f} "
+        f"us, p99 {turn['p99']:.1f} us, max {turn['max']:.1f} us"
+    )
+    print(
+        f"logging: {r['messages']:.1f} messages per cycle, {r['logging_us']:.0f} us per "
+        f"cycle; garbage collections inside a cycle: {r['gc_in_cycles']}"
+    )
+
+
+def goal_ceiling(rates: list[float], seconds: float, workdir: Path) -> None:
+    """Goal 4: the highest rate held against ``emulate``, beside the wire-limited rate."""
+    print("-- goal 4, the ceiling against `twip-hil emulate` in its own process")
+    for pipeline in (False, True):
+        rate, r = sweep(rates, seconds, workdir, pipeline)
+        if r is None:
+            print("highest rate held (>= 99 % achieved, < 1 % overruns): none of those tried")
+            continue
+        wire = r["drive_wire_limit_hz"]
+        print(
+            f"highest rate held (>= 99 % achieved, < 1 % overruns): {rate:g} Hz = "
+            f"{rate / wire:.2f} x the drive line's wire-limited rate ({wire:.0f} Hz: "
+            f"{r['bytes_per_cycle']:.1f} bytes a cycle), {rate / IMU_FRAME_RATE_HZ:.2f} x the "
+            "IMU's sample rate" + ("  (goal: >= 0.8 x)" if not pipeline else "")
+        )
+
+
+def goal_gateway(workdir: Path, seconds: float) -> None:
+    """Goal 5: what ``probe --write-config`` writes for a gateway, and ``run`` of it."""
+    duration_s = max(10.0, seconds)
+    print(
+        "-- goal 5, a gateway: `twip-hil probe --write-config` on `twip-hil emulate --gateway`, "
+        f"then `twip-hil run --config` of the file, {duration_s:g} s"
+    )
+    proc, ports = emulator("--gateway")
+    try:
+        config = workdir / "gateway.toml"
+        asked = [ports["imu"], ports["drives"], "--nodes", "1-2", "--write-config", str(config)]
+        probed = subprocess.run(
+            [*CLI, "probe", *asked], capture_output=True, text=True, cwd=ROOT, timeout=60
+        )
+        if probed.returncode != 0:
+            print(f"probe failed: {probed.stderr.strip()}")
+            return
+        print(probed.stdout.strip().splitlines()[1])
+        written = configuration.load(config)
+        for line in config.read_text().splitlines():
+            if line.startswith("# ") and "written by" not in line:
+                print(f"  {line}")
+        print(
+            f"written: [loop] rate_hz = {written.loop.rate_hz:g}, "
+            f"[drives] pipeline = {str(written.drives.pipeline).lower()}"
+        )
+        summary, errors, log = cli_run(
+            ["--config", str(config), "--duration", f"{duration_s:g}"], workdir
+        )
+    finally:
+        stop(proc)
+    expected = int(written.loop.rate_hz * duration_s)
+    print(f"run --config: {run_line(summary, expected, errors, log)}")
+    if summary is not None and summary["rate_warning"]:
+        print(f"  rate warning: {summary['rate_warning']}")
+    print("  goal: >= 99 % of cycles, < 1 % overruns")
+
+
+def goal_adapters(workdir: Path, seconds: float) -> None:
+    """Goal 6: each handshake through a 1 ms and a 16 ms latency timer."""
+    print(
+        "-- goal 6, USB adapters: every line of `twip-hil emulate` through an adapter's latency "
+        "timer (--fault imu:latency_timer=T --fault drives:latency_timer=T)"
+    )
+    nominal_s = budget.NOMINAL_TURN_S
+    for timer_ms in (1, 16):
+        timer_s = timer_ms / 1000
+        rates = budget.line_rates(
+            gateway=False, baud=115200, latency_timer_s=timer_s, allowance_s=nominal_s
+        )
+        for pipeline in (False, True):
+            turns = budget.cycle_turns(gateway=False, pipelined=pipeline)
+            least_s = budget.cycle_s(turns, 115200, latency_timer_s=timer_s)
+            nominal_io_s = budget.cycle_s(
+                turns, 115200, latency_timer_s=timer_s, allowance_s=nominal_s
+            )
+            budgeted = budget.round_down_hz(rates.held_hz(pipeline))
+            handshake = "pipelined" if pipeline else "documented handshake"
+            print(
+                f"{timer_ms} ms timer, {handshake}: {len(turns)} turns a cycle, at least "
+                f"{1000 * least_s:.0f} ms of I/O ({1 / least_s:.1f} Hz at most), "
+                f"{1000 * nominal_io_s:.0f} ms with {1000 * nominal_s:g} ms a turn beyond the "
+                f"wire: {budgeted:g} Hz budgeted ({100 * budget.IO_SHARE:.0f} % of the period)"
+            )
+            tries = sorted({budgeted, budget.round_down_hz(0.95 / nominal_io_s)})
+            faults = ("--fault", f"imu:latency_timer={timer_ms}ms")
+            faults += ("--fault", f"drives:latency_timer={timer_ms}ms")
+            held, _ = sweep(tries, seconds, workdir, pipeline, emulate_args=faults)
+            print(f"  holds: {f'{held:g} Hz' if held else 'none of those tried'}")
+
+
+def goal_verify(log: Path) -> None:
+    """Goal 7: ``replay --verify`` of the main run's log on one core."""
+    speed, span_s = verify_speed(log)
+    serial_speed, _ = verify_speed(log, one_core=True)
+    print(f"-- goal 7, replay --verify of goal 3's {span_s:.0f} s real-time log")
+    print(
+        f"{serial_speed:.1f} x real time with its checks on one core ({speed:.1f} x on "
+        f"{forked.usable_cores()} cores)  (goal: >= 100 x on one core)"
+    )
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seconds", type=float, default=3.0, help="each rate of the sweep")
-    parser.add_argument("--rates", default="100,125,150,160,175,185,200")
     parser.add_argument(
-        "--main-seconds", type=float, default=60.0, help="the 100 Hz run the host figures use"
+        "--goals", default=",".join(map(str, GOALS)), help="which, e.g. 1,5 [all: 1-7]"
+    )
+    parser.add_argument("--seconds", type=float, default=3.0, help="each trial rate [3]")
+    parser.add_argument(
+        "--rates",
+        default="100,125,150,175,185,200,225",
+        help="goal 4: lowest first, until two in a row fail",
+    )
+    parser.add_argument(
+        "--main-seconds", type=float, help="goal 3's run at 100 Hz [60 with goal 7, else 20]"
     )
     args = parser.parse_args(argv)
-    rates = [float(r) for r in args.rates.split(",")]
-    print("control loop vs the emulated robot (emulate in its own process), real time")
-    cut_timer_slack()  # as the loop's thread runs, for a comparable noise floor
-    floor = noise_floor(100.0, min(args.seconds * 3, 10.0))
+    try:
+        goals = {int(g) for g in args.goals.split(",")}
+        rates = [float(r) for r in args.rates.split(",")]
+    except ValueError:
+        parser.error("--goals and --rates take numbers separated by commas")
+    if not goals <= set(GOALS):
+        parser.error(f"--goals: from {', '.join(map(str, GOALS))}")
+    main_seconds = args.main_seconds or (60.0 if 7 in goals else 20.0)
     print(
-        f"noise floor, a bare 100 Hz sleep loop without I/O: {floor['hz']:.1f} Hz achieved, "
-        f"{100 * floor['overruns']:.1f}% overruns, wakes late p50 {floor['late_p50_us']:.0f} us "
-        f"p99 {floor['late_p99_us']:.0f} us"
+        "control loop vs the emulated robot, real time: issue 22's goals "
+        f"{', '.join(map(str, sorted(goals)))}, each beside this run's noise floor"
     )
+    cut_timer_slack()  # as the loop's thread runs, for a comparable noise floor
+    print(floor_line(noise_floor(100.0, min(args.seconds * 2, 10.0)), "a bare 100 Hz sleep loop"))
     print(handoff.describe(handoff.round_trips_us()))
     floor_turn_us = turn_floor_us()
     print(
         f"system-call floor of a handshake turn (pty write, select, read; no Python): "
-        f"{floor_turn_us:.1f} us host CPU, x 16 turns a cycle = {16 * floor_turn_us:.0f} us"
+        f"{floor_turn_us:.1f} us host CPU"
     )
+    steps: dict[int, Callable[[Path], None]] = {
+        1: lambda tmp: goal_busy(tmp, args.seconds),
+        2: lambda tmp: goal_confined(tmp, args.seconds),
+        4: lambda tmp: goal_ceiling(rates, args.seconds, tmp),
+        5: lambda tmp: goal_gateway(tmp, args.seconds),
+        6: lambda tmp: goal_adapters(tmp, args.seconds),
+    }
     with tempfile.TemporaryDirectory() as tmp:
-        r = trial(100.0, args.main_seconds, Path(tmp), pipeline=False)
-        s = r["summary"]
-        turn = s["host_turn_latency_us"]
-        print(f"-- {args.main_seconds:g} s at 100 Hz, the documented handshake")
-        print(
-            f"achieved {r['achieved_hz']:.2f} Hz, {100 * r['overrun_fraction']:.2f}% overruns, "
-            f"{s['cycles']} cycles" + (f", fault: {r['fault']}" if r["fault"] else "")
-        )
-        print(
-            f"host CPU per cycle in the loop phase: {r['process_cpu_us']:.0f} us (the process: "
-            f"{r['user_cpu_us']:.0f} us user, {r['system_cpu_us']:.0f} us system), "
-            f"{r['loop_cpu_us']:.0f} us (the loop's thread, median of /loop cpu_us)"
-        )
-        print(
-            f"host turn latency (last byte read to next byte written): p50 {turn['p50']:.1f} "
-            f"us, p99 {turn['p99']:.1f} us, max {turn['max']:.1f} us"
-        )
-        print(
-            f"logging: {r['messages']:.1f} messages per cycle, {r['logging_us']:.0f} us per "
-            f"cycle; garbage collections inside a cycle: {r['gc_in_cycles']}"
-        )
-        speed, span_s = verify_speed(r["log"])
-        serial_speed, _ = verify_speed(r["log"], one_core=True)
-        print(
-            f"replay --verify of the {span_s:.0f} s log: {speed:.1f} x real time on "
-            f"{forked.usable_cores()} cores ({serial_speed:.1f} x with its checks on one)"
-        )
-        rt_seconds = min(args.main_seconds, 10.0)
-        warned: list[str] = []
-        rt = trial(100.0, rt_seconds, Path(tmp), pipeline=False, realtime=True, warn=warned)
-        loop_rt = rt["summary"]
-        print(
-            f"-- {rt_seconds:g} s at 100 Hz with [loop] realtime = true: "
-            f"{'; '.join(warned) or 'SCHED_FIFO, mlockall and CPU affinity granted'}"
-        )
-        print(
-            f"achieved {rt['achieved_hz']:.2f} Hz, {100 * rt['overrun_fraction']:.2f}% overruns, "
-            f"wakes late p99 {rt['wake_late_p99_us']:.0f} us (without: "
-            f"{r['wake_late_p99_us']:.0f} us), host CPU {rt['loop_cpu_us']:.0f} us a cycle, "
-            f"turn p99 {loop_rt['host_turn_latency_us']['p99']:.1f} us"
-        )
-        for pipeline in (False, True):
-            sweep(rates, args.seconds, Path(tmp), pipeline)
+        workdir = Path(tmp)
+        if goals & {3, 7}:
+            main_run = trial(100.0, main_seconds, workdir, pipeline=False)
+            if 3 in goals:
+                goal_host_cpu(main_run, main_seconds, floor_turn_us)
+            if 7 in goals:
+                goal_verify(main_run["log"])
+        for goal in sorted(goals & set(steps)):
+            steps[goal](workdir)
     print(f"IMU 0x31 stream at the default calculation cycle: {IMU_FRAME_RATE_HZ:.1f} frames/s")
 
 
