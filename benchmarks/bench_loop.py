@@ -143,13 +143,11 @@ def trial(
     workdir: Path,
     pipeline: bool,
     *,
-    realtime: bool = False,
-    warn: list[str] | None = None,
     emulate_args: tuple[str, ...] = (),
 ) -> dict[str, Any]:
     """The host in this process against ``twip-hil emulate EMULATE_ARGS`` in its own, for
     ``seconds`` at ``rate_hz``: the summary and the host's figures per cycle."""
-    proc, ports = emulator(*emulate_args, *(["--realtime"] if realtime else []))
+    proc, ports = emulator(*emulate_args)
     try:
         config = configuration.load(
             None,
@@ -159,7 +157,6 @@ def trial(
                 "loop": {
                     "rate_hz": rate_hz,
                     "duration_s": seconds,
-                    "realtime": realtime,
                     "stale_periods": 20.0,
                 },
                 "imu": {"port": ports["imu"]},
@@ -174,14 +171,7 @@ def trial(
         )
         log = workdir / f"loop-{len(list(workdir.iterdir()))}.mcap"
         with logging_cost() as logging_s, loop_phase_cpu() as loop_s:
-            result = execute(
-                config,
-                RealClock(),
-                ports,
-                log,
-                run_metadata(config),
-                warn=None if warn is None else warn.append,
-            )
+            result = execute(config, RealClock(), ports, log, run_metadata(config))
     finally:
         stop(proc)
     recorded = read_log(result.log_path)
@@ -189,6 +179,7 @@ def trial(
     loop = [m for _, m in recorded.messages("/loop")]
     cycles = summary["cycles"] or 1
     per_cycle = drive_line_bytes_per_cycle(recorded, cycles)
+    turns = device_turns_per_cycle(recorded, cycles)
     return {
         "log": result.log_path,
         "summary": summary,
@@ -196,8 +187,8 @@ def trial(
         "overrun_fraction": summary["overruns"] / cycles,
         "period_p99_us": summary["period_us"]["p99"],
         "bytes_per_cycle": per_cycle,
-        "device_turns": max(device_turns_per_cycle(recorded, cycles).values(), default=0.0),
-        "all_turns": sum(device_turns_per_cycle(recorded, cycles).values()),
+        "device_turns": max(turns.values()),  # the busiest line's
+        "all_turns": sum(turns.values()),
         "drive_wire_limit_hz": config.drives.baud / BITS_PER_BYTE / per_cycle,
         "process_cpu_us": 1e6 * loop_s[0] / cycles,
         "user_cpu_us": 1e6 * loop_s[1] / cycles,
