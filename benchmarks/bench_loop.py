@@ -570,11 +570,14 @@ def goal_adapters(workdir: Path, seconds: float) -> None:
             print(f"  holds: {f'{held:g} Hz' if held else 'none of those tried'}")
 
 
-def goal_verify(log: Path) -> None:
+def goal_verify(log: Path, seconds: float) -> None:
     """Goal 7: ``replay --verify`` of the main run's log on one core."""
-    speed, span_s = verify_speed(log)
+    print(
+        f"-- goal 7, replay --verify of a {seconds:g} s real-time log (goal 3's run: 100 Hz "
+        "against `twip-hil emulate`)"
+    )
+    speed, _ = verify_speed(log)
     serial_speed, _ = verify_speed(log, one_core=True)
-    print(f"-- goal 7, replay --verify of goal 3's {span_s:.0f} s real-time log")
     print(
         f"{serial_speed:.1f} x real time with its checks on one core ({speed:.1f} x on "
         f"{forked.usable_cores()} cores)  (goal: >= 100 x on one core)"
@@ -616,23 +619,26 @@ def main(argv: list[str] | None = None) -> None:
         f"system-call floor of a handshake turn (pty write, select, read; no Python): "
         f"{floor_turn_us:.1f} us host CPU"
     )
+    main_run: dict[str, Any] = {}
+
+    def host_run(tmp: Path) -> dict[str, Any]:
+        """Goal 3's run, made once for goals 3 and 7."""
+        if not main_run:
+            main_run.update(trial(100.0, main_seconds, tmp, pipeline=False))
+        return main_run
+
     steps: dict[int, Callable[[Path], None]] = {
         1: lambda tmp: goal_busy(tmp, args.seconds),
         2: lambda tmp: goal_confined(tmp, args.seconds),
+        3: lambda tmp: goal_host_cpu(host_run(tmp), main_seconds, floor_turn_us),
         4: lambda tmp: goal_ceiling(rates, args.seconds, tmp),
         5: lambda tmp: goal_gateway(tmp, args.seconds),
         6: lambda tmp: goal_adapters(tmp, args.seconds),
+        7: lambda tmp: goal_verify(host_run(tmp)["log"], main_seconds),
     }
     with tempfile.TemporaryDirectory() as tmp:
-        workdir = Path(tmp)
-        if goals & {3, 7}:
-            main_run = trial(100.0, main_seconds, workdir, pipeline=False)
-            if 3 in goals:
-                goal_host_cpu(main_run, main_seconds, floor_turn_us)
-            if 7 in goals:
-                goal_verify(main_run["log"])
-        for goal in sorted(goals & set(steps)):
-            steps[goal](workdir)
+        for goal in sorted(goals):
+            steps[goal](Path(tmp))
     print(f"IMU 0x31 stream at the default calculation cycle: {IMU_FRAME_RATE_HZ:.1f} frames/s")
 
 

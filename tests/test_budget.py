@@ -66,6 +66,7 @@ def test_line_rates_hold_the_io_in_a_share_of_the_period():
         (LineRates(80.0, 104.0), (100.0, True)),  # only pipelined requests make it possible
         (LineRates(62.2, 78.6), (60.0, False)),  # neither: what the documented one holds
         (LineRates(7.3, 21.9), (7.0, False)),
+        (LineRates(100.0, 100.0), (100.0, False)),
     ],
 )
 def test_choose_pipelines_only_where_that_makes_the_rate_possible(rates, chosen):
@@ -73,8 +74,8 @@ def test_choose_pipelines_only_where_that_makes_the_rate_possible(rates, chosen)
 
 
 def test_round_down_to_rates_worth_writing():
-    assert [budget.round_down_hz(r) for r in (174.9, 62.2, 10.0, 9.99, 0.3)] == [
-        170.0, 60.0, 10.0, 9.0, 1.0,
+    assert [budget.round_down_hz(r) for r in (174.9, 99.9, 62.2, 18.75, 9.99, 0.3)] == [
+        170.0, 95.0, 60.0, 18.0, 9.0, 1.0,
     ]  # fmt: skip
 
 
@@ -84,14 +85,14 @@ def test_an_adapter_warning_names_the_rates_each_handshake_holds():
     )
     assert warn is not None and warn.startswith("/dev/ttyUSB1: its USB adapter's 16 ms")
     assert "6 turns a cycle wait at least 96 ms" in warn
-    assert "holds 7 Hz with the documented handshake, 20 Hz pipelined" in warn
+    assert "holds 6 Hz with the documented handshake, 18 Hz pipelined" in warn
     assert "echo 1 > /sys/bus/usb-serial/devices/ttyUSB1/latency_timer" in warn
     one_ms = budget.adapter_warning(
         "/dev/ttyUSB1", 1, gateway=False, baud=115200, rate_hz=100, pipelined=False
     )
-    assert one_ms is not None and "over 70 % of the 10.0 ms period" in one_ms
+    assert one_ms is not None and "over 60 % of the 10.0 ms period" in one_ms
     # with half a millisecond a turn, most turns take two timers: 10 ms, 6 ms pipelined
-    assert "holds 70 Hz with the documented handshake, 115 Hz pipelined" in one_ms
+    assert "holds 60 Hz with the documented handshake, 100 Hz pipelined" in one_ms
     assert "echo" not in one_ms  # 1 ms is as low as it goes
     assert (
         budget.adapter_warning(

@@ -182,25 +182,25 @@ NODES = [probing.NodeInfo(n, 0x6210, 0x2033, n, 0x140) for n in (1, 2)]
 
 def test_the_config_for_a_gateway_holds_its_rate_by_the_timed_turns(tmp_path):
     """A gateway whose ReadObject took 2.5 ms: each turn 0.17 ms beyond its wire time, so 12
-    turns a cycle need 10.3 ms, which 70 % of a 14.7 ms period holds: 68 Hz, written 65."""
+    turns a cycle need 10.3 ms, which 60 % of a 17.1 ms period holds: 58 Hz, written 55."""
     gateway = probing.PortReport("/dev/b", "EPOS", 115200, nodes=NODES, transaction_ms=2.5)
     cfg, text = _written([IMU_REPORT, gateway], tmp_path)
     turn_s = budget.allowance_s(0.0025, 115200)
     rates = budget.line_rates(gateway=True, baud=115200, allowance_s=turn_s)
-    assert (cfg.loop.rate_hz, cfg.drives.pipeline) == budget.choose(rates, 100.0) == (65.0, False)
-    assert "holds 65 Hz with the documented handshake, 80 Hz with pipelined requests" in text
+    assert (cfg.loop.rate_hz, cfg.drives.pipeline) == budget.choose(rates, 100.0) == (55.0, False)
+    assert "holds 55 Hz with the documented handshake, 70 Hz with pipelined requests" in text
 
 
 def test_the_config_pipelines_where_only_that_makes_the_rate_possible(tmp_path):
     """Drives on lines of their own through 1 ms adapters: a ReadObject takes 4 ms (three
-    turns, two of them a timer each, one two), the documented handshake holds 85 Hz."""
+    turns, two of them a timer each, one two): the documented handshake holds 74 Hz."""
     lines = [
         probing.PortReport(port, "EPOS", 115200, nodes=[node], transaction_ms=4.0)
         for port, node in zip(("/dev/b", "/dev/c"), NODES, strict=True)
     ]
     cfg, text = _written([IMU_REPORT, *lines], tmp_path)
     assert (cfg.loop.rate_hz, cfg.drives.pipeline) == (100.0, True)
-    assert "pipeline = false, rate_hz = 85" in text
+    assert "pipeline = false, rate_hz = 70" in text
 
 
 def test_an_epos_behind_a_slow_adapter_is_flagged_with_the_rates_it_holds():
@@ -210,7 +210,7 @@ def test_an_epos_behind_a_slow_adapter_is_flagged_with_the_rates_it_holds():
     head, warning = report.line().split("\n")
     assert head.startswith("/dev/ttyUSB1: EPOS at 115200 baud, node 1")
     assert warning.startswith("  warning: /dev/ttyUSB1: its USB adapter's 16 ms latency timer")
-    assert "holds 7 Hz with the documented handshake, 20 Hz pipelined" in warning
+    assert "holds 6 Hz with the documented handshake, 18 Hz pipelined" in warning
     assert report.to_json()["latency_timer_ms"] == 16
 
 

@@ -112,11 +112,11 @@ def test_slow_io_is_put_down_to_the_wire_or_to_the_turns_by_the_bytes_at_the_bau
 
 @pytest.mark.parametrize("pipeline", [False, True])
 def test_slow_io_names_the_rate_the_line_holds_and_pipelining(tmp_path, pipeline):
-    """19 ms of I/O a cycle fills 70 % of a 27 ms period: 37 Hz."""
+    """19 ms of I/O a cycle fills 60 % of a 32 ms period: 32 Hz."""
     path = tmp_path / f"slow-{pipeline}.mcap"
     _record(path, 50, clock_name="real", io_us=19000.0, every_s=0.02, baud=2400, pipeline=pipeline)
     warning = summarize(path)["rate_warning"]
-    assert "(too low a baud for this rate); the line holds about 37 Hz" in warning
+    assert "(too low a baud for this rate); the line holds about 32 Hz" in warning
     assert ("[drives] pipeline = true" in warning) is not pipeline
 
 

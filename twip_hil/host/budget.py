@@ -25,8 +25,9 @@ from dataclasses import dataclass
 
 from protocols import BITS_PER_BYTE, epos
 
-IO_SHARE = 0.7  # the cycle's serial I/O may fill this share of the period: the rest is the
-# host's own work (the IMU, the law, the log: 1-3 ms a cycle on a 2-core PC) and its noise
+IO_SHARE = 0.6  # the cycle's serial I/O may fill this share of the period: the rest is the
+# host's own work (the IMU, the law, the log: 1.5-3 ms a cycle on a 2-core PC) and the spread
+# of the I/O itself (a quiet 2-core PC at 100 Hz, I/O 60 % of the period: 1-3 % overruns)
 NOMINAL_TURN_S = 0.0005  # a turn's cost beyond its wire time where none was measured: the
 # device's reaction and both sides' wake-ups (the emulated robot here: p50 0.1 ms, p90 0.4 ms;
 # a real EPOS's is unmeasured). Through a 1 ms timer it decides whether a turn takes one or two.
@@ -108,10 +109,10 @@ def held_rate_hz(io_s: float, share: float = IO_SHARE) -> float:
 
 
 def round_down_hz(rate_hz: float) -> float:
-    """A rate to write and say: down to a multiple of 5 Hz from 10 Hz up, of 1 Hz below."""
-    if rate_hz >= 10:
-        return float(5 * math.floor(rate_hz / 5))
-    return float(max(1, math.floor(rate_hz)))
+    """A rate to write and say: down to a multiple of 10 Hz from 100 Hz up, of 5 Hz from
+    20 Hz, of 1 Hz below (1 Hz at least)."""
+    step = 10 if rate_hz >= 100 else 5 if rate_hz >= 20 else 1
+    return float(max(1, step * math.floor(rate_hz / step)))
 
 
 @dataclass(frozen=True)
