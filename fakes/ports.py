@@ -53,6 +53,7 @@ import tty
 from collections.abc import Callable
 from typing import Any
 
+from fakes.errors import EmulationError
 from fakes.faults import LineFaults
 from fakes.reactor import Reactor, Timer
 from fakes.world import Clock
@@ -80,7 +81,7 @@ class UsbAdapter:
 
     def __init__(self, timer_s: float, anchor_s: float = 0.0) -> None:
         if not timer_s > 0.0:
-            raise ValueError(f"timer_s must be positive, got {timer_s}")
+            raise EmulationError(f"timer_s must be positive, got {timer_s}")
         self.timer_s = timer_s
         self.anchor_s = anchor_s  # the last expiry known, or a packet that filled: timer restart
         self._open_release_s: float | None = None  # when the packet being filled goes
@@ -123,7 +124,7 @@ class Line:
         reactor: Reactor | None = None,
     ) -> None:
         if baud <= 0:
-            raise ValueError(f"baud must be positive, got {baud}")
+            raise EmulationError(f"baud must be positive, got {baud}")
         self.baud = baud
         self.faults = faults or LineFaults()
         self._clock = clock

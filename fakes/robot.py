@@ -21,6 +21,7 @@ from __future__ import annotations
 from collections.abc import Iterable
 
 from fakes.epos import EmulatedEposPort, EposDrive
+from fakes.errors import EmulationError
 from fakes.faults import FaultSpec, LineFaults, overlay
 from fakes.gx1 import EmulatedGx1
 from fakes.ports import Line
@@ -52,7 +53,7 @@ class EmulatedRobot:
         hold: bool = False,
         ground_theta_rad: float = GROUND_THETA_RAD,
     ) -> None:
-        specs = _by_role(faults, gateway)
+        specs = faults_by_role(faults, gateway)
         self.epoch_s = clock.now()
         self.reactor = Reactor("twip-robot")
         self.world = World(
@@ -186,12 +187,12 @@ class EmulatedRobot:
             line.close()
 
 
-def _by_role(faults: Iterable[FaultSpec], gateway: bool) -> dict[str, FaultSpec]:
+def faults_by_role(faults: Iterable[FaultSpec], gateway: bool) -> dict[str, FaultSpec]:
     """One spec per role (later specs over earlier ones), every role present."""
     specs = {role: FaultSpec(role) for role in ("imu", "left", "right", "drives")}
     for spec in faults:
         if spec.role not in specs:
-            raise ValueError(f"unknown fault role {spec.role!r} (one of {', '.join(specs)})")
+            raise EmulationError(f"unknown fault role {spec.role!r} (one of {', '.join(specs)})")
         old = specs[spec.role]
         specs[spec.role] = FaultSpec(
             spec.role, overlay(old.line, spec.line), overlay(old.device, spec.device)
@@ -199,7 +200,7 @@ def _by_role(faults: Iterable[FaultSpec], gateway: bool) -> dict[str, FaultSpec]
     if gateway:
         for role in ("left", "right"):
             if specs[role].line != LineFaults():
-                raise ValueError(
+                raise EmulationError(
                     f"line faults for {role!r} need a line of their own; in gateway mode the "
                     "drives share one, so name it 'drives'"
                 )

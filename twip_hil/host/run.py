@@ -24,7 +24,7 @@ from twip_hil.control.controller import Evaluating
 from twip_hil.host import budget, emulated, signals
 from twip_hil.host.config import RunConfig
 from twip_hil.host.drivers import (
-    DeviceError,
+    DeviceFault,
     EposDrive,
     EposLine,
     Exchange,
@@ -193,7 +193,7 @@ def execute(
                 warnings.warn(message, stacklevel=1)
             try:
                 robot = open_host_robot(config, clock, recorder, ports, opened)
-            except DeviceError as exc:
+            except DeviceFault as exc:
                 recorder.event("error", "fault", str(exc))
                 return RunResult(recorder.close(), str(exc))
             runner = Runner(
