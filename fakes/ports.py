@@ -46,6 +46,7 @@ import errno
 import math
 import os
 import random
+import select
 import termios
 import threading
 import time
@@ -167,6 +168,14 @@ class Line:
         self.adapter = UsbAdapter(timer_s, time.monotonic()) if timer_s > 0 and pace else None
         self._on_bytes: Callable[[bytes], None] | None = None
         self._hangup_watch: Timer | None = None
+
+    def host_has_unread(self) -> bool:
+        """Bytes sent to the host wait in its input unread. The poll of the pty's slave end
+        takes in what the kernel still carries to it, so bytes just sent count."""
+        with self._lock:
+            if self._closed or self._hung_up:
+                return False
+            return bool(select.select([self._spare_slave], [], [], 0)[0])
 
     @property
     def wire_free_s(self) -> float:

@@ -46,7 +46,7 @@ from twip_hil import files
 from twip_hil.clock import RealClock
 from twip_hil.errors import TwipHilError, UsageError
 from twip_hil.host import budget
-from twip_hil.host.config import LoopConfig, toml_value
+from twip_hil.host.config import LEFT_NODE_ID, RIGHT_NODE_ID, LoopConfig, toml_value
 from twip_hil.host.drivers import (
     DeviceFault,
     DeviceRefused,
@@ -64,7 +64,6 @@ DEFAULT_NODES = tuple(range(1, 10))
 REPLY_TIMEOUT_S = 0.1  # GX1 clients wait at most 50 ms for a reply; one EPOS handshake step
 EPOS_QUIET_S = epos.DEFAULT_FRAME_TIMEOUT_S
 GX1, EPOS = "3DM-GX1", "EPOS"  # the devices probing tells apart
-LEFT_NODE, RIGHT_NODE = 1, 2  # the robot's convention behind a gateway
 LATENCY_WARN_MS = 1
 TIMING_READS = 8  # statusword reads per drive found, timed beside the identity reads
 
@@ -376,7 +375,9 @@ def config_toml(reports: Sequence[PortReport]) -> str:
         line = gateways[0]
         drive_lines = [line]
         ids = [n.node_id for n in line.nodes]
-        left, right = (LEFT_NODE, RIGHT_NODE) if {LEFT_NODE, RIGHT_NODE} <= set(ids) else ids[:2]
+        left, right = (
+            (LEFT_NODE_ID, RIGHT_NODE_ID) if {LEFT_NODE_ID, RIGHT_NODE_ID} <= set(ids) else ids[:2]
+        )
         sections["drives"] = {
             "gateway_port": line.port,
             "baud": line.baud,
@@ -385,12 +386,12 @@ def config_toml(reports: Sequence[PortReport]) -> str:
         }
     elif len(drives) == 2:
         by_id = {r.nodes[0].node_id: r for r in drives}
-        if set(by_id) == {LEFT_NODE, RIGHT_NODE}:
-            left, right = by_id[LEFT_NODE], by_id[RIGHT_NODE]
+        if set(by_id) == {LEFT_NODE_ID, RIGHT_NODE_ID}:
+            left, right = by_id[LEFT_NODE_ID], by_id[RIGHT_NODE_ID]
         else:
             raise RolesUnclear(
                 f"two drive lines with node ids {sorted(by_id)}: which is left cannot be told "
-                f"(the convention is node {LEFT_NODE} = left, {RIGHT_NODE} = right)"
+                f"(the convention is node {LEFT_NODE_ID} = left, {RIGHT_NODE_ID} = right)"
             )
         if left.baud != right.baud:
             raise RolesUnclear(f"the drive lines run at {left.baud} and {right.baud} baud")
