@@ -134,11 +134,6 @@ class EposLine:
         self._queue.append(pending)
         return pending
 
-    @property
-    def output(self) -> bool:
-        """Bytes for the device wait for ``flush``."""
-        return bool(self._out)
-
     def start(self, now: float, timeout_s: float) -> None:
         """Begin the next queued transaction if the line is free (its first bytes wait for
         ``flush``)."""
