@@ -2,14 +2,14 @@
 or those named, each with its defaults; or one with its own options,
 ``python -m benchmarks live --seconds 10``.
 
-ALL = ("gx1", "epos", "controller", "log", "loop", "live", "emulator", "sweep")
+ALL = ("gx1", "epos", "controller", "log", "cycle", "loop", "live", "emulator", "sweep")
 """
 
 import importlib
 import inspect
 import sys
 
-ALL = ("gx1", "epos", "controller", "log", "loop", "live", "emulator", "sweep")
+ALL = ("gx1", "epos", "controller", "log", "cycle", "loop", "live", "emulator", "sweep")
 
 
 def main() -> None:
