@@ -5,9 +5,11 @@ outcome, a response or the way it failed.
 from __future__ import annotations
 
 import enum
+from binascii import crc_hqx
 from dataclasses import dataclass
 
-from protocols.epos._frames import ACK, NAK, RESPONSE_OPCODE, Frame, frame_length, parse_frame
+from protocols.epos._crc import words_crc
+from protocols.epos._frames import ACK, NAK, RESPONSE_OPCODE, Frame
 from protocols.epos._messages import NmtCommand, Request, Response, SendNMTService
 from protocols.errors import ProtocolStateError
 
@@ -93,6 +95,15 @@ class Acknowledged:
 Outcome = Response | Acknowledged | TransactionFailure
 
 _RESETTING_NMT = frozenset({NmtCommand.RESET_NODE, NmtCommand.RESET_COMMUNICATION})
+# The steps as module globals: the hot loop compares against them without attribute lookups.
+_NOT_STARTED, _READY_ACK, _END_ACK = HostStep.NOT_STARTED, HostStep.READY_ACK, HostStep.END_ACK
+_RESPONSE_OPCODE, _RESPONSE_FRAME = HostStep.RESPONSE_OPCODE, HostStep.RESPONSE_FRAME
+_DONE = HostStep.DONE
+
+
+def _crc(body: bytes) -> int:
+    """The CRC a frame's last two bytes carry (low byte first)."""
+    return body[-2] | body[-1] << 8
 
 
 class HostTransaction:
@@ -145,7 +156,7 @@ class HostTransaction:
         self.deadline: float | None = None
         self.unused = b""
         self._rest = b""
-        self._rx = bytearray()
+        self._rx = b""  # a response frame's bytes after its opcode, while they come in pieces
 
     @property
     def done(self) -> bool:
@@ -165,70 +176,85 @@ class HostTransaction:
 
     def receive_data(self, data: bytes, now: float) -> bytes:
         step = self.step
-        if step is HostStep.DONE:
+        if step is _DONE:
             self.unused += data
             return b""
-        if step is HostStep.NOT_STARTED:
+        if step is _NOT_STARTED:
             raise ProtocolStateError("call start() first")
         out = b""
         pos, n = 0, len(data)
-        while pos < n and step is not HostStep.DONE:
-            if step is HostStep.RESPONSE_FRAME:
+        while pos < n:
+            if step is _RESPONSE_FRAME:
                 rx = self._rx
-                need = (frame_length(rx[1]) if len(rx) >= 2 else 2) - len(rx)
-                rx += data[pos : pos + need]
-                pos += min(need, n - pos)
-                if len(rx) >= 2 and len(rx) == frame_length(rx[1]):
-                    frame = parse_frame(rx)
-                    assert frame is not None  # the length was just checked
-                    if frame.crc_ok:
-                        out += b"O"
-                        response = self.request.decode_response(frame)
-                        self._finish(response or MalformedResponse(frame))
-                    else:
-                        out += b"F"
-                        self._finish(BadResponseCrc(frame))
-                step = self.step
+                if not rx and n - pos >= 2 * data[pos] + 5:
+                    # The usual case: the chunk holds the whole frame (the device sends it in
+                    # one write, and a line delivers it in one read).
+                    end = pos + 2 * data[pos] + 5
+                    out += self._answer(data[pos:end])
+                    pos = end
+                    break
+                # The frame in pieces: Len-1 first, then the rest it says.
+                need = (2 * rx[0] + 5 if rx else 1) - len(rx)
+                rx = self._rx = rx + data[pos : pos + need]
+                pos += need
+                if len(rx) == 2 * rx[0] + 5:
+                    out += self._answer(rx)
+                    break
                 continue
             byte = data[pos]
             pos += 1
-            if step is HostStep.RESPONSE_OPCODE:
-                if byte == RESPONSE_OPCODE:
-                    if not self.pipelined:
-                        out += b"O"
-                    self._rx = bytearray(b"\x00")
-                    step = self._next(HostStep.RESPONSE_FRAME, now)
-                else:
+            if step is _RESPONSE_OPCODE:
+                if byte != RESPONSE_OPCODE:
                     self._finish(UnexpectedByte(step, byte))
+                    break
+                if not self.pipelined:
+                    out += b"O"
+                step = self.step = _RESPONSE_FRAME
+                self.deadline = now + self.timeout_s
             elif byte == ACK:
-                if step is HostStep.READY_ACK:
+                if step is _READY_ACK:
                     out += self._rest
-                    step = self._next(HostStep.END_ACK, now)
+                    step = self.step = _END_ACK
+                    self.deadline = now + self.timeout_s
                 elif self.request.expects_response:
-                    step = self._next(HostStep.RESPONSE_OPCODE, now)
+                    step = self.step = _RESPONSE_OPCODE
+                    self.deadline = now + self.timeout_s
                 else:
                     self._finish(Acknowledged())
-            elif byte == NAK:
-                self._finish(NegativeReadyAck() if step is HostStep.READY_ACK else FrameRejected())
+                    break
             else:
-                self._finish(UnexpectedByte(step, byte))
-            step = self.step
-        if step is HostStep.DONE:
-            self.unused += data[pos:]
+                self._finish(
+                    (NegativeReadyAck() if step is _READY_ACK else FrameRejected())
+                    if byte == NAK
+                    else UnexpectedByte(step, byte)
+                )
+                break
+        if self.step is _DONE:
+            if pos < n:
+                self.unused += data[pos:]
         elif self.deadline is not None and now >= self.deadline:
             request = self.request
             no_end_ack_expected = (
-                step is HostStep.END_ACK
+                step is _END_ACK
                 and isinstance(request, SendNMTService)
                 and request.command in _RESETTING_NMT
             )
             self._finish(Acknowledged(False) if no_end_ack_expected else Timeout(step))
         return out
 
-    def _next(self, step: HostStep, now: float) -> HostStep:
-        self.step = step
-        self.deadline = now + self.timeout_s
-        return step
+    def _answer(self, body: bytes) -> bytes:
+        """Settle on a whole response frame, ``body`` its bytes after the opcode (Len-1, data,
+        CRC); the host's end-ack: 'O' if its CRC is good, else 'F'. The CRC residue, whose
+        leading 0x00 opcode leaves an XMODEM CRC at 0, is taken over ``body`` alone."""
+        data = bytes(body[1:-2])
+        if words_crc(body[1:], crc_hqx(body[:1], 0)) == 0:
+            response = self.request.decode_data(data)
+            self._finish(
+                response or MalformedResponse(Frame(RESPONSE_OPCODE, data, _crc(body), True))
+            )
+            return b"O"
+        self._finish(BadResponseCrc(Frame(RESPONSE_OPCODE, data, _crc(body), False)))
+        return b"F"
 
     def _finish(self, outcome: Outcome) -> None:
         self.outcome = outcome

@@ -69,8 +69,8 @@ class RawResponse:
 Response = ReadObjectResponse | WriteObjectResponse | RawResponse
 
 
-def _error_code(frame: Frame) -> int:
-    return int.from_bytes(frame.data[:4], "little")
+def _error_code(data: bytes) -> int:
+    return int.from_bytes(data[:4], "little")
 
 
 @dataclass(frozen=True, slots=True)
@@ -92,9 +92,12 @@ class ReadObject:
         return bytes((0x10, 0x01, index & 0xFF, index >> 8, sub, node, crc & 0xFF, crc >> 8))
 
     def decode_response(self, frame: Frame) -> ReadObjectResponse | None:
-        if len(frame.data) != 8:
+        return self.decode_data(frame.data)
+
+    def decode_data(self, data: bytes) -> ReadObjectResponse | None:
+        """The answer in a response's data bytes (CRC checked); None if it does not fit."""
+        if len(data) != 8:
             return None
-        data = frame.data
         return ReadObjectResponse(int.from_bytes(data[:4], "little"), data[4:])
 
 
@@ -124,9 +127,13 @@ class WriteObject:
         return encode_frame(Opcode.WRITE_OBJECT, self.payload())
 
     def decode_response(self, frame: Frame) -> WriteObjectResponse | None:
-        if len(frame.data) != 4:
+        return self.decode_data(frame.data)
+
+    def decode_data(self, data: bytes) -> WriteObjectResponse | None:
+        """The answer in a response's data bytes (CRC checked); None if it does not fit."""
+        if len(data) != 4:
             return None
-        return WriteObjectResponse(_error_code(frame))
+        return WriteObjectResponse(_error_code(data))
 
 
 @dataclass(frozen=True, slots=True)
@@ -145,6 +152,10 @@ class SendNMTService:
         return encode_frame(Opcode.SEND_NMT_SERVICE, self.payload())
 
     def decode_response(self, frame: Frame) -> None:
+        return None
+
+    def decode_data(self, data: bytes) -> None:
+        """No response frame answers an NMT command: none fits."""
         return None
 
 
@@ -166,9 +177,13 @@ class RawRequest:
         return encode_frame(self.opcode, self.data)
 
     def decode_response(self, frame: Frame) -> RawResponse | None:
-        if len(frame.data) < 4:
+        return self.decode_data(frame.data)
+
+    def decode_data(self, data: bytes) -> RawResponse | None:
+        """The answer in a response's data bytes (CRC checked); None if it does not fit."""
+        if len(data) < 4:
             return None
-        return RawResponse(_error_code(frame), frame.data[4:])
+        return RawResponse(_error_code(data), data[4:])
 
 
 Request = ReadObject | WriteObject | SendNMTService | RawRequest
