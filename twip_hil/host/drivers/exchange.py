@@ -118,8 +118,8 @@ class Exchange:
             for line in lines:
                 if line.busy:
                     busy.append(line)
-                    deadline = line.deadline
-                    if deadline is not None and deadline < wake:
+                    tx = line.tx
+                    if tx is not None and (deadline := tx.deadline) is not None and deadline < wake:
                         wake = deadline
                     if line.quiet_until < quiet_until:
                         quiet_until = line.quiet_until
@@ -187,7 +187,7 @@ class Exchange:
         for fd, line in self._fd_lines:
             if fd in readable:
                 line.receive(now)
-            elif line.busy and (deadline := line.deadline) is not None and now >= deadline:
+            elif (tx := line.tx) is not None and tx.deadline is not None and now >= tx.deadline:
                 line.feed(b"", now)
             line.flush(now)
         if self.imu is not None and self._imu_fd in readable:

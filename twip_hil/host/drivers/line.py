@@ -76,7 +76,9 @@ class EposLine:
         self.on_lost: Any = None
         self._queue: deque[Pending] = deque()
         self._current: Pending | None = None
-        self._tx: epos.HostTransaction | None = None
+        # Plain attributes, not properties: the exchange reads them on every turn.
+        self.busy = False  # a transaction under way or queued
+        self.tx: epos.HostTransaction | None = None  # the transaction under way
         self._timeout_s = epos.DEFAULT_TIMEOUT_S
         # What the handshake has for the device, written by ``flush`` once the exchange has
         # fed the line: a transaction's end-ack goes with the next one's opcode. On the wire
@@ -88,34 +90,26 @@ class EposLine:
     def fileno(self) -> int:
         return self.port.fileno()
 
-    @property
-    def busy(self) -> bool:
-        return self._current is not None or bool(self._queue)
-
     def __len__(self) -> int:
         """Transactions not yet settled."""
         return len(self._queue) + (self._current is not None)
 
     @property
-    def deadline(self) -> float | None:
-        return self._tx.deadline if self._tx is not None else None
-
-    @property
     def step_began_s(self) -> float | None:
         """When the current handshake step began (its deadline less its timeout)."""
-        tx = self._tx
+        tx = self.tx
         return tx.deadline - tx.timeout_s if tx is not None and tx.deadline is not None else None
 
     def expire(self, now: float) -> None:
         """End the current handshake step's wait now, as its deadline would have."""
-        if self._tx is not None and self._tx.deadline is not None:
-            self._tx.deadline = min(self._tx.deadline, now)
+        if self.tx is not None and self.tx.deadline is not None:
+            self.tx.deadline = min(self.tx.deadline, now)
             self.feed(b"", now)
 
     def postpone(self, deadline: float) -> None:
         """Move the current handshake step's deadline to no earlier than ``deadline``."""
-        if self._tx is not None and self._tx.deadline is not None:
-            self._tx.deadline = max(self._tx.deadline, deadline)
+        if self.tx is not None and self.tx.deadline is not None:
+            self.tx.deadline = max(self.tx.deadline, deadline)
 
     def submit(
         self,
@@ -132,6 +126,7 @@ class EposLine:
             retries = 0
         pending = Pending(request, self.retries if retries is None else retries, budget_s, frame)
         self._queue.append(pending)
+        self.busy = True
         return pending
 
     def start(self, now: float, timeout_s: float) -> None:
@@ -147,13 +142,13 @@ class EposLine:
         assert pending is not None
         if pending.budget_s is not None and not pending.failures:
             pending.give_up_s = now + pending.budget_s
-        self._tx = epos.HostTransaction(
+        self.tx = epos.HostTransaction(
             pending.request,
             timeout_s=self._timeout_s,
             pipelined=self.pipelined,
             frame=pending.frame,
         )
-        self._out += self._tx.start(now)
+        self._out += self.tx.start(now)
 
     def flush(self, now: float) -> None:
         """Write the bytes the handshake has for the device (if any)."""
@@ -183,13 +178,13 @@ class EposLine:
     def feed(self, data: bytes, now: float) -> None:
         """Bytes arrived (or, with ``b""``, time passed): advance the transaction; what it has
         to send waits for ``flush``."""
-        tx = self._tx
+        tx = self.tx
         if tx is None:
             return  # stray bytes between transactions; the next one resynchronises
         out = tx.receive_data(data, now)
         if out:
             self._out += out
-        if tx.done:
+        if tx.outcome is not None:  # done
             try:
                 self._settle(tx.outcome, now)
             except LineLost as exc:
@@ -211,17 +206,19 @@ class EposLine:
                 return
         pending.outcome = outcome
         self._current = None
-        self._tx = None
+        self.tx = None
+        self.busy = bool(self._queue)
         self.start(now, self._timeout_s)
 
     def abandon(self, reason: str) -> None:
         """Give up the transaction under way and the queue (the cycle ran out of time)."""
         for pending in ([self._current] if self._current else []) + list(self._queue):
             pending.failures.append(reason)
-            pending.outcome = epos.Timeout(self._tx.step if self._tx else epos.HostStep.NOT_STARTED)
+            pending.outcome = epos.Timeout(self.tx.step if self.tx else epos.HostStep.NOT_STARTED)
         self._queue.clear()
         self._current = None
-        self._tx = None
+        self.tx = None
+        self.busy = False
         self._out = b""
 
     def _lose(self, exc: LineLost) -> None:
