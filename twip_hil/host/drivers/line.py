@@ -20,10 +20,17 @@ class Pending:
     long has passed since its first try.
     """
 
-    __slots__ = ("budget_s", "failures", "give_up_s", "outcome", "request", "retries")
+    __slots__ = ("budget_s", "failures", "frame", "give_up_s", "outcome", "request", "retries")
 
-    def __init__(self, request: epos.Request, retries: int, budget_s: float | None = None):
+    def __init__(
+        self,
+        request: epos.Request,
+        retries: int,
+        budget_s: float | None = None,
+        frame: bytes | None = None,
+    ):
         self.request = request
+        self.frame = frame  # the request's bytes, if built already (a cycle's, built once)
         self.retries = retries
         self.budget_s = budget_s
         self.give_up_s = -math.inf  # monotonic time after which no try begins (budget_s)
@@ -69,79 +76,93 @@ class EposLine:
         self.on_lost: Any = None
         self._queue: deque[Pending] = deque()
         self._current: Pending | None = None
-        self._tx: epos.HostTransaction | None = None
+        # Plain attributes, not properties: the exchange reads them on every turn.
+        self.busy = False  # a transaction under way or queued
+        self.tx: epos.HostTransaction | None = None  # the transaction under way
         self._timeout_s = epos.DEFAULT_TIMEOUT_S
-        # A transaction's end-ack, written with the next one's opcode: on the wire they go
-        # back to back either way (the UART is still sending the one when the other comes),
-        # and one write less is a system call less here and a wake-up less on the device's side.
-        self._end_ack = b""
+        # What the handshake has for the device, written by ``flush`` once the exchange has
+        # fed the line: a transaction's end-ack goes with the next one's opcode. On the wire
+        # they go back to back either way (the UART is still sending the one when the other
+        # comes), and one write less is a system call less here and a wake-up less on the
+        # device's side.
+        self._out = b""
 
     def fileno(self) -> int:
         return self.port.fileno()
-
-    @property
-    def busy(self) -> bool:
-        return self._current is not None or bool(self._queue)
 
     def __len__(self) -> int:
         """Transactions not yet settled."""
         return len(self._queue) + (self._current is not None)
 
     @property
-    def deadline(self) -> float | None:
-        return self._tx.deadline if self._tx is not None else None
-
-    @property
     def step_began_s(self) -> float | None:
         """When the current handshake step began (its deadline less its timeout)."""
-        tx = self._tx
+        tx = self.tx
         return tx.deadline - tx.timeout_s if tx is not None and tx.deadline is not None else None
 
     def expire(self, now: float) -> None:
         """End the current handshake step's wait now, as its deadline would have."""
-        if self._tx is not None and self._tx.deadline is not None:
-            self._tx.deadline = min(self._tx.deadline, now)
+        if self.tx is not None and self.tx.deadline is not None:
+            self.tx.deadline = min(self.tx.deadline, now)
             self.feed(b"", now)
 
     def postpone(self, deadline: float) -> None:
         """Move the current handshake step's deadline to no earlier than ``deadline``."""
-        if self._tx is not None and self._tx.deadline is not None:
-            self._tx.deadline = max(self._tx.deadline, deadline)
+        if self.tx is not None and self.tx.deadline is not None:
+            self.tx.deadline = max(self.tx.deadline, deadline)
 
     def submit(
-        self, request: epos.Request, retries: int | None = None, *, budget_s: float | None = None
+        self,
+        request: epos.Request,
+        retries: int | None = None,
+        *,
+        budget_s: float | None = None,
+        frame: bytes | None = None,
     ) -> Pending:
-        """Queue ``request``: tried ``retries + 1`` times (default: the line's), or, with
-        ``budget_s``, until that long after its first try."""
+        """Queue ``request`` (sent as ``frame`` if its bytes are built already): tried
+        ``retries + 1`` times (default: the line's), or, with ``budget_s``, until that long
+        after its first try."""
         if budget_s is not None:
             retries = 0
-        pending = Pending(request, self.retries if retries is None else retries, budget_s)
+        pending = Pending(request, self.retries if retries is None else retries, budget_s, frame)
         self._queue.append(pending)
+        self.busy = True
         return pending
 
     def start(self, now: float, timeout_s: float) -> None:
-        """Begin the next queued transaction if the line is free."""
+        """Begin the next queued transaction if the line is free (its first bytes wait for
+        ``flush``)."""
         self._timeout_s = timeout_s
         if self._current is None and self._queue:
             self._current = self._queue.popleft()
-            try:
-                self._begin(now)
-            except LineLost as exc:
-                self._lose(exc)
+            self._begin(now)
 
     def _begin(self, now: float) -> None:
         pending = self._current
         assert pending is not None
         if pending.budget_s is not None and not pending.failures:
             pending.give_up_s = now + pending.budget_s
-        self._tx = epos.HostTransaction(
-            pending.request, timeout_s=self._timeout_s, pipelined=self.pipelined
+        self.tx = epos.HostTransaction(
+            pending.request,
+            timeout_s=self._timeout_s,
+            pipelined=self.pipelined,
+            frame=pending.frame,
         )
-        self._send(self._tx.start(now), now)
+        self._out += self.tx.start(now)
 
-    def _send(self, data: bytes, now: float) -> None:
-        if self._end_ack:
-            data, self._end_ack = self._end_ack + data, b""
+    def flush(self, now: float) -> None:
+        """Write the bytes the handshake has for the device (if any)."""
+        if self._out:
+            try:
+                self._flush(now)
+            except LineLost as exc:
+                self._lose(exc)
+
+    def _flush(self, now: float) -> None:
+        data = self._out
+        if not data:
+            return
+        self._out = b""
         write(self.port, data, self.role)
         self.quiet_until = now + (len(data) + 1) * self._byte_s
 
@@ -155,21 +176,19 @@ class EposLine:
         self.feed(data, now)
 
     def feed(self, data: bytes, now: float) -> None:
-        """Bytes arrived (or, with ``b""``, time passed): advance the transaction."""
-        tx = self._tx
+        """Bytes arrived (or, with ``b""``, time passed): advance the transaction; what it has
+        to send waits for ``flush``."""
+        tx = self.tx
         if tx is None:
             return  # stray bytes between transactions; the next one resynchronises
         out = tx.receive_data(data, now)
-        try:
-            settled_ok = tx.done and not isinstance(tx.outcome, epos.TransactionFailure)
-            if out and settled_ok and self._queue:
-                self._end_ack = out  # the next transaction begins at once: its opcode with it
-            elif out:
-                self._send(out, now)
-            if tx.done:
+        if out:
+            self._out += out
+        if tx.outcome is not None:  # done
+            try:
                 self._settle(tx.outcome, now)
-        except LineLost as exc:
-            self._lose(exc)
+            except LineLost as exc:
+                self._lose(exc)
 
     def _settle(self, outcome: epos.Outcome | None, now: float) -> None:
         pending = self._current
@@ -179,6 +198,7 @@ class EposLine:
             pending.failures.append(str(outcome))
             if self.on_error is not None:
                 self.on_error(self.role, f"{describe_request(pending.request)}: {outcome}")
+            self._flush(now)  # a failed try's last bytes go alone, before anything else
             if len(pending.failures) <= pending.retries or now < pending.give_up_s:
                 # A late answer to the try given up must not be read as the retry's.
                 drain(self.port, self.role, quiet_s=0.01, limit_s=self._timeout_s)
@@ -186,17 +206,20 @@ class EposLine:
                 return
         pending.outcome = outcome
         self._current = None
-        self._tx = None
+        self.tx = None
+        self.busy = bool(self._queue)
         self.start(now, self._timeout_s)
 
     def abandon(self, reason: str) -> None:
         """Give up the transaction under way and the queue (the cycle ran out of time)."""
         for pending in ([self._current] if self._current else []) + list(self._queue):
             pending.failures.append(reason)
-            pending.outcome = epos.Timeout(self._tx.step if self._tx else epos.HostStep.NOT_STARTED)
+            pending.outcome = epos.Timeout(self.tx.step if self.tx else epos.HostStep.NOT_STARTED)
         self._queue.clear()
         self._current = None
-        self._tx = None
+        self.tx = None
+        self.busy = False
+        self._out = b""
 
     def _lose(self, exc: LineLost) -> None:
         first = self.lost is None
