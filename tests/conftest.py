@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pytest
 
+from twip_hil.record.logpath import active_path_for
 from twip_hil.record.logread import LogError, read_log
-from twip_hil.record.recorder import active_path_for
 
 
 @pytest.fixture

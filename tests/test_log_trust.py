@@ -19,7 +19,8 @@ from mcap.writer import Writer
 
 from twip_hil.clock import SimClock
 from twip_hil.record.logread import read_log
-from twip_hil.record.recorder import RUN_METADATA, Recorder
+from twip_hil.record.mcapfile import RUN_METADATA
+from twip_hil.record.recorder import Recorder
 from twip_hil.record.recover import RECOVERY_METADATA, recover_command
 from twip_hil.record.replay import replay_command
 

@@ -19,8 +19,9 @@ from mcap.reader import make_reader
 
 from twip_hil.clock import RealClock, SimClock
 from twip_hil.record.logread import LogError, read_log
+from twip_hil.record.mcapfile import RUN_METADATA
 from twip_hil.record.messages import event_category
-from twip_hil.record.recorder import RUN_METADATA, LogPathError, Recorder
+from twip_hil.record.recorder import LogPathError, Recorder
 from twip_hil.record.schemas import SCHEMAS
 
 TESTS = Path(__file__).parent
@@ -409,26 +410,27 @@ def test_an_unfinished_log_is_never_overwritten(tmp_path):
     rec.close()
 
 
-def _raise_signal_inside_add_message(rec: Recorder, signum: int) -> None:
-    """Make the next MCAP write deliver ``signum`` to this process half way through."""
-    writer = rec._writer
-    original = writer.add_message
+class SignalInsideAWrite:
+    """A mirror that delivers ``signum`` to this process from inside the next write once
+    armed: the recorder hands its mirror each write's messages under its lock."""
 
-    def add_message(*args, **kwargs):
-        writer.add_message = original
-        os.kill(os.getpid(), signum)
-        time.sleep(0.01)  # the handler runs here, inside the write
-        return original(*args, **kwargs)
+    def __init__(self) -> None:
+        self.signum = None
 
-    writer.add_message = add_message
+    def __call__(self, batch) -> None:
+        signum, self.signum = self.signum, None
+        if signum is not None:
+            os.kill(os.getpid(), signum)
+            time.sleep(0.01)  # the handler runs here, inside the write
 
 
 def test_a_signal_inside_a_write_finishes_the_log_once_the_write_is_done(tmp_path):
     path = tmp_path / "x.mcap"
-    rec = Recorder(path, SimClock(), {})
+    inside = SignalInsideAWrite()
+    rec = Recorder(path, SimClock(), {}, mirror=inside)
     with rec.finish_on_signals():
         rec.write("/loop", MESSAGES["/loop"])
-        _raise_signal_inside_add_message(rec, signal.SIGTERM)
+        inside.signum = signal.SIGTERM
         with pytest.raises(SystemExit) as exit_info:
             rec.write("/control", MESSAGES["/control"])
     assert exit_info.value.code == 128 + signal.SIGTERM
@@ -440,10 +442,11 @@ def test_a_signal_inside_a_write_finishes_the_log_once_the_write_is_done(tmp_pat
 
 def test_close_from_an_owner_signal_handler_inside_a_write(tmp_path):
     path = tmp_path / "x.mcap"
-    rec = Recorder(path, SimClock(), {})
+    inside = SignalInsideAWrite()
+    rec = Recorder(path, SimClock(), {}, mirror=inside)
     previous = signal.signal(signal.SIGUSR1, lambda signum, frame: rec.close())
     try:
-        _raise_signal_inside_add_message(rec, signal.SIGUSR1)
+        inside.signum = signal.SIGUSR1
         rec.write("/loop", MESSAGES["/loop"])
     finally:
         signal.signal(signal.SIGUSR1, previous)

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from twip_hil.record.logread import Log, LogError, read_log
-from twip_hil.record.recorder import RUN_METADATA
+from twip_hil.record.mcapfile import RUN_METADATA
 from twip_hil.record.summary import summary_of
 from twip_hil.record.tables import topic_rows
 

@@ -40,9 +40,9 @@ from mcap.records import (
 )
 
 from twip_hil import files
-from twip_hil.errors import TwipHilError
+from twip_hil.record.logerrors import LogError
+from twip_hil.record.mcapfile import CHANNELS_METADATA, RUN_METADATA
 from twip_hil.record.mcapwrite import MAGIC
-from twip_hil.record.recorder import CHANNELS_METADATA, RUN_METADATA
 from twip_hil.record.schemas import schema_data
 from twip_hil.record.summarysection import Summary, body_stream, opcode_name, read_summary
 from twip_hil.record.taps import decode_chunks, decode_topic_chunks
@@ -101,10 +101,6 @@ def message_json(data: bytes) -> Any:
     except (ValueError, StopIteration):  # UnicodeDecodeError too: a BOM, UTF-16, no JSON
         pass
     return json.loads(data)
-
-
-class LogError(TwipHilError):
-    """The file cannot be replayed; the message is one line for the user."""
 
 
 @dataclass

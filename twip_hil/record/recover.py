@@ -18,8 +18,9 @@ from mcap.records import Attachment, Channel, Header, Message, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
 from twip_hil import files
+from twip_hil.record.logpath import ACTIVE_SUFFIX
 from twip_hil.record.logread import LogError, ScanReport, loss_notice, open_log, scan, scan_report
-from twip_hil.record.recorder import ACTIVE_SUFFIX, CHUNK_SIZE_BYTES
+from twip_hil.record.mcapfile import CHUNK_SIZE_BYTES
 
 RECOVERY_METADATA = "twip-hil.recovery"
 

@@ -1,0 +1,85 @@
+"""What the recorder keeps between writes: the taps' chunks and the loop's held batches.
+
+A held batch (``Recorder.hold``) is a cycle's messages, not yet encoded, with the taps'
+chunks taken when it was held: both are encoded only when written, in the next exchange's
+silence on the wire. ``drain`` turns everything kept into one ``Batch`` in the order the
+file must have it: each held batch's chunks, then its messages; then the chunks since.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+from twip_hil.clock import Clock
+from twip_hil.record.mcapfile import Batch
+from twip_hil.record.messages import encode_message
+from twip_hil.record.taps import Chunk, TappedPort, encode_chunks
+
+Held = tuple[list[tuple[str, list[Chunk]]], list[tuple[str, dict[str, Any]]], float]
+
+
+class Pending:
+    """The taps and the held batches of one recorder. Not thread-safe: the recorder calls it
+    under its lock (the taps themselves append from any thread)."""
+
+    def __init__(self) -> None:
+        self._taps: list[TappedPort] = []  # each keeps its chunks until drained
+        self._held: list[Held] = []  # (the taps' chunks taken, the messages, their time)
+        self._unencodable: Exception | None = None  # from a held message: for the next write
+
+    def tap(self, port: Any, role: str, clock: Clock) -> TappedPort:
+        tapped = TappedPort(port, role, clock)
+        self._taps.append(tapped)
+        return tapped
+
+    def hold(self, messages: list[tuple[str, dict[str, Any]]], t_s: float) -> None:
+        """Keep ``messages`` (not to be changed from now) with the taps' chunks so far."""
+        taken = [b for tapped in self._taps if tapped.pending for b in tapped.take()]
+        self._held.append((taken, messages, t_s))
+
+    @property
+    def held(self) -> bool:
+        return bool(self._held)
+
+    @property
+    def waiting(self) -> bool:
+        """Anything kept: a held batch or a tap's chunk."""
+        return bool(self._held) or any(tapped.pending for tapped in self._taps)
+
+    def drain(self, log_time_ns: Callable[[float], int], *, taps: bool = True) -> Batch:
+        """Every held batch, in the order held (its chunks, then its messages), then (with
+        ``taps``) the taps' chunks since. A held batch with a message that cannot be encoded
+        is left out whole, and the error kept for ``raise_unencodable``."""
+        batch: Batch = []
+        held, self._held = self._held, []
+        for taken, messages, t_s in held:
+            try:
+                encoded = [(topic, encode_message(m)) for topic, m in messages]
+            except (TypeError, ValueError) as error:  # a bug's message: not half a batch
+                self._unencodable = error
+                continue
+            for topic, chunks in taken:
+                ns, data = encode_chunks(chunks, log_time_ns)
+                batch.append((topic, data, ns))
+            ns = log_time_ns(t_s)
+            batch.extend((topic, data, ns) for topic, data in encoded)
+        if taps:
+            for tapped in self._taps:
+                if tapped.pending:
+                    for topic, chunks in tapped.take():
+                        ns, data = encode_chunks(chunks, log_time_ns)
+                        batch.append((topic, data, ns))
+        return batch
+
+    def raise_unencodable(self) -> None:
+        """Raise, once, the error of a held message that could not be encoded."""
+        error, self._unencodable = self._unencodable, None
+        if error is not None:
+            raise error
+
+    def discard(self) -> int:
+        """Drop everything kept (the log failed); how many messages that was."""
+        lost = sum(1 for tapped in self._taps for _ in tapped.take())
+        held, self._held = self._held, []
+        return lost + sum(len(taken) + len(messages) for taken, messages, _ in held)
