@@ -34,6 +34,7 @@ from twip_hil.clock import RealClock
 from twip_hil.host import config as configuration
 from twip_hil.host.run import execute
 from twip_hil.record.live import LiveView
+from twip_hil.record.metadata import RunMetadata
 from twip_hil.record.summary import summarize
 
 VARIANTS = ("off", "no viewer", "reading viewer", "hung viewer")
@@ -133,7 +134,7 @@ def trial(variant: str, rate_hz: float, seconds: float, workdir: Path) -> dict[s
         log = workdir / f"live-{variant.replace(' ', '-')}-{time.monotonic_ns()}.mcap"
         server_cpu0_s = _cpu_s(view.pid) if view is not None else 0.0  # after its start-up
         cpu0 = time.process_time()
-        result = execute(config, RealClock(), ports, log, {"rate_hz": rate_hz}, live=view)
+        result = execute(config, RealClock(), ports, log, RunMetadata(rate_hz=rate_hz), live=view)
         cpu_s = time.process_time() - cpu0
         server_cpu_s = _cpu_s(view.pid) - server_cpu0_s if view is not None else 0.0
     finally:

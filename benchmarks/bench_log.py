@@ -26,6 +26,7 @@ from pathlib import Path
 from twip_hil.clock import SimClock
 from twip_hil.control.controller import HInfController
 from twip_hil.record.logread import read_log
+from twip_hil.record.metadata import RunMetadata
 from twip_hil.record.recorder import Recorder
 from twip_hil.record.summary import SUMMARY_TOPICS, summary_of
 from twip_hil.record.verify import verify
@@ -51,7 +52,7 @@ def log_cycle_costs_us(directory: Path, repeat: int) -> tuple[list[float], list[
     """Wall and thread CPU time of recording each of CYCLES cycles, in microseconds."""
     clock = SimClock()
     _, terms = HInfController().evaluate(0.1, -0.2, 1.5)
-    rec = Recorder(directory / f"cost-{repeat}.mcap", clock, {"rate_hz": "100"})
+    rec = Recorder(directory / f"cost-{repeat}.mcap", clock, RunMetadata(rate_hz=100.0))
     ports = {role: rec.tap(QuietPort(), role) for role in ("imu", "left", "right")}
     costs, cpu = [], []
     for k in range(CYCLES):

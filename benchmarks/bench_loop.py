@@ -38,6 +38,7 @@ from twip_hil.host.realtime import cut_timer_slack
 from twip_hil.host.run import execute
 from twip_hil.record import forked
 from twip_hil.record.logread import Log, read_log
+from twip_hil.record.metadata import RunMetadata
 from twip_hil.record.recorder import Recorder
 from twip_hil.record.summary import DRIVE_ROLES, drive_line_bytes_per_cycle, summary_of
 from twip_hil.record.verify import verify
@@ -123,16 +124,16 @@ def device_turns_per_cycle(log: Log, cycles: int) -> float:
     return busiest / cycles if cycles else 0.0
 
 
-def run_metadata(config: configuration.RunConfig) -> dict[str, Any]:
+def run_metadata(config: configuration.RunConfig) -> RunMetadata:
     """What ``twip-hil run`` records of its configuration, so ``verify`` can re-run the law."""
     settings = config.to_dict()
-    return {
-        "config": settings,
-        "params": settings["params"],
-        "weights": settings["weights"],
-        "controller": config.loop.controller,
-        "rate_hz": repr(config.loop.rate_hz),
-    }
+    return RunMetadata(
+        config=settings,
+        params=settings["params"],
+        weights=settings["weights"],
+        controller=config.loop.controller,
+        rate_hz=config.loop.rate_hz,
+    )
 
 
 def trial(

@@ -30,6 +30,7 @@ from twip_hil.host.run import RunResult, execute
 from twip_hil.host.shutdown import DISABLED_STATES
 from twip_hil.host.status import StatusLine
 from twip_hil.record.logread import read_log
+from twip_hil.record.metadata import RunMetadata
 from twip_hil.record.summary import summarize
 
 pytestmark = pytest.mark.timeout(60)
@@ -113,7 +114,7 @@ def run_robot(
     with robot:
         truth = emulated.truth_source(robot)
         log = tmp_path / "run.mcap"
-        result = execute(cfg, clock, robot.ports, log, {}, dry_run=dry_run, truth=truth)
+        result = execute(cfg, clock, robot.ports, log, RunMetadata(), dry_run=dry_run, truth=truth)
         ends = {role: ask_drive(robot.ports[role], clock) for role in ("left", "right")}
     return result, witnesses, ends, math.degrees(robot.world.snapshot().theta_rad)
 

@@ -24,6 +24,7 @@ import pytest
 from twip_hil.clock import SimClock
 from twip_hil.record.live import LiveView
 from twip_hil.record.logread import read_log
+from twip_hil.record.metadata import RunMetadata
 from twip_hil.record.recorder import Recorder
 from twip_hil.record.schemas import SCHEMAS, schema_for_topic
 
@@ -182,7 +183,7 @@ def _check_channels(out: dict, topics: set[str]) -> None:
 def test_a_foxglove_client_sees_the_channels_and_decodes_control(tmp_path, ws_js):
     view = LiveView("127.0.0.1", 0)
     clock = SimClock()
-    rec = Recorder(tmp_path / "x.mcap", clock, {"controller": "hinf"}, mirror=view.publish)
+    rec = Recorder(tmp_path / "x.mcap", clock, RunMetadata(controller="hinf"), mirror=view.publish)
     view.advertise(["/control", "/loop", "/serial/imu/rx"])  # as run --live does
     try:
         rec.write("/drive/left/state", {"velocity_rpm": 10})
@@ -229,7 +230,7 @@ def test_a_hung_or_vanished_viewer_does_not_hold_up_the_recorder(tmp_path, ws_js
     """A viewer that stops reading, and one that goes away: every write still returns (a
     hang here would stop the test at its timeout), and a viewer that reads still gets data."""
     view = LiveView("127.0.0.1", 0)
-    rec = Recorder(tmp_path / "x.mcap", SimClock(), {}, mirror=view.publish)
+    rec = Recorder(tmp_path / "x.mcap", SimClock(), RunMetadata(), mirror=view.publish)
     try:
         rec.write("/control", _control(0))
         hung = _client(ws_js, view.url, 1, "stall")

@@ -27,6 +27,7 @@ from twip_hil.clock import SimClock
 from twip_hil.record import live, liveserver
 from twip_hil.record.live import BATCH_MESSAGES, LiveUnavailable, LiveView
 from twip_hil.record.logread import read_log
+from twip_hil.record.metadata import RunMetadata
 from twip_hil.record.recorder import Recorder
 
 
@@ -68,7 +69,7 @@ def test_the_cli_refuses_a_taken_port_in_one_line_and_exit_2(tmp_path, taken_por
     if command == "run":
         args = ["run", "--clock", "sim", "--duration", "1", "--log", str(log)]
     else:
-        with Recorder(log, SimClock(), {}) as rec:
+        with Recorder(log, SimClock(), RunMetadata()) as rec:
             rec.write("/control", {"theta_rad": 0.0})
         args = ["replay", str(log)]
     out = subprocess.run(
@@ -254,7 +255,7 @@ def _drained(view: LiveView, within_s: float = 60.0) -> None:
 
 def test_a_stalled_server_never_holds_up_the_recorder(tmp_path):
     view = _stop(LiveView("127.0.0.1", 0))
-    rec = Recorder(tmp_path / "x.mcap", SimClock(), {}, mirror=view.publish)
+    rec = Recorder(tmp_path / "x.mcap", SimClock(), RunMetadata(), mirror=view.publish)
     message = {"theta_rad": 0.0, "note": "x" * 1000}
     buffer_bytes = view._sock.getsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF)
     n = 4 * buffer_bytes // 1000  # several times what the socket holds

@@ -19,7 +19,7 @@ from mcap.writer import Writer
 
 from twip_hil.clock import SimClock
 from twip_hil.record.logread import read_log
-from twip_hil.record.mcapfile import RUN_METADATA
+from twip_hil.record.metadata import RUN_METADATA, RunMetadata
 from twip_hil.record.recorder import Recorder
 from twip_hil.record.recover import RECOVERY_METADATA, recover_command
 from twip_hil.record.replay import replay_command
@@ -31,7 +31,7 @@ CYCLES = 30
 def small_log(path: Path) -> Path:
     """30 /loop cycles in six chunks, with the run metadata, as the recorder writes them."""
     clock = SimClock()
-    with Recorder(path, clock, {"rate_hz": "100"}, chunk_size_bytes=512) as rec:
+    with Recorder(path, clock, RunMetadata(rate_hz=100.0), chunk_size_bytes=512) as rec:
         for k in range(CYCLES):
             clock.sleep_until(k * 0.01)
             rec.write("/loop", {"cycle": k, "period_us": 1e4, "compute_us": 1.0,

@@ -19,8 +19,8 @@ from mcap.reader import make_reader
 
 from twip_hil.clock import RealClock, SimClock
 from twip_hil.record.logread import LogError, read_log
-from twip_hil.record.mcapfile import RUN_METADATA
 from twip_hil.record.messages import event_category
+from twip_hil.record.metadata import RUN_METADATA, RunMetadata
 from twip_hil.record.recorder import LogPathError, Recorder
 from twip_hil.record.schemas import SCHEMAS
 
@@ -69,14 +69,14 @@ MESSAGES = {
         "tau_push_Nm": 0.0,
     },
 }
-METADATA = {
-    "command_line": "twip-hil sim",
-    "config": {"loop": {"rate_hz": 100.0}},
-    "params": "{}",
-    "weights": "{}",
-    "controller": "hinf",
-    "rate_hz": "100.0",
-}
+METADATA = RunMetadata(
+    command_line="twip-hil sim",
+    config={"loop": {"rate_hz": 100.0}},
+    params={},
+    weights={},
+    controller="hinf",
+    rate_hz=100.0,
+)
 
 
 def conforms(value, schema) -> bool:
@@ -220,7 +220,7 @@ def test_every_topic_is_written_with_its_schema_and_read_back(tmp_path):
     run = metadata[RUN_METADATA]
     anchor_ns, anchor_s = int(run["anchor_wall_ns"]), float(run["anchor_clock_s"])
     assert anchor_s == 5.0 and run["clock"] == "sim"
-    assert json.loads(run["config"]) == METADATA["config"]
+    assert json.loads(run["config"]) == METADATA.config
     assert "twip-hil" in json.loads(run["versions"])
     _, imu_msg, _ = by_topic["/imu"][0]
     assert imu_msg.log_time == anchor_ns
@@ -229,7 +229,7 @@ def test_every_topic_is_written_with_its_schema_and_read_back(tmp_path):
 
 
 def test_foreign_topic_is_refused_and_the_log_stays_usable(tmp_path):
-    rec = Recorder(tmp_path / "x.mcap", SimClock(), {})
+    rec = Recorder(tmp_path / "x.mcap", SimClock(), RunMetadata())
     with pytest.raises(ValueError, match="not a twip-hil log topic"):
         rec.write("/camera", {"a": 1})
     with pytest.raises(ValueError):
@@ -240,7 +240,7 @@ def test_foreign_topic_is_refused_and_the_log_stays_usable(tmp_path):
 
 
 def test_non_finite_floats_are_written_as_null(tmp_path):
-    rec = Recorder(tmp_path / "x.mcap", SimClock(), {})
+    rec = Recorder(tmp_path / "x.mcap", SimClock(), RunMetadata())
     rec.write("/control", {**MESSAGES["/control"], "tau_asked_Nm": math.nan, "terms": {}})
     rec.write("/imu", {**MESSAGES["/imu"], "accel_mps2": [math.inf, 0.0, 1.0]})
     rec.close()
@@ -251,7 +251,7 @@ def test_non_finite_floats_are_written_as_null(tmp_path):
 
 
 def test_the_tap_passes_everything_else_through(tmp_path):
-    rec = Recorder(tmp_path / "x.mcap", SimClock(), {})
+    rec = Recorder(tmp_path / "x.mcap", SimClock(), RunMetadata())
     raw = FakePort([b"abc", b"de"])
     with rec.tap(raw, "left") as port:
         assert port.in_waiting == 3 and port.fileno() == 42
@@ -271,7 +271,7 @@ def _held_or_not(path: Path, hold: bool) -> list:
     """A cycle as the loop logs it, with ``hold`` and ``write_held`` or with ``write_all``
     at the same moments: chunks before and after the cycle's messages, then an event."""
     clock = SimClock()
-    with Recorder(path, clock, {}) as rec:
+    with Recorder(path, clock, RunMetadata()) as rec:
         port = rec.tap(FakePort([b"O", b"O\x00", b"late"]), "left")
         port.write(b"\x10")
         port.read()
@@ -314,14 +314,14 @@ def test_held_messages_land_where_write_all_would_have_put_them(tmp_path):
 
 
 def test_a_held_batch_is_written_by_the_close(tmp_path):
-    rec = Recorder(tmp_path / "x.mcap", SimClock(), {})
+    rec = Recorder(tmp_path / "x.mcap", SimClock(), RunMetadata())
     rec.hold([("/control", MESSAGES["/control"])], 0.0)
     rec.close()
     assert read_log(tmp_path / "x.mcap").counts == {"/control": 1}
 
 
 def test_an_unencodable_held_message_is_dropped_its_error_raised_the_log_finished(tmp_path):
-    rec = Recorder(tmp_path / "x.mcap", SimClock(), {})
+    rec = Recorder(tmp_path / "x.mcap", SimClock(), RunMetadata())
     rec.write("/control", MESSAGES["/control"], 0.0)
     with pytest.raises(ValueError, match="foreign"):
         rec.hold([("/foreign", {})], 0.0)  # refused at once, as write_all refuses it
@@ -336,7 +336,7 @@ def test_an_unencodable_held_message_is_dropped_its_error_raised_the_log_finishe
 
 def test_unflushed_data_reaches_the_file_within_a_second_of_log_time(tmp_path):
     clock = SimClock()
-    rec = Recorder(tmp_path / "x.mcap", clock, {"rate_hz": "100"})
+    rec = Recorder(tmp_path / "x.mcap", clock, RunMetadata(rate_hz=100.0))
     for k in range(351):  # 3.5 s at 100 Hz, never closed
         clock.sleep_until(k * 0.01)
         rec.write("/loop", {**MESSAGES["/loop"], "cycle": k})
@@ -348,7 +348,7 @@ def test_unflushed_data_reaches_the_file_within_a_second_of_log_time(tmp_path):
 
 
 def test_an_idle_log_is_flushed_by_wall_time(tmp_path):
-    rec = Recorder(tmp_path / "x.mcap", RealClock(), {}, flush_interval_s=0.1)
+    rec = Recorder(tmp_path / "x.mcap", RealClock(), RunMetadata(), flush_interval_s=0.1)
     rec.write("/loop", MESSAGES["/loop"])  # then nothing: only the idle flusher can write it
     deadline = time.monotonic() + 5.0
     counts = None
@@ -362,7 +362,7 @@ def test_an_idle_log_is_flushed_by_wall_time(tmp_path):
 
 def test_close_is_idempotent_and_safe_against_writing_threads(tmp_path):
     clock = RealClock()
-    rec = Recorder(tmp_path / "x.mcap", clock, {})
+    rec = Recorder(tmp_path / "x.mcap", clock, RunMetadata())
     written = [0, 0]
     stop = threading.Event()
 
@@ -393,7 +393,7 @@ def test_close_is_idempotent_and_safe_against_writing_threads(tmp_path):
 
 def test_an_exception_in_the_block_still_finishes_the_log(tmp_path):
     path = tmp_path / "x.mcap"
-    with pytest.raises(ZeroDivisionError), Recorder(path, SimClock(), {}) as rec:
+    with pytest.raises(ZeroDivisionError), Recorder(path, SimClock(), RunMetadata()) as rec:
         rec.write("/loop", MESSAGES["/loop"])
         _ = 1 / 0
     assert path.exists() and not rec.active_path.exists()
@@ -404,9 +404,9 @@ def test_an_exception_in_the_block_still_finishes_the_log(tmp_path):
 
 
 def test_an_unfinished_log_is_never_overwritten(tmp_path):
-    rec = Recorder(tmp_path / "x.mcap", SimClock(), {})
+    rec = Recorder(tmp_path / "x.mcap", SimClock(), RunMetadata())
     with pytest.raises(LogPathError, match="recover"):
-        Recorder(tmp_path / "x.mcap", SimClock(), {})
+        Recorder(tmp_path / "x.mcap", SimClock(), RunMetadata())
     rec.close()
 
 
@@ -427,7 +427,7 @@ class SignalInsideAWrite:
 def test_a_signal_inside_a_write_finishes_the_log_once_the_write_is_done(tmp_path):
     path = tmp_path / "x.mcap"
     inside = SignalInsideAWrite()
-    rec = Recorder(path, SimClock(), {}, mirror=inside)
+    rec = Recorder(path, SimClock(), RunMetadata(), mirror=inside)
     with rec.finish_on_signals():
         rec.write("/loop", MESSAGES["/loop"])
         inside.signum = signal.SIGTERM
@@ -443,7 +443,7 @@ def test_a_signal_inside_a_write_finishes_the_log_once_the_write_is_done(tmp_pat
 def test_close_from_an_owner_signal_handler_inside_a_write(tmp_path):
     path = tmp_path / "x.mcap"
     inside = SignalInsideAWrite()
-    rec = Recorder(path, SimClock(), {}, mirror=inside)
+    rec = Recorder(path, SimClock(), RunMetadata(), mirror=inside)
     previous = signal.signal(signal.SIGUSR1, lambda signum, frame: rec.close())
     try:
         inside.signum = signal.SIGUSR1
@@ -458,8 +458,9 @@ WRITER_SCRIPT = textwrap.dedent(
     """
     import sys, time
     from twip_hil.clock import RealClock
+    from twip_hil.record.metadata import RunMetadata
     from twip_hil.record.recorder import Recorder
-    rec = Recorder(sys.argv[1], RealClock(), {"rate_hz": "100"})
+    rec = Recorder(sys.argv[1], RealClock(), RunMetadata(rate_hz=100.0))
     try:
         with rec.finish_on_signals():
             k = 0
@@ -559,11 +560,12 @@ FULL_DISK_WRITER = textwrap.dedent(
     """
     import resource, signal, sys
     from twip_hil.clock import SimClock
+    from twip_hil.record.metadata import RunMetadata
     from twip_hil.record.recorder import LogWriteError, Recorder
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit fails with EFBIG
     resource.setrlimit(resource.RLIMIT_FSIZE, (20_000, 20_000))
     clock = SimClock()
-    rec = Recorder(sys.argv[1], clock, {"rate_hz": "100"})
+    rec = Recorder(sys.argv[1], clock, RunMetadata(rate_hz=100.0))
     try:
         for k in range(100_000):
             clock.sleep_until(k * 0.01)
@@ -600,7 +602,7 @@ def test_a_full_disk_keeps_what_was_flushed_and_says_what_was_lost(tmp_path):
 def test_a_log_directory_removed_mid_run_is_a_failure_not_a_traceback(tmp_path):
     directory = tmp_path / "logs"
     directory.mkdir()
-    rec = Recorder(directory / "x.mcap", SimClock(), {})
+    rec = Recorder(directory / "x.mcap", SimClock(), RunMetadata())
     rec.write("/loop", MESSAGES["/loop"])
     shutil.rmtree(directory)
     rec.close()
@@ -618,11 +620,11 @@ def test_a_log_directory_removed_mid_run_is_a_failure_not_a_traceback(tmp_path):
 )
 def test_a_log_that_cannot_be_created_is_one_line(tmp_path, make, needle):
     with pytest.raises(LogPathError, match=needle):
-        Recorder(make(tmp_path), SimClock(), {})
+        Recorder(make(tmp_path), SimClock(), RunMetadata())
 
 
 def test_default_log_names_never_collide(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    recorders = [Recorder(None, SimClock(), {}) for _ in range(3)]
+    recorders = [Recorder(None, SimClock(), RunMetadata()) for _ in range(3)]
     paths = [rec.close() for rec in recorders]
     assert len(set(paths)) == 3 and all(p.exists() and p.parent.name == "logs" for p in paths)

@@ -19,6 +19,7 @@ from twip_hil.clock import SimClock
 from twip_hil.control.controller import HInfWeights, make_controller
 from twip_hil.control.model import TwipParams
 from twip_hil.record.logread import read_log
+from twip_hil.record.metadata import RunMetadata
 from twip_hil.record.recorder import Recorder
 from twip_hil.record.recover import recover_command
 from twip_hil.record.replay import csv_name, replay_command
@@ -35,13 +36,13 @@ def simulated_log(path: Path, recorder_cls=Recorder, **changes):
     )  # fmt: skip
     params, weights = TwipParams(), HInfWeights()
     clock = SimClock()
-    metadata = {
-        "command_line": "test",
-        "params": json.dumps(dataclasses.asdict(params)),
-        "weights": json.dumps(dataclasses.asdict(weights)),
-        "controller": config.controller,
-        "rate_hz": repr(config.rate_hz),
-    }
+    metadata = RunMetadata(
+        command_line="test",
+        params=dataclasses.asdict(params),
+        weights=dataclasses.asdict(weights),
+        controller=config.controller,
+        rate_hz=config.rate_hz,
+    )
     with recorder_cls(path, clock, metadata) as rec:
         controller = make_controller(config.controller, params, weights)
         trace = simulate(params, controller, config, recorder=rec, clock=clock)
@@ -170,7 +171,7 @@ def test_replay_json_prints_exactly_the_summary(sim_log):
 
 def test_serial_errors_are_counted_per_role(tmp_path):
     clock = SimClock()
-    with Recorder(tmp_path / "x.mcap", clock, {"rate_hz": "100"}) as rec:
+    with Recorder(tmp_path / "x.mcap", clock, RunMetadata(rate_hz=100.0)) as rec:
         rec.tap(type("P", (), {"read": lambda self, n=1: b"\x00"})(), "left").read()
         rec.event("warning", "serial_error/imu", "bad checksum")
         rec.event("warning", "serial_error/imu", "bad checksum")
@@ -318,13 +319,18 @@ class ScriptedPort:
         return len(data)
 
 
-def epos_log(path: Path, *, slow_ready_ack_cycle=None, garbled_cycle=None, report_error=True):
+def epos_log(
+    path: Path, *, slow_ready_ack_cycle=None, garbled_cycle=None, report_error=True, config=True
+):
     """Five cycles of a left drive: the byte-level handshakes (setpoint, velocity) through a
     tap, then /drive/left/command and state, as the loop records them. The frame timeout is
-    first set to 20 ms; optionally one cycle's ready-ack comes 30 ms late (the drive is slow),
-    or one cycle's velocity response is garbled (and the loop reports it)."""
+    first set to 20 ms (and so configured, unless not ``config``); optionally one cycle's
+    ready-ack comes 30 ms late (the drive is slow), or one cycle's velocity response is
+    garbled (and the loop reports it)."""
     clock = SimClock()
-    with Recorder(path, clock, {"rate_hz": "100"}) as rec:
+    drives = {"drives": {"frame_timeout_ms": 20}}
+    metadata = RunMetadata(rate_hz=100.0, config=drives if config else None)
+    with Recorder(path, clock, metadata) as rec:
         raw = ScriptedPort()
         port = rec.tap(raw, "left")
 
@@ -381,6 +387,21 @@ def test_verify_allows_an_undecodable_frame_only_beside_a_reported_line_error(tm
     err = capsys.readouterr().err
     assert "/drive/left/state at t = 0.040000 s: velocity_rpm vs /serial/left logged 18" in err
     assert err.strip().endswith("decoded None")
+
+
+def test_verify_refuses_a_reported_line_error_without_the_frame_timeout_to_judge_it(
+    tmp_path, capsys
+):
+    """The window in which a reported error excuses an undecodable frame is the configured
+    frame timeout and two periods: a log without it says so (it was taken as 50 ms)."""
+    epos_log(tmp_path / "bare.mcap", garbled_cycle=3, config=False)
+    assert replay_command(tmp_path / "bare.mcap", check=True) == 2
+    err = capsys.readouterr().err
+    assert err == (
+        "twip-hil replay: bare.mcap: the run metadata has no config.drives.frame_timeout_ms\n"
+    )
+    epos_log(tmp_path / "clean.mcap", config=False)  # no line error: nothing to judge
+    assert replay_command(tmp_path / "clean.mcap", check=True) == 0
 
 
 # -- bad input -------------------------------------------------------------------------------
@@ -509,9 +530,10 @@ KILLED_WRITER = textwrap.dedent(
     """
     import sys, time
     from twip_hil.clock import RealClock
+    from twip_hil.record.metadata import RunMetadata
     from twip_hil.record.recorder import Recorder
     clock = RealClock()
-    rec = Recorder(sys.argv[1], clock, {"rate_hz": "100"})
+    rec = Recorder(sys.argv[1], clock, RunMetadata(rate_hz=100.0))
     class Line:
         def read(self, size=1):
             return bytes(range(23))
@@ -707,7 +729,7 @@ def test_a_long_log_is_read_in_bounded_memory(tmp_path):
     path = tmp_path / "big.mcap"
     clock = SimClock()
     noise = type("Noise", (), {"read": lambda self, n=1: os.urandom(3000)})()  # incompressible
-    with Recorder(path, clock, {"rate_hz": "100"}) as rec:
+    with Recorder(path, clock, RunMetadata(rate_hz=100.0)) as rec:
         port = rec.tap(noise, "imu")
         for k in range(2000):
             clock.sleep_until(k * 0.01)

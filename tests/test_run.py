@@ -18,6 +18,7 @@ import pytest
 
 from protocols import epos
 from twip_hil.record.logread import read_log
+from twip_hil.record.metadata import RunMetadata
 from twip_hil.record.summary import summarize
 
 pytestmark = pytest.mark.timeout(120)
@@ -366,7 +367,9 @@ def test_a_drive_without_the_optional_objects_still_runs(tmp_path: Path):
         drive.read_object, drive.write_object = strict_read, strict_write
     warned = []
     with robot:
-        result = execute(cfg, clock, robot.ports, tmp_path / "strict.mcap", {}, warn=warned.append)
+        result = execute(
+            cfg, clock, robot.ports, tmp_path / "strict.mcap", RunMetadata(), warn=warned.append
+        )
     assert result.reason is None
     assert summarize(result.log_path)["cycles"] == 100
     assert any("0x2005" in w for w in warned) and any("cannot check the mode" in w for w in warned)

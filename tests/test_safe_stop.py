@@ -30,6 +30,7 @@ from twip_hil.host.drivers import EposDrive, EposLine, Exchange, open_port
 from twip_hil.host.run import execute
 from twip_hil.host.shutdown import DISABLED_STATES, stop_drives
 from twip_hil.record.logread import read_log
+from twip_hil.record.metadata import RunMetadata
 from twip_hil.record.summary import summarize
 
 pytestmark = pytest.mark.timeout(60)
@@ -84,7 +85,7 @@ def run_in_process(
     if clock_kind == "real":
         emulated.serve_promptly()
     with robot:
-        result = execute(cfg, clock, robot.ports, tmp_path / "run.mcap", {"rate_hz": 100.0})
+        result = execute(cfg, clock, robot.ports, tmp_path / "run.mcap", RunMetadata(rate_hz=100.0))
     return result, robot, clock
 
 

@@ -9,6 +9,7 @@ import pytest
 
 from twip_hil.clock import SimClock
 from twip_hil.record.messages import loop_message
+from twip_hil.record.metadata import RunMetadata
 from twip_hil.record.recorder import Recorder
 from twip_hil.record.summary import report, report_and_warning, summarize
 
@@ -41,9 +42,8 @@ def _record(
     path, cycles: int, *, clock_name: str, io_us: float, every_s: float, baud: int | None = None
 ) -> None:
     clock = SimClock()
-    metadata = {"rate_hz": "100", "clock": clock_name}
-    if baud is not None:
-        metadata["config"] = json.dumps({"drives": {"baud": baud}})
+    config = None if baud is None else {"drives": {"baud": baud}}
+    metadata = RunMetadata(rate_hz=100.0, clock=clock_name, config=config)
     with Recorder(path, clock, metadata) as rec:
         port = rec.tap(Line(), "left")
         for k in range(cycles):
@@ -115,7 +115,7 @@ def test_outlier_overruns_are_put_down_to_what_set_each_episode_off(tmp_path):
     path = tmp_path / "stalls.mcap"
     clock = SimClock()
     stalls = {10: {"io_us": 15000.0}, 11: {"late_us": 5000.0}, 50: {"late_us": 3000.0}}
-    with Recorder(path, clock, {"rate_hz": "100", "clock": "real"}) as rec:
+    with Recorder(path, clock, RunMetadata(rate_hz=100.0, clock="real")) as rec:
         for k in range(100):
             clock.sleep_until(k * 0.01)
             stall = stalls.get(k, {})
@@ -139,7 +139,7 @@ def test_a_run_of_a_few_cycles_names_no_cause(tmp_path):
     """A line failure ended the run in its second cycle, the first slow with retries."""
     path = tmp_path / "short.mcap"
     clock = SimClock()
-    with Recorder(path, clock, {"rate_hz": "100", "clock": "real"}) as rec:
+    with Recorder(path, clock, RunMetadata(rate_hz=100.0, clock="real")) as rec:
         for k, io_us in enumerate((18590.0, 5200.0)):
             clock.sleep_until(k * 0.01)
             rec.write("/loop", _loop(k, io_us=io_us, overrun=k == 0), k * 0.01)

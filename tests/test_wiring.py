@@ -30,6 +30,7 @@ from twip_hil.host.run import execute
 from twip_hil.host.shutdown import DISABLED_STATES
 from twip_hil.host.wiring import ResponseCheck, other_device_named
 from twip_hil.record.logread import read_log
+from twip_hil.record.metadata import RunMetadata
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -74,7 +75,7 @@ def run_wired(
             clock,
             ports,
             tmp_path / "run.mcap",
-            {"rate_hz": 100.0},
+            RunMetadata(rate_hz=100.0),
             truth=emulated.truth_source(robot),
         )
     return result, robot, clock

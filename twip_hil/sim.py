@@ -9,7 +9,6 @@ positive push drives the wheels forward and tips the pendulum backward.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import time
 from dataclasses import dataclass, field
@@ -31,6 +30,7 @@ from twip_hil.control.model import (
 from twip_hil.errors import UsageError
 from twip_hil.host.config import RANGES, SIM_RANGES
 from twip_hil.record.messages import control_message, loop_message, truth_message
+from twip_hil.record.metadata import RunMetadata
 from twip_hil.record.recorder import Recorder
 
 RATE_HZ = SIM_RANGES["rate_hz"]
@@ -305,14 +305,15 @@ def run_sim(
     controller = GuardedController(built)
     controller.reset()
     clock = SimClock()
-    metadata = {
-        "command_line": command_line,
-        "config": json.dumps({"sim": config.to_dict()}),
-        "params": json.dumps(dataclasses.asdict(params)),
-        "weights": json.dumps(dataclasses.asdict(weights)),
-        "rate_hz": repr(float(config.rate_hz)),
-        **loading.metadata(source, options),
-    }
+    metadata = RunMetadata.for_controller(
+        source,
+        options,
+        command_line=command_line,
+        config={"sim": config.to_dict()},
+        params=dataclasses.asdict(params),
+        weights=dataclasses.asdict(weights),
+        rate_hz=float(config.rate_hz),
+    )
     with Recorder(log_path, clock, metadata) as recorder, recorder.finish_on_signals():
         trace = simulate(params, controller, config, recorder=recorder, clock=clock)
     return trace, recorder.close()

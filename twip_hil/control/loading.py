@@ -23,7 +23,6 @@ import dataclasses
 import hashlib
 import importlib
 import importlib.metadata
-import json
 import math
 import sys
 import tomllib
@@ -133,15 +132,6 @@ def logged_spec(spec: str, recorded: Mapping[str, Any]) -> str:
     from (the run's working directory is not this one's)."""
     target = recorded.get("target")
     return target if is_file_spec(spec) and isinstance(target, str) else spec
-
-
-def metadata(source: ControllerSource, options: Mapping[str, Any]) -> dict[str, str]:
-    """The run metadata's record of the controller: its SPEC, options and source."""
-    return {
-        "controller": source.spec,
-        "controller_options": json.dumps(dict(options)),
-        "controller_source": json.dumps(source.to_dict()),
-    }
 
 
 def parse_option(text: str) -> tuple[str, Any]:

@@ -10,7 +10,7 @@ Ctrl-C"); SIGINT on a run with a duration, SIGTERM and SIGHUP end it as a fault.
 from __future__ import annotations
 
 import contextlib
-import json
+import dataclasses
 import signal
 import warnings
 from collections.abc import Callable, Iterator
@@ -27,6 +27,7 @@ from twip_hil.host.drivers import DeviceFault, EposDrive, EposLine, Exchange, Gx
 from twip_hil.host.loop import HostRobot, Runner
 from twip_hil.host.status import StatusLine
 from twip_hil.record.live import LiveView
+from twip_hil.record.metadata import RunMetadata
 from twip_hil.record.recorder import Recorder
 from twip_hil.record.schemas import run_topics
 
@@ -133,7 +134,7 @@ def execute(
     clock: Clock,
     ports: dict[str, str],
     log_path: Path | None,
-    metadata: dict[str, Any],
+    metadata: RunMetadata,
     controller: Evaluating | None = None,
     *,
     dry_run: bool = False,
@@ -182,13 +183,13 @@ def execute(
     return RunResult(final, recorder.failure or reason)
 
 
-def build_controller(config: RunConfig) -> tuple[Evaluating, dict[str, str]]:
+def build_controller(config: RunConfig) -> tuple[Evaluating, RunMetadata]:
     """``[loop] controller`` built with its ``[controller]`` options (for ``hinf``, the
     ``[weights]`` under them), and its record for the run metadata."""
     spec = config.loop.controller
     options = loading.options_for(spec, config.controller, config.weights)
     controller, source = loading.build(spec, config.params, config.loop.rate_hz, options)
-    return controller, loading.metadata(source, options)
+    return controller, RunMetadata.for_controller(source, options)
 
 
 @contextlib.contextmanager
@@ -229,38 +230,37 @@ def run(
     controller, metadata = build_controller(config)
     ticker = SimClock() if clock == "sim" else RealClock()
     settings = config.to_dict()
-    metadata |= {
-        "command_line": command_line,
-        "config": settings,
-        "params": settings["params"],
-        "weights": settings["weights"],
-        "rate_hz": repr(config.loop.rate_hz),
-        "emulated": json.dumps(config.emulated),
-        "dry_run": json.dumps(dry_run),
-    }
+    metadata = dataclasses.replace(
+        metadata,
+        command_line=command_line,
+        config=settings,
+        params=settings["params"],
+        weights=settings["weights"],
+        rate_hz=config.loop.rate_hz,
+        emulated=config.emulated,
+        dry_run=dry_run,
+    )
     if not config.emulated:
         ports = ports_of(config)
-        metadata["ports"] = ports
         return execute(
             config,
             ticker,
             ports,
             log_path,
-            metadata,
+            dataclasses.replace(metadata, ports=ports),
             controller,
             dry_run=dry_run,
             warn=warn,
             live=live,
         )
     options = emulated_robot or emulated.EmulatedOptions()
-    metadata["emulated_robot"] = options.to_metadata()
+    metadata = dataclasses.replace(metadata, emulated_robot=options.to_metadata())
     bauds = {"baud_imu": config.imu.baud, "baud_drives": config.drives.baud}
     if not ticker.simulated:
         # [loop] realtime asks for the emulated devices too: they stand for hardware, which
         # answers whatever else the machine is doing.
         realtime = config.loop.realtime
         with emulated.RobotProcess(options, config.params, **bauds, realtime=realtime) as child:
-            metadata["ports"] = child.ports
             refused = (
                 [
                     f"[loop] realtime: the system refused the emulated devices "
@@ -274,7 +274,7 @@ def run(
                 ticker,
                 child.ports,
                 log_path,
-                metadata,
+                dataclasses.replace(metadata, ports=child.ports),
                 controller,
                 dry_run=dry_run,
                 truth=child.truth,
@@ -286,13 +286,12 @@ def run(
     robot = emulated.build(options, config.params, ticker, **bauds)
     emulated.serve_promptly()
     with robot:
-        metadata["ports"] = robot.ports
         return execute(
             config,
             ticker,
             robot.ports,
             log_path,
-            metadata,
+            dataclasses.replace(metadata, ports=robot.ports),
             controller,
             dry_run=dry_run,
             truth=emulated.truth_source(robot),

@@ -8,7 +8,6 @@ only by ``to_pandas``.
 
 from __future__ import annotations
 
-import json
 from functools import cached_property
 from pathlib import Path
 from typing import Any
@@ -16,7 +15,6 @@ from typing import Any
 import numpy as np
 
 from twip_hil.record.logread import Log, LogError, read_log
-from twip_hil.record.mcapfile import RUN_METADATA
 from twip_hil.record.summary import summary_of
 from twip_hil.record.tables import topic_rows
 
@@ -48,11 +46,9 @@ class LogFile:
 
     @cached_property
     def run(self) -> dict[str, Any]:
-        """The run's metadata record (``twip-hil.run``), each JSON value decoded."""
-        return {
-            key: _json_or_text(value)
-            for key, value in self._log.metadata.get(RUN_METADATA, {}).items()
-        }
+        """The run's metadata record (``twip-hil.run``), each field as ``RunMetadata`` reads
+        it (JSON decoded, the rate a float); keys it does not know as the file holds them."""
+        return self._log.run.as_dict()
 
     @cached_property
     def summary(self) -> dict[str, Any]:
@@ -95,13 +91,6 @@ def _column(values: list[Any]) -> np.ndarray:
     if all(v is None or type(v) in (int, float) for v in values):
         return np.array([np.nan if v is None else v for v in values], dtype=np.float64)
     return np.array(values, dtype=object)
-
-
-def _json_or_text(value: str) -> Any:
-    try:
-        return json.loads(value)
-    except ValueError:
-        return value
 
 
 __all__ = ["LogError", "LogFile", "open_log"]

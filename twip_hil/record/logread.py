@@ -19,6 +19,7 @@ import sys
 import zlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from functools import cached_property
 from itertools import repeat
 from operator import itemgetter, sub, truediv
 from pathlib import Path
@@ -41,8 +42,9 @@ from mcap.records import (
 
 from twip_hil import files
 from twip_hil.record.logerrors import LogError
-from twip_hil.record.mcapfile import CHANNELS_METADATA, RUN_METADATA
+from twip_hil.record.mcapfile import CHANNELS_METADATA
 from twip_hil.record.mcapwrite import MAGIC
+from twip_hil.record.metadata import RUN_METADATA, RunMetadata
 from twip_hil.record.schemas import schema_data
 from twip_hil.record.summarysection import Summary, body_stream, opcode_name, read_summary
 from twip_hil.record.taps import decode_chunks, decode_topic_chunks
@@ -448,9 +450,10 @@ class Log:
         default_factory=dict, repr=False
     )
 
-    @property
-    def run(self) -> dict[str, str]:
-        return self.metadata.get(RUN_METADATA, {})
+    @cached_property
+    def run(self) -> RunMetadata:
+        """The run metadata; LogError naming a field the file holds but that does not parse."""
+        return RunMetadata.from_log(self)
 
     @property
     def counts(self) -> dict[str, int]:

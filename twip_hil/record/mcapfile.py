@@ -18,6 +18,7 @@ from twip_hil import __version__
 from twip_hil.record.logerrors import LogPathError
 from twip_hil.record.logpath import active_path_for, create_log_file, fsync_directory
 from twip_hil.record.mcapwrite import ChunkedWriter
+from twip_hil.record.metadata import RUN_METADATA
 from twip_hil.record.schemas import schema_data, schema_for_topic
 
 CHUNK_SIZE_BYTES = 16 * 1024
@@ -25,7 +26,6 @@ MESSAGE_RECORD_BYTES = 31  # a Message record beside its data: opcode, length, i
 # A chunk closes inside a control cycle's exchange: at 16 KiB and zstd level 1 it takes 0.4 ms
 # there (64 KiB at level 3: 1.3 ms), for a log a fifth larger (3.4 to 1, not 4.0, on a run's).
 ZSTD_LEVEL = 1
-RUN_METADATA = "twip-hil.run"
 CHANNELS_METADATA = "twip-hil.channels"  # channel id -> [topic, schema name, schema id]
 
 Batch = list[tuple[str, bytes, int]]  # (topic, JSON, log_time ns): what one write logs

@@ -20,8 +20,6 @@ this thread's own write is acted on when the write returns.
 from __future__ import annotations
 
 import atexit
-import json
-import platform
 import sys
 import time
 from collections.abc import Callable, Iterable, Iterator
@@ -29,13 +27,13 @@ from contextlib import AbstractContextManager, contextmanager
 from pathlib import Path
 from typing import Any
 
-from twip_hil import __version__
 from twip_hil.clock import Clock
 from twip_hil.record.flusher import Flusher
 from twip_hil.record.interrupts import FINISH_SIGNALS, Interrupts
 from twip_hil.record.logerrors import LogPathError, LogWriteError
 from twip_hil.record.mcapfile import CHUNK_SIZE_BYTES, Batch, McapFile
 from twip_hil.record.messages import encode_message, event_message
+from twip_hil.record.metadata import RunMetadata
 from twip_hil.record.pending import Pending
 from twip_hil.record.taps import TappedPort
 
@@ -45,24 +43,11 @@ LOG_LEVELS = {"debug": 1, "info": 2, "warning": 3, "warn": 3, "error": 4, "fatal
 __all__ = ["LogPathError", "LogWriteError", "Recorder"]  # what it raises, beside it
 
 
-def default_versions() -> dict[str, str]:
-    from importlib.metadata import PackageNotFoundError, version
-
-    found = {"twip-hil": __version__, "python": platform.python_version()}
-    for package in ("mcap", "numpy", "pyserial", "zstandard"):
-        try:
-            found[package] = version(package)
-        except PackageNotFoundError:
-            continue
-    return found
-
-
 class Recorder:
     """Records one run to ``path`` (via ``path.mcap.active``; see the module docstring).
 
-    ``path`` None: the first free default name. ``metadata`` goes into the ``twip-hil.run``
-    record; non-string values are JSON-encoded, and the clock anchors (and ``clock`` and
-    ``versions`` when absent) are added here. LogPathError
+    ``path`` None: the first free default name. ``metadata`` is written as the
+    ``twip-hil.run`` record, with the clock anchors (``RunMetadata.stamped``). LogPathError
     when the log cannot be created. A write that fails (a full disk) raises LogWriteError
     once; from then on messages are counted as lost, and ``failure`` says what the file
     keeps. ``mirror(batch)`` gets every write's messages, under the lock.
@@ -72,7 +57,7 @@ class Recorder:
         self,
         path: Path | str | None,
         clock: Clock,
-        metadata: dict[str, Any],
+        metadata: RunMetadata,
         *,
         chunk_size_bytes: int = CHUNK_SIZE_BYTES,
         flush_interval_s: float = FLUSH_INTERVAL_S,
@@ -82,11 +67,11 @@ class Recorder:
         self._clock = clock
         self.anchor_wall_ns = time.time_ns()
         self.anchor_clock_s = clock.now()
-        record = {k: v if isinstance(v, str) else json.dumps(v) for k, v in metadata.items()}
-        record.setdefault("clock", "sim" if clock.simulated else "real")
-        record.setdefault("versions", json.dumps(default_versions()))
-        record["anchor_wall_ns"] = str(self.anchor_wall_ns)
-        record["anchor_clock_s"] = repr(float(self.anchor_clock_s))
+        record = metadata.stamped(
+            simulated=clock.simulated,
+            anchor_wall_ns=self.anchor_wall_ns,
+            anchor_clock_s=float(self.anchor_clock_s),
+        ).to_record()
         self._file = McapFile(
             None if path is None else Path(path),
             record,

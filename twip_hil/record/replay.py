@@ -7,7 +7,6 @@ unfinished and damaged files); the summary is ``twip_hil.record.summary``, ``--v
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import dataclasses
 import json
@@ -21,7 +20,6 @@ from typing import Any
 import numpy as np
 
 from twip_hil.control import loading
-from twip_hil.control.controller import HInfWeights
 from twip_hil.control.guard import ControllerFault, GuardedController
 from twip_hil.control.model import saturate
 from twip_hil.plot import (
@@ -38,7 +36,7 @@ from twip_hil.record.logread import Log, LogError, Window, read_log
 from twip_hil.record.messages import event_category
 from twip_hil.record.summary import SUMMARY_TOPICS, fmt, render, summary_of
 from twip_hil.record.tables import topic_rows
-from twip_hil.record.verify import logged_params, logged_weights, verify
+from twip_hil.record.verify import verify
 
 # -- counterfactual --------------------------------------------------------------------------
 
@@ -71,26 +69,28 @@ def counterfactual(
     Returns its summary (torque statistics and the difference from the recorded
     tau_asked_Nm) and the torque per /control cycle of ``window``.
     """
-    params = logged_params(log)
-    base = logged_weights(log) if "weights" in log.run else HInfWeights()
-    known = {f.name for f in dataclasses.fields(base)}
-    unknown = sorted(set(weight_overrides) - known)
-    if unknown:
-        raise LogError(
-            f"--weights: unknown {', '.join(unknown)} (known: {', '.join(sorted(known))})"
-        )
-    name = controller or log.run.get("controller") or "hinf"
+    run = log.run
+    params = run.twip_params()
+    name = controller or run.need("controller")
     if controller is None:  # the run's own: as it was loaded, with its options unless given
-        name = loading.logged_spec(name, json.loads(log.run.get("controller_source") or "{}"))
+        if run.controller_source is not None:
+            name = loading.logged_spec(name, run.controller_source)
         if options is None:
-            options = json.loads(log.run.get("controller_options") or "{}")
+            options = {} if run.controller_source is None else run.need("controller_options")
+    weights = None
+    if name == "hinf" or weight_overrides:  # the run's weights, changed as asked
+        weights = run.hinf_weights()
+        known = {f.name for f in dataclasses.fields(weights)}
+        unknown = sorted(set(weight_overrides) - known)
+        if unknown:
+            raise LogError(
+                f"--weights: unknown {', '.join(unknown)} (known: {', '.join(sorted(known))})"
+            )
     try:
-        weights = dataclasses.replace(base, **weight_overrides)
-        rate_hz = float(log.run["rate_hz"])
+        if weights is not None:
+            weights = dataclasses.replace(weights, **weight_overrides)
         options = loading.options_for(name, options or {}, weights)
-        built, _ = loading.build(name, params, rate_hz, options)
-    except KeyError:
-        raise LogError(f"{log.path.name}: the run metadata has no rate_hz") from None
+        built, _ = loading.build(name, params, run.need("rate_hz"), options)
     except ValueError as error:
         raise LogError(str(error)) from None
     ctrl = GuardedController(built)
@@ -109,7 +109,7 @@ def counterfactual(
     diff = np.array(tau, dtype=float) - recorded
     summary = {
         "controller": name,
-        "weights": dataclasses.asdict(weights) if name == "hinf" else None,
+        "weights": dataclasses.asdict(weights) if name == "hinf" and weights is not None else None,
         "cycles": len(tau),
         "tau_asked_Nm": {
             "max_abs": float(np.max(np.abs(tau))) if tau else None,
@@ -200,10 +200,8 @@ def plot_log(
         elif category == "fault":
             marks.append(Mark(t_s, "fault"))
     thetas = series("theta_rad")
-    try:
-        limit_Nm = logged_params(log).pair_torque_limit_Nm
-    except LogError:
-        limit_Nm = None  # a log without parameters: no limit line
+    run = log.run  # a log without parameters: no limit line
+    limit_Nm = None if run.params is None else run.twip_params().pair_torque_limit_Nm
     try:
         return plot_panels(
             out,
@@ -227,28 +225,18 @@ def _title(log: Log, theta_first_deg: float) -> str:
     """Scenario, controller, theta0 and rate from the metadata, as ``sim`` titles its plot;
     a run's theta0 is the emulated robot's start, or else the first inclination measured."""
     run = log.run
-
-    def loaded(key: str) -> dict[str, Any]:
-        with contextlib.suppress(ValueError, TypeError):
-            value = json.loads(run.get(key, "{}"))
-            return value if isinstance(value, dict) else {}
-        return {}
-
-    sim = loaded("config").get("sim")
-    rate = run.get("rate_hz")
-    with contextlib.suppress(ValueError, TypeError):
-        rate = float(rate)
+    sim = (run.config or {}).get("sim")
     if isinstance(sim, dict):
         scenario, theta0 = sim.get("scenario") or "sim", sim.get("theta0_deg")
     else:
-        robot = loaded("emulated_robot")
+        robot = run.emulated_robot or {}
         scenario = "run, emulated robot" if robot else "run"
         theta0 = robot.get("theta0_deg", round(theta_first_deg, 1))
     return panel_title(
         scenario,
-        run.get("controller", "hinf"),
+        run.controller or "?",
         theta0 if isinstance(theta0, int | float) else None,
-        rate if isinstance(rate, float) else None,
+        run.rate_hz,
     )
 
 

@@ -110,14 +110,6 @@ def _serial_roles(topics: Any) -> set[str]:
     return roles
 
 
-def configured_rate_hz(log: Log) -> float | None:
-    try:
-        rate = float(log.run["rate_hz"])
-    except (KeyError, ValueError):
-        return None
-    return rate if math.isfinite(rate) and rate > 0 else None
-
-
 def summary_of(log: Log, window: Window | None = None) -> dict[str, Any]:
     """The run summary (module docstring) of ``log``, over ``window`` if given."""
     window = window or Window()
@@ -127,7 +119,7 @@ def summary_of(log: Log, window: Window | None = None) -> dict[str, Any]:
     cycle_times = [t for t, _ in (loop or control)]
     cycles = len(cycle_times)
     span_s = cycle_times[-1] - cycle_times[0] if cycles else 0.0
-    target_hz = configured_rate_hz(log)
+    target_hz = log.run.rate_hz
     period_s = 1.0 / target_hz if target_hz else (span_s / (cycles - 1) if cycles > 1 else 0.0)
     duration_s = span_s + (period_s if cycles else 0.0)
     rate_hz = cycles / duration_s if duration_s > 0 else None
@@ -186,9 +178,9 @@ def summary_of(log: Log, window: Window | None = None) -> dict[str, Any]:
             target_hz,
             overruns,
             wire=drive_wire(log, cycles, window),
-            controller=log.run.get("controller"),
+            controller=log.run.controller,
         ),
-        "dry_run": log.run.get("dry_run") == "true",
+        "dry_run": log.run.dry_run is True,
     }
     if drives_end:
         summary["drives_end"] = dict(sorted(drives_end.items()))
@@ -213,11 +205,8 @@ def drive_wire(log: Log, cycles: int, window: Window | None = None) -> tuple[flo
     """(microseconds a cycle the busiest drive line's bytes take on the wire, its baud), or
     None where the log does not give the baud. The handshake's bytes go one way at a time,
     so each costs its wire time in a cycle's I/O."""
-    try:
-        baud = int(json.loads(log.run["config"])["drives"]["baud"])
-    except (KeyError, TypeError, ValueError):
-        return None
-    if baud <= 0:
+    baud = log.run.config_value("drives", "baud")
+    if type(baud) is not int or baud <= 0:
         return None
     return 1e6 * drive_line_bytes_per_cycle(log, cycles, window) * BITS_PER_BYTE / baud, baud
 
@@ -227,7 +216,7 @@ def host_turn_latency_us(log: Log, window: Window | None = None) -> dict[str, fl
     chunk written on that line (a write after a write is no turn: the host waited for
     nothing). Null figures on a simulated clock, where no real time passes in a cycle."""
     turns: list[float] = []
-    if log.run.get("clock") != "sim":
+    if log.run.clock != "sim":
         window = window or Window()
         for role in DRIVE_ROLES:
             last_rx_s = None
@@ -401,11 +390,11 @@ def render(log: Log, summary: dict[str, Any], window: Window | None = None) -> s
     size_kib = log.report.size_bytes / 1024
     status = "finished" if log.notice() is None else "salvaged, see the note on stderr"
     row("log", f"{log.path} ({size_kib:.1f} KiB, {status})")
-    if run.get("command_line"):
-        row("command", run["command_line"])
+    if run.command_line:
+        row("command", run.command_line)
     row(
         "run",
-        f"clock {run.get('clock', '?')}, controller {run.get('controller', '?')}, "
+        f"clock {run.clock or '?'}, controller {run.controller or '?'}, "
         f"rate {fmt(summary['rate_hz'], '.2f', ' Hz')} achieved of "
         f"{fmt(summary['target_rate_hz'], 'g', ' Hz')} asked",
     )

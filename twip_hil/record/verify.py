@@ -20,7 +20,6 @@ from __future__ import annotations
 import bisect
 import contextlib
 import itertools
-import json
 import math
 import operator
 import struct
@@ -30,8 +29,7 @@ from typing import Any
 
 from protocols import epos, gx1
 from twip_hil.control import loading
-from twip_hil.control.controller import Evaluating, HInfWeights, make_controller
-from twip_hil.control.model import TwipParams
+from twip_hil.control.controller import Evaluating, make_controller
 from twip_hil.record import forked
 from twip_hil.record.logread import Log, LogError, collector_paused
 from twip_hil.record.messages import event_category
@@ -77,26 +75,6 @@ def _same_bits(logged: Any, recomputed: float) -> bool:
     return _bits(logged) == _bits(recomputed)
 
 
-def logged_params(log: Log) -> Any:
-    """The TwipParams of the run metadata."""
-    return _from_metadata(log, "params", TwipParams)
-
-
-def logged_weights(log: Log) -> Any:
-    """The HInfWeights of the run metadata."""
-    return _from_metadata(log, "weights", HInfWeights)
-
-
-def _from_metadata(log: Log, key: str, cls: Any) -> Any:
-    text = log.run.get(key)
-    if text is None:
-        raise LogError(f"{log.path.name}: the run metadata has no {key}")
-    try:
-        return cls(**json.loads(text))
-    except (ValueError, TypeError) as error:
-        raise LogError(f"{log.path.name}: the run metadata's {key} are unusable: {error}") from None
-
-
 def logged_controller(log: Log) -> Evaluating | None:
     """The controller the run metadata records, built again as it ran; None for a log from
     before controllers were recorded (its /control names the built-ins it ran).
@@ -105,24 +83,19 @@ def logged_controller(log: Log) -> Evaluating | None:
     verification against other code would say nothing about the run.
     """
     run = log.run
-    if "controller_source" not in run:
+    if run.controller_source is None:
         return None
-    spec = run.get("controller", "")
-    try:
-        recorded = json.loads(run["controller_source"])
-        options = json.loads(run.get("controller_options") or "{}")
-        rate_hz = float(run["rate_hz"])
-    except (KeyError, ValueError, TypeError) as error:
-        raise LogError(
-            f"{log.path.name}: the run metadata's controller is unusable: {error}"
-        ) from None
+    spec = run.need("controller")
     try:
         controller, source = loading.build(
-            loading.logged_spec(spec, recorded), logged_params(log), rate_hz, options
+            loading.logged_spec(spec, run.controller_source),
+            run.twip_params(),
+            run.need("rate_hz"),
+            run.need("controller_options"),
         )
     except loading.ControllerSpecError as error:
         raise LogError(f"--verify cannot re-run the controller that ran: {error}") from None
-    change = source.changes_since(recorded)
+    change = source.changes_since(run.controller_source)
     if change is not None:
         raise LogError(
             f"--verify: controller {spec}: {change}; it checks a log only against the code that ran"
@@ -145,8 +118,7 @@ def verify_controller(
             reset()
         controllers: dict[str, Any] = {controller.name: controller}
     else:
-        params = logged_params(log)
-        weights = logged_weights(log) if "weights" in log.run else None
+        params = log.run.twip_params()
         controllers = {}
     for t, m in control:
         name = m.get("controller")
@@ -155,10 +127,13 @@ def verify_controller(
             if ctrl is None:
                 if controller is not None:
                     return [], Mismatch("/control", t, "controller", name, controller.name)
+                weights = log.run.hinf_weights() if name == "hinf" else None
                 ctrl = controllers[name] = make_controller(name, params, weights)
             tau = ctrl.evaluate(
                 m["theta_rad"], m["theta_dot_rad_s"], m["phi_dot_rad_s"], m["phi_dot_ref_rad_s"]
             )[0]
+        except LogError:  # the run metadata lacks what the controller needs
+            raise
         except (KeyError, TypeError, ValueError) as error:
             return [], Mismatch("/control", t, "inputs", m, f"no torque: {error}")
         except Exception as error:  # the user's controller, run again on the logged inputs
@@ -313,12 +288,9 @@ def _drive_sides(log: Log, role: str) -> Callable[[int], str | None]:
     """Which drive (left/right) a node id on the line ``role`` is."""
     if role in ("left", "right"):
         return lambda node_id: role
-    try:
-        drives = json.loads(log.run.get("config", "{}")).get("drives", {})
-        nodes = {int(drives.get("left_node", 1)): "left", int(drives.get("right_node", 2)): "right"}
-    except (ValueError, TypeError, AttributeError):
-        nodes = {1: "left", 2: "right"}
-    return nodes.get
+    run = log.run
+    left, right = (run.need_config("drives", f"{side}_node", int) for side in ("left", "right"))
+    return {left: "left", right: "right"}.get
 
 
 def _device_clock(
@@ -436,17 +408,18 @@ class _LineErrors:
             for n, t, m in log.ordered("/events")
             if event_category(m)[0] == f"serial_error/{role}"
         ]
-        try:
-            config = json.loads(log.run.get("config", "{}"))
-            frame_timeout_s = float(config.get("drives", {}).get("frame_timeout_ms", 50)) / 1e3
-            period_s = 1.0 / float(config.get("loop", {}).get("rate_hz", 100.0))
-        except (ValueError, TypeError, AttributeError, ZeroDivisionError):
-            frame_timeout_s, period_s = 0.05, 0.01
-        self.window_s = frame_timeout_s + 2 * period_s
+        self.window_s = error_window_s(log) if self.at else 0.0
 
     def recent(self, before: int, t_s: float) -> bool:
         """A failure reported before the ``before``-th message, within the window of ``t_s``."""
         return any(n < before and t_s - t <= self.window_s for n, t in self.at)
+
+
+def error_window_s(log: Log) -> float:
+    """How long after a reported line error the passive decode may pair nothing: the drive's
+    frame timeout and two periods (``_LineErrors``). LogError if the log lacks either."""
+    frame_timeout_ms = log.run.need_config("drives", "frame_timeout_ms", (int, float))
+    return frame_timeout_ms / 1e3 + 2 / log.run.need("rate_hz")
 
 
 def drive_roles(log: Log) -> list[str]:
@@ -558,6 +531,11 @@ def verify(log: Log) -> Verification:
         return sum(len(raw.get(topic, ())) for topic in topics)
 
     controller = logged_controller(log)  # here: a refusal comes before any work
+    for role in roles:  # and what the drive checks read from the run metadata
+        _drive_sides(log, role)
+    line_errors = {f"serial_error/{role}" for role in roles}
+    if any(event_category(m)[0] in line_errors for _, m in log.messages("/events")):
+        error_window_s(log)
     jobs: list[Callable[[], Any]] = [
         lambda: verify_imu(log),
         lambda: verify_controller(log, controller),
