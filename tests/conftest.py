@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 import subprocess
 import time
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -61,3 +63,20 @@ def wait_for_the_loop() -> Callable[..., None]:
         pytest.fail(f"the run's loop did not start within {limit_s} s")
 
     return wait
+
+
+def twip_hil_cli(*args: str | Path) -> int:
+    """The exit status of ``twip-hil ARGS`` run in this process, as the console script
+    would return it; what it prints goes to this process's stdout and stderr (``capsys``)."""
+    code = _cli_command()([str(arg) for arg in args], prog_name="twip-hil", standalone_mode=False)
+    return code if isinstance(code, int) else 0
+
+
+@functools.cache
+def _cli_command() -> Any:
+    """The command line's click command, built once (typer builds it a call otherwise)."""
+    import typer
+
+    from twip_hil.cli import app
+
+    return typer.main.get_command(app)

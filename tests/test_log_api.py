@@ -4,10 +4,11 @@ import csv
 
 import numpy as np
 import pytest
+from conftest import twip_hil_cli
 
 from twip_hil import open_log
 from twip_hil.record.logread import LogError
-from twip_hil.record.replay import csv_name, replay_command
+from twip_hil.record.replay import csv_name
 from twip_hil.sim import SimConfig, run_sim
 
 
@@ -38,7 +39,7 @@ def test_a_table_has_t_s_then_each_field_dotted(sim_log):
 
 
 def test_a_table_holds_the_values_replay_csv_writes(sim_log, tmp_path, capsys):
-    assert replay_command(sim_log, csv_dir=tmp_path, csv_topics=["/control"]) == 0
+    assert twip_hil_cli("replay", sim_log, "--csv", tmp_path, "--topic", "/control") == 0
     assert [p.name for p in tmp_path.iterdir()] == [csv_name("/control")]
     with (tmp_path / csv_name("/control")).open() as fh:
         rows = list(csv.DictReader(fh))
@@ -54,11 +55,11 @@ def test_a_table_holds_the_values_replay_csv_writes(sim_log, tmp_path, capsys):
 def test_a_missing_topic_names_the_topics_there(sim_log, tmp_path, capsys):
     with pytest.raises(KeyError, match="/control"):
         open_log(sim_log).table("/imu")
-    assert replay_command(sim_log, csv_dir=tmp_path, csv_topics=["/imu"]) == 2
+    assert twip_hil_cli("replay", sim_log, "--csv", tmp_path, "--topic", "/imu") == 2
     err = capsys.readouterr().err
     assert "--topic /imu: not in this log" in err and "/control" in err
     assert not list(tmp_path.iterdir())
-    assert replay_command(sim_log, csv_topics=["/control"]) == 2
+    assert twip_hil_cli("replay", sim_log, "--topic", "/control") == 2
     assert "give --csv DIR too" in capsys.readouterr().err
 
 

@@ -12,6 +12,7 @@ import struct
 from pathlib import Path
 
 import pytest
+from conftest import twip_hil_cli
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
 from mcap.records import Metadata
@@ -21,8 +22,7 @@ from twip_hil.clock import SimClock
 from twip_hil.record.logread import read_log
 from twip_hil.record.metadata import RUN_METADATA, RunMetadata
 from twip_hil.record.recorder import Recorder
-from twip_hil.record.recover import RECOVERY_METADATA, recover_command
-from twip_hil.record.replay import replay_command
+from twip_hil.record.recover import RECOVERY_METADATA
 
 FOOTER_AT = -8 - 29  # the footer record: before the closing magic
 CYCLES = 30
@@ -88,17 +88,17 @@ def without_crc(data: bytes | bytearray) -> bytearray:
 
 def replayed(path: Path, capsys) -> tuple[int, dict, str, int, str]:
     """(replay --json's exit, its summary, its stderr, replay's exit, its text)."""
-    code = replay_command(path, as_json=True)
+    code = twip_hil_cli("replay", path, "--json")
     out = capsys.readouterr()
     summary = json.loads(out.out) if code == 0 else {}
-    text_code = replay_command(path)
+    text_code = twip_hil_cli("replay", path)
     text = capsys.readouterr()
     assert text.err == out.err
     return code, summary, out.err, text_code, text.out
 
 
 def recovered(path: Path, capsys) -> tuple[int, str, str]:
-    code = recover_command(path)
+    code = twip_hil_cli("recover", path)
     out = capsys.readouterr()
     return code, out.out, out.err
 
@@ -279,13 +279,13 @@ def test_no_flip_in_the_summary_section_invents_messages_or_hides_a_loss(good, t
     codes = set()
     for at in places:
         path = write(tmp_path, flipped(base, at, at % 8))
-        code = replay_command(path, as_json=True)
+        code = twip_hil_cli("replay", path, "--json")
         out = capsys.readouterr()
         assert code == 0, (at, out.err)
         assert json.loads(out.out)["channels"].get("/loop", 0) <= CYCLES, (at, out.err)
         recovery = tmp_path / "damaged.recovered.mcap"
         recovery.unlink(missing_ok=True)
-        code = recover_command(path)
+        code = twip_hil_cli("recover", path)
         out = capsys.readouterr()
         codes.add(code)
         assert code in (0, 3), (at, out.err)

@@ -11,6 +11,7 @@ import textwrap
 from pathlib import Path
 
 import pytest
+from conftest import twip_hil_cli
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
@@ -21,8 +22,7 @@ from twip_hil.control.model import TwipParams
 from twip_hil.record.logread import read_log
 from twip_hil.record.metadata import RunMetadata
 from twip_hil.record.recorder import Recorder
-from twip_hil.record.recover import recover_command
-from twip_hil.record.replay import csv_name, replay_command
+from twip_hil.record.replay import csv_name
 from twip_hil.record.summary import summarize
 from twip_hil.sim import Push, SimConfig, simulate
 
@@ -195,7 +195,7 @@ def test_a_window_limits_every_figure(sim_log):
 
 
 def test_verify_passes_on_a_simulated_log(sim_log, capsys):
-    assert replay_command(sim_log[0], check=True) == 0
+    assert twip_hil_cli("replay", sim_log[0], "--verify") == 0
     assert "verify: /control: 300 torques recomputed bit for bit (hinf)" in capsys.readouterr().out
 
 
@@ -223,7 +223,7 @@ def test_verify_names_the_first_altered_torque(tmp_path):
 
 def test_verify_passes_on_emulated_runs(run_logs, capsys):
     for path in run_logs:
-        assert replay_command(path, check=True) == 0, capsys.readouterr().err
+        assert twip_hil_cli("replay", path, "--verify") == 0, capsys.readouterr().err
         out = capsys.readouterr().out
         for check in ("verify: /imu: ", "verify: /drive/left: ", "verify: /drive/right: "):
             assert check in out
@@ -254,12 +254,12 @@ def test_verify_checks_a_drive_on_two_lines_against_both(run_logs, tmp_path, cap
     split = tmp_path / "split.mcap"
     copy_log(src, split, moved, right_at_node_0)
     assert {"/serial/drives/tx", "/serial/right/tx"} <= set(read_log(split).raw)
-    assert replay_command(split, check=True) == 0, capsys.readouterr().err
+    assert twip_hil_cli("replay", split, "--verify") == 0, capsys.readouterr().err
     assert "verify: /drive/right: " in capsys.readouterr().out
     # The control: without the gateway line's half, the right drive's later values are missing.
     halved = tmp_path / "halved.mcap"
     copy_log(split, halved, lambda t, _ns, d: (t.replace("/serial/drives/", "/elsewhere/"), d))
-    assert replay_command(halved, check=True) == 1
+    assert twip_hil_cli("replay", halved, "--verify") == 1
     assert "/drive/right" in capsys.readouterr().err
 
 
@@ -277,7 +277,7 @@ def test_verify_catches_an_altered_decoded_topic(
 ):
     altered = tmp_path / "altered.mcap"
     rewrite(run_logs[0], altered, topic, 11, change)  # cycle 10 reads a statusword, not velocity
-    assert replay_command(altered, check=True) == 1
+    assert twip_hil_cli("replay", altered, "--verify") == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and f"verify failed: {topic} at t = " in err[0] and expected in err[0]
 
@@ -370,7 +370,7 @@ def epos_log(
 
 def test_verify_decodes_a_slow_drive_on_its_own_clock(tmp_path, capsys):
     epos_log(tmp_path / "slow.mcap", slow_ready_ack_cycle=2)
-    assert replay_command(tmp_path / "slow.mcap", check=True) == 0
+    assert twip_hil_cli("replay", tmp_path / "slow.mcap", "--verify") == 0
     assert "verify: /drive/left: 10 setpoints, velocities and statuswords equal to the EPOS" in (
         capsys.readouterr().out
     )
@@ -378,12 +378,12 @@ def test_verify_decodes_a_slow_drive_on_its_own_clock(tmp_path, capsys):
 
 def test_verify_allows_an_undecodable_frame_only_beside_a_reported_line_error(tmp_path, capsys):
     epos_log(tmp_path / "reported.mcap", garbled_cycle=3)
-    assert replay_command(tmp_path / "reported.mcap", check=True) == 0
+    assert twip_hil_cli("replay", tmp_path / "reported.mcap", "--verify") == 0
     out = capsys.readouterr().out
     assert "9 setpoints, velocities and statuswords equal" in out
     assert "; 1 beside reported line errors undecodable" in out
     epos_log(tmp_path / "silent.mcap", garbled_cycle=3, report_error=False)
-    assert replay_command(tmp_path / "silent.mcap", check=True) == 1
+    assert twip_hil_cli("replay", tmp_path / "silent.mcap", "--verify") == 1
     err = capsys.readouterr().err
     assert "/drive/left/state at t = 0.040000 s: velocity_rpm vs /serial/left logged 18" in err
     assert err.strip().endswith("decoded None")
@@ -395,13 +395,13 @@ def test_verify_refuses_a_reported_line_error_without_the_frame_timeout_to_judge
     """The window in which a reported error excuses an undecodable frame is the configured
     frame timeout and two periods: a log without it says so (it was taken as 50 ms)."""
     epos_log(tmp_path / "bare.mcap", garbled_cycle=3, config=False)
-    assert replay_command(tmp_path / "bare.mcap", check=True) == 2
+    assert twip_hil_cli("replay", tmp_path / "bare.mcap", "--verify") == 2
     err = capsys.readouterr().err
     assert err == (
         "twip-hil replay: bare.mcap: the run metadata has no config.drives.frame_timeout_ms\n"
     )
     epos_log(tmp_path / "clean.mcap", config=False)  # no line error: nothing to judge
-    assert replay_command(tmp_path / "clean.mcap", check=True) == 0
+    assert twip_hil_cli("replay", tmp_path / "clean.mcap", "--verify") == 0
 
 
 # -- bad input -------------------------------------------------------------------------------
@@ -455,7 +455,7 @@ def test_a_cut_log_is_replayed_up_to_its_last_complete_chunk(sim_log, tmp_path, 
     for i in (1, 2, 3):  # cut half way through chunk i: chunks 0 .. i-1 survive
         cut = tmp_path / f"cut{i}.mcap.active"
         cut.write_bytes(data[: chunks[i].chunk_start_offset + chunks[i].chunk_length // 2])
-        assert replay_command(cut, as_json=True) == 0
+        assert twip_hil_cli("replay", cut, "--json") == 0
         captured = capsys.readouterr()
         assert "unfinished log" in captured.err and "the file ends inside a record" in captured.err
         salvaged = json.loads(captured.out)
@@ -463,7 +463,7 @@ def test_a_cut_log_is_replayed_up_to_its_last_complete_chunk(sim_log, tmp_path, 
         assert read_log(cut).end_ns == end_ns
         cycles.append(salvaged["cycles"])
 
-        assert recover_command(cut) == 3
+        assert twip_hil_cli("recover", cut) == 3
         assert "records were dropped" in capsys.readouterr().out
         recovered = tmp_path / f"cut{i}.mcap"
         assert summarize(recovered) == salvaged
@@ -476,7 +476,7 @@ def test_a_log_cut_between_chunks_loses_nothing(sim_log, tmp_path, capsys):
     chunks = _chunks(path)
     cut = tmp_path / "between.mcap.active"
     cut.write_bytes(path.read_bytes()[: chunks[2].chunk_start_offset])  # after chunk 1's indexes
-    assert recover_command(cut) == 0
+    assert twip_hil_cli("recover", cut) == 0
     assert "nothing in the file lost" in capsys.readouterr().out
     assert read_log(tmp_path / "between.mcap").end_ns == chunks[1].message_end_time
 
@@ -485,7 +485,7 @@ def test_a_log_cut_in_its_summary_section_loses_nothing(sim_log, tmp_path, capsy
     path, _ = sim_log
     cut = tmp_path / "tail.mcap"
     cut.write_bytes(path.read_bytes()[:-30])
-    assert recover_command(cut) == 0
+    assert twip_hil_cli("recover", cut) == 0
     assert "no message lost" in capsys.readouterr().err
     assert summarize(tmp_path / "tail.recovered.mcap") == summarize(path)
 
@@ -501,26 +501,26 @@ def test_a_damaged_chunk_is_skipped_and_reported(sim_log, tmp_path, capsys):
     data[middle.chunk_start_offset + middle.chunk_length - 10] ^= 0xFF
     damaged = tmp_path / "damaged.mcap"
     damaged.write_bytes(bytes(data))
-    assert replay_command(damaged, as_json=True) == 0
+    assert twip_hil_cli("replay", damaged, "--json") == 0
     captured = capsys.readouterr()
     assert "a damaged chunk skipped" in captured.err
     assert json.loads(captured.out)["cycles"] < log.counts["/loop"]
-    assert recover_command(damaged) == 3
+    assert twip_hil_cli("recover", damaged) == 3
 
 
 def test_recover_exit_codes(sim_log, tmp_path, capsys):
     path, _ = sim_log
     copy = tmp_path / "copy.mcap"
     copy.write_bytes(path.read_bytes())
-    assert recover_command(copy) == 0
+    assert twip_hil_cli("recover", copy) == 0
     assert summarize(tmp_path / "copy.recovered.mcap") == summarize(path)
-    assert recover_command(copy) == 2  # the output exists now
+    assert twip_hil_cli("recover", copy) == 2  # the output exists now
     header_only = tmp_path / "early.mcap.active"
     header_only.write_bytes(path.read_bytes()[:600])
-    assert recover_command(header_only) == 1
+    assert twip_hil_cli("recover", header_only) == 1
     text = tmp_path / "notes.txt"
     text.write_text("not a log")
-    assert recover_command(text) == 1
+    assert twip_hil_cli("recover", text) == 1
     err = capsys.readouterr().err
     assert "exists" in err and "nothing could be recovered" in err
     assert not (tmp_path / "early.mcap").exists()
@@ -579,7 +579,7 @@ def test_a_sigkilled_recording_loses_at_most_the_last_second(tmp_path, capsys):
     active = tmp_path / "killed.mcap.active"
     assert active.exists() and not path.exists()
 
-    assert replay_command(active, as_json=True) == 0
+    assert twip_hil_cli("replay", active, "--json") == 0
     captured = capsys.readouterr()
     assert "unfinished log" in captured.err
     salvaged = json.loads(captured.out)
@@ -588,7 +588,7 @@ def test_a_sigkilled_recording_loses_at_most_the_last_second(tmp_path, capsys):
     kept = sum(ns <= log.end_ns for ns in printed_ns)  # cycles written before the log's end
     assert kept > 0 and salvaged["cycles"] >= kept and 0 <= lost_s <= 1.1
 
-    code = recover_command(active)
+    code = twip_hil_cli("recover", active)
     assert code == (3 if log.report.lost else 0)
     with path.open("rb") as fh:
         reader = make_reader(fh)
@@ -602,7 +602,7 @@ def test_a_sigkilled_recording_loses_at_most_the_last_second(tmp_path, capsys):
 def test_csv_has_one_file_per_topic_with_flattened_fields(run_logs, tmp_path, capsys):
     path = run_logs[0]
     log = read_log(path)
-    assert replay_command(path, csv_dir=tmp_path / "csv") == 0
+    assert twip_hil_cli("replay", path, "--csv", tmp_path / "csv") == 0
     files = sorted(p.name for p in (tmp_path / "csv").iterdir())
     assert files == sorted(csv_name(t) for t in log.counts)
     imu = (tmp_path / "csv" / "imu.csv").read_text().splitlines()
@@ -614,24 +614,24 @@ def test_csv_has_one_file_per_topic_with_flattened_fields(run_logs, tmp_path, ca
 def test_plot_draws_the_panels(sim_log, tmp_path, capsys):
     pytest.importorskip("matplotlib")
     out = tmp_path / "panels.png"
-    assert replay_command(sim_log[0], plot_path=out, weights="w2r=10") == 0
+    assert twip_hil_cli("replay", sim_log[0], "--plot", out, "--weights", "w2r=10") == 0
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_counterfactual_tunings_on_the_recorded_inputs(sim_log, capsys):
     path, _ = sim_log
-    assert replay_command(path, as_json=True, weights="gamma=5") == 0
+    assert twip_hil_cli("replay", path, "--json", "--weights", "gamma=5") == 0
     same = json.loads(capsys.readouterr().out)["counterfactual"]
     assert same["difference_from_recorded_Nm"] == {"rms": 0.0, "max_abs": 0.0}
-    assert replay_command(path, as_json=True, weights="w2r=10,w1r=3") == 0
+    assert twip_hil_cli("replay", path, "--json", "--weights", "w2r=10,w1r=3") == 0
     other = json.loads(capsys.readouterr().out)["counterfactual"]
     assert other["weights"]["w2r"] == 10.0 and other["weights"]["w1r"] == 3.0
     assert other["difference_from_recorded_Nm"]["rms"] > 0.01
-    assert replay_command(path, controller="lqr") == 0
+    assert twip_hil_cli("replay", path, "--controller", "lqr") == 0
     assert "counterfactual: lqr on the 300 logged inputs" in capsys.readouterr().out
-    assert replay_command(path, weights="nope=1") == 2
-    assert replay_command(path, weights="w2r") == 2
-    assert replay_command(path, controller="pid") == 2
+    assert twip_hil_cli("replay", path, "--weights", "nope=1") == 2
+    assert twip_hil_cli("replay", path, "--weights", "w2r") == 2
+    assert twip_hil_cli("replay", path, "--controller", "pid") == 2
     assert capsys.readouterr().err.count("\n") == 3
 
 
@@ -666,7 +666,7 @@ def test_a_bit_flip_in_the_first_chunk_keeps_every_other_chunk(sim_log, tmp_path
     path, _ = sim_log
     full = read_log(path)
     damaged, first = _damaged_copy(path, tmp_path / "first.mcap", 0, -10)
-    assert replay_command(damaged, as_json=True) == 0
+    assert twip_hil_cli("replay", damaged, "--json") == 0
     captured = capsys.readouterr()
     start_s = (first.message_start_time - full.start_ns) / 1e9
     end_s = (first.message_end_time - full.start_ns) / 1e9
@@ -677,7 +677,7 @@ def test_a_bit_flip_in_the_first_chunk_keeps_every_other_chunk(sim_log, tmp_path
     cycles = json.loads(captured.out)["cycles"]
     assert cycles == log.counts["/loop"] and 0.5 * full.counts["/loop"] < cycles
     assert sum(log.counts.values()) < sum(full.counts.values())
-    assert recover_command(damaged) == 3
+    assert twip_hil_cli("recover", damaged) == 3
     err = capsys.readouterr().err
     assert "without their channel record" not in err and "messages missing" in err
     recovered = read_log(tmp_path / "first.recovered.mcap")
@@ -688,13 +688,13 @@ def test_a_broken_chunk_length_is_jumped_over_to_the_next_indexed_chunk(sim_log,
     path, _ = sim_log
     full = read_log(path)
     damaged, second = _damaged_copy(path, tmp_path / "length.mcap", 1, 8)  # length's top byte
-    assert replay_command(damaged, as_json=True) == 0
+    assert twip_hil_cli("replay", damaged, "--json") == 0
     err = capsys.readouterr().err
     at = second.chunk_start_offset
     assert f"damaged at byte {at}: read on from the next indexed record" in err
     log = read_log(damaged)
     assert log.end_ns == full.end_ns and sum(log.counts.values()) < sum(full.counts.values())
-    assert recover_command(damaged) == 3
+    assert twip_hil_cli("recover", damaged) == 3
 
 
 def test_a_finished_log_cut_between_chunks_lost_records(sim_log, tmp_path, capsys):
@@ -702,7 +702,7 @@ def test_a_finished_log_cut_between_chunks_lost_records(sim_log, tmp_path, capsy
     chunks = _chunks(path)
     cut = tmp_path / "cut.mcap"  # no .active: its writer had finished it
     cut.write_bytes(path.read_bytes()[: chunks[2].chunk_start_offset])
-    assert recover_command(cut) == 3
+    assert twip_hil_cli("recover", cut) == 3
     captured = capsys.readouterr()
     assert "a finished log cut short" in captured.err and "records were dropped" in captured.out
 
@@ -711,13 +711,24 @@ def test_verify_reports_a_skipped_chunk_as_damage_not_a_mismatch(long_run_log, t
     codes = []
     for chunk in (2, 5):
         damaged, _ = _damaged_copy(long_run_log, tmp_path / f"d{chunk}.mcap", chunk, -100)
-        codes.append(replay_command(damaged, check=True))
+        codes.append(twip_hil_cli("replay", damaged, "--verify"))
         err = capsys.readouterr().err
         assert "verify failed" not in err
         if codes[-1] == 2:
             assert "verify cannot go past the damage at t = " in err
-    assert replay_command(long_run_log, check=True) == 0
+    assert twip_hil_cli("replay", long_run_log, "--verify") == 0
     assert 2 in codes  # the IMU stream split by a lost chunk no longer decodes as logged
+
+
+def test_reading_draws_nothing_and_tells_its_progress_to_a_callback(sim_log, capsys):
+    """The library reads; the command line decides what to draw (``readbar``)."""
+    path, _ = sim_log
+    seen = []
+    read_log(path, progress=lambda done, total: seen.append((done, total)))
+    size = path.stat().st_size
+    assert seen[-1] == (size, size) and {total for _, total in seen} == {size}
+    assert [done for done, _ in seen] == sorted(done for done, _ in seen)
+    assert capsys.readouterr() == ("", "")
 
 
 def test_a_long_log_is_read_in_bounded_memory(tmp_path):
@@ -760,10 +771,10 @@ def test_no_single_bit_flip_loses_the_channels_or_hides_a_loss(sim_log, tmp_path
         flipped[rng.randrange(len(data))] ^= 1 << rng.randrange(8)
         damaged = tmp_path / f"flip{i}.mcap"
         damaged.write_bytes(bytes(flipped))
-        assert replay_command(damaged, as_json=True) == 0
+        assert twip_hil_cli("replay", damaged, "--json") == 0
         err = capsys.readouterr().err
         assert "no messages" not in err and "without their channel record" not in err, err
-        codes.append(recover_command(damaged))
+        codes.append(twip_hil_cli("recover", damaged))
         capsys.readouterr()
         if codes[-1] == 0:
             assert summarize(tmp_path / f"flip{i}.recovered.mcap") == full
@@ -784,7 +795,7 @@ def test_an_unfinished_log_with_a_damaged_first_chunk_keeps_the_later_topics(tmp
     log = read_log(active)
     assert log.orphans == 0 and log.report.skipped_chunks
     assert set(log.counts) == {"/control", "/loop", "/plant/truth"}
-    assert recover_command(active) == 3
+    assert twip_hil_cli("recover", active) == 3
     err = capsys.readouterr().err
     assert "without their channel record" not in err and "a damaged chunk skipped" in err
     recovered = read_log(tmp_path / "crashed.mcap")

@@ -158,10 +158,14 @@ def _summary(
     """The summary ``run`` and ``sim`` print from their log and its rate warning, or why the
     log gives none."""
     from twip_hil.record.logread import LogError
+    from twip_hil.record.readbar import reading_bar
     from twip_hil.record.summary import report_and_warning
 
     try:
-        return *report_and_warning(log_path, as_json=as_json, failed=failed), None
+        with reading_bar() as progress:
+            return *report_and_warning(
+                log_path, as_json=as_json, failed=failed, progress=progress
+            ), None
     except LogError as exc:
         return "", None, f"no summary: {exc}"
 
@@ -361,6 +365,7 @@ def _play_live(log: Path, address: str, speed: float) -> None:
 
     from twip_hil.record import live
     from twip_hil.record.logread import LogError
+    from twip_hil.record.readbar import reading_bar
 
     if not (math.isfinite(speed) and speed > 0):
         raise _fail("replay", f"bad --speed {speed}: a positive factor, e.g. 1 or 4", 2)
@@ -373,7 +378,8 @@ def _play_live(log: Path, address: str, speed: float) -> None:
         typer.echo(f"twip-hil replay: playing to {view.url} at {speed:g}x (Ctrl-C stops)", err=True)
 
     try:
-        sent = live.replay_live(log, host, port, speed=speed, on_ready=ready)
+        with reading_bar() as progress:
+            sent = live.replay_live(log, host, port, speed=speed, on_ready=ready, progress=progress)
     except LogError as exc:
         raise _fail("replay", str(exc), 2) from None
     except live.LiveUnavailable as exc:
@@ -479,8 +485,12 @@ def replay(
     ] = "11x6.5",
 ) -> None:
     """Summarize, verify, export or plot a recorded run, from the log alone."""
+    import json
+
     from twip_hil.plot import check_dpi, parse_size
-    from twip_hil.record.replay import replay_command
+    from twip_hil.record import replay as replaying
+    from twip_hil.record.logread import LogError, Window, read_log
+    from twip_hil.record.readbar import reading_bar
 
     try:
         size_in, dpi = parse_size(size), check_dpi(dpi)
@@ -491,23 +501,30 @@ def replay(
     if live is not None:
         _play_live(log, live, speed)
 
-    raise typer.Exit(
-        replay_command(
-            log,
+    try:
+        request = replaying.ReplayRequest(
             check=verify,
-            as_json=json_out,
             csv_dir=csv_dir,
             csv_topics=topics or (),
             plot_path=plot,
-            start_s=start,
-            end_s=end,
+            window=Window(start, end),
             weights=weights,
             controller=controller,
             controller_options=options,
             dpi=dpi,
             size_in=size_in,
         )
-    )
+        with reading_bar() as progress:
+            recorded = read_log(log, topics=request.topics, progress=progress)
+        if notice := recorded.notice():
+            typer.echo(notice, err=True)
+        done = replaying.replay(recorded, request)
+    except LogError as exc:
+        raise _fail("replay", str(exc), 2) from None
+    typer.echo(json.dumps(done.report()) if json_out else done.text())
+    if (failed := done.verify_failure()) is not None:
+        line, past_damage = failed  # a mismatch beyond what the file lost is no finding
+        raise _fail("replay", line, 2 if past_damage else 1)
 
 
 @app.command()
@@ -519,9 +536,19 @@ def recover(
     ] = None,
 ) -> None:
     """Salvage a log into a finished one: exit 0 nothing lost, 3 records dropped, 1 nothing."""
-    from twip_hil.record.recover import recover_command
+    from twip_hil.record.logread import LogError
+    from twip_hil.record.recover import recover as salvage
 
-    raise typer.Exit(recover_command(log, out))
+    try:
+        done = salvage(log, out)
+    except LogError as exc:
+        raise _fail("recover", str(exc), 2) from None
+    if done.out is None:
+        raise _fail("recover", f"nothing could be recovered: {done.notice}", 1)
+    if done.notice:
+        typer.echo(done.notice, err=True)
+    typer.echo(done.line())
+    raise typer.Exit(3 if done.lost else 0)
 
 
 EMULATE_HELP = f"""Serve the emulated robot on pty pairs for any serial client.

@@ -28,11 +28,14 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from twip_hil.errors import UsageError
 from twip_hil.record import liveserver
 from twip_hil.record.schemas import schema_for_topic
+
+if TYPE_CHECKING:
+    from twip_hil.record.logread import Progress
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8765
@@ -194,13 +197,14 @@ def replay_live(
     speed: float = 1.0,
     stop: threading.Event | None = None,
     on_ready: Any = None,
+    progress: Progress | None = None,
 ) -> int:
     """Serve a recorded log's messages at ``speed`` times their recorded pace, each with its
     own log time, those of one log time in one batch; returns how many were sent. ``stop``
-    ends it early."""
+    ends it early; ``progress``: as for ``read_log``."""
     from twip_hil.record.logread import read_log
 
-    log = read_log(path)
+    log = read_log(path, progress=progress)
     messages = sorted(
         (ns, n, topic, data) for topic, kept in log.raw.items() for ns, n, data in kept
     )

@@ -15,7 +15,6 @@ import itertools
 import json
 import os
 import struct
-import sys
 import zlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -54,7 +53,6 @@ try:
 except ImportError:  # an optional codec, as for the mcap library: such chunks do not read
     lz4_decompress = None
 
-PROGRESS_MIN_BYTES = 8 * 1024 * 1024
 RECOGNIZED_TOPICS = frozenset({"/control", "/loop", "/events"})
 
 # Records whose loss loses messages (a lost index or summary record is rebuilt on recovery).
@@ -72,6 +70,8 @@ _OUT_OF_PLACE = frozenset(
     | {Opcode.STATISTICS, Opcode.SUMMARY_OFFSET}
 )
 MAX_RECORD_BYTES = 256 * 1024 * 1024  # a longer record is a damaged length field
+# (bytes read, of the file's): told after each record, and (size, size) once reading ends
+Progress = Callable[[int, int], None]
 
 
 @contextlib.contextmanager
@@ -236,7 +236,7 @@ def open_log(path: Path) -> BinaryIO:
 def scan(
     fh: BinaryIO,
     report: ScanReport,
-    progress: Callable[[int], None] | None = None,
+    progress: Progress | None = None,
     *,
     message_rows: bool = False,
 ) -> Iterator[McapRecord | MessageRows]:
@@ -344,7 +344,7 @@ def scan(
         start, pos = pos, end
         report.read_bytes = pos
         if progress is not None:
-            progress(pos)
+            progress(pos, size)
         if not summary_yielded and report.header is not None:
             summary_yielded = True
             records = (summary.records if summary is not None else []) + records
@@ -359,6 +359,8 @@ def scan(
             if isinstance(record, Channel | Schema):
                 known.add((type(record), record.id))
             yield record
+    if progress is not None:
+        progress(size, size)
     if summary is not None:
         _check_against_summary(report, summary, seen_chunks, names_at)
     elif report.finished and report.read_bytes < size and report.summary_unused is None:
@@ -644,26 +646,6 @@ class Window:
         )
 
 
-def _progress_bar(size_bytes: int) -> tuple[Callable[[int], None] | None, Callable[[], None]]:
-    """A rich progress bar on stderr for long logs, when stdout is a terminal."""
-    if size_bytes < PROGRESS_MIN_BYTES or not sys.stdout.isatty():
-        return None, lambda: None
-    from rich.console import Console
-    from rich.progress import BarColumn, DownloadColumn, Progress, TimeRemainingColumn
-
-    bar = Progress(
-        "reading",
-        BarColumn(),
-        DownloadColumn(),
-        TimeRemainingColumn(),
-        console=Console(stderr=True),
-        transient=True,
-    )
-    task = bar.add_task("log", total=size_bytes)
-    bar.start()
-    return (lambda pos: bar.update(task, completed=pos)), bar.stop
-
-
 def scan_report(path: Path, fh: BinaryIO) -> ScanReport:
     """A report to scan ``fh`` (opened from ``path``) with."""
     return ScanReport(
@@ -672,18 +654,23 @@ def scan_report(path: Path, fh: BinaryIO) -> ScanReport:
 
 
 @collector_paused()
-def read_log(path: Path | str, *, topics: frozenset[str] | None = None) -> Log:
-    """Read every complete record of ``path``; keep the data of ``topics`` (None: all).
+def read_log(
+    path: Path | str, *, topics: frozenset[str] | None = None, progress: Progress | None = None
+) -> Log:
+    """Read every complete record of ``path``; keep the data of ``topics`` (None: all);
+    ``progress`` is told how far reading has come.
 
     LogError when the file cannot be read, is not MCAP, is not a twip-hil log, or holds
     no complete message.
     """
     path = Path(path)
     with open_log(path) as fh:
-        return _read(path, fh, topics)
+        return _read(path, fh, topics, progress)
 
 
-def _read(path: Path, fh: BinaryIO, topics: frozenset[str] | None) -> Log:
+def _read(
+    path: Path, fh: BinaryIO, topics: frozenset[str] | None, progress: Progress | None
+) -> Log:
     report = scan_report(path, fh)
     metadata: dict[str, dict[str, str]] = {}
     schemas: dict[int, str] = {}
@@ -692,43 +679,37 @@ def _read(path: Path, fh: BinaryIO, topics: frozenset[str] | None) -> Log:
     raw: dict[str, list[tuple[int, int, bytes]]] = {}
     sinks: dict[int, tuple[list[int], list[tuple[int, int, bytes]] | None]] = {}  # by channel
     orphans = ordinal = 0
-    progress, done = _progress_bar(report.size_bytes)
-    try:
-        for record in scan(fh, report, progress, message_rows=True):
-            if isinstance(record, MessageRows | Message):
-                rows = (
-                    record
-                    if type(record) is MessageRows
-                    else [(record.channel_id, record.log_time, record.data)]
-                )
-                first = ordinal + 1
-                ordinal += len(rows)
-                for n, (channel_id, t, data) in enumerate(rows, first):
-                    sink = sinks.get(channel_id)
-                    if sink is None:
-                        channel = channels.get(channel_id)
-                        if channel is None:
-                            orphans += 1
-                            continue
-                        topic = channel[0]
-                        sink = sinks[channel_id] = (
-                            times.setdefault(topic, []),
-                            raw.setdefault(topic, [])
-                            if topics is None or topic in topics
-                            else None,
-                        )
-                    sink[0].append(t)
-                    if sink[1] is not None:
-                        sink[1].append((t, n, data))
-            elif isinstance(record, Channel):
-                channels[record.id] = (record.topic, schemas.get(record.schema_id, ""))
-                sinks.pop(record.id, None)
-            elif isinstance(record, Schema):
-                schemas[record.id] = record.name
-            elif isinstance(record, Metadata):
-                metadata.setdefault(record.name, dict(record.metadata))
-    finally:
-        done()
+    for record in scan(fh, report, progress, message_rows=True):
+        if isinstance(record, MessageRows | Message):
+            rows = (
+                record
+                if type(record) is MessageRows
+                else [(record.channel_id, record.log_time, record.data)]
+            )
+            first = ordinal + 1
+            ordinal += len(rows)
+            for n, (channel_id, t, data) in enumerate(rows, first):
+                sink = sinks.get(channel_id)
+                if sink is None:
+                    channel = channels.get(channel_id)
+                    if channel is None:
+                        orphans += 1
+                        continue
+                    topic = channel[0]
+                    sink = sinks[channel_id] = (
+                        times.setdefault(topic, []),
+                        raw.setdefault(topic, []) if topics is None or topic in topics else None,
+                    )
+                sink[0].append(t)
+                if sink[1] is not None:
+                    sink[1].append((t, n, data))
+        elif isinstance(record, Channel):
+            channels[record.id] = (record.topic, schemas.get(record.schema_id, ""))
+            sinks.pop(record.id, None)
+        elif isinstance(record, Schema):
+            schemas[record.id] = record.name
+        elif isinstance(record, Metadata):
+            metadata.setdefault(record.name, dict(record.metadata))
     times = {topic: sorted(ts) for topic, ts in times.items() if ts}
     start_ns = min((ts[0] for ts in times.values()), default=None)
     end_ns = max((ts[-1] for ts in times.values()), default=None)

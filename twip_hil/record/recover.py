@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import itertools
 import os
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO
@@ -27,18 +26,20 @@ RECOVERY_METADATA = "twip-hil.recovery"
 
 @dataclass
 class Recovery:
-    out: Path | None
-    messages: int
-    lost: bool
-    notice: str | None
-    source_finished: bool = True
+    """What ``recover`` made of a log: ``out`` None when nothing could be recovered."""
 
-    @property
-    def exit_code(self) -> int:
-        """0: nothing lost, 3: records dropped, 1: nothing recovered."""
-        if self.out is None or self.messages == 0:
-            return 1
-        return 3 if self.lost else 0
+    out: Path | None
+    messages: int  # copied
+    lost: bool  # records the source held are not in ``out``
+    notice: str | None  # one line on what could not be read, or why nothing was recovered
+    source_finished: bool = True  # its writer had finished it
+
+    def line(self) -> str:
+        """What was recovered where, and what was lost."""
+        lost = "records were dropped" if self.lost else "nothing lost"
+        if not self.lost and not self.source_finished:
+            lost = "nothing in the file lost; what its writer had not yet flushed never reached it"
+        return f"recovered {self.messages} messages to {self.out} ({lost})"
 
 
 def default_recovery_path(path: Path) -> Path:
@@ -195,22 +196,3 @@ def _read_back(fh: BinaryIO, expected: dict[str, int]) -> None:
         raise LogError("the recovered log has no summary section")
     if counts != expected or summary.statistics.message_count != sum(expected.values()):
         raise LogError("the recovered log does not read back with the messages written")
-
-
-def recover_command(path: Path, out: Path | None = None) -> int:
-    """``twip-hil recover``: 0 nothing lost, 3 records dropped, 1 nothing recovered, 2 usage."""
-    try:
-        result = recover(path, out)
-    except LogError as error:
-        print(f"twip-hil recover: {error}", file=sys.stderr)
-        return 2
-    if result.out is None:
-        print(f"twip-hil recover: nothing could be recovered: {result.notice}", file=sys.stderr)
-        return result.exit_code
-    if result.notice:
-        print(result.notice, file=sys.stderr)
-    lost = "records were dropped" if result.lost else "nothing lost"
-    if not result.lost and not result.source_finished:
-        lost = "nothing in the file lost; what its writer had not yet flushed never reached it"
-    print(f"recovered {result.messages} messages to {result.out} ({lost})")
-    return result.exit_code

@@ -9,11 +9,10 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import json
 import math
 import re
-import sys
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -32,11 +31,11 @@ from twip_hil.plot import (
     plot_panels,
     push_mark,
 )
-from twip_hil.record.logread import Log, LogError, Window, read_log
+from twip_hil.record.logread import Log, LogError, Window
 from twip_hil.record.messages import event_category
 from twip_hil.record.summary import SUMMARY_TOPICS, fmt, render, summary_of
 from twip_hil.record.tables import topic_rows
-from twip_hil.record.verify import verify
+from twip_hil.record.verify import Verification, verify
 
 # -- counterfactual --------------------------------------------------------------------------
 
@@ -243,7 +242,8 @@ def _title(log: Log, theta_first_deg: float) -> str:
 # -- the replay command -------------------------------------------------------------------
 
 
-def _render_counterfactual(cf: dict[str, Any]) -> str:
+def render_counterfactual(cf: dict[str, Any]) -> str:
+    """The readable lines of a ``counterfactual`` summary."""
     tau = cf["tau_asked_Nm"]
     diff = cf["difference_from_recorded_Nm"]
     tuning = ""
@@ -261,90 +261,120 @@ def _render_counterfactual(cf: dict[str, Any]) -> str:
     )
 
 
-def replay_command(
-    path: Path,
-    *,
-    check: bool = False,
-    as_json: bool = False,
-    csv_dir: Path | None = None,
-    csv_topics: Sequence[str] = (),
-    plot_path: Path | None = None,
-    start_s: float | None = None,
-    end_s: float | None = None,
-    weights: str | None = None,
-    controller: str | None = None,
-    controller_options: dict[str, Any] | None = None,
-    dpi: int = DEFAULT_DPI,
-    size_in: tuple[float, float] = DEFAULT_SIZE_IN,
-) -> int:
-    """``twip-hil replay``: 0 done, 1 --verify found a mismatch, 2 unusable input (or a
-    --verify disagreement past records the damaged file lost)."""
-    try:
-        for name, value in (("--start", start_s), ("--end", end_s)):
+@dataclass(frozen=True)
+class ReplayRequest:
+    """What ``twip-hil replay`` is to make of a log. LogError, on creation, for a request
+    that cannot be carried out as given, before any log is read."""
+
+    check: bool = False  # --verify
+    csv_dir: Path | None = None
+    csv_topics: Sequence[str] = ()
+    plot_path: Path | None = None
+    window: Window = field(default_factory=Window)
+    weights: str | None = None  # --weights K=V,...
+    controller: str | None = None  # a counterfactual SPEC
+    controller_options: dict[str, Any] | None = None
+    dpi: int = DEFAULT_DPI
+    size_in: tuple[float, float] = DEFAULT_SIZE_IN
+
+    def __post_init__(self) -> None:
+        for name, value in (("--start", self.window.start_s), ("--end", self.window.end_s)):
             if value is not None and not math.isfinite(value):
                 raise LogError(f"{name} must be a finite number of seconds, got {value!r}")
+        start_s, end_s = self.window.start_s, self.window.end_s
         if start_s is not None and end_s is not None and start_s >= end_s:
             raise LogError("--start must be before --end")
-        if csv_topics and csv_dir is None:
+        if self.csv_topics and self.csv_dir is None:
             raise LogError("--topic selects what --csv writes: give --csv DIR too")
-        window = Window(start_s, end_s)
-        overrides = parse_weights(weights) if weights else {}
-        everything = check or csv_dir is not None
-        log = read_log(path, topics=None if everything else SUMMARY_TOPICS)
-        notice = log.notice()
-        if notice:
-            print(notice, file=sys.stderr)
-        summary = summary_of(log, window)
-        cf_summary, cf_tau = None, None
-        if weights is not None or controller is not None or controller_options is not None:
-            cf_summary, cf_tau = counterfactual(
-                log, controller, overrides, window, controller_options
-            )
-        outputs = []
-        if csv_dir is not None:
-            unknown = [t for t in csv_topics if t not in log.times]
-            if unknown:
-                known = ", ".join(sorted(log.times))
-                raise LogError(f"--topic {unknown[0]}: not in this log; its topics: {known}")
-            try:
-                files = export_csv(log, csv_dir, window, list(dict.fromkeys(csv_topics)) or None)
-            except OSError as error:
-                raise LogError(f"--csv: {error}") from None
-            outputs.append(f"csv: {len(files)} files in {csv_dir}")
-        if plot_path is not None:
-            label = f"{cf_summary['controller']} (counterfactual)" if cf_summary else ""
-            extra = (label, cf_tau) if cf_tau is not None else None
-            drawn = plot_log(log, plot_path, window, extra, dpi=dpi, size_in=size_in)
-            outputs.append(f"plot: {drawn}")
-        verification = verify(log) if check else None
-    except LogError as error:
-        print(f"twip-hil replay: {error}", file=sys.stderr)
-        return 2
-    if as_json:
-        report = dict(summary)
-        if cf_summary is not None:
-            report["counterfactual"] = cf_summary
-        print(json.dumps(report))
-    else:
-        print(render(log, summary, window))
-        if cf_summary is not None:
-            print(_render_counterfactual(cf_summary))
-        for line in outputs:
-            print(line)
-        if verification is not None:
-            for line in verification.checks:
-                print(f"verify: {line}")
-            if not verification.checks and verification.mismatch is None:
-                print("verify: nothing to compare (no /control, /imu or drive messages)")
-    if verification is not None and verification.mismatch is not None:
-        mismatch, damage_s = verification.mismatch, log.damage_start_s
+        self.weight_overrides()  # refused now, not after the log is read
+
+    def weight_overrides(self) -> dict[str, float]:
+        return parse_weights(self.weights) if self.weights else {}
+
+    @property
+    def topics(self) -> frozenset[str] | None:
+        """The topics to keep when reading the log (None: all)."""
+        return None if self.check or self.csv_dir is not None else SUMMARY_TOPICS
+
+    @property
+    def counterfactual(self) -> bool:
+        return any(x is not None for x in (self.weights, self.controller, self.controller_options))
+
+
+@dataclass(frozen=True)
+class Replayed:
+    """What ``replay`` made of a log, for the command line to print."""
+
+    log: Log
+    request: ReplayRequest
+    summary: dict[str, Any]  # the run summary
+    counterfactual: dict[str, Any] | None
+    csv_files: list[Path] | None  # written, with --csv
+    plot: Path | None  # drawn, with --plot
+    verification: Verification | None  # with --verify
+
+    def report(self) -> dict[str, Any]:
+        """``replay --json``: the run summary, with the counterfactual's if asked."""
+        cf = {} if self.counterfactual is None else {"counterfactual": self.counterfactual}
+        return self.summary | cf
+
+    def verify_failure(self) -> tuple[str, bool] | None:
+        """The line on --verify's mismatch, and whether it lies past the damage of a file
+        that lost records there (then it says nothing of the run); None without one."""
+        mismatch = self.verification.mismatch if self.verification else None
+        if mismatch is None:
+            return None
+        damage_s = self.log.damage_start_s
         if damage_s is not None and mismatch.t_s >= damage_s:
-            print(
-                f"twip-hil replay: verify cannot go past the damage at t = {damage_s:.3f} s "
-                f"(records missing there): {mismatch.line()}",
-                file=sys.stderr,
-            )
-            return 2
-        print(f"twip-hil replay: verify failed: {mismatch.line()}", file=sys.stderr)
-        return 1
-    return 0
+            return (
+                f"verify cannot go past the damage at t = {damage_s:.3f} s (records missing "
+                f"there): {mismatch.line()}"
+            ), True
+        return f"verify failed: {mismatch.line()}", False
+
+    def text(self) -> str:
+        """``replay``: the rendered summary, then a line for each thing made or checked."""
+        lines = [render(self.log, self.summary, self.request.window)]
+        if self.counterfactual is not None:
+            lines.append(render_counterfactual(self.counterfactual))
+        if self.csv_files is not None:
+            lines.append(f"csv: {len(self.csv_files)} files in {self.request.csv_dir}")
+        if self.plot is not None:
+            lines.append(f"plot: {self.plot}")
+        if self.verification is not None:
+            lines += [f"verify: {line}" for line in self.verification.checks]
+            if not self.verification.checks and self.verification.mismatch is None:
+                lines.append("verify: nothing to compare (no /control, /imu or drive messages)")
+        return "\n".join(lines)
+
+
+def replay(log: Log, request: ReplayRequest) -> Replayed:
+    """The summary, counterfactual, CSV, plot and verification ``request`` asks of ``log``
+    (read with ``request.topics``); LogError for what cannot be done."""
+    window = request.window
+    summary = summary_of(log, window)
+    cf_summary, cf_tau = None, None
+    if request.counterfactual:
+        cf_summary, cf_tau = counterfactual(
+            log, request.controller, request.weight_overrides(), window, request.controller_options
+        )
+    files = None
+    if request.csv_dir is not None:
+        unknown = [t for t in request.csv_topics if t not in log.times]
+        if unknown:
+            known = ", ".join(sorted(log.times))
+            raise LogError(f"--topic {unknown[0]}: not in this log; its topics: {known}")
+        topics = list(dict.fromkeys(request.csv_topics)) or None
+        try:
+            files = export_csv(log, request.csv_dir, window, topics)
+        except OSError as error:
+            raise LogError(f"--csv: {error}") from None
+    drawn = None
+    if request.plot_path is not None:
+        label = f"{cf_summary['controller']} (counterfactual)" if cf_summary else ""
+        extra = (label, cf_tau) if cf_tau is not None else None
+        drawn = plot_log(
+            log, request.plot_path, window, extra, dpi=request.dpi, size_in=request.size_in
+        )
+    verification = verify(log) if request.check else None
+    return Replayed(log, request, summary, cf_summary, files, drawn, verification)

@@ -50,7 +50,7 @@ from typing import Any
 import numpy as np
 
 from protocols import BITS_PER_BYTE
-from twip_hil.record.logread import Log, Window, read_log
+from twip_hil.record.logread import Log, Progress, Window, read_log
 from twip_hil.record.messages import DRIVE_END, event_category, read_drive_end
 
 SETTLED_DEG = 2.0
@@ -349,12 +349,13 @@ def report(path: Path | str, *, as_json: bool) -> str:
 
 
 def report_and_warning(
-    path: Path | str, *, as_json: bool, failed: bool = False
+    path: Path | str, *, as_json: bool, failed: bool = False, progress: Progress | None = None
 ) -> tuple[str, str | None]:
     """``report``, and the summary's ``rate_warning`` for stderr. None there beside a failure
     that ended the run before it had CAUSE_MIN_CYCLES cycles: those few cycles were mostly
-    the failing one's retries, and the failure itself says why (the summary keeps it)."""
-    log = read_log(path, topics=SUMMARY_TOPICS)
+    the failing one's retries, and the failure itself says why (the summary keeps it).
+    ``progress``: as for ``read_log``."""
+    log = read_log(path, topics=SUMMARY_TOPICS, progress=progress)
     summary = summary_of(log)
     text = json.dumps(summary) if as_json else render(log, summary)
     if failed and summary["cycles"] < CAUSE_MIN_CYCLES:
