@@ -382,32 +382,50 @@ def _wall(ns: int) -> str:
 def render(log: Log, summary: dict[str, Any], window: Window | None = None) -> str:
     """The readable report: log facts, channels, loop timing, balance, errors, faults."""
     window = window or Window()
+    return "\n".join(
+        [
+            *_facts(log, summary, window),
+            *_channels(log, summary, window),
+            *_loop_timing(log, summary, window),
+            *_balance(summary),
+            *_ends(summary),
+        ]
+    )
+
+
+def _row(label: str, text: str) -> str:
+    return f"{label + ':':<15}{text}"
+
+
+def _facts(log: Log, summary: dict[str, Any], window: Window) -> list[str]:
+    """The log, the command, the run's clock, controller and rate, its span."""
     run = log.run
-    lines: list[str] = []
-
-    def row(label: str, text: str) -> None:
-        lines.append(f"{label + ':':<15}{text}")
-
     size_kib = log.report.size_bytes / 1024
     status = "finished" if log.notice() is None else "salvaged, see the note on stderr"
-    row("log", f"{log.path} ({size_kib:.1f} KiB, {status})")
+    lines = [_row("log", f"{log.path} ({size_kib:.1f} KiB, {status})")]
     if run.command_line:
-        row("command", run.command_line)
-    row(
-        "run",
-        f"clock {run.clock or '?'}, controller {run.controller or '?'}, "
-        f"rate {fmt(summary['rate_hz'], '.2f', ' Hz')} achieved of "
-        f"{fmt(summary['target_rate_hz'], 'g', ' Hz')} asked",
+        lines.append(_row("command", run.command_line))
+    lines.append(
+        _row(
+            "run",
+            f"clock {run.clock or '?'}, controller {run.controller or '?'}, "
+            f"rate {fmt(summary['rate_hz'], '.2f', ' Hz')} achieved of "
+            f"{fmt(summary['target_rate_hz'], 'g', ' Hz')} asked",
+        )
     )
     if summary["dry_run"]:
-        row("dry run", "no drive was enabled, no setpoint written")
-    row("start", _wall(log.start_ns))
-    row("end", _wall(log.end_ns))
+        lines.append(_row("dry run", "no drive was enabled, no setpoint written"))
+    lines += [_row("start", _wall(log.start_ns)), _row("end", _wall(log.end_ns))]
     if not window.everything:
-        row("window", f"{fmt(window.start_s, 'g')} .. {fmt(window.end_s, 'g')} s")
-    row("duration", f"{summary['duration_s']:.3f} s, {summary['cycles']} cycles")
+        lines.append(_row("window", f"{fmt(window.start_s, 'g')} .. {fmt(window.end_s, 'g')} s"))
+    lines.append(_row("duration", f"{summary['duration_s']:.3f} s, {summary['cycles']} cycles"))
+    return lines
+
+
+def _channels(log: Log, summary: dict[str, Any], window: Window) -> list[str]:
+    """Messages per topic, their rate and schema."""
     channels = summary["channels"]
-    row("messages", f"{sum(channels.values())} on {len(channels)} channels")
+    lines = [_row("messages", f"{sum(channels.values())} on {len(channels)} channels")]
     lines.append("channels:")
     width = max((len(t) for t in channels), default=0)
     for topic, count in channels.items():
@@ -416,9 +434,13 @@ def render(log: Log, summary: dict[str, Any], window: Window | None = None) -> s
         hz = f"{(count - 1) / span_s:9.2f} Hz" if span_s > 0 else "        - Hz"
         schema = log.schema_names.get(topic, "")
         lines.append(f"  {topic:<{width}} {count:>8} msgs {hz}  : {schema} [jsonschema]")
+    return lines
 
+
+def _loop_timing(log: Log, summary: dict[str, Any], window: Window) -> list[str]:
+    """/loop's figures, the host's turn, the rate warning."""
     loop = log.messages("/loop", window)
-    lines.append("loop timing:")
+    lines = ["loop timing:"]
     for name in ("period_us", "compute_us", "io_us", "cpu_us", "wake_late_us"):
         stats = _percentiles([m.get(name) for _, m in loop], positive=name == "period_us")
         lines.append(
@@ -434,41 +456,44 @@ def render(log: Log, summary: dict[str, Any], window: Window | None = None) -> s
     )
     if summary["rate_warning"]:
         lines.append(f"  warning      {summary['rate_warning']}")
+    return lines
 
+
+def _balance(summary: dict[str, Any]) -> list[str]:
+    """Inclination, settling, torque and wheel speed."""
     theta = summary["theta_deg"]
     tau = summary["tau_Nm"]
-    lines.append("balance:")
-    lines.append(
-        f"  theta       initial {fmt(theta['initial'], '.2f')} deg, final "
-        f"{fmt(theta['final'], '.2f')} deg, max |theta| {fmt(theta['max_abs'], '.2f')} deg"
-    )
     settled = summary["settling_time_s"]
-    lines.append(
-        "  settling    "
-        + (
-            f"|theta| < {SETTLED_DEG:g} deg from {settled:.3f} s"
-            if settled is not None
-            else ("never" if theta["initial"] is not None else "-")
-        )
-    )
+    if settled is not None:
+        settling = f"|theta| < {SETTLED_DEG:g} deg from {settled:.3f} s"
+    else:
+        settling = "never" if theta["initial"] is not None else "-"
     saturated = tau["saturated_fraction"]
-    lines.append(
+    return [
+        "balance:",
+        f"  theta       initial {fmt(theta['initial'], '.2f')} deg, final "
+        f"{fmt(theta['final'], '.2f')} deg, max |theta| {fmt(theta['max_abs'], '.2f')} deg",
+        f"  settling    {settling}",
         f"  tau         max |tau| {fmt(tau['max_abs'], '.3f')} N m, saturated in "
-        f"{fmt(None if saturated is None else 100 * saturated, '.1f')} % of cycles"
-    )
-    lines.append(f"  phi_dot     final {fmt(summary['phi_dot_final_rad_s'], '.3f')} rad/s")
+        f"{fmt(None if saturated is None else 100 * saturated, '.1f')} % of cycles",
+        f"  phi_dot     final {fmt(summary['phi_dot_final_rad_s'], '.3f')} rad/s",
+    ]
+
+
+def _ends(summary: dict[str, Any]) -> list[str]:
+    """Serial errors, how the drives were left, the faults."""
     errors = summary["serial_errors"]
-    row("serial errors", ", ".join(f"{r} {n}" for r, n in errors.items()) or "no serial ports")
+    lines = [
+        _row("serial errors", ", ".join(f"{r} {n}" for r, n in errors.items()) or "no serial ports")
+    ]
     ends = summary.get("drives_end", {})
     if ends:
-        row(
-            "drives end",
-            ", ".join(
-                f"{role} {end['state']} ({fmt(end['setpoint_mA'], 'd', ' mA')})"
-                for role, end in ends.items()
-            ),
+        states = (
+            f"{role} {end['state']} ({fmt(end['setpoint_mA'], 'd', ' mA')})"
+            for role, end in ends.items()
         )
+        lines.append(_row("drives end", ", ".join(states)))
     faults = summary["faults"]
-    row("faults", "none" if not faults else str(len(faults)))
+    lines.append(_row("faults", "none" if not faults else str(len(faults))))
     lines.extend(f"  {f['t_s']:10.3f} s  {f['message']}" for f in faults)
-    return "\n".join(lines)
+    return lines
