@@ -6,16 +6,13 @@ Each damage is one bit flipped in a small log the project's recorder wrote; the 
 found by parsing the file, never at hard-coded offsets.
 """
 
-import io
 import json
 import struct
 from pathlib import Path
 
 import pytest
 from conftest import twip_hil_cli
-from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
-from mcap.records import Metadata
 from mcap.writer import Writer
 
 from twip_hil.clock import SimClock
@@ -23,6 +20,7 @@ from twip_hil.record.logread import read_log
 from twip_hil.record.metadata import RUN_METADATA, RunMetadata
 from twip_hil.record.recorder import Recorder
 from twip_hil.record.recover import RECOVERY_METADATA
+from twip_hil.record.summarysection import read_record
 
 FOOTER_AT = -8 - 29  # the footer record: before the closing magic
 CYCLES = 30
@@ -142,8 +140,7 @@ def run_metadata_at(data: bytes) -> int:
     return next(
         at
         for at, op, body in data_records(data)
-        if op == Opcode.METADATA
-        and Metadata.read(ReadDataStream(io.BytesIO(body))).name == RUN_METADATA
+        if op == Opcode.METADATA and read_record(op, body).name == RUN_METADATA
     )
 
 

@@ -25,7 +25,6 @@ from pathlib import Path
 from typing import Any, BinaryIO
 
 import zstandard
-from mcap.exceptions import EndOfFile
 from mcap.opcode import Opcode
 from mcap.records import (
     Attachment,
@@ -45,7 +44,7 @@ from twip_hil.record.mcapfile import CHANNELS_METADATA
 from twip_hil.record.mcapwrite import MAGIC
 from twip_hil.record.metadata import RUN_METADATA, RunMetadata
 from twip_hil.record.schemas import schema_data
-from twip_hil.record.summarysection import Summary, body_stream, opcode_name, read_summary
+from twip_hil.record.summarysection import Summary, opcode_name, read_record, read_summary
 from twip_hil.record.taps import decode_chunks, decode_topic_chunks
 
 try:
@@ -70,6 +69,10 @@ _OUT_OF_PLACE = frozenset(
     | {Opcode.STATISTICS, Opcode.SUMMARY_OFFSET}
 )
 MAX_RECORD_BYTES = 256 * 1024 * 1024  # a longer record is a damaged length field
+_PARSED = frozenset(  # the records read; others (private opcodes) are skipped
+    {Opcode.HEADER, Opcode.CHUNK, Opcode.MESSAGE, Opcode.SCHEMA, Opcode.CHANNEL}
+    | {Opcode.METADATA, Opcode.ATTACHMENT}
+)
 # (bytes read, of the file's): told after each record, and (size, size) once reading ends
 Progress = Callable[[int, int], None]
 
@@ -196,7 +199,7 @@ def _chunk_records(chunk: Chunk, rows: bool = False) -> list[McapRecord | Messag
             channel_id, sequence, log_time, publish_time = _MESSAGE_HEAD.unpack_from(data, pos)
             payload = data[pos + 22 : pos + length]
             if length < 22 or (length > 22 and not payload):
-                raise EndOfFile()
+                raise ValueError("a message record overruns its chunk")
             if not rows:
                 records.append(
                     Message(
@@ -212,15 +215,12 @@ def _chunk_records(chunk: Chunk, rows: bool = False) -> list[McapRecord | Messag
                 records.append(run)
             else:
                 run.append((channel_id, log_time, payload))
-        elif opcode == Opcode.CHANNEL:
-            records.append(Channel.read(body_stream(data[pos : pos + length])))
-            run = None
-        elif opcode == Opcode.SCHEMA:
-            records.append(Schema.read(body_stream(data[pos : pos + length])))
+        elif opcode in (Opcode.CHANNEL, Opcode.SCHEMA):
+            records.append(read_record(opcode, data[pos : pos + length]))
             run = None
         pos += length
     if pos != size:
-        raise EndOfFile()  # the last record overran the chunk
+        raise ValueError("the last record overruns its chunk")
     return records
 
 
@@ -254,117 +254,158 @@ def scan(
     record the summary indexes but the file did not yield is noted as lost. Raises LogError
     only when the file is not MCAP at all.
     """
+    scanner = _Scanner(fh, report, message_rows)
     size = report.size_bytes
-    if not size:
-        raise LogError("empty file")
-    fh.seek(0)
-    if fh.read(len(MAGIC)) != MAGIC:
-        raise LogError("not an MCAP file (no MCAP magic)")
-    summary, report.summary_unused = read_summary(fh, size)
-    chunks = summary.chunks if summary is not None else {}
-    if summary is not None:
-        report.finished = True  # its writer finished it, whatever happened to its Data End
-        report.data_end = summary.data_end
-        if summary.statistics is not None:
-            report.expected_messages = summary.statistics.message_count
-            report.start_ns = summary.statistics.message_start_time
-    data_end = report.data_end or size
-    resumes = sorted(
-        chunks | summary.metadata | summary.attachments if summary is not None else chunks
-    )
-    seen_chunks: set[int] = set()  # indexed chunks read, or noted as damaged
-    names_at: dict[int, str] = {}  # byte -> name of each metadata record or attachment read
-    pos = len(MAGIC)
-    summary_yielded = False
-    known: set[tuple[type, int]] = set()  # (Schema or Channel, id) already yielded
-    while pos < data_end:
-        fh.seek(pos)
-        head = fh.read(9)
-        opcode = head[0]
-        if len(head) < 9:
-            report.stop = f"the file ends inside a record at byte {pos}"
-            report.dropped |= opcode in _DATA_OPCODES
-            break
-        length = struct.unpack_from("<Q", head, 1)[0]
-        end = pos + 9 + length
-        if report.header is None and opcode != Opcode.HEADER:
-            raise LogError("not a valid MCAP file (no header record)")
-        if end == data_end and length == 4 and summary is not None:
-            opcode = Opcode.DATA_END  # its size and place, before a checked summary, say so
-        framing, loses = None, False
+    while (found := scanner.next_records()) is not None:
+        start, records = found
+        if progress is not None:
+            progress(scanner.pos, size)
+        yield from scanner.named(start, records)
+    if progress is not None:
+        progress(size, size)
+    scanner.finish()
+
+
+class _Scanner:
+    """``scan``'s walk over the file: where it is, what the checked summary indexes, and
+    what it has met."""
+
+    def __init__(self, fh: BinaryIO, report: ScanReport, rows: bool) -> None:
+        size = report.size_bytes
+        if not size:
+            raise LogError("empty file")
+        fh.seek(0)
+        if fh.read(len(MAGIC)) != MAGIC:
+            raise LogError("not an MCAP file (no MCAP magic)")
+        self.fh, self.report, self.rows = fh, report, rows
+        self.summary, report.summary_unused = read_summary(fh, size)
+        summary = self.summary
+        self.chunks = summary.chunks if summary is not None else {}
+        if summary is not None:
+            report.finished = True  # its writer finished it, whatever happened to its Data End
+            report.data_end = summary.data_end
+            if summary.statistics is not None:
+                report.expected_messages = summary.statistics.message_count
+                report.start_ns = summary.statistics.message_start_time
+        self.data_end = report.data_end or size
+        indexed = self.chunks | summary.metadata | summary.attachments if summary else self.chunks
+        self.resumes = sorted(indexed)  # where reading may go on after broken framing
+        self.seen_chunks: set[int] = set()  # indexed chunks read, or noted as damaged
+        self.names_at: dict[int, str] = {}  # byte -> name of each metadata or attachment read
+        self.known: set[tuple[type, int]] = set()  # (Schema or Channel, id) already yielded
+        self.summary_yielded = False
+        self.pos = len(MAGIC)
+
+    def next_records(self) -> tuple[int, list[Any]] | None:
+        """(where, the records) of the next framed record read; None once reading ends."""
+        report = self.report
+        while self.pos < self.data_end:
+            pos = self.pos
+            self.fh.seek(pos)
+            head = self.fh.read(9)
+            if len(head) < 9:
+                report.stop = f"the file ends inside a record at byte {pos}"
+                report.dropped |= head[:1] != b"" and head[0] in _DATA_OPCODES
+                return None
+            opcode, length = _RECORD_HEAD.unpack(head)
+            end = pos + 9 + length
+            if report.header is None and opcode != Opcode.HEADER:
+                raise LogError("not a valid MCAP file (no header record)")
+            if end == self.data_end and length == 4 and self.summary is not None:
+                opcode = Opcode.DATA_END  # its size and place, before a checked summary, say so
+            broken = self._framing(opcode, length, pos, end)
+            if broken is not None:
+                if not self._resume(pos, *broken):
+                    return None
+                continue
+            if opcode == Opcode.DATA_END and (self.summary is None or end == self.data_end):
+                report.finished = True
+                report.read_bytes = end
+                return None
+            if (
+                opcode in _OUT_OF_PLACE
+                or opcode == Opcode.DATA_END
+                or (opcode == Opcode.HEADER and report.header is not None)
+            ):
+                report.damaged[pos] = f"a {opcode_name(opcode)} record out of place at byte {pos}"
+                opcode = Opcode.MESSAGE_INDEX  # skipped as one: its kind is not what it was
+            self.pos = report.read_bytes = end
+            if opcode == Opcode.MESSAGE_INDEX:  # nothing read from them: not even their bytes
+                continue
+            return pos, self._records(opcode, self.fh.read(length), pos)
+        return None
+
+    def _framing(self, opcode: int, length: int, pos: int, end: int) -> tuple[str, bool] | None:
+        """(what is wrong, whether records carrying messages are lost) where the record at
+        ``pos`` is not framed as one; None where it is."""
         invalid = opcode == 0 or 0x10 <= opcode < 0x80 or length > MAX_RECORD_BYTES
-        if invalid or end > data_end:
-            framing, loses = f"damaged at byte {pos}: no valid record there", True
-            if not invalid and summary is None:  # the file is cut, or still being written
-                framing = f"the file ends inside a record at byte {pos}"
-                loses = opcode in _DATA_OPCODES
-        if framing is not None:
-            resume = next((o for o in resumes if o > pos), None)
-            if resume is None:
-                report.stop = framing
-                report.dropped |= loses
-                break
-            report.resumed.append((pos, resume))
-            for o in chunks:
-                if pos <= o < resume:
-                    report.skipped_chunks.append(_span(chunks[o]))
-                    seen_chunks.add(o)
-            pos = resume
-            continue
-        if opcode == Opcode.DATA_END and (summary is None or end == data_end):
-            report.finished = True
-            report.read_bytes = end
-            break
-        if (
-            opcode in _OUT_OF_PLACE
-            or opcode == Opcode.DATA_END
-            or (opcode == Opcode.HEADER and report.header is not None)
-        ):
-            report.damaged[pos] = f"a {opcode_name(opcode)} record out of place at byte {pos}"
-            opcode = Opcode.MESSAGE_INDEX  # skipped as one: its kind is not what it was
-        if opcode == Opcode.MESSAGE_INDEX:  # nothing read from them: not even their bytes
-            pos = end
-            report.read_bytes = pos
-            continue
-        body = fh.read(length)
+        if not invalid and end <= self.data_end:
+            return None
+        if not invalid and self.summary is None:  # the file is cut, or still being written
+            return f"the file ends inside a record at byte {pos}", opcode in _DATA_OPCODES
+        return f"damaged at byte {pos}: no valid record there", True
+
+    def _resume(self, pos: int, framing: str, loses: bool) -> bool:
+        """Go on at the next record the summary indexes after ``pos``, noting the chunks
+        jumped over; False (and why reading stops) if there is none."""
+        report = self.report
+        resume = next((o for o in self.resumes if o > pos), None)
+        if resume is None:
+            report.stop = framing
+            report.dropped |= loses
+            return False
+        report.resumed.append((pos, resume))
+        for o in self.chunks:
+            if pos <= o < resume:
+                report.skipped_chunks.append(_span(self.chunks[o]))
+                self.seen_chunks.add(o)
+        self.pos = resume
+        return True
+
+    def _records(self, opcode: int, body: bytes, pos: int) -> list[Any]:
+        """The records of the framed record at ``pos``; a chunk whose insides do not read
+        is noted as skipped (with its span), anything else as lost."""
+        report = self.report
+        if opcode == Opcode.CHUNK:
+            self.seen_chunks.add(pos)
         try:
-            records = _parse(opcode, body, length, report, message_rows)
+            records = _parse(opcode, body, report, self.rows)
         except Exception:  # any garbage inside a framed record: skip that record
-            if opcode == Opcode.CHUNK and length >= 16:
-                index = chunks.get(pos)
-                span = struct.unpack_from("<QQ", body)
-                if index is not None:
-                    span = _span(index)
-                report.skipped_chunks.append(span)
+            if opcode == Opcode.CHUNK and len(body) >= 16:
+                index = self.chunks.get(pos)
+                report.skipped_chunks.append(
+                    _span(index) if index is not None else struct.unpack_from("<QQ", body)
+                )
             else:
                 report.dropped |= opcode in _DATA_OPCODES
             records = []
-        if opcode == Opcode.CHUNK:
-            seen_chunks.add(pos)
-        start, pos = pos, end
-        report.read_bytes = pos
-        if progress is not None:
-            progress(pos, size)
-        if not summary_yielded and report.header is not None:
-            summary_yielded = True
-            records = (summary.records if summary is not None else []) + records
+        if not self.summary_yielded and report.header is not None:
+            self.summary_yielded = True  # the summary's schemas and channels, first
+            records = (self.summary.records if self.summary is not None else []) + records
+        return records
+
+    def named(self, start: int, records: list[Any]) -> Iterator[McapRecord | MessageRows]:
+        """``records`` as ``scan`` yields them: a CHANNELS_METADATA record as the schemas and
+        channels it stands for; the name of each metadata record and attachment noted."""
         for record in records:
             if isinstance(record, Attachment):
-                names_at[start] = record.name
+                self.names_at[start] = record.name
             if isinstance(record, Metadata):
-                names_at[start] = record.name
+                self.names_at[start] = record.name
                 if record.name == CHANNELS_METADATA:
-                    yield from _announced(record, known)
+                    yield from _announced(record, self.known)
                     continue
             if isinstance(record, Channel | Schema):
-                known.add((type(record), record.id))
+                self.known.add((type(record), record.id))
             yield record
-    if progress is not None:
-        progress(size, size)
-    if summary is not None:
-        _check_against_summary(report, summary, seen_chunks, names_at)
-    elif report.finished and report.read_bytes < size and report.summary_unused is None:
-        report.summary_unused = "no footer at the end of the file"
+
+    def finish(self) -> None:
+        """Note what the summary indexes that reading did not meet."""
+        report = self.report
+        if self.summary is not None:
+            _check_against_summary(report, self.summary, self.seen_chunks, self.names_at)
+        elif report.finished and report.read_bytes < report.size_bytes:
+            report.summary_unused = report.summary_unused or "no footer at the end of the file"
 
 
 def _span(index: ChunkIndex) -> tuple[int, int]:
@@ -412,25 +453,18 @@ def _announced(metadata: Metadata, known: set[tuple[type, int]]) -> Iterator[Mca
             continue
 
 
-def _parse(
-    opcode: int, body: bytes, length: int, report: ScanReport, rows: bool
-) -> list[McapRecord | MessageRows]:
-    if opcode == Opcode.CHUNK:
-        return _chunk_records(Chunk.read(body_stream(body)), rows)
-    if opcode == Opcode.MESSAGE:
-        return [Message.read(body_stream(body), length)]
-    if opcode == Opcode.HEADER:
-        report.header = Header.read(body_stream(body))
-    else:
-        reader = {
-            Opcode.SCHEMA: Schema.read,
-            Opcode.CHANNEL: Channel.read,
-            Opcode.METADATA: Metadata.read,
-            Opcode.ATTACHMENT: Attachment.read,
-        }.get(opcode)
-        if reader is not None:
-            return [reader(body_stream(body))]
-    return []
+def _parse(opcode: int, body: bytes, report: ScanReport, rows: bool) -> list[Any]:
+    """The records a framed top-level record yields (a chunk's, with ``rows`` its messages
+    as MessageRows); the header goes into ``report``. Raises on a body that does not read."""
+    if opcode not in _PARSED:
+        return []
+    record = read_record(opcode, body)
+    if isinstance(record, Chunk):
+        return _chunk_records(record, rows)
+    if isinstance(record, Header):
+        report.header = record
+        return []
+    return [record]
 
 
 @dataclass

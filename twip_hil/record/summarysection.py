@@ -18,7 +18,6 @@ import zlib
 from dataclasses import dataclass
 from typing import BinaryIO
 
-from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
 from mcap.records import (
     AttachmentIndex,
@@ -30,6 +29,7 @@ from mcap.records import (
     Statistics,
     SummaryOffset,
 )
+from mcap.stream_reader import StreamReader
 
 from twip_hil.record.mcapwrite import MAGIC
 
@@ -60,9 +60,13 @@ class Summary:
     data_end: int  # where the data section ends: the summary section's first byte
 
 
-def body_stream(body: bytes) -> ReadDataStream:
-    """A record's body as the mcap library's record readers take it."""
-    return ReadDataStream(io.BytesIO(body))
+def read_record(opcode: int, body: bytes) -> McapRecord:
+    """The record of ``opcode`` whose body is ``body``, read by the mcap library's one
+    exported reader, ``StreamReader`` (the record classes' own ``read`` takes the library's
+    unexported byte stream). For the records the spec defines but the footer; raises on a
+    body that does not read as one."""
+    framed = io.BytesIO(_RECORD_HEAD.pack(opcode, len(body)) + body)
+    return next(iter(StreamReader(framed, skip_magic=True, emit_chunks=True).records))
 
 
 def opcode_name(opcode: int) -> str:
@@ -141,7 +145,9 @@ def _checked(section: bytes, summary_start: int, offsets_start: int) -> Summary:
             what = opcode_name(opcode)
             raise _Untrusted(f"a {what} record among the summary offsets, at byte {at}")
         try:
-            offset = SummaryOffset.read(body_stream(body))
+            offset = read_record(Opcode.SUMMARY_OFFSET, body)
+            if not isinstance(offset, SummaryOffset):
+                raise TypeError(type(offset).__name__)
         except Exception:
             raise _Untrusted(f"the summary offset record at byte {at} does not read") from None
         _check_group(offset, starts, offsets_start)
@@ -152,24 +158,19 @@ def _checked(section: bytes, summary_start: int, offsets_start: int) -> Summary:
 
 
 def _add(summary: Summary, opcode: int, body: bytes) -> None:
-    stream = body_stream(body)
-    if opcode == Opcode.SCHEMA:
-        summary.records.append(Schema.read(stream))
-    elif opcode == Opcode.CHANNEL:
-        summary.records.append(Channel.read(stream))
-    elif opcode == Opcode.STATISTICS:
+    record = read_record(opcode, body)
+    if isinstance(record, Schema | Channel):
+        summary.records.append(record)
+    elif isinstance(record, Statistics):
         if summary.statistics is not None:
             raise _Untrusted("two statistics records")
-        summary.statistics = Statistics.read(stream)
-    elif opcode == Opcode.CHUNK_INDEX:
-        index = ChunkIndex.read(stream)
-        summary.chunks[index.chunk_start_offset] = index
-    elif opcode == Opcode.METADATA_INDEX:
-        entry = MetadataIndex.read(stream)
-        summary.metadata[entry.offset] = entry
-    elif opcode == Opcode.ATTACHMENT_INDEX:
-        attachment = AttachmentIndex.read(stream)
-        summary.attachments[attachment.offset] = attachment
+        summary.statistics = record
+    elif isinstance(record, ChunkIndex):
+        summary.chunks[record.chunk_start_offset] = record
+    elif isinstance(record, MetadataIndex):
+        summary.metadata[record.offset] = record
+    elif isinstance(record, AttachmentIndex):
+        summary.attachments[record.offset] = record
 
 
 def _check_group(offset: SummaryOffset, starts: dict[int, int], offsets_start: int) -> None:
