@@ -60,7 +60,7 @@ def tap_messages(draw):
                 batch.append((data, (START_NS + offset_ns) / 1e9, seq))
                 seq += draw(st.integers(1, 2))
             n += 1
-            t_ns, body = encode_chunks(batch, lambda t: round(t * 1e9))
+            t_ns, body = encode_chunks(batch, 0, 0.0)
             messages[f"/serial/left/{direction}"].append((t_ns, n, body))
     return messages
 
@@ -103,7 +103,7 @@ def test_a_mangled_tap_message_reads_the_same_either_way(messages, data):
 
 
 def test_a_message_whose_sizes_miss_its_data_is_undecodable():
-    t_ns, body = encode_chunks([(b"abc", 1.0, 0), (b"de", 1.0, 1)], lambda t: round(t * 1e9))
+    t_ns, body = encode_chunks([(b"abc", 1.0, 0), (b"de", 1.0, 1)], 0, 0.0)
     body = body.replace(b'"chunk_bytes":[3,2]', b'"chunk_bytes":[3,3]')
     log = line_log({"/serial/left/tx": [(t_ns, 1, body)]})
     assert log.serial("left") == [] and log.undecodable == 1

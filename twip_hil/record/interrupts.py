@@ -18,9 +18,10 @@ FINISH_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
 
 class Interrupts:
-    """``held()`` is the lock; ``close`` (the recorder's, idempotent) runs at once or, asked
-    from inside a write on this thread, as that write returns; ``finish_on(signals)`` makes
-    those signals close the log (after ``note`` logs which) and raise."""
+    """``with interrupts:`` holds the lock; ``close`` (the recorder's, idempotent) runs at
+    once or, asked from inside a write on this thread, as that write returns;
+    ``finish_on(signals)`` makes those signals close the log (after ``note`` logs which) and
+    raise. A class, not a generator, as a context manager: it is entered on every write."""
 
     def __init__(self, close: Callable[[], Any], note: Callable[[str], None]) -> None:
         self._lock = threading.RLock()
@@ -30,16 +31,18 @@ class Interrupts:
         self._close_pending = False
         self._signal_pending: int | None = None
 
-    @contextmanager
-    def held(self) -> Iterator[None]:
-        """The lock, this thread marked as inside the writer; a close or a signal that came
-        meanwhile is acted on once out."""
-        with self._lock:
-            self._owner = threading.get_ident()
-            try:
-                yield
-            finally:
-                self._owner = None
+    def __enter__(self) -> None:
+        """The lock, this thread marked as inside the writer."""
+        self._lock.acquire()
+        self._owner = threading.get_ident()
+
+    def __exit__(self, *exc: object) -> None:
+        """Out of the writer; a close or a signal that came meanwhile is acted on now (not
+        after an exception, which may have left the writer half way)."""
+        self._owner = None
+        self._lock.release()
+        if exc[0] is not None:
+            return
         if self._close_pending:
             self._close_pending = False
             self._close()

@@ -79,17 +79,19 @@ class McapFile:
 
     def add(self, batch: Batch) -> None:
         """Each message into the open chunk, in order."""
-        channels, sequence, add_message = self._channels, self._sequence, self._writer.add_message
+        channels, sequence = self._channels, self._sequence
+        records = []
         size = 0
         for topic, data, ns in batch:
             channel = channels.get(topic)
             if channel is None:
                 channel = self._register(topic)
             sequence[channel] = n = sequence[channel] + 1
-            add_message(channel, ns, data, ns, n)
-            size += MESSAGE_RECORD_BYTES + len(data)
+            records.append((channel, n, ns, ns, data))
+            size += len(data)
+        self._writer.add_messages(records)
         self.unflushed += len(batch)
-        self._chunk_bytes += size
+        self._chunk_bytes += size + MESSAGE_RECORD_BYTES * len(batch)
 
     @property
     def full(self) -> bool:

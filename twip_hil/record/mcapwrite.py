@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import struct
 import zlib
+from collections.abc import Iterable
 from typing import BinaryIO
 
 import zstandard
@@ -117,27 +118,27 @@ class ChunkedWriter:
     def add_message(
         self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0
     ) -> None:
-        """The hot path: the record goes into the open chunk as it will be written."""
-        index = self._index.get(channel_id)
-        if index is None:
-            index = self._index[channel_id] = []
+        self.add_messages([(channel_id, sequence, log_time, publish_time, data)])
+
+    def add_messages(self, messages: Iterable[tuple[int, int, int, int, bytes]]) -> None:
+        """The hot path: each (channel id, sequence, log time, publish time, data) goes into
+        the open chunk as it will be written; one call for a write's messages."""
+        indexes, parts, pack = self._index, self._parts, _MESSAGE_HEAD.pack
         size = self._size
-        index.append((log_time, size))
-        parts = self._parts
-        parts.append(
-            _MESSAGE_HEAD.pack(
-                Opcode.MESSAGE,
-                _MESSAGE_FIELDS_BYTES + len(data),
-                channel_id,
-                sequence,
-                log_time,
-                publish_time,
-            )
-        )
-        parts.append(data)
-        self._size = size = size + 9 + _MESSAGE_FIELDS_BYTES + len(data)
-        if size > self._chunk_size:
-            self._close_chunk()
+        for channel_id, sequence, log_time, publish_time, data in messages:
+            index = indexes.get(channel_id)
+            if index is None:
+                index = indexes[channel_id] = []
+            index.append((log_time, size))
+            length = _MESSAGE_FIELDS_BYTES + len(data)
+            parts.append(pack(Opcode.MESSAGE, length, channel_id, sequence, log_time, publish_time))
+            parts.append(data)
+            size += 9 + length
+            if size > self._chunk_size:
+                self._size = size
+                self._close_chunk()
+                indexes, parts, size = self._index, self._parts, 0
+        self._size = size
 
     def flush(self) -> None:
         """Close the open chunk (if it holds a message) and hand the file's bytes to the OS."""
@@ -189,8 +190,8 @@ class ChunkedWriter:
         if not index:
             return  # no message: schemas and channels wait for the chunk of their first
         records = b"".join(self._parts)
-        start_ns = min(min(t for t, _ in entries) for entries in index.values())
-        end_ns = max(max(t for t, _ in entries) for entries in index.values())
+        times = [t for entries in index.values() for t, _ in entries]
+        start_ns, end_ns = min(times), max(times)
         compressed = self._compress(records)
         chunk = _record(
             Chunk(

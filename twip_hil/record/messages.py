@@ -1,7 +1,11 @@
 """The messages the loop and the simulation both write, and their JSON encoding.
 
 One builder per message kind, so a field misspelt is an error here, not a column missing
-from the log."""
+from the log. The encoding is orjson's where it is installed (a dependency on CPython): on
+these messages 10 to 20 times the standard library's speed, the same JSON text but for how
+a float is spelt (each reads back to the same bits). The standard library's encoding
+stands in where orjson is missing, or refuses a value it has no rule for.
+"""
 
 from __future__ import annotations
 
@@ -9,6 +13,11 @@ import json
 import math
 import re
 from typing import Any
+
+try:
+    import orjson
+except ImportError:  # not on every platform: the standard library's encoding is used
+    orjson = None
 
 
 def _numpy_scalar(value: Any) -> Any:
@@ -179,9 +188,28 @@ def read_drive_end(message: str) -> dict[str, Any]:
     }
 
 
-def encode_message(message: dict[str, Any]) -> bytes:
-    """Compact JSON; a NaN or infinity (not valid JSON) is written as null."""
+def stdlib_encode(message: dict[str, Any]) -> bytes:
+    """Compact JSON by the standard library; a NaN or infinity (not valid JSON) as null."""
     try:
         return _encode_strict(message).encode()
     except ValueError:
         return _encode_strict(_finite_or_null(message)).encode()
+
+
+def orjson_encode(message: dict[str, Any]) -> bytes:
+    """``stdlib_encode``'s JSON by orjson (NaN and infinity are null there too); what orjson
+    refuses (an integer beyond 64 bits, a key that is no string, a value ``_numpy_scalar``
+    cannot turn into a number) goes to ``stdlib_encode``, which says what it cannot log."""
+    try:
+        return orjson.dumps(message, default=_numpy_scalar)
+    except TypeError:  # orjson.JSONEncodeError is one
+        return stdlib_encode(message)
+
+
+def stdlib_int_array(values: list[int] | tuple[int, ...]) -> bytes:
+    """A JSON array of integers, built by hand: they need no escaping."""
+    return b"[%b]" % ",".join(map(str, values)).encode()
+
+
+encode_message = stdlib_encode if orjson is None else orjson_encode
+int_array = stdlib_int_array if orjson is None else orjson.dumps  # integers of 64 bits

@@ -8,7 +8,6 @@ file must have it: each held batch's chunks, then its messages; then the chunks 
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from typing import Any
 
 from twip_hil.clock import Clock
@@ -47,10 +46,11 @@ class Pending:
         """Anything kept: a held batch or a tap's chunk."""
         return bool(self._held) or any(tapped.pending for tapped in self._taps)
 
-    def drain(self, log_time_ns: Callable[[float], int], *, taps: bool = True) -> Batch:
+    def drain(self, anchor_ns: int, anchor_s: float, *, taps: bool = True) -> Batch:
         """Every held batch, in the order held (its chunks, then its messages), then (with
-        ``taps``) the taps' chunks since. A held batch with a message that cannot be encoded
-        is left out whole, and the error kept for ``raise_unencodable``."""
+        ``taps``) the taps' chunks since, stamped on the log's time anchors
+        (``Recorder.log_time_ns``). A held batch with a message that cannot be encoded is
+        left out whole, and the error kept for ``raise_unencodable``."""
         batch: Batch = []
         held, self._held = self._held, []
         for taken, messages, t_s in held:
@@ -60,15 +60,15 @@ class Pending:
                 self._unencodable = error
                 continue
             for topic, chunks in taken:
-                ns, data = encode_chunks(chunks, log_time_ns)
+                ns, data = encode_chunks(chunks, anchor_ns, anchor_s)
                 batch.append((topic, data, ns))
-            ns = log_time_ns(t_s)
+            ns = max(1, anchor_ns + round((t_s - anchor_s) * 1e9))
             batch.extend((topic, data, ns) for topic, data in encoded)
         if taps:
             for tapped in self._taps:
                 if tapped.pending:
                     for topic, chunks in tapped.take():
-                        ns, data = encode_chunks(chunks, log_time_ns)
+                        ns, data = encode_chunks(chunks, anchor_ns, anchor_s)
                         batch.append((topic, data, ns))
         return batch
 

@@ -22,8 +22,8 @@ from __future__ import annotations
 import atexit
 import sys
 import time
-from collections.abc import Callable, Iterable, Iterator
-from contextlib import AbstractContextManager, contextmanager
+from collections.abc import Callable, Iterable
+from contextlib import AbstractContextManager
 from pathlib import Path
 from typing import Any
 
@@ -115,7 +115,7 @@ class Recorder:
         which must not fail for it)."""
         t = self._clock.now() if t_s is None else t_s
         self._file.check(topic for topic, _ in messages)  # refused now, as by write_all
-        with self._interrupts.held():
+        with self._interrupts:
             self._pending.raise_unencodable()
             if self._closed or self._damaged:
                 self.dropped_after_close += len(messages)
@@ -157,7 +157,7 @@ class Recorder:
         self, encoded: list[tuple[str, bytes]], t_s: float | None, *, taps: bool = True
     ) -> None:
         t = self._clock.now() if t_s is None else t_s
-        with self._interrupts.held():
+        with self._interrupts:
             if self._failure_pending:
                 self._failure_pending = False
                 self.dropped_after_close += len(encoded)
@@ -166,42 +166,35 @@ class Recorder:
                 self.dropped_after_close += len(encoded)
                 return
             self._file.check(topic for topic, _ in encoded)  # refused before any write
-            with self._failing():
-                batch = self._pending.drain(self.log_time_ns, taps=taps)
+            try:
+                batch = self._pending.drain(self.anchor_wall_ns, self.anchor_clock_s, taps=taps)
                 ns = self.log_time_ns(t)
                 batch += [(topic, data, ns) for topic, data in encoded]
                 self._emit(batch)
                 if self._file.full or self._flusher.due(t):
                     self._flush_locked(t)
+            except OSError as error:  # the log stops, raised once as LogWriteError
+                self._fail(error)
+                raise LogWriteError(self.failure) from None
+            except BaseException:  # the writer may hold half a record: never finish it
+                self._damaged = True
+                raise
 
     def _emit(self, batch: Batch) -> None:
         if batch:
             for sink in self._sinks:
                 sink(batch)
 
-    @contextmanager
-    def _failing(self) -> Iterator[None]:
-        """A failed write (OSError) stops the log, raised as LogWriteError; any other error
-        may have left half a record in the writer: the log is never finished."""
-        try:
-            yield
-        except OSError as error:
-            self._fail(error)
-            raise LogWriteError(self.failure) from None
-        except BaseException:
-            self._damaged = True
-            raise
-
     # -- flushing --------------------------------------------------------------------------
 
     def flush(self) -> None:
         """Close the current chunk and hand it to the OS now."""
-        with self._interrupts.held():
+        with self._interrupts:
             if not (self._closed or self._damaged):
                 self._flush_locked(self._clock.now())
 
     def _flush_locked(self, t_s: float) -> None:
-        self._emit(self._pending.drain(self.log_time_ns))
+        self._emit(self._pending.drain(self.anchor_wall_ns, self.anchor_clock_s))
         self._file.flush()
         self._flusher.flushed(t_s)
 
@@ -210,7 +203,7 @@ class Recorder:
         False once the log is closed or failed (a failure is raised by the next write)."""
         if not self._flusher.idle:
             return True
-        with self._interrupts.held():
+        with self._interrupts:
             if self._closed or self._damaged:
                 return False
             try:
@@ -236,7 +229,7 @@ class Recorder:
         """
         if self._interrupts.close_later():
             return self.path
-        with self._interrupts.held():
+        with self._interrupts:
             self._finish_locked()
         return self.active_path if self._damaged else self.path
 
@@ -250,7 +243,7 @@ class Recorder:
             self._file.close()
             return
         try:
-            self._emit(self._pending.drain(self.log_time_ns))
+            self._emit(self._pending.drain(self.anchor_wall_ns, self.anchor_clock_s))
             self._file.finish()
         except OSError as error:
             self._fail(error)

@@ -15,12 +15,13 @@ import binascii
 import itertools
 import json
 import re
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Iterable, Iterator
 from itertools import repeat
 from operator import add, itemgetter
 from typing import Any
 
 from twip_hil.clock import Clock
+from twip_hil.record.messages import int_array
 from twip_hil.record.schemas import schema_for_topic
 
 Chunk = tuple[bytes, float, int]  # (bytes, time on the clock, index on the line)
@@ -115,25 +116,25 @@ class TappedPort:
         setattr(self._port, name, value)
 
 
-def encode_chunks(chunks: list[Chunk], log_time_ns: Callable[[float], int]) -> tuple[int, bytes]:
-    """One /serial message of ``chunks``: (its log_time, the JSON).
+def encode_chunks(chunks: list[Chunk], anchor_ns: int, anchor_s: float) -> tuple[int, bytes]:
+    """One /serial message of ``chunks``: (its log_time, the JSON), times on the clock that
+    the log anchors at ``anchor_s`` = ``anchor_ns`` since the epoch (``Recorder.log_time_ns``).
 
     ``data`` is every chunk's bytes back to back (base64), so a reader that only wants the
     byte stream decodes one field; ``chunk_bytes``, ``chunk_offset_ns`` (from the message's
     log_time, the first chunk's) and ``chunk_seq`` (index on the line) cut it again. Built
     by hand: base64 and integers need no JSON escaping.
     """
-    first_ns = log_time_ns(chunks[0][1])
-    sizes = ",".join([str(len(data)) for data, _, _ in chunks])
-    offsets = ",".join([str(log_time_ns(t) - first_ns) for _, t, _ in chunks])
-    seqs = ",".join([str(seq) for _, _, seq in chunks])
-    data = base64.b64encode(b"".join([data for data, _, _ in chunks]))
-    return first_ns, b'{"data":"%b","chunk_bytes":[%b],"chunk_offset_ns":[%b],"chunk_seq":[%b]}' % (
-        data,
-        sizes.encode(),
-        offsets.encode(),
-        seqs.encode(),
+    datas, times, seqs = zip(*chunks, strict=True)
+    first = round((times[0] - anchor_s) * 1e9)
+    offsets = [round((t - anchor_s) * 1e9) - first for t in times]
+    data = b'{"data":"%b","chunk_bytes":%b,"chunk_offset_ns":%b,"chunk_seq":%b}' % (
+        binascii.b2a_base64(b"".join(datas), newline=False),
+        int_array(list(map(len, datas))),
+        int_array(offsets),
+        int_array(seqs),
     )
+    return max(1, anchor_ns + first), data
 
 
 def decode_chunks(message: dict[str, Any], log_time_ns: int) -> list[tuple[int, int | None, bytes]]:
