@@ -35,7 +35,7 @@ def both_paths(messages, monkeypatch) -> tuple[tuple, tuple]:
     fast = line_log(messages)
     fast_result = (fast.serial("left"), fast.undecodable)
     with monkeypatch.context() as patch:
-        patch.setattr(logread, "decode_topic_chunks", lambda messages, direction: None)
+        patch.setattr(logread, "decode_topic_chunks", lambda messages: None)
         slow = line_log(messages)
         slow_result = (slow.serial("left"), slow.undecodable)
     return fast_result, slow_result
@@ -77,6 +77,9 @@ MANGLES = [
     lambda b: b.replace(b",", b",,", 1),
     lambda b: b[:-1],  # cut short
     lambda b: b.replace(b'"chunk_bytes"', b'"chunk_sizes"'),
+    lambda b: b.replace(b'"chunk_offset_ns":[', b'"chunk_offset_ns":[99999999999999999999'),
+    lambda b: b.replace(b'"chunk_seq":[', b'"chunk_seq":[4611686018427387904'),  # 2^62
+    lambda b: b.replace(b'"chunk_seq":[', b'"chunk_seq":[1.5,'),  # no integer
 ]
 
 
@@ -86,7 +89,7 @@ def test_tap_messages_read_the_same_either_way(messages):
     with pytest.MonkeyPatch.context() as monkeypatch:
         fast, slow = both_paths(messages, monkeypatch)
     assert fast == slow and fast[1] == 0
-    assert decode_topic_chunks(messages["/serial/left/tx"], "tx") is not None
+    assert decode_topic_chunks(messages["/serial/left/tx"]) is not None
 
 
 @given(tap_messages(), st.data())
@@ -107,7 +110,7 @@ def test_a_message_whose_sizes_miss_its_data_is_undecodable():
     body = body.replace(b'"chunk_bytes":[3,2]', b'"chunk_bytes":[3,3]')
     log = line_log({"/serial/left/tx": [(t_ns, 1, body)]})
     assert log.serial("left") == [] and log.undecodable == 1
-    assert decode_topic_chunks([(t_ns, 1, body)], "tx") is None
+    assert decode_topic_chunks([(t_ns, 1, body)]) is None
 
 
 def test_a_topic_of_one_empty_batch_reads_the_same_either_way(monkeypatch):

@@ -11,7 +11,6 @@ from __future__ import annotations
 import bisect
 import contextlib
 import gc
-import itertools
 import json
 import os
 import struct
@@ -19,11 +18,10 @@ import zlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from functools import cached_property
-from itertools import repeat
-from operator import itemgetter, sub, truediv
 from pathlib import Path
 from typing import Any, BinaryIO
 
+import numpy as np
 import zstandard
 from mcap.opcode import Opcode
 from mcap.records import (
@@ -42,10 +40,11 @@ from twip_hil import files
 from twip_hil.record.logerrors import LogError
 from twip_hil.record.mcapfile import CHANNELS_METADATA
 from twip_hil.record.mcapwrite import MAGIC
+from twip_hil.record.messages import orjson
 from twip_hil.record.metadata import RUN_METADATA, RunMetadata
 from twip_hil.record.schemas import schema_data
 from twip_hil.record.summarysection import Summary, opcode_name, read_record, read_summary
-from twip_hil.record.taps import decode_chunks, decode_topic_chunks
+from twip_hil.record.taps import Columns, chunk_columns, decode_chunks, decode_topic_chunks
 
 try:
     from lz4.frame import decompress as lz4_decompress
@@ -95,9 +94,17 @@ _SCAN = json.JSONDecoder().scan_once  # one JSON value from an index: (value, en
 
 
 def message_json(data: bytes) -> Any:
-    """``json.loads`` of a message's data, its UTF-8 read straight and scanned as one value:
-    json.loads's detection of the encoding and its whitespace matches (half its time on a
-    short message) only for data that does not fill the message with one value at once."""
+    """``json.loads`` of a message's data: by orjson (a fifth of json's time on /imu and
+    /control) unless it refuses the text (NaN, a BOM, an infinite number), which json then
+    reads. orjson reads an integer beyond 64 bits as the nearest float: the log's schemas
+    hold none. Else the UTF-8 is read straight and scanned as one value: json.loads's
+    detection of the encoding and its whitespace matches (half its time on a short message)
+    only for data that does not fill the message with one value at once."""
+    if orjson is not None:
+        try:
+            return orjson.loads(data)
+        except orjson.JSONDecodeError:
+            pass
     try:
         text = data.decode()
         value, end = _SCAN(text, 0)
@@ -155,7 +162,9 @@ class ScanReport:
 
 
 _RECORD_HEAD = struct.Struct("<BQ")  # opcode, length
-_MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+# A message record's head: opcode, length, channel id, sequence, log time, publish time.
+_MESSAGE_RECORD = struct.Struct("<BQHIQQ")
+_MESSAGE = int(Opcode.MESSAGE)
 
 
 class MessageRows(list[tuple[int, int, bytes]]):
@@ -192,14 +201,15 @@ def _chunk_records(chunk: Chunk, rows: bool = False) -> list[McapRecord | Messag
     records: list[McapRecord | MessageRows] = []
     run = None
     pos = 0
+    message, unpack = _MESSAGE, _MESSAGE_RECORD.unpack_from
     while pos < size:
-        opcode, length = _RECORD_HEAD.unpack_from(data, pos)
-        pos += 9
-        if opcode == Opcode.MESSAGE:
-            channel_id, sequence, log_time, publish_time = _MESSAGE_HEAD.unpack_from(data, pos)
-            payload = data[pos + 22 : pos + length]
-            if length < 22 or (length > 22 and not payload):
+        if data[pos] == message and pos + _MESSAGE_RECORD.size <= size:
+            _, length, channel_id, sequence, log_time, publish_time = unpack(data, pos)
+            end = pos + 9 + length
+            if length < 22 or end > size:
                 raise ValueError("a message record overruns its chunk")
+            payload = data[pos + _MESSAGE_RECORD.size : end]
+            pos = end
             if not rows:
                 records.append(
                     Message(
@@ -215,10 +225,14 @@ def _chunk_records(chunk: Chunk, rows: bool = False) -> list[McapRecord | Messag
                 records.append(run)
             else:
                 run.append((channel_id, log_time, payload))
-        elif opcode in (Opcode.CHANNEL, Opcode.SCHEMA):
-            records.append(read_record(opcode, data[pos : pos + length]))
+            continue
+        opcode, length = _RECORD_HEAD.unpack_from(data, pos)
+        if opcode == message:
+            raise ValueError("a message record overruns its chunk")
+        if opcode in (Opcode.CHANNEL, Opcode.SCHEMA):
+            records.append(read_record(opcode, data[pos + 9 : pos + 9 + length]))
             run = None
-        pos += length
+        pos += 9 + length
     if pos != size:
         raise ValueError("the last record overruns its chunk")
     return records
@@ -534,29 +548,29 @@ class Log:
         return cached
 
     def _decode_serial(self, role: str) -> list[tuple[float, str, float, bytes]]:
-        rows = []  # (index on the line, n-th message in the file, direction, t ns, bytes)
-        for direction in ("tx", "rx"):
-            messages = self.raw.get(f"/serial/{role}/{direction}", [])
-            batched = decode_topic_chunks(messages, direction)
-            if batched is not None:
-                rows += batched
+        tx, rx = (self._chunks(f"/serial/{role}/{direction}") for direction in ("tx", "rx"))
+        return _line_order(tx, rx, self.start_ns)
+
+    def _chunks(self, topic: str) -> Columns:
+        """A /serial topic's chunks as columns: a topic at a time where every message is as
+        the taps write it, else message by message (counting those that do not add up)."""
+        messages = self.raw.get(topic, [])
+        batched = decode_topic_chunks(messages)
+        if batched is not None:
+            return batched
+        seqs, nths, t_ns, chunks = [], [], [], []
+        for log_time_ns, n, data in messages:
+            try:
+                decoded = decode_chunks(message_json(data), log_time_ns)
+            except (ValueError, KeyError, TypeError, AttributeError):
+                self.undecodable += 1
                 continue
-            for t_ns, n, data in messages:
-                try:
-                    message = message_json(data)
-                    decoded = decode_chunks(message, t_ns)
-                except (ValueError, KeyError, TypeError, AttributeError):
-                    self.undecodable += 1
-                    continue
-                for chunk_ns, seq, chunk in decoded:
-                    rows.append((n if seq is None else seq, n, direction, chunk_ns, chunk))
-        rows.sort(key=itemgetter(0, 1))
-        # never before a chunk earlier on the line (every n-th is 1 or more)
-        spread = _spread(list(itertools.accumulate(map(itemgetter(1), rows), max)))
-        t_s = map(truediv, map(sub, map(itemgetter(3), rows), repeat(self.start_ns)), repeat(1e9))
-        return list(
-            zip(spread, map(itemgetter(2), rows), t_s, map(itemgetter(4), rows), strict=True)
-        )
+            for chunk_ns, seq, chunk in decoded:
+                seqs.append(n if seq is None else seq)
+                nths.append(n)
+                t_ns.append(chunk_ns)
+                chunks.append(chunk)
+        return chunk_columns(seqs, nths, t_ns, chunks)
 
     @property
     def span_s(self) -> float:
@@ -602,13 +616,33 @@ class Log:
         )
 
 
-def _spread(places: list[int]) -> list[float]:
-    """Equal places made distinct, in order, each run of them kept below the next integer."""
-    out: list[float] = []
-    for place, run in itertools.groupby(places):
-        count = len(list(run))
-        out.extend([place + k / count for k in range(count)])
-    return out
+def _line_order(tx: Columns, rx: Columns, start_ns: int) -> list[tuple[float, str, float, bytes]]:
+    """(place, "tx"/"rx", t_s, bytes) of a line's chunks in line order (index on the line,
+    then n-th message). A chunk's place is its message's n-th, never below a chunk earlier
+    on the line; equal places are made distinct, in order, each run of them kept below the
+    next integer (k/count above it). Columns in numpy, the same numbers as in Python."""
+    seq, nth, t_ns = (np.concatenate(c) for c in zip(tx[:3], rx[:3], strict=True))
+    if not len(seq):
+        return []
+    order = np.lexsort((nth, seq))  # stable: tx before rx where both are equal
+    places = np.maximum.accumulate(nth[order])
+    starts = np.flatnonzero(np.concatenate(([True], places[1:] != places[:-1])))
+    counts = np.diff(np.append(starts, len(places)))
+    within = np.arange(len(places)) - np.repeat(starts, counts)
+    spread = places + within / np.repeat(counts, counts)
+    t_s = (t_ns[order] - start_ns) / 1e9
+    labels = ("tx",) * len(tx[3]) + ("rx",) * len(rx[3])
+    chunks = tx[3] + rx[3]
+    ordered = order.tolist()
+    return list(
+        zip(
+            spread.tolist(),
+            map(labels.__getitem__, ordered),
+            t_s.tolist(),
+            map(chunks.__getitem__, ordered),
+            strict=True,
+        )
+    )
 
 
 def loss_notice(

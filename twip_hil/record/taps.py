@@ -15,10 +15,11 @@ import binascii
 import itertools
 import json
 import re
-from collections.abc import Iterable, Iterator
-from itertools import repeat
-from operator import add, itemgetter
+from collections.abc import Iterator
+from operator import itemgetter
 from typing import Any
+
+import numpy as np
 
 from twip_hil.clock import Clock
 from twip_hil.record.messages import int_array
@@ -137,11 +138,16 @@ def encode_chunks(chunks: list[Chunk], anchor_ns: int, anchor_s: float) -> tuple
     return max(1, anchor_ns + first), data
 
 
+Columns = tuple[np.ndarray, np.ndarray, np.ndarray, list[bytes]]  # seq, n-th, t ns, bytes
+_NUMBER_LIMIT = 2**62  # an offset or an index beyond it is no tap's: the columns are int64
+
+
 def decode_chunks(message: dict[str, Any], log_time_ns: int) -> list[tuple[int, int | None, bytes]]:
     """(time ns, index on the line or None, bytes) of each chunk of a /serial message.
 
     A message with ``data`` alone (a log written before chunks were batched) is one chunk.
-    ValueError, KeyError or TypeError for a message that does not add up.
+    ValueError, KeyError or TypeError for a message that does not add up, or whose offsets
+    or indexes are not integers as a tap writes them (below 2^62).
     """
     data = base64.b64decode(message["data"], validate=True)
     sizes = message.get("chunk_bytes")
@@ -150,6 +156,8 @@ def decode_chunks(message: dict[str, Any], log_time_ns: int) -> list[tuple[int, 
     offsets, seqs = message["chunk_offset_ns"], message["chunk_seq"]
     if not (len(sizes) == len(offsets) == len(seqs)) or sum(sizes) != len(data):
         raise ValueError("chunk lists disagree with the data")
+    if any(type(x) is not int or abs(x) >= _NUMBER_LIMIT for x in itertools.chain(offsets, seqs)):
+        raise ValueError("a chunk's offset or index is no tap's")
     ends = itertools.accumulate(sizes)
     return [
         (log_time_ns + offset, seq, data[end - size : end])
@@ -165,11 +173,10 @@ _BATCHED = re.compile(
 )
 
 
-def decode_topic_chunks(
-    messages: list[tuple[int, int, bytes]], direction: str
-) -> list[tuple[int, int, str, int, bytes]] | None:
-    """(index on the line, n-th message, direction, t ns, bytes) of every chunk of a /serial
-    topic's messages, or None unless each is as ``encode_chunks`` writes it and adds up.
+def decode_topic_chunks(messages: list[tuple[int, int, bytes]]) -> Columns | None:
+    """Every chunk of a /serial topic's (log_time ns, n-th message, data) as columns: its
+    index on the line, its message's n-th, its time (ns) and bytes; None unless each message
+    is as ``encode_chunks`` writes it and adds up.
 
     What ``json.loads`` and ``decode_chunks`` make of them, a topic at a time: a run logs
     ~10^5 of them, and a column at a time the work is in C, not in a loop a message.
@@ -178,7 +185,7 @@ def decode_topic_chunks(
     if None in matches:
         return None
     if not matches:
-        return []
+        return chunk_columns([], [], [], [])
     b64s, sizes_s, offsets_s, seqs_s = zip(*map(re.Match.groups, matches), strict=True)
     counts = [s.count(b",") + 1 for s in sizes_s]
     if counts != [s.count(b",") + 1 for s in offsets_s] or counts != [
@@ -188,23 +195,31 @@ def decode_topic_chunks(
     try:
         datas = [binascii.a2b_base64(b, strict_mode=True) for b in b64s]
         sizes, offsets, seqs = (
-            json.loads(b"[%b]" % b",".join(c)) for c in (sizes_s, offsets_s, seqs_s)
+            np.array(json.loads(b"[%b]" % b",".join(c)), dtype=np.int64)
+            for c in (sizes_s, offsets_s, seqs_s)
         )
-    except ValueError:  # binascii.Error is one; an empty list or a number JSON refuses
+    except (ValueError, OverflowError):  # binascii.Error is one; a number JSON or int64 refuses
         return None
     if not len(sizes) == len(offsets) == len(seqs) == sum(counts):
         return None
-    ends = list(itertools.accumulate(sizes))
-    message_ends = [ends[k - 1] for k in itertools.accumulate(counts)]
-    if message_ends != list(itertools.accumulate(map(len, datas))):
+    if len(sizes) and not -_NUMBER_LIMIT < offsets.min() <= offsets.max() < _NUMBER_LIMIT:
+        return None
+    if len(seqs) and seqs.max() >= _NUMBER_LIMIT:
+        return None
+    ends = np.cumsum(sizes)
+    message_ends = ends[np.cumsum(counts) - 1]
+    if not np.array_equal(message_ends, np.cumsum([len(d) for d in datas])):
         return None  # a message whose chunk sizes do not add up to its data
     data = b"".join(datas)
-    chunks = map(data.__getitem__, map(slice, [0, *ends[:-1]], ends))
-    t_ns = map(add, _each_chunk(map(itemgetter(0), messages), counts), offsets)
-    n = _each_chunk(map(itemgetter(1), messages), counts)
-    return list(zip(seqs, n, repeat(direction), t_ns, chunks, strict=False))  # repeat: endless
+    chunks = list(map(data.__getitem__, map(slice, (ends - sizes).tolist(), ends.tolist())))
+    times, nths = zip(*((t, n) for t, n, _ in messages), strict=True)
+    t_ns = np.repeat(np.array(times, dtype=np.int64), counts) + offsets
+    return seqs, np.repeat(np.array(nths, dtype=np.int64), counts), t_ns, chunks
 
 
-def _each_chunk(values: Iterable[int], counts: list[int]) -> Iterator[int]:
-    """Each message's value once for each of its chunks."""
-    return itertools.chain.from_iterable(map(repeat, values, counts))
+def chunk_columns(
+    seqs: list[int], nths: list[int], t_ns: list[int], chunks: list[bytes]
+) -> Columns:
+    """Columns of chunks given as lists."""
+    int64 = np.int64
+    return np.array(seqs, dtype=int64), np.array(nths, dtype=int64), np.array(t_ns, int64), chunks

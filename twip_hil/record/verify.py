@@ -27,6 +27,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 from protocols import epos, gx1
 from twip_hil.control import loading
 from twip_hil.control.controller import Evaluating, make_controller
@@ -176,7 +178,7 @@ def _first_difference(logged: Any, decoded: dict[str, Any]) -> tuple[str, Any, A
     return "fields", extra, sorted(decoded)
 
 
-def _imu_frames(log: Log) -> list[dict[str, Any]]:
+def _imu_frames(log: Log) -> list[gx1.EulerAccelRate]:
     """The 0x31 samples in the IMU's raw traffic, decoded as the host driver decodes them:
     host bytes tell the parser what to expect, the EEPROM gain scales read at set-up apply
     from then on."""
@@ -194,22 +196,34 @@ def _imu_frames(log: Log) -> list[dict[str, Any]]:
             continue
         for reply in parser.feed(data):
             if type(reply) is gx1.EulerAccelRate:
-                frames.append(
-                    {
-                        "roll_rad": reply.roll_rad,
-                        "pitch_rad": reply.pitch_rad,
-                        "yaw_rad": reply.yaw_rad,
-                        "accel_mps2": list(reply.accel_mps2),
-                        "rate_rad_s": list(reply.rate_rad_s),
-                        "timer_ticks": reply.timer_ticks,
-                    }
-                )
+                frames.append(reply)
             elif isinstance(reply, gx1.EepromValue) and reply.address in gain_names:
                 gains[gain_names[reply.address]] = reply.value
                 if len(gains) == len(gain_names):
                     with contextlib.suppress(gx1.Gx1Error, ValueError):  # the driver stops too
                         parser.gains = gx1.GainScales(**gains)
     return frames
+
+
+def _frame_sample(reply: gx1.EulerAccelRate) -> dict[str, Any]:
+    """The /imu message the host driver logs for a decoded 0x31 frame."""
+    return {
+        "roll_rad": reply.roll_rad,
+        "pitch_rad": reply.pitch_rad,
+        "yaw_rad": reply.yaw_rad,
+        "accel_mps2": list(reply.accel_mps2),
+        "rate_rad_s": list(reply.rate_rad_s),
+        "timer_ticks": reply.timer_ticks,
+    }
+
+
+def _frame_key(reply: gx1.EulerAccelRate) -> tuple[bytes, int] | None:
+    """``_imu_key`` of ``_frame_sample(reply)``, made from the reply: None unless every
+    float is finite (a NaN's bits say nothing of how the log spells it)."""
+    numbers = (reply.roll_rad, reply.pitch_rad, reply.yaw_rad, *reply.accel_mps2, *reply.rate_rad_s)
+    if not all(map(math.isfinite, numbers)):
+        return None
+    return _IMU_FLOATS.pack(*numbers), reply.timer_ticks
 
 
 _IMU_FIELDS = frozenset(
@@ -245,7 +259,7 @@ def verify_imu(log: Log) -> tuple[list[str], Mismatch | None]:
     if not samples or not log.raw.get("/serial/imu/rx"):
         return [], None
     frames = _imu_frames(log)
-    keys = [_imu_key(f) if all(map(math.isfinite, _imu_numbers(f))) else None for f in frames]
+    keys = list(map(_frame_key, frames))
     next_frame = 0
     for t, logged in samples:
         key = _imu_key(logged)
@@ -253,20 +267,20 @@ def verify_imu(log: Log) -> tuple[list[str], Mismatch | None]:
             (
                 i
                 for i in range(next_frame, len(frames))
-                if (key == keys[i] if key and keys[i] else _same(logged, frames[i]))
+                if (key == keys[i] if key and keys[i] else _same(logged, _frame_sample(frames[i])))
             ),
             None,
         )
         if match is None:
             ticks = logged.get("timer_ticks")
             later = frames[next_frame:]
-            closest = next((f for f in later if f["timer_ticks"] == ticks), None)
+            closest = next((f for f in later if f.timer_ticks == ticks), None)
             if closest is None:
                 closest = later[0] if later else None
             if closest is None:
                 what, a, b = "sample", logged, "no further 0x31 frame"
             else:
-                what, a, b = _first_difference(logged, closest)
+                what, a, b = _first_difference(logged, _frame_sample(closest))
             return [], Mismatch("/imu", t, f"{what} vs /serial/imu/rx", a, b, "decoded")
         next_frame = match + 1
     return [f"/imu: {len(samples)} samples equal to 0x31 frames decoded from /serial/imu"], None
@@ -296,20 +310,23 @@ def _drive_sides(log: Log, role: str) -> Callable[[int], str | None]:
 def _device_clock(
     chunks: list[tuple[int, str, float, bytes]],
 ) -> list[tuple[int, str, float, bytes]]:
-    """The chunks stamped with a clock that runs only while the host is silent.
+    """The chunks stamped with a clock that runs only while the host is silent: it moves
+    on at each host chunk by the time since the chunk before (numpy's running sum adds in
+    the same order as a loop would).
 
     The drive's frame timeout starts when it acts (its ready-ack, its response), which the
     host sees late when the drive is slow: on the host's clock the sniffer would drop a
     request that a slow drive still took. Neither clock is right when the host gives up
     and retries just as a late ack arrives; ``_drive_traffic`` decodes with both.
     """
-    stamped, device_t, last_t = [], 0.0, None
-    for n, direction, t, data in chunks:
-        if direction == "tx" and last_t is not None:
-            device_t += max(0.0, t - last_t)
-        last_t = t
-        stamped.append((n, direction, device_t, data))
-    return stamped
+    if not chunks:
+        return []
+    places, directions, times, datas = zip(*chunks, strict=True)
+    t_s = np.array(times, dtype=np.float64)
+    steps = np.maximum(0.0, np.diff(t_s, prepend=t_s[0]))
+    host = np.array(list(map("tx".__eq__, directions)), dtype=bool)
+    device_s = np.cumsum(np.where(host, steps, 0.0))
+    return list(zip(places, directions, device_s.tolist(), datas, strict=True))
 
 
 def line_traffic(log: Log, role: str) -> dict[str, _DriveTraffic]:
@@ -338,24 +355,27 @@ def _sniff(
 ) -> int:
     """One decode of the line's ``chunks`` into ``traffic``; returns the sniffer's stale drops."""
     side_of = _drive_sides(log, role)
-    reads = {
-        (e.index, e.subindex): (name, e)
+    written = {  # what an acknowledged write records: the value it carries
+        (e.index, e.subindex): (name, e.dtype.decode_written)
+        for name, e in (("command", epos.CURRENT_SETTING), ("controlword", epos.CONTROLWORD))
+    }
+    answered = {  # what an answered read records: the value in the answer
+        (e.index, e.subindex): (name, e.decode)
         for name, e in (
             ("velocity", epos.VELOCITY_ACTUAL),
             ("statusword", epos.STATUSWORD),
             ("current", epos.CURRENT_ACTUAL),
         )
     }
-    setting = (epos.CURRENT_SETTING.index, epos.CURRENT_SETTING.subindex)
-    control = (epos.CONTROLWORD.index, epos.CONTROLWORD.subindex)
     sniffer = epos.Sniffer()  # it follows the drive's frame timeout where the host sets it
     request = None
     for n, frame in sniffer.feed(chunks):
+        message = frame.message
         if frame.direction == "tx":
-            request = frame.message
+            request = message
             continue
-        response, asked, request = frame.message, request, None
-        if response is None or not getattr(response, "ok", False) or asked is None:
+        asked, request = request, None
+        if message is None or asked is None or not getattr(message, "ok", False):
             continue
         side = side_of(getattr(asked, "node_id", -1))
         if side is None:
@@ -363,15 +383,15 @@ def _sniff(
         drive = traffic.get(side)
         if drive is None:
             drive = traffic[side] = _DriveTraffic(line=f"/serial/{role}")
-        key = (getattr(asked, "index", None), getattr(asked, "subindex", None))
-        if isinstance(asked, epos.WriteObject) and key in (setting, control):
-            entry = epos.CURRENT_SETTING if key == setting else epos.CONTROLWORD
-            value = entry.dtype.decode_written(asked.data)
-            if value is not None:
-                (drive.command if key == setting else drive.controlword).add((n, value))
-        elif key in reads and isinstance(asked, epos.ReadObject):
-            name, entry = reads[key]
-            getattr(drive, name).add((n, entry.decode(response.data)))
+        kind = type(asked)
+        if kind is epos.WriteObject:
+            found, data = written.get((asked.index, asked.subindex)), asked.data
+        elif kind is epos.ReadObject:
+            found, data = answered.get((asked.index, asked.subindex)), message.data
+        else:
+            continue
+        if found is not None and (value := found[1](data)) is not None:
+            getattr(drive, found[0]).add((n, value))
     return sniffer.stale_drops
 
 
