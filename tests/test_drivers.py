@@ -7,44 +7,14 @@ import threading
 import time
 
 import pytest
+from doubles import ScriptedPort
 
 from protocols import epos
 from twip_hil.clock import RealClock, SimClock
-from twip_hil.host import drivers
 from twip_hil.host.drivers import DeviceFault, EposLine, Exchange
+from twip_hil.host.drivers import exchange as exchanging
 
 pytestmark = pytest.mark.timeout(20)
-
-
-class SocketPort:
-    """The host end, shaped like the part of a pyserial port the drivers use; ``written``
-    keeps each write's bytes."""
-
-    def __init__(self, sock: socket.socket) -> None:
-        self.sock = sock
-        self.written: list[bytes] = []
-        sock.setblocking(False)
-
-    def read(self, size: int = 1) -> bytes:
-        try:
-            return self.sock.recv(size)
-        except BlockingIOError:
-            return b""
-
-    def write(self, data: bytes) -> int:
-        self.written.append(data)
-        self.sock.sendall(data)
-        return len(data)
-
-    def fileno(self) -> int:
-        return self.sock.fileno()
-
-    def reset_input_buffer(self) -> None:
-        while self.read(4096):
-            pass
-
-    def close(self) -> None:
-        self.sock.close()
 
 
 def slow_first_answer(sock: socket.socket, delay_s: float) -> threading.Thread:
@@ -81,7 +51,7 @@ def slow_first_answer(sock: socket.socket, delay_s: float) -> threading.Thread:
 @pytest.fixture
 def line():
     host, device = socket.socketpair()
-    yield EposLine(SocketPort(host), "left", retries=0), device
+    yield EposLine(ScriptedPort(sock=host), "left", retries=0), device
     host.close()
     device.close()
 
@@ -89,7 +59,7 @@ def line():
 def test_a_deadline_missed_while_this_process_was_stalled_is_not_a_dead_drive(line, monkeypatch):
     epos_line, device = line
     slow_first_answer(device, delay_s=0.16)  # stalled with the host, it answers just after
-    real_wait = drivers._wait_readable
+    real_wait = exchanging.wait_readable
     stalled = []
 
     def wait(fds, timeout_s):
@@ -99,7 +69,7 @@ def test_a_deadline_missed_while_this_process_was_stalled_is_not_a_dead_drive(li
             return []
         return real_wait(fds, timeout_s)
 
-    monkeypatch.setattr(drivers, "_wait_readable", wait)
+    monkeypatch.setattr(exchanging, "wait_readable", wait)
     exchange = Exchange(RealClock(), [epos_line])
     response = exchange.call(epos_line, epos.VELOCITY_ACTUAL.read(0), timeout_s=0.1)
     assert epos.VELOCITY_ACTUAL.decode(response.data) == 1234
@@ -124,8 +94,8 @@ def test_idle_runs_once_in_the_silence_a_written_request_guarantees(monkeypatch)
     slow_first_answer(device, delay_s=0.0)
     seen = []
     try:
-        line = EposLine(SocketPort(host), "left", retries=0, baud=115200)
-        sent = line.port.written
+        line = EposLine(ScriptedPort(sock=host), "left", retries=0, baud=115200)
+        sent = line.port.writes
         pending = line.submit(epos.VELOCITY_ACTUAL.read(0))
         read_at = []
         receive = line.receive
@@ -139,9 +109,9 @@ def test_idle_runs_once_in_the_silence_a_written_request_guarantees(monkeypatch)
         ((written, promised_s),) = seen
         assert written == [1, len(epos.VELOCITY_ACTUAL.read(0).encode()) - 1]
         assert promised_s == pytest.approx((written[1] + 1) * 10 / 115200)
-        assert promised_s >= drivers.IDLE_MIN_S
+        assert promised_s >= exchanging.IDLE_MIN_S
 
-        unknown = EposLine(SocketPort(host), "left", retries=0)
+        unknown = EposLine(ScriptedPort(sock=host), "left", retries=0)
         unknown.submit(epos.VELOCITY_ACTUAL.read(0))
         Exchange(RealClock(), [unknown]).run(0.1, idle=lambda: seen.append("unknown"))
         assert "unknown" not in seen
@@ -156,8 +126,8 @@ def test_an_end_ack_goes_out_with_the_next_transactions_opcode_and_the_last_alon
     host, device = socket.socketpair()
     slow_first_answer(device, delay_s=0.0)
     try:
-        line = EposLine(SocketPort(host), "left", retries=0, baud=115200)
-        sent = line.port.written
+        line = EposLine(ScriptedPort(sock=host), "left", retries=0, baud=115200)
+        sent = line.port.writes
         request = epos.VELOCITY_ACTUAL.read(0).encode()
         first, second = (line.submit(epos.VELOCITY_ACTUAL.read(0)) for _ in range(2))
         Exchange(RealClock(), [line]).run(0.1)
