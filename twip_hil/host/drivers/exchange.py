@@ -3,7 +3,6 @@ thread, so the drives' handshakes overlap and a cycle costs the slowest line's t
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable
 
@@ -38,6 +37,11 @@ class _Wait:
         self.imu_began, self.imu_end = now, now + imu_within_s
         self.quiet = quiet
         self.after_s = after_s
+
+
+def _quiet_ahead(lines: list[EposLine], now: float) -> bool:
+    """Every busy line has IDLE_MIN_S of silence ahead: no answer can be in before then."""
+    return all(line.quiet_until - now >= IDLE_MIN_S for line in lines if line.busy)
 
 
 class Exchange:
@@ -109,38 +113,35 @@ class Exchange:
             line.start(now, step_timeout_s)
             line.flush(now)
         while True:
-            # One pass over the lines a turn: which are busy, the earliest deadline, and the
-            # earliest time an answer can be in.
+            # One pass over the lines a turn: whether any is busy, and the earliest deadline.
             waiting_imu = imu is not None and imu.polls_outstanding > 0 and now < w.imu_end
             wake = w.imu_end if waiting_imu and w.imu_end < w.end else w.end
-            busy = []
-            quiet_until = math.inf
+            busy = False
             for line in lines:
                 if line.busy:
-                    busy.append(line)
+                    busy = True
                     tx = line.tx
                     if tx is not None and (deadline := tx.deadline) is not None and deadline < wake:
                         wake = deadline
-                    if line.quiet_until < quiet_until:
-                        quiet_until = line.quiet_until
             if not busy and not waiting_imu:
                 return
-            if idle is not None and busy and quiet_until - now >= IDLE_MIN_S:
+            if idle is not None and busy and _quiet_ahead(lines, now):
                 idle()
                 idle = None
             fds = [*self._line_fds, self._imu_fd] if waiting_imu else self._line_fds
             wait_s = wake - time.monotonic()
-            if quiet is not None:
-                wait_s = min(wait_s, QUIET_POLL_S)
+            if quiet is not None and wait_s > QUIET_POLL_S:
+                wait_s = QUIET_POLL_S
             readable = wait_readable(fds, wait_s)
             now = time.monotonic()
-            if not readable and quiet is not None and now < wake:
-                self._unless_quiet(w, now, busy, waiting_imu, fds)
-                continue
-            if not readable and now - wake > STALL_GRACE_S:
-                readable, now = self._after_stall(w, now, busy, fds, wake)
-                if not readable:
+            if not readable:
+                if quiet is not None and now < wake:
+                    self._unless_quiet(w, now, waiting_imu, fds)
                     continue
+                if now - wake > STALL_GRACE_S:
+                    readable, now = self._after_stall(w, now, fds, wake)
+                    if not readable:
+                        continue
             self._take(readable, now)
             if now >= w.end:
                 for line in lines:
@@ -148,25 +149,26 @@ class Exchange:
                         line.abandon(f"no answer within {w.budget_s * 1000:.0f} ms")
                 return
 
-    def _unless_quiet(
-        self, w: _Wait, now: float, busy: list[EposLine], waiting_imu: bool, fds: list[int]
-    ) -> None:
+    def _unless_quiet(self, w: _Wait, now: float, waiting_imu: bool, fds: list[int]) -> None:
         """Nothing came in a poll's time on a simulated clock: only a wait old enough asks;
         then the world must be quiet and nothing arrived meanwhile: what it waits for was
         lost, and the wait ends now, as its deadline would have ended it."""
         after_s = w.after_s
-        old = [ln for ln in busy if (t := ln.step_began_s) is not None and now - t >= after_s]
+        old = [
+            ln
+            for ln in self.lines
+            if ln.busy and (t := ln.step_began_s) is not None and now - t >= after_s
+        ]
         imu_lost = waiting_imu and now - w.imu_began >= after_s
         assert w.quiet is not None
         if (old or imu_lost) and w.quiet() and not wait_readable(fds, 0.0):
             for line in old:
                 line.expire(now)
-                line.flush(now)
             if imu_lost:
                 w.imu_end = now
 
     def _after_stall(
-        self, w: _Wait, now: float, busy: list[EposLine], fds: list[int], wake: float
+        self, w: _Wait, now: float, fds: list[int], wake: float
     ) -> tuple[list[int], float]:
         """This process woke well after it meant to: the machine stalled it, and the device
         may have been stalled with it. A deadline that passed unseen is no evidence against
@@ -176,8 +178,9 @@ class Exchange:
         readable = wait_readable(fds, STALL_GRACE_S)
         now = time.monotonic()
         if not readable:
-            for line in busy:
-                line.postpone(now + STALL_GRACE_S)
+            for line in self.lines:
+                if line.busy:
+                    line.postpone(now + STALL_GRACE_S)
         return readable, now
 
     def _take(self, readable: list[int], now: float) -> None:
@@ -188,8 +191,7 @@ class Exchange:
             if fd in readable:
                 line.receive(now)
             elif (tx := line.tx) is not None and tx.deadline is not None and now >= tx.deadline:
-                line.feed(b"", now)
-            line.flush(now)
+                line.expire(now)
         if self.imu is not None and self._imu_fd in readable:
             self.imu_samples += self.imu.pump(self._clock.now())
 

@@ -80,8 +80,8 @@ class EposLine:
         self.busy = False  # a transaction under way or queued
         self.tx: epos.HostTransaction | None = None  # the transaction under way
         self._timeout_s = epos.DEFAULT_TIMEOUT_S
-        # What the handshake has for the device, written by ``flush`` once the exchange has
-        # fed the line: a transaction's end-ack goes with the next one's opcode. On the wire
+        # What the handshake has for the device, written once the line has been fed: a
+        # transaction's end-ack goes with the next one's opcode. On the wire
         # they go back to back either way (the UART is still sending the one when the other
         # comes), and one write less is a system call less here and a wake-up less on the
         # device's side.
@@ -102,8 +102,10 @@ class EposLine:
 
     def expire(self, now: float) -> None:
         """End the current handshake step's wait now, as its deadline would have."""
-        if self.tx is not None and self.tx.deadline is not None:
-            self.tx.deadline = min(self.tx.deadline, now)
+        tx = self.tx
+        if tx is not None and tx.deadline is not None:
+            if now < tx.deadline:
+                tx.deadline = now
             self.feed(b"", now)
 
     def postpone(self, deadline: float) -> None:
@@ -167,7 +169,8 @@ class EposLine:
         self.quiet_until = now + (len(data) + 1) * self._byte_s
 
     def receive(self, now: float) -> None:
-        """The port is readable: read what came and advance the transaction with it."""
+        """The port is readable: read what came, advance the transaction with it, and write
+        what it has next."""
         try:
             data = read_available(self.port, self.role)
         except LineLost as exc:
@@ -176,19 +179,21 @@ class EposLine:
         self.feed(data, now)
 
     def feed(self, data: bytes, now: float) -> None:
-        """Bytes arrived (or, with ``b""``, time passed): advance the transaction; what it has
-        to send waits for ``flush``."""
+        """Bytes arrived (or, with ``b""``, time passed): advance the transaction, and write
+        what it has for the device (the end-ack with the next transaction's opcode)."""
         tx = self.tx
         if tx is None:
             return  # stray bytes between transactions; the next one resynchronises
         out = tx.receive_data(data, now)
-        if out:
-            self._out += out
-        if tx.outcome is not None:  # done
-            try:
+        try:
+            if out:
+                self._out += out
+            if tx.outcome is not None:  # done
                 self._settle(tx.outcome, now)
-            except LineLost as exc:
-                self._lose(exc)
+            if self._out:
+                self._flush(now)
+        except LineLost as exc:
+            self._lose(exc)
 
     def _settle(self, outcome: epos.Outcome | None, now: float) -> None:
         pending = self._current
