@@ -117,5 +117,9 @@ def answer(drive: EposDrive, pending: Pending) -> Any:
 
 def state_message(rpm: int | None, current_mA: int | None, statusword: int | None) -> dict:
     """/drive/<role>/state: the fields read this cycle (the schema has no null values)."""
-    read = {"velocity_rpm": rpm, "current_mA": current_mA, "statusword": statusword}
-    return {name: value for name, value in read.items() if value is not None}
+    state = {} if rpm is None else {"velocity_rpm": rpm}
+    if current_mA is not None:
+        state["current_mA"] = current_mA
+    if statusword is not None:
+        state["statusword"] = statusword
+    return state
