@@ -7,21 +7,18 @@ unfinished and damaged files); the summary is ``twip_hil.record.summary``, ``--v
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import dataclasses
-import json
 import math
 import re
-import sys
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from twip_hil.control import loading
-from twip_hil.control.controller import HInfWeights
 from twip_hil.control.guard import ControllerFault, GuardedController
 from twip_hil.control.model import saturate
 from twip_hil.plot import (
@@ -34,11 +31,11 @@ from twip_hil.plot import (
     plot_panels,
     push_mark,
 )
-from twip_hil.record.logread import Log, LogError, Window, read_log
+from twip_hil.record.logread import Log, LogError, Window
 from twip_hil.record.messages import event_category
 from twip_hil.record.summary import SUMMARY_TOPICS, fmt, render, summary_of
 from twip_hil.record.tables import topic_rows
-from twip_hil.record.verify import logged_params, logged_weights, verify
+from twip_hil.record.verify import Verification, verify
 
 # -- counterfactual --------------------------------------------------------------------------
 
@@ -71,26 +68,28 @@ def counterfactual(
     Returns its summary (torque statistics and the difference from the recorded
     tau_asked_Nm) and the torque per /control cycle of ``window``.
     """
-    params = logged_params(log)
-    base = logged_weights(log) if "weights" in log.run else HInfWeights()
-    known = {f.name for f in dataclasses.fields(base)}
-    unknown = sorted(set(weight_overrides) - known)
-    if unknown:
-        raise LogError(
-            f"--weights: unknown {', '.join(unknown)} (known: {', '.join(sorted(known))})"
-        )
-    name = controller or log.run.get("controller") or "hinf"
+    run = log.run
+    params = run.twip_params()
+    name = controller or run.need("controller")
     if controller is None:  # the run's own: as it was loaded, with its options unless given
-        name = loading.logged_spec(name, json.loads(log.run.get("controller_source") or "{}"))
+        if run.controller_source is not None:
+            name = loading.logged_spec(name, run.controller_source)
         if options is None:
-            options = json.loads(log.run.get("controller_options") or "{}")
+            options = {} if run.controller_source is None else run.need("controller_options")
+    weights = None
+    if name == "hinf" or weight_overrides:  # the run's weights, changed as asked
+        weights = run.hinf_weights()
+        known = {f.name for f in dataclasses.fields(weights)}
+        unknown = sorted(set(weight_overrides) - known)
+        if unknown:
+            raise LogError(
+                f"--weights: unknown {', '.join(unknown)} (known: {', '.join(sorted(known))})"
+            )
     try:
-        weights = dataclasses.replace(base, **weight_overrides)
-        rate_hz = float(log.run["rate_hz"])
+        if weights is not None:
+            weights = dataclasses.replace(weights, **weight_overrides)
         options = loading.options_for(name, options or {}, weights)
-        built, _ = loading.build(name, params, rate_hz, options)
-    except KeyError:
-        raise LogError(f"{log.path.name}: the run metadata has no rate_hz") from None
+        built, _ = loading.build(name, params, run.need("rate_hz"), options)
     except ValueError as error:
         raise LogError(str(error)) from None
     ctrl = GuardedController(built)
@@ -109,7 +108,7 @@ def counterfactual(
     diff = np.array(tau, dtype=float) - recorded
     summary = {
         "controller": name,
-        "weights": dataclasses.asdict(weights) if name == "hinf" else None,
+        "weights": dataclasses.asdict(weights) if name == "hinf" and weights is not None else None,
         "cycles": len(tau),
         "tau_asked_Nm": {
             "max_abs": float(np.max(np.abs(tau))) if tau else None,
@@ -200,10 +199,8 @@ def plot_log(
         elif category == "fault":
             marks.append(Mark(t_s, "fault"))
     thetas = series("theta_rad")
-    try:
-        limit_Nm = logged_params(log).pair_torque_limit_Nm
-    except LogError:
-        limit_Nm = None  # a log without parameters: no limit line
+    run = log.run  # a log without parameters: no limit line
+    limit_Nm = None if run.params is None else run.twip_params().pair_torque_limit_Nm
     try:
         return plot_panels(
             out,
@@ -227,35 +224,26 @@ def _title(log: Log, theta_first_deg: float) -> str:
     """Scenario, controller, theta0 and rate from the metadata, as ``sim`` titles its plot;
     a run's theta0 is the emulated robot's start, or else the first inclination measured."""
     run = log.run
-
-    def loaded(key: str) -> dict[str, Any]:
-        with contextlib.suppress(ValueError, TypeError):
-            value = json.loads(run.get(key, "{}"))
-            return value if isinstance(value, dict) else {}
-        return {}
-
-    sim = loaded("config").get("sim")
-    rate = run.get("rate_hz")
-    with contextlib.suppress(ValueError, TypeError):
-        rate = float(rate)
+    sim = (run.config or {}).get("sim")
     if isinstance(sim, dict):
         scenario, theta0 = sim.get("scenario") or "sim", sim.get("theta0_deg")
     else:
-        robot = loaded("emulated_robot")
+        robot = run.emulated_robot or {}
         scenario = "run, emulated robot" if robot else "run"
         theta0 = robot.get("theta0_deg", round(theta_first_deg, 1))
     return panel_title(
         scenario,
-        run.get("controller", "hinf"),
+        run.controller or "?",
         theta0 if isinstance(theta0, int | float) else None,
-        rate if isinstance(rate, float) else None,
+        run.rate_hz,
     )
 
 
 # -- the replay command -------------------------------------------------------------------
 
 
-def _render_counterfactual(cf: dict[str, Any]) -> str:
+def render_counterfactual(cf: dict[str, Any]) -> str:
+    """The readable lines of a ``counterfactual`` summary."""
     tau = cf["tau_asked_Nm"]
     diff = cf["difference_from_recorded_Nm"]
     tuning = ""
@@ -273,90 +261,120 @@ def _render_counterfactual(cf: dict[str, Any]) -> str:
     )
 
 
-def replay_command(
-    path: Path,
-    *,
-    check: bool = False,
-    as_json: bool = False,
-    csv_dir: Path | None = None,
-    csv_topics: Sequence[str] = (),
-    plot_path: Path | None = None,
-    start_s: float | None = None,
-    end_s: float | None = None,
-    weights: str | None = None,
-    controller: str | None = None,
-    controller_options: dict[str, Any] | None = None,
-    dpi: int = DEFAULT_DPI,
-    size_in: tuple[float, float] = DEFAULT_SIZE_IN,
-) -> int:
-    """``twip-hil replay``: 0 done, 1 --verify found a mismatch, 2 unusable input (or a
-    --verify disagreement past records the damaged file lost)."""
-    try:
-        for name, value in (("--start", start_s), ("--end", end_s)):
+@dataclass(frozen=True)
+class ReplayRequest:
+    """What ``twip-hil replay`` is to make of a log. LogError, on creation, for a request
+    that cannot be carried out as given, before any log is read."""
+
+    check: bool = False  # --verify
+    csv_dir: Path | None = None
+    csv_topics: Sequence[str] = ()
+    plot_path: Path | None = None
+    window: Window = field(default_factory=Window)
+    weights: str | None = None  # --weights K=V,...
+    controller: str | None = None  # a counterfactual SPEC
+    controller_options: dict[str, Any] | None = None
+    dpi: int = DEFAULT_DPI
+    size_in: tuple[float, float] = DEFAULT_SIZE_IN
+
+    def __post_init__(self) -> None:
+        for name, value in (("--start", self.window.start_s), ("--end", self.window.end_s)):
             if value is not None and not math.isfinite(value):
                 raise LogError(f"{name} must be a finite number of seconds, got {value!r}")
+        start_s, end_s = self.window.start_s, self.window.end_s
         if start_s is not None and end_s is not None and start_s >= end_s:
             raise LogError("--start must be before --end")
-        if csv_topics and csv_dir is None:
+        if self.csv_topics and self.csv_dir is None:
             raise LogError("--topic selects what --csv writes: give --csv DIR too")
-        window = Window(start_s, end_s)
-        overrides = parse_weights(weights) if weights else {}
-        everything = check or csv_dir is not None
-        log = read_log(path, topics=None if everything else SUMMARY_TOPICS)
-        notice = log.notice()
-        if notice:
-            print(notice, file=sys.stderr)
-        summary = summary_of(log, window)
-        cf_summary, cf_tau = None, None
-        if weights is not None or controller is not None or controller_options is not None:
-            cf_summary, cf_tau = counterfactual(
-                log, controller, overrides, window, controller_options
-            )
-        outputs = []
-        if csv_dir is not None:
-            unknown = [t for t in csv_topics if t not in log.times]
-            if unknown:
-                known = ", ".join(sorted(log.times))
-                raise LogError(f"--topic {unknown[0]}: not in this log; its topics: {known}")
-            try:
-                files = export_csv(log, csv_dir, window, list(dict.fromkeys(csv_topics)) or None)
-            except OSError as error:
-                raise LogError(f"--csv: {error}") from None
-            outputs.append(f"csv: {len(files)} files in {csv_dir}")
-        if plot_path is not None:
-            label = f"{cf_summary['controller']} (counterfactual)" if cf_summary else ""
-            extra = (label, cf_tau) if cf_tau is not None else None
-            drawn = plot_log(log, plot_path, window, extra, dpi=dpi, size_in=size_in)
-            outputs.append(f"plot: {drawn}")
-        verification = verify(log) if check else None
-    except LogError as error:
-        print(f"twip-hil replay: {error}", file=sys.stderr)
-        return 2
-    if as_json:
-        report = dict(summary)
-        if cf_summary is not None:
-            report["counterfactual"] = cf_summary
-        print(json.dumps(report))
-    else:
-        print(render(log, summary, window))
-        if cf_summary is not None:
-            print(_render_counterfactual(cf_summary))
-        for line in outputs:
-            print(line)
-        if verification is not None:
-            for line in verification.checks:
-                print(f"verify: {line}")
-            if not verification.checks and verification.mismatch is None:
-                print("verify: nothing to compare (no /control, /imu or drive messages)")
-    if verification is not None and verification.mismatch is not None:
-        mismatch, damage_s = verification.mismatch, log.damage_start_s
+        self.weight_overrides()  # refused now, not after the log is read
+
+    def weight_overrides(self) -> dict[str, float]:
+        return parse_weights(self.weights) if self.weights else {}
+
+    @property
+    def topics(self) -> frozenset[str] | None:
+        """The topics to keep when reading the log (None: all)."""
+        return None if self.check or self.csv_dir is not None else SUMMARY_TOPICS
+
+    @property
+    def counterfactual(self) -> bool:
+        return any(x is not None for x in (self.weights, self.controller, self.controller_options))
+
+
+@dataclass(frozen=True)
+class Replayed:
+    """What ``replay`` made of a log, for the command line to print."""
+
+    log: Log
+    request: ReplayRequest
+    summary: dict[str, Any]  # the run summary
+    counterfactual: dict[str, Any] | None
+    csv_files: list[Path] | None  # written, with --csv
+    plot: Path | None  # drawn, with --plot
+    verification: Verification | None  # with --verify
+
+    def report(self) -> dict[str, Any]:
+        """``replay --json``: the run summary, with the counterfactual's if asked."""
+        cf = {} if self.counterfactual is None else {"counterfactual": self.counterfactual}
+        return self.summary | cf
+
+    def verify_failure(self) -> tuple[str, bool] | None:
+        """The line on --verify's mismatch, and whether it lies past the damage of a file
+        that lost records there (then it says nothing of the run); None without one."""
+        mismatch = self.verification.mismatch if self.verification else None
+        if mismatch is None:
+            return None
+        damage_s = self.log.damage_start_s
         if damage_s is not None and mismatch.t_s >= damage_s:
-            print(
-                f"twip-hil replay: verify cannot go past the damage at t = {damage_s:.3f} s "
-                f"(records missing there): {mismatch.line()}",
-                file=sys.stderr,
-            )
-            return 2
-        print(f"twip-hil replay: verify failed: {mismatch.line()}", file=sys.stderr)
-        return 1
-    return 0
+            return (
+                f"verify cannot go past the damage at t = {damage_s:.3f} s (records missing "
+                f"there): {mismatch.line()}"
+            ), True
+        return f"verify failed: {mismatch.line()}", False
+
+    def text(self) -> str:
+        """``replay``: the rendered summary, then a line for each thing made or checked."""
+        lines = [render(self.log, self.summary, self.request.window)]
+        if self.counterfactual is not None:
+            lines.append(render_counterfactual(self.counterfactual))
+        if self.csv_files is not None:
+            lines.append(f"csv: {len(self.csv_files)} files in {self.request.csv_dir}")
+        if self.plot is not None:
+            lines.append(f"plot: {self.plot}")
+        if self.verification is not None:
+            lines += [f"verify: {line}" for line in self.verification.checks]
+            if not self.verification.checks and self.verification.mismatch is None:
+                lines.append("verify: nothing to compare (no /control, /imu or drive messages)")
+        return "\n".join(lines)
+
+
+def replay(log: Log, request: ReplayRequest) -> Replayed:
+    """The summary, counterfactual, CSV, plot and verification ``request`` asks of ``log``
+    (read with ``request.topics``); LogError for what cannot be done."""
+    window = request.window
+    summary = summary_of(log, window)
+    cf_summary, cf_tau = None, None
+    if request.counterfactual:
+        cf_summary, cf_tau = counterfactual(
+            log, request.controller, request.weight_overrides(), window, request.controller_options
+        )
+    files = None
+    if request.csv_dir is not None:
+        unknown = [t for t in request.csv_topics if t not in log.times]
+        if unknown:
+            known = ", ".join(sorted(log.times))
+            raise LogError(f"--topic {unknown[0]}: not in this log; its topics: {known}")
+        topics = list(dict.fromkeys(request.csv_topics)) or None
+        try:
+            files = export_csv(log, request.csv_dir, window, topics)
+        except OSError as error:
+            raise LogError(f"--csv: {error}") from None
+    drawn = None
+    if request.plot_path is not None:
+        label = f"{cf_summary['controller']} (counterfactual)" if cf_summary else ""
+        extra = (label, cf_tau) if cf_tau is not None else None
+        drawn = plot_log(
+            log, request.plot_path, window, extra, dpi=request.dpi, size_in=request.size_in
+        )
+    verification = verify(log) if request.check else None
+    return Replayed(log, request, summary, cf_summary, files, drawn, verification)
