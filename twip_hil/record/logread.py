@@ -11,21 +11,18 @@ from __future__ import annotations
 import bisect
 import contextlib
 import gc
-import itertools
 import json
 import os
 import struct
-import sys
 import zlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from itertools import repeat
-from operator import itemgetter, sub, truediv
+from functools import cached_property
 from pathlib import Path
 from typing import Any, BinaryIO
 
+import numpy as np
 import zstandard
-from mcap.exceptions import EndOfFile
 from mcap.opcode import Opcode
 from mcap.records import (
     Attachment,
@@ -40,19 +37,20 @@ from mcap.records import (
 )
 
 from twip_hil import files
-from twip_hil.errors import TwipHilError
+from twip_hil.record.logerrors import LogError
+from twip_hil.record.mcapfile import CHANNELS_METADATA
 from twip_hil.record.mcapwrite import MAGIC
-from twip_hil.record.recorder import CHANNELS_METADATA, RUN_METADATA
+from twip_hil.record.messages import orjson
+from twip_hil.record.metadata import RUN_METADATA, RunMetadata
 from twip_hil.record.schemas import schema_data
-from twip_hil.record.summarysection import Summary, body_stream, opcode_name, read_summary
-from twip_hil.record.taps import decode_chunks, decode_topic_chunks
+from twip_hil.record.summarysection import Summary, opcode_name, read_record, read_summary
+from twip_hil.record.taps import Columns, chunk_columns, decode_chunks, decode_topic_chunks
 
 try:
     from lz4.frame import decompress as lz4_decompress
 except ImportError:  # an optional codec, as for the mcap library: such chunks do not read
     lz4_decompress = None
 
-PROGRESS_MIN_BYTES = 8 * 1024 * 1024
 RECOGNIZED_TOPICS = frozenset({"/control", "/loop", "/events"})
 
 # Records whose loss loses messages (a lost index or summary record is rebuilt on recovery).
@@ -70,6 +68,12 @@ _OUT_OF_PLACE = frozenset(
     | {Opcode.STATISTICS, Opcode.SUMMARY_OFFSET}
 )
 MAX_RECORD_BYTES = 256 * 1024 * 1024  # a longer record is a damaged length field
+_PARSED = frozenset(  # the records read; others (private opcodes) are skipped
+    {Opcode.HEADER, Opcode.CHUNK, Opcode.MESSAGE, Opcode.SCHEMA, Opcode.CHANNEL}
+    | {Opcode.METADATA, Opcode.ATTACHMENT}
+)
+# (bytes read, of the file's): told after each record, and (size, size) once reading ends
+Progress = Callable[[int, int], None]
 
 
 @contextlib.contextmanager
@@ -90,9 +94,17 @@ _SCAN = json.JSONDecoder().scan_once  # one JSON value from an index: (value, en
 
 
 def message_json(data: bytes) -> Any:
-    """``json.loads`` of a message's data, its UTF-8 read straight and scanned as one value:
-    json.loads's detection of the encoding and its whitespace matches (half its time on a
-    short message) only for data that does not fill the message with one value at once."""
+    """``json.loads`` of a message's data: by orjson (a fifth of json's time on /imu and
+    /control) unless it refuses the text (NaN, a BOM, an infinite number), which json then
+    reads. orjson reads an integer beyond 64 bits as the nearest float: the log's schemas
+    hold none. Else the UTF-8 is read straight and scanned as one value: json.loads's
+    detection of the encoding and its whitespace matches (half its time on a short message)
+    only for data that does not fill the message with one value at once."""
+    if orjson is not None:
+        try:
+            return orjson.loads(data)
+        except orjson.JSONDecodeError:
+            pass
     try:
         text = data.decode()
         value, end = _SCAN(text, 0)
@@ -101,10 +113,6 @@ def message_json(data: bytes) -> Any:
     except (ValueError, StopIteration):  # UnicodeDecodeError too: a BOM, UTF-16, no JSON
         pass
     return json.loads(data)
-
-
-class LogError(TwipHilError):
-    """The file cannot be replayed; the message is one line for the user."""
 
 
 @dataclass
@@ -154,7 +162,9 @@ class ScanReport:
 
 
 _RECORD_HEAD = struct.Struct("<BQ")  # opcode, length
-_MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+# A message record's head: opcode, length, channel id, sequence, log time, publish time.
+_MESSAGE_RECORD = struct.Struct("<BQHIQQ")
+_MESSAGE = int(Opcode.MESSAGE)
 
 
 class MessageRows(list[tuple[int, int, bytes]]):
@@ -191,14 +201,15 @@ def _chunk_records(chunk: Chunk, rows: bool = False) -> list[McapRecord | Messag
     records: list[McapRecord | MessageRows] = []
     run = None
     pos = 0
+    message, unpack = _MESSAGE, _MESSAGE_RECORD.unpack_from
     while pos < size:
-        opcode, length = _RECORD_HEAD.unpack_from(data, pos)
-        pos += 9
-        if opcode == Opcode.MESSAGE:
-            channel_id, sequence, log_time, publish_time = _MESSAGE_HEAD.unpack_from(data, pos)
-            payload = data[pos + 22 : pos + length]
-            if length < 22 or (length > 22 and not payload):
-                raise EndOfFile()
+        if data[pos] == message and pos + _MESSAGE_RECORD.size <= size:
+            _, length, channel_id, sequence, log_time, publish_time = unpack(data, pos)
+            end = pos + 9 + length
+            if length < 22 or end > size:
+                raise ValueError("a message record overruns its chunk")
+            payload = data[pos + _MESSAGE_RECORD.size : end]
+            pos = end
             if not rows:
                 records.append(
                     Message(
@@ -214,15 +225,16 @@ def _chunk_records(chunk: Chunk, rows: bool = False) -> list[McapRecord | Messag
                 records.append(run)
             else:
                 run.append((channel_id, log_time, payload))
-        elif opcode == Opcode.CHANNEL:
-            records.append(Channel.read(body_stream(data[pos : pos + length])))
+            continue
+        opcode, length = _RECORD_HEAD.unpack_from(data, pos)
+        if opcode == message:
+            raise ValueError("a message record overruns its chunk")
+        if opcode in (Opcode.CHANNEL, Opcode.SCHEMA):
+            records.append(read_record(opcode, data[pos + 9 : pos + 9 + length]))
             run = None
-        elif opcode == Opcode.SCHEMA:
-            records.append(Schema.read(body_stream(data[pos : pos + length])))
-            run = None
-        pos += length
+        pos += 9 + length
     if pos != size:
-        raise EndOfFile()  # the last record overran the chunk
+        raise ValueError("the last record overruns its chunk")
     return records
 
 
@@ -238,7 +250,7 @@ def open_log(path: Path) -> BinaryIO:
 def scan(
     fh: BinaryIO,
     report: ScanReport,
-    progress: Callable[[int], None] | None = None,
+    progress: Progress | None = None,
     *,
     message_rows: bool = False,
 ) -> Iterator[McapRecord | MessageRows]:
@@ -256,115 +268,158 @@ def scan(
     record the summary indexes but the file did not yield is noted as lost. Raises LogError
     only when the file is not MCAP at all.
     """
+    scanner = _Scanner(fh, report, message_rows)
     size = report.size_bytes
-    if not size:
-        raise LogError("empty file")
-    fh.seek(0)
-    if fh.read(len(MAGIC)) != MAGIC:
-        raise LogError("not an MCAP file (no MCAP magic)")
-    summary, report.summary_unused = read_summary(fh, size)
-    chunks = summary.chunks if summary is not None else {}
-    if summary is not None:
-        report.finished = True  # its writer finished it, whatever happened to its Data End
-        report.data_end = summary.data_end
-        if summary.statistics is not None:
-            report.expected_messages = summary.statistics.message_count
-            report.start_ns = summary.statistics.message_start_time
-    data_end = report.data_end or size
-    resumes = sorted(
-        chunks | summary.metadata | summary.attachments if summary is not None else chunks
-    )
-    seen_chunks: set[int] = set()  # indexed chunks read, or noted as damaged
-    names_at: dict[int, str] = {}  # byte -> name of each metadata record or attachment read
-    pos = len(MAGIC)
-    summary_yielded = False
-    known: set[tuple[type, int]] = set()  # (Schema or Channel, id) already yielded
-    while pos < data_end:
-        fh.seek(pos)
-        head = fh.read(9)
-        opcode = head[0]
-        if len(head) < 9:
-            report.stop = f"the file ends inside a record at byte {pos}"
-            report.dropped |= opcode in _DATA_OPCODES
-            break
-        length = struct.unpack_from("<Q", head, 1)[0]
-        end = pos + 9 + length
-        if report.header is None and opcode != Opcode.HEADER:
-            raise LogError("not a valid MCAP file (no header record)")
-        if end == data_end and length == 4 and summary is not None:
-            opcode = Opcode.DATA_END  # its size and place, before a checked summary, say so
-        framing, loses = None, False
+    while (found := scanner.next_records()) is not None:
+        start, records = found
+        if progress is not None:
+            progress(scanner.pos, size)
+        yield from scanner.named(start, records)
+    if progress is not None:
+        progress(size, size)
+    scanner.finish()
+
+
+class _Scanner:
+    """``scan``'s walk over the file: where it is, what the checked summary indexes, and
+    what it has met."""
+
+    def __init__(self, fh: BinaryIO, report: ScanReport, rows: bool) -> None:
+        size = report.size_bytes
+        if not size:
+            raise LogError("empty file")
+        fh.seek(0)
+        if fh.read(len(MAGIC)) != MAGIC:
+            raise LogError("not an MCAP file (no MCAP magic)")
+        self.fh, self.report, self.rows = fh, report, rows
+        self.summary, report.summary_unused = read_summary(fh, size)
+        summary = self.summary
+        self.chunks = summary.chunks if summary is not None else {}
+        if summary is not None:
+            report.finished = True  # its writer finished it, whatever happened to its Data End
+            report.data_end = summary.data_end
+            if summary.statistics is not None:
+                report.expected_messages = summary.statistics.message_count
+                report.start_ns = summary.statistics.message_start_time
+        self.data_end = report.data_end or size
+        indexed = self.chunks | summary.metadata | summary.attachments if summary else self.chunks
+        self.resumes = sorted(indexed)  # where reading may go on after broken framing
+        self.seen_chunks: set[int] = set()  # indexed chunks read, or noted as damaged
+        self.names_at: dict[int, str] = {}  # byte -> name of each metadata or attachment read
+        self.known: set[tuple[type, int]] = set()  # (Schema or Channel, id) already yielded
+        self.summary_yielded = False
+        self.pos = len(MAGIC)
+
+    def next_records(self) -> tuple[int, list[Any]] | None:
+        """(where, the records) of the next framed record read; None once reading ends."""
+        report = self.report
+        while self.pos < self.data_end:
+            pos = self.pos
+            self.fh.seek(pos)
+            head = self.fh.read(9)
+            if len(head) < 9:
+                report.stop = f"the file ends inside a record at byte {pos}"
+                report.dropped |= head[:1] != b"" and head[0] in _DATA_OPCODES
+                return None
+            opcode, length = _RECORD_HEAD.unpack(head)
+            end = pos + 9 + length
+            if report.header is None and opcode != Opcode.HEADER:
+                raise LogError("not a valid MCAP file (no header record)")
+            if end == self.data_end and length == 4 and self.summary is not None:
+                opcode = Opcode.DATA_END  # its size and place, before a checked summary, say so
+            broken = self._framing(opcode, length, pos, end)
+            if broken is not None:
+                if not self._resume(pos, *broken):
+                    return None
+                continue
+            if opcode == Opcode.DATA_END and (self.summary is None or end == self.data_end):
+                report.finished = True
+                report.read_bytes = end
+                return None
+            if (
+                opcode in _OUT_OF_PLACE
+                or opcode == Opcode.DATA_END
+                or (opcode == Opcode.HEADER and report.header is not None)
+            ):
+                report.damaged[pos] = f"a {opcode_name(opcode)} record out of place at byte {pos}"
+                opcode = Opcode.MESSAGE_INDEX  # skipped as one: its kind is not what it was
+            self.pos = report.read_bytes = end
+            if opcode == Opcode.MESSAGE_INDEX:  # nothing read from them: not even their bytes
+                continue
+            return pos, self._records(opcode, self.fh.read(length), pos)
+        return None
+
+    def _framing(self, opcode: int, length: int, pos: int, end: int) -> tuple[str, bool] | None:
+        """(what is wrong, whether records carrying messages are lost) where the record at
+        ``pos`` is not framed as one; None where it is."""
         invalid = opcode == 0 or 0x10 <= opcode < 0x80 or length > MAX_RECORD_BYTES
-        if invalid or end > data_end:
-            framing, loses = f"damaged at byte {pos}: no valid record there", True
-            if not invalid and summary is None:  # the file is cut, or still being written
-                framing = f"the file ends inside a record at byte {pos}"
-                loses = opcode in _DATA_OPCODES
-        if framing is not None:
-            resume = next((o for o in resumes if o > pos), None)
-            if resume is None:
-                report.stop = framing
-                report.dropped |= loses
-                break
-            report.resumed.append((pos, resume))
-            for o in chunks:
-                if pos <= o < resume:
-                    report.skipped_chunks.append(_span(chunks[o]))
-                    seen_chunks.add(o)
-            pos = resume
-            continue
-        if opcode == Opcode.DATA_END and (summary is None or end == data_end):
-            report.finished = True
-            report.read_bytes = end
-            break
-        if (
-            opcode in _OUT_OF_PLACE
-            or opcode == Opcode.DATA_END
-            or (opcode == Opcode.HEADER and report.header is not None)
-        ):
-            report.damaged[pos] = f"a {opcode_name(opcode)} record out of place at byte {pos}"
-            opcode = Opcode.MESSAGE_INDEX  # skipped as one: its kind is not what it was
-        if opcode == Opcode.MESSAGE_INDEX:  # nothing read from them: not even their bytes
-            pos = end
-            report.read_bytes = pos
-            continue
-        body = fh.read(length)
+        if not invalid and end <= self.data_end:
+            return None
+        if not invalid and self.summary is None:  # the file is cut, or still being written
+            return f"the file ends inside a record at byte {pos}", opcode in _DATA_OPCODES
+        return f"damaged at byte {pos}: no valid record there", True
+
+    def _resume(self, pos: int, framing: str, loses: bool) -> bool:
+        """Go on at the next record the summary indexes after ``pos``, noting the chunks
+        jumped over; False (and why reading stops) if there is none."""
+        report = self.report
+        resume = next((o for o in self.resumes if o > pos), None)
+        if resume is None:
+            report.stop = framing
+            report.dropped |= loses
+            return False
+        report.resumed.append((pos, resume))
+        for o in self.chunks:
+            if pos <= o < resume:
+                report.skipped_chunks.append(_span(self.chunks[o]))
+                self.seen_chunks.add(o)
+        self.pos = resume
+        return True
+
+    def _records(self, opcode: int, body: bytes, pos: int) -> list[Any]:
+        """The records of the framed record at ``pos``; a chunk whose insides do not read
+        is noted as skipped (with its span), anything else as lost."""
+        report = self.report
+        if opcode == Opcode.CHUNK:
+            self.seen_chunks.add(pos)
         try:
-            records = _parse(opcode, body, length, report, message_rows)
+            records = _parse(opcode, body, report, self.rows)
         except Exception:  # any garbage inside a framed record: skip that record
-            if opcode == Opcode.CHUNK and length >= 16:
-                index = chunks.get(pos)
-                span = struct.unpack_from("<QQ", body)
-                if index is not None:
-                    span = _span(index)
-                report.skipped_chunks.append(span)
+            if opcode == Opcode.CHUNK and len(body) >= 16:
+                index = self.chunks.get(pos)
+                report.skipped_chunks.append(
+                    _span(index) if index is not None else struct.unpack_from("<QQ", body)
+                )
             else:
                 report.dropped |= opcode in _DATA_OPCODES
             records = []
-        if opcode == Opcode.CHUNK:
-            seen_chunks.add(pos)
-        start, pos = pos, end
-        report.read_bytes = pos
-        if progress is not None:
-            progress(pos)
-        if not summary_yielded and report.header is not None:
-            summary_yielded = True
-            records = (summary.records if summary is not None else []) + records
+        if not self.summary_yielded and report.header is not None:
+            self.summary_yielded = True  # the summary's schemas and channels, first
+            records = (self.summary.records if self.summary is not None else []) + records
+        return records
+
+    def named(self, start: int, records: list[Any]) -> Iterator[McapRecord | MessageRows]:
+        """``records`` as ``scan`` yields them: a CHANNELS_METADATA record as the schemas and
+        channels it stands for; the name of each metadata record and attachment noted."""
         for record in records:
             if isinstance(record, Attachment):
-                names_at[start] = record.name
+                self.names_at[start] = record.name
             if isinstance(record, Metadata):
-                names_at[start] = record.name
+                self.names_at[start] = record.name
                 if record.name == CHANNELS_METADATA:
-                    yield from _announced(record, known)
+                    yield from _announced(record, self.known)
                     continue
             if isinstance(record, Channel | Schema):
-                known.add((type(record), record.id))
+                self.known.add((type(record), record.id))
             yield record
-    if summary is not None:
-        _check_against_summary(report, summary, seen_chunks, names_at)
-    elif report.finished and report.read_bytes < size and report.summary_unused is None:
-        report.summary_unused = "no footer at the end of the file"
+
+    def finish(self) -> None:
+        """Note what the summary indexes that reading did not meet."""
+        report = self.report
+        if self.summary is not None:
+            _check_against_summary(report, self.summary, self.seen_chunks, self.names_at)
+        elif report.finished and report.read_bytes < report.size_bytes:
+            report.summary_unused = report.summary_unused or "no footer at the end of the file"
 
 
 def _span(index: ChunkIndex) -> tuple[int, int]:
@@ -412,25 +467,18 @@ def _announced(metadata: Metadata, known: set[tuple[type, int]]) -> Iterator[Mca
             continue
 
 
-def _parse(
-    opcode: int, body: bytes, length: int, report: ScanReport, rows: bool
-) -> list[McapRecord | MessageRows]:
-    if opcode == Opcode.CHUNK:
-        return _chunk_records(Chunk.read(body_stream(body)), rows)
-    if opcode == Opcode.MESSAGE:
-        return [Message.read(body_stream(body), length)]
-    if opcode == Opcode.HEADER:
-        report.header = Header.read(body_stream(body))
-    else:
-        reader = {
-            Opcode.SCHEMA: Schema.read,
-            Opcode.CHANNEL: Channel.read,
-            Opcode.METADATA: Metadata.read,
-            Opcode.ATTACHMENT: Attachment.read,
-        }.get(opcode)
-        if reader is not None:
-            return [reader(body_stream(body))]
-    return []
+def _parse(opcode: int, body: bytes, report: ScanReport, rows: bool) -> list[Any]:
+    """The records a framed top-level record yields (a chunk's, with ``rows`` its messages
+    as MessageRows); the header goes into ``report``. Raises on a body that does not read."""
+    if opcode not in _PARSED:
+        return []
+    record = read_record(opcode, body)
+    if isinstance(record, Chunk):
+        return _chunk_records(record, rows)
+    if isinstance(record, Header):
+        report.header = record
+        return []
+    return [record]
 
 
 @dataclass
@@ -452,9 +500,10 @@ class Log:
         default_factory=dict, repr=False
     )
 
-    @property
-    def run(self) -> dict[str, str]:
-        return self.metadata.get(RUN_METADATA, {})
+    @cached_property
+    def run(self) -> RunMetadata:
+        """The run metadata; LogError naming a field the file holds but that does not parse."""
+        return RunMetadata.from_log(self)
 
     @property
     def counts(self) -> dict[str, int]:
@@ -499,29 +548,29 @@ class Log:
         return cached
 
     def _decode_serial(self, role: str) -> list[tuple[float, str, float, bytes]]:
-        rows = []  # (index on the line, n-th message in the file, direction, t ns, bytes)
-        for direction in ("tx", "rx"):
-            messages = self.raw.get(f"/serial/{role}/{direction}", [])
-            batched = decode_topic_chunks(messages, direction)
-            if batched is not None:
-                rows += batched
+        tx, rx = (self._chunks(f"/serial/{role}/{direction}") for direction in ("tx", "rx"))
+        return _line_order(tx, rx, self.start_ns)
+
+    def _chunks(self, topic: str) -> Columns:
+        """A /serial topic's chunks as columns: a topic at a time where every message is as
+        the taps write it, else message by message (counting those that do not add up)."""
+        messages = self.raw.get(topic, [])
+        batched = decode_topic_chunks(messages)
+        if batched is not None:
+            return batched
+        seqs, nths, t_ns, chunks = [], [], [], []
+        for log_time_ns, n, data in messages:
+            try:
+                decoded = decode_chunks(message_json(data), log_time_ns)
+            except (ValueError, KeyError, TypeError, AttributeError):
+                self.undecodable += 1
                 continue
-            for t_ns, n, data in messages:
-                try:
-                    message = message_json(data)
-                    decoded = decode_chunks(message, t_ns)
-                except (ValueError, KeyError, TypeError, AttributeError):
-                    self.undecodable += 1
-                    continue
-                for chunk_ns, seq, chunk in decoded:
-                    rows.append((n if seq is None else seq, n, direction, chunk_ns, chunk))
-        rows.sort(key=itemgetter(0, 1))
-        # never before a chunk earlier on the line (every n-th is 1 or more)
-        spread = _spread(list(itertools.accumulate(map(itemgetter(1), rows), max)))
-        t_s = map(truediv, map(sub, map(itemgetter(3), rows), repeat(self.start_ns)), repeat(1e9))
-        return list(
-            zip(spread, map(itemgetter(2), rows), t_s, map(itemgetter(4), rows), strict=True)
-        )
+            for chunk_ns, seq, chunk in decoded:
+                seqs.append(n if seq is None else seq)
+                nths.append(n)
+                t_ns.append(chunk_ns)
+                chunks.append(chunk)
+        return chunk_columns(seqs, nths, t_ns, chunks)
 
     @property
     def span_s(self) -> float:
@@ -567,13 +616,33 @@ class Log:
         )
 
 
-def _spread(places: list[int]) -> list[float]:
-    """Equal places made distinct, in order, each run of them kept below the next integer."""
-    out: list[float] = []
-    for place, run in itertools.groupby(places):
-        count = len(list(run))
-        out.extend([place + k / count for k in range(count)])
-    return out
+def _line_order(tx: Columns, rx: Columns, start_ns: int) -> list[tuple[float, str, float, bytes]]:
+    """(place, "tx"/"rx", t_s, bytes) of a line's chunks in line order (index on the line,
+    then n-th message). A chunk's place is its message's n-th, never below a chunk earlier
+    on the line; equal places are made distinct, in order, each run of them kept below the
+    next integer (k/count above it). Columns in numpy, the same numbers as in Python."""
+    seq, nth, t_ns = (np.concatenate(c) for c in zip(tx[:3], rx[:3], strict=True))
+    if not len(seq):
+        return []
+    order = np.lexsort((nth, seq))  # stable: tx before rx where both are equal
+    places = np.maximum.accumulate(nth[order])
+    starts = np.flatnonzero(np.concatenate(([True], places[1:] != places[:-1])))
+    counts = np.diff(np.append(starts, len(places)))
+    within = np.arange(len(places)) - np.repeat(starts, counts)
+    spread = places + within / np.repeat(counts, counts)
+    t_s = (t_ns[order] - start_ns) / 1e9
+    labels = ("tx",) * len(tx[3]) + ("rx",) * len(rx[3])
+    chunks = tx[3] + rx[3]
+    ordered = order.tolist()
+    return list(
+        zip(
+            spread.tolist(),
+            map(labels.__getitem__, ordered),
+            t_s.tolist(),
+            map(chunks.__getitem__, ordered),
+            strict=True,
+        )
+    )
 
 
 def loss_notice(
@@ -645,26 +714,6 @@ class Window:
         )
 
 
-def _progress_bar(size_bytes: int) -> tuple[Callable[[int], None] | None, Callable[[], None]]:
-    """A rich progress bar on stderr for long logs, when stdout is a terminal."""
-    if size_bytes < PROGRESS_MIN_BYTES or not sys.stdout.isatty():
-        return None, lambda: None
-    from rich.console import Console
-    from rich.progress import BarColumn, DownloadColumn, Progress, TimeRemainingColumn
-
-    bar = Progress(
-        "reading",
-        BarColumn(),
-        DownloadColumn(),
-        TimeRemainingColumn(),
-        console=Console(stderr=True),
-        transient=True,
-    )
-    task = bar.add_task("log", total=size_bytes)
-    bar.start()
-    return (lambda pos: bar.update(task, completed=pos)), bar.stop
-
-
 def scan_report(path: Path, fh: BinaryIO) -> ScanReport:
     """A report to scan ``fh`` (opened from ``path``) with."""
     return ScanReport(
@@ -673,18 +722,23 @@ def scan_report(path: Path, fh: BinaryIO) -> ScanReport:
 
 
 @collector_paused()
-def read_log(path: Path | str, *, topics: frozenset[str] | None = None) -> Log:
-    """Read every complete record of ``path``; keep the data of ``topics`` (None: all).
+def read_log(
+    path: Path | str, *, topics: frozenset[str] | None = None, progress: Progress | None = None
+) -> Log:
+    """Read every complete record of ``path``; keep the data of ``topics`` (None: all);
+    ``progress`` is told how far reading has come.
 
     LogError when the file cannot be read, is not MCAP, is not a twip-hil log, or holds
     no complete message.
     """
     path = Path(path)
     with open_log(path) as fh:
-        return _read(path, fh, topics)
+        return _read(path, fh, topics, progress)
 
 
-def _read(path: Path, fh: BinaryIO, topics: frozenset[str] | None) -> Log:
+def _read(
+    path: Path, fh: BinaryIO, topics: frozenset[str] | None, progress: Progress | None
+) -> Log:
     report = scan_report(path, fh)
     metadata: dict[str, dict[str, str]] = {}
     schemas: dict[int, str] = {}
@@ -693,43 +747,37 @@ def _read(path: Path, fh: BinaryIO, topics: frozenset[str] | None) -> Log:
     raw: dict[str, list[tuple[int, int, bytes]]] = {}
     sinks: dict[int, tuple[list[int], list[tuple[int, int, bytes]] | None]] = {}  # by channel
     orphans = ordinal = 0
-    progress, done = _progress_bar(report.size_bytes)
-    try:
-        for record in scan(fh, report, progress, message_rows=True):
-            if isinstance(record, MessageRows | Message):
-                rows = (
-                    record
-                    if type(record) is MessageRows
-                    else [(record.channel_id, record.log_time, record.data)]
-                )
-                first = ordinal + 1
-                ordinal += len(rows)
-                for n, (channel_id, t, data) in enumerate(rows, first):
-                    sink = sinks.get(channel_id)
-                    if sink is None:
-                        channel = channels.get(channel_id)
-                        if channel is None:
-                            orphans += 1
-                            continue
-                        topic = channel[0]
-                        sink = sinks[channel_id] = (
-                            times.setdefault(topic, []),
-                            raw.setdefault(topic, [])
-                            if topics is None or topic in topics
-                            else None,
-                        )
-                    sink[0].append(t)
-                    if sink[1] is not None:
-                        sink[1].append((t, n, data))
-            elif isinstance(record, Channel):
-                channels[record.id] = (record.topic, schemas.get(record.schema_id, ""))
-                sinks.pop(record.id, None)
-            elif isinstance(record, Schema):
-                schemas[record.id] = record.name
-            elif isinstance(record, Metadata):
-                metadata.setdefault(record.name, dict(record.metadata))
-    finally:
-        done()
+    for record in scan(fh, report, progress, message_rows=True):
+        if isinstance(record, MessageRows | Message):
+            rows = (
+                record
+                if type(record) is MessageRows
+                else [(record.channel_id, record.log_time, record.data)]
+            )
+            first = ordinal + 1
+            ordinal += len(rows)
+            for n, (channel_id, t, data) in enumerate(rows, first):
+                sink = sinks.get(channel_id)
+                if sink is None:
+                    channel = channels.get(channel_id)
+                    if channel is None:
+                        orphans += 1
+                        continue
+                    topic = channel[0]
+                    sink = sinks[channel_id] = (
+                        times.setdefault(topic, []),
+                        raw.setdefault(topic, []) if topics is None or topic in topics else None,
+                    )
+                sink[0].append(t)
+                if sink[1] is not None:
+                    sink[1].append((t, n, data))
+        elif isinstance(record, Channel):
+            channels[record.id] = (record.topic, schemas.get(record.schema_id, ""))
+            sinks.pop(record.id, None)
+        elif isinstance(record, Schema):
+            schemas[record.id] = record.name
+        elif isinstance(record, Metadata):
+            metadata.setdefault(record.name, dict(record.metadata))
     times = {topic: sorted(ts) for topic, ts in times.items() if ts}
     start_ns = min((ts[0] for ts in times.values()), default=None)
     end_ns = max((ts[-1] for ts in times.values()), default=None)

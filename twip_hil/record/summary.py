@@ -50,7 +50,7 @@ from typing import Any
 import numpy as np
 
 from protocols import BITS_PER_BYTE
-from twip_hil.record.logread import Log, Window, read_log
+from twip_hil.record.logread import Log, Progress, Window, read_log
 from twip_hil.record.messages import DRIVE_END, event_category, read_drive_end
 
 SETTLED_DEG = 2.0
@@ -111,14 +111,6 @@ def _serial_roles(topics: Any) -> set[str]:
     return roles
 
 
-def configured_rate_hz(log: Log) -> float | None:
-    try:
-        rate = float(log.run["rate_hz"])
-    except (KeyError, ValueError):
-        return None
-    return rate if math.isfinite(rate) and rate > 0 else None
-
-
 def summary_of(log: Log, window: Window | None = None) -> dict[str, Any]:
     """The run summary (module docstring) of ``log``, over ``window`` if given."""
     window = window or Window()
@@ -128,7 +120,7 @@ def summary_of(log: Log, window: Window | None = None) -> dict[str, Any]:
     cycle_times = [t for t, _ in (loop or control)]
     cycles = len(cycle_times)
     span_s = cycle_times[-1] - cycle_times[0] if cycles else 0.0
-    target_hz = configured_rate_hz(log)
+    target_hz = log.run.rate_hz
     period_s = 1.0 / target_hz if target_hz else (span_s / (cycles - 1) if cycles > 1 else 0.0)
     duration_s = span_s + (period_s if cycles else 0.0)
     rate_hz = cycles / duration_s if duration_s > 0 else None
@@ -187,10 +179,10 @@ def summary_of(log: Log, window: Window | None = None) -> dict[str, Any]:
             target_hz,
             overruns,
             wire=drive_wire(log, cycles, window),
-            controller=log.run.get("controller"),
-            pipelined=_drives_setting(log, "pipeline"),
+            controller=log.run.controller,
+            pipelined=log.run.config_value("drives", "pipeline"),
         ),
-        "dry_run": log.run.get("dry_run") == "true",
+        "dry_run": log.run.dry_run is True,
     }
     if drives_end:
         summary["drives_end"] = dict(sorted(drives_end.items()))
@@ -211,23 +203,12 @@ def drive_line_bytes_per_cycle(log: Log, cycles: int, window: Window | None = No
     return busiest / cycles if cycles else 0.0
 
 
-def _drives_setting(log: Log, key: str) -> Any:
-    """A ``[drives]`` value of the run's recorded configuration, None if it has none."""
-    try:
-        return json.loads(log.run["config"])["drives"][key]
-    except (KeyError, TypeError, ValueError):
-        return None
-
-
 def drive_wire(log: Log, cycles: int, window: Window | None = None) -> tuple[float, int] | None:
     """(microseconds a cycle the busiest drive line's bytes take on the wire, its baud), or
     None where the log does not give the baud. The handshake's bytes go one way at a time,
     so each costs its wire time in a cycle's I/O."""
-    try:
-        baud = int(json.loads(log.run["config"])["drives"]["baud"])
-    except (KeyError, TypeError, ValueError):
-        return None
-    if baud <= 0:
+    baud = log.run.config_value("drives", "baud")
+    if type(baud) is not int or baud <= 0:
         return None
     return 1e6 * drive_line_bytes_per_cycle(log, cycles, window) * BITS_PER_BYTE / baud, baud
 
@@ -237,7 +218,7 @@ def host_turn_latency_us(log: Log, window: Window | None = None) -> dict[str, fl
     chunk written on that line (a write after a write is no turn: the host waited for
     nothing). Null figures on a simulated clock, where no real time passes in a cycle."""
     turns: list[float] = []
-    if log.run.get("clock") != "sim":
+    if log.run.clock != "sim":
         window = window or Window()
         for role in DRIVE_ROLES:
             last_rx_s = None
@@ -376,12 +357,13 @@ def report(path: Path | str, *, as_json: bool) -> str:
 
 
 def report_and_warning(
-    path: Path | str, *, as_json: bool, failed: bool = False
+    path: Path | str, *, as_json: bool, failed: bool = False, progress: Progress | None = None
 ) -> tuple[str, str | None]:
     """``report``, and the summary's ``rate_warning`` for stderr. None there beside a failure
     that ended the run before it had CAUSE_MIN_CYCLES cycles: those few cycles were mostly
-    the failing one's retries, and the failure itself says why (the summary keeps it)."""
-    log = read_log(path, topics=SUMMARY_TOPICS)
+    the failing one's retries, and the failure itself says why (the summary keeps it).
+    ``progress``: as for ``read_log``."""
+    log = read_log(path, topics=SUMMARY_TOPICS, progress=progress)
     summary = summary_of(log)
     text = json.dumps(summary) if as_json else render(log, summary)
     if failed and summary["cycles"] < CAUSE_MIN_CYCLES:
@@ -408,32 +390,50 @@ def _wall(ns: int) -> str:
 def render(log: Log, summary: dict[str, Any], window: Window | None = None) -> str:
     """The readable report: log facts, channels, loop timing, balance, errors, faults."""
     window = window or Window()
+    return "\n".join(
+        [
+            *_facts(log, summary, window),
+            *_channels(log, summary, window),
+            *_loop_timing(log, summary, window),
+            *_balance(summary),
+            *_ends(summary),
+        ]
+    )
+
+
+def _row(label: str, text: str) -> str:
+    return f"{label + ':':<15}{text}"
+
+
+def _facts(log: Log, summary: dict[str, Any], window: Window) -> list[str]:
+    """The log, the command, the run's clock, controller and rate, its span."""
     run = log.run
-    lines: list[str] = []
-
-    def row(label: str, text: str) -> None:
-        lines.append(f"{label + ':':<15}{text}")
-
     size_kib = log.report.size_bytes / 1024
     status = "finished" if log.notice() is None else "salvaged, see the note on stderr"
-    row("log", f"{log.path} ({size_kib:.1f} KiB, {status})")
-    if run.get("command_line"):
-        row("command", run["command_line"])
-    row(
-        "run",
-        f"clock {run.get('clock', '?')}, controller {run.get('controller', '?')}, "
-        f"rate {fmt(summary['rate_hz'], '.2f', ' Hz')} achieved of "
-        f"{fmt(summary['target_rate_hz'], 'g', ' Hz')} asked",
+    lines = [_row("log", f"{log.path} ({size_kib:.1f} KiB, {status})")]
+    if run.command_line:
+        lines.append(_row("command", run.command_line))
+    lines.append(
+        _row(
+            "run",
+            f"clock {run.clock or '?'}, controller {run.controller or '?'}, "
+            f"rate {fmt(summary['rate_hz'], '.2f', ' Hz')} achieved of "
+            f"{fmt(summary['target_rate_hz'], 'g', ' Hz')} asked",
+        )
     )
     if summary["dry_run"]:
-        row("dry run", "no drive was enabled, no setpoint written")
-    row("start", _wall(log.start_ns))
-    row("end", _wall(log.end_ns))
+        lines.append(_row("dry run", "no drive was enabled, no setpoint written"))
+    lines += [_row("start", _wall(log.start_ns)), _row("end", _wall(log.end_ns))]
     if not window.everything:
-        row("window", f"{fmt(window.start_s, 'g')} .. {fmt(window.end_s, 'g')} s")
-    row("duration", f"{summary['duration_s']:.3f} s, {summary['cycles']} cycles")
+        lines.append(_row("window", f"{fmt(window.start_s, 'g')} .. {fmt(window.end_s, 'g')} s"))
+    lines.append(_row("duration", f"{summary['duration_s']:.3f} s, {summary['cycles']} cycles"))
+    return lines
+
+
+def _channels(log: Log, summary: dict[str, Any], window: Window) -> list[str]:
+    """Messages per topic, their rate and schema."""
     channels = summary["channels"]
-    row("messages", f"{sum(channels.values())} on {len(channels)} channels")
+    lines = [_row("messages", f"{sum(channels.values())} on {len(channels)} channels")]
     lines.append("channels:")
     width = max((len(t) for t in channels), default=0)
     for topic, count in channels.items():
@@ -442,9 +442,13 @@ def render(log: Log, summary: dict[str, Any], window: Window | None = None) -> s
         hz = f"{(count - 1) / span_s:9.2f} Hz" if span_s > 0 else "        - Hz"
         schema = log.schema_names.get(topic, "")
         lines.append(f"  {topic:<{width}} {count:>8} msgs {hz}  : {schema} [jsonschema]")
+    return lines
 
+
+def _loop_timing(log: Log, summary: dict[str, Any], window: Window) -> list[str]:
+    """/loop's figures, the host's turn, the rate warning."""
     loop = log.messages("/loop", window)
-    lines.append("loop timing:")
+    lines = ["loop timing:"]
     for name in ("period_us", "compute_us", "io_us", "cpu_us", "wake_late_us"):
         stats = _percentiles([m.get(name) for _, m in loop], positive=name == "period_us")
         lines.append(
@@ -460,41 +464,44 @@ def render(log: Log, summary: dict[str, Any], window: Window | None = None) -> s
     )
     if summary["rate_warning"]:
         lines.append(f"  warning      {summary['rate_warning']}")
+    return lines
 
+
+def _balance(summary: dict[str, Any]) -> list[str]:
+    """Inclination, settling, torque and wheel speed."""
     theta = summary["theta_deg"]
     tau = summary["tau_Nm"]
-    lines.append("balance:")
-    lines.append(
-        f"  theta       initial {fmt(theta['initial'], '.2f')} deg, final "
-        f"{fmt(theta['final'], '.2f')} deg, max |theta| {fmt(theta['max_abs'], '.2f')} deg"
-    )
     settled = summary["settling_time_s"]
-    lines.append(
-        "  settling    "
-        + (
-            f"|theta| < {SETTLED_DEG:g} deg from {settled:.3f} s"
-            if settled is not None
-            else ("never" if theta["initial"] is not None else "-")
-        )
-    )
+    if settled is not None:
+        settling = f"|theta| < {SETTLED_DEG:g} deg from {settled:.3f} s"
+    else:
+        settling = "never" if theta["initial"] is not None else "-"
     saturated = tau["saturated_fraction"]
-    lines.append(
+    return [
+        "balance:",
+        f"  theta       initial {fmt(theta['initial'], '.2f')} deg, final "
+        f"{fmt(theta['final'], '.2f')} deg, max |theta| {fmt(theta['max_abs'], '.2f')} deg",
+        f"  settling    {settling}",
         f"  tau         max |tau| {fmt(tau['max_abs'], '.3f')} N m, saturated in "
-        f"{fmt(None if saturated is None else 100 * saturated, '.1f')} % of cycles"
-    )
-    lines.append(f"  phi_dot     final {fmt(summary['phi_dot_final_rad_s'], '.3f')} rad/s")
+        f"{fmt(None if saturated is None else 100 * saturated, '.1f')} % of cycles",
+        f"  phi_dot     final {fmt(summary['phi_dot_final_rad_s'], '.3f')} rad/s",
+    ]
+
+
+def _ends(summary: dict[str, Any]) -> list[str]:
+    """Serial errors, how the drives were left, the faults."""
     errors = summary["serial_errors"]
-    row("serial errors", ", ".join(f"{r} {n}" for r, n in errors.items()) or "no serial ports")
+    lines = [
+        _row("serial errors", ", ".join(f"{r} {n}" for r, n in errors.items()) or "no serial ports")
+    ]
     ends = summary.get("drives_end", {})
     if ends:
-        row(
-            "drives end",
-            ", ".join(
-                f"{role} {end['state']} ({fmt(end['setpoint_mA'], 'd', ' mA')})"
-                for role, end in ends.items()
-            ),
+        states = (
+            f"{role} {end['state']} ({fmt(end['setpoint_mA'], 'd', ' mA')})"
+            for role, end in ends.items()
         )
+        lines.append(_row("drives end", ", ".join(states)))
     faults = summary["faults"]
-    row("faults", "none" if not faults else str(len(faults)))
+    lines.append(_row("faults", "none" if not faults else str(len(faults))))
     lines.extend(f"  {f['t_s']:10.3f} s  {f['message']}" for f in faults)
-    return "\n".join(lines)
+    return lines

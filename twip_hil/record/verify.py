@@ -20,7 +20,6 @@ from __future__ import annotations
 import bisect
 import contextlib
 import itertools
-import json
 import math
 import operator
 import struct
@@ -28,10 +27,11 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 from protocols import epos, gx1
 from twip_hil.control import loading
-from twip_hil.control.controller import Evaluating, HInfWeights, make_controller
-from twip_hil.control.model import TwipParams
+from twip_hil.control.controller import Evaluating, make_controller
 from twip_hil.record import forked
 from twip_hil.record.logread import Log, LogError, collector_paused
 from twip_hil.record.messages import event_category
@@ -77,26 +77,6 @@ def _same_bits(logged: Any, recomputed: float) -> bool:
     return _bits(logged) == _bits(recomputed)
 
 
-def logged_params(log: Log) -> Any:
-    """The TwipParams of the run metadata."""
-    return _from_metadata(log, "params", TwipParams)
-
-
-def logged_weights(log: Log) -> Any:
-    """The HInfWeights of the run metadata."""
-    return _from_metadata(log, "weights", HInfWeights)
-
-
-def _from_metadata(log: Log, key: str, cls: Any) -> Any:
-    text = log.run.get(key)
-    if text is None:
-        raise LogError(f"{log.path.name}: the run metadata has no {key}")
-    try:
-        return cls(**json.loads(text))
-    except (ValueError, TypeError) as error:
-        raise LogError(f"{log.path.name}: the run metadata's {key} are unusable: {error}") from None
-
-
 def logged_controller(log: Log) -> Evaluating | None:
     """The controller the run metadata records, built again as it ran; None for a log from
     before controllers were recorded (its /control names the built-ins it ran).
@@ -105,24 +85,19 @@ def logged_controller(log: Log) -> Evaluating | None:
     verification against other code would say nothing about the run.
     """
     run = log.run
-    if "controller_source" not in run:
+    if run.controller_source is None:
         return None
-    spec = run.get("controller", "")
-    try:
-        recorded = json.loads(run["controller_source"])
-        options = json.loads(run.get("controller_options") or "{}")
-        rate_hz = float(run["rate_hz"])
-    except (KeyError, ValueError, TypeError) as error:
-        raise LogError(
-            f"{log.path.name}: the run metadata's controller is unusable: {error}"
-        ) from None
+    spec = run.need("controller")
     try:
         controller, source = loading.build(
-            loading.logged_spec(spec, recorded), logged_params(log), rate_hz, options
+            loading.logged_spec(spec, run.controller_source),
+            run.twip_params(),
+            run.need("rate_hz"),
+            run.need("controller_options"),
         )
     except loading.ControllerSpecError as error:
         raise LogError(f"--verify cannot re-run the controller that ran: {error}") from None
-    change = source.changes_since(recorded)
+    change = source.changes_since(run.controller_source)
     if change is not None:
         raise LogError(
             f"--verify: controller {spec}: {change}; it checks a log only against the code that ran"
@@ -145,8 +120,7 @@ def verify_controller(
             reset()
         controllers: dict[str, Any] = {controller.name: controller}
     else:
-        params = logged_params(log)
-        weights = logged_weights(log) if "weights" in log.run else None
+        params = log.run.twip_params()
         controllers = {}
     for t, m in control:
         name = m.get("controller")
@@ -155,10 +129,13 @@ def verify_controller(
             if ctrl is None:
                 if controller is not None:
                     return [], Mismatch("/control", t, "controller", name, controller.name)
+                weights = log.run.hinf_weights() if name == "hinf" else None
                 ctrl = controllers[name] = make_controller(name, params, weights)
             tau = ctrl.evaluate(
                 m["theta_rad"], m["theta_dot_rad_s"], m["phi_dot_rad_s"], m["phi_dot_ref_rad_s"]
             )[0]
+        except LogError:  # the run metadata lacks what the controller needs
+            raise
         except (KeyError, TypeError, ValueError) as error:
             return [], Mismatch("/control", t, "inputs", m, f"no torque: {error}")
         except Exception as error:  # the user's controller, run again on the logged inputs
@@ -201,7 +178,7 @@ def _first_difference(logged: Any, decoded: dict[str, Any]) -> tuple[str, Any, A
     return "fields", extra, sorted(decoded)
 
 
-def _imu_frames(log: Log) -> list[dict[str, Any]]:
+def _imu_frames(log: Log) -> list[gx1.EulerAccelRate]:
     """The 0x31 samples in the IMU's raw traffic, decoded as the host driver decodes them:
     host bytes tell the parser what to expect, the EEPROM gain scales read at set-up apply
     from then on."""
@@ -219,22 +196,34 @@ def _imu_frames(log: Log) -> list[dict[str, Any]]:
             continue
         for reply in parser.feed(data):
             if type(reply) is gx1.EulerAccelRate:
-                frames.append(
-                    {
-                        "roll_rad": reply.roll_rad,
-                        "pitch_rad": reply.pitch_rad,
-                        "yaw_rad": reply.yaw_rad,
-                        "accel_mps2": list(reply.accel_mps2),
-                        "rate_rad_s": list(reply.rate_rad_s),
-                        "timer_ticks": reply.timer_ticks,
-                    }
-                )
+                frames.append(reply)
             elif isinstance(reply, gx1.EepromValue) and reply.address in gain_names:
                 gains[gain_names[reply.address]] = reply.value
                 if len(gains) == len(gain_names):
                     with contextlib.suppress(gx1.Gx1Error, ValueError):  # the driver stops too
                         parser.gains = gx1.GainScales(**gains)
     return frames
+
+
+def _frame_sample(reply: gx1.EulerAccelRate) -> dict[str, Any]:
+    """The /imu message the host driver logs for a decoded 0x31 frame."""
+    return {
+        "roll_rad": reply.roll_rad,
+        "pitch_rad": reply.pitch_rad,
+        "yaw_rad": reply.yaw_rad,
+        "accel_mps2": list(reply.accel_mps2),
+        "rate_rad_s": list(reply.rate_rad_s),
+        "timer_ticks": reply.timer_ticks,
+    }
+
+
+def _frame_key(reply: gx1.EulerAccelRate) -> tuple[bytes, int] | None:
+    """``_imu_key`` of ``_frame_sample(reply)``, made from the reply: None unless every
+    float is finite (a NaN's bits say nothing of how the log spells it)."""
+    numbers = (reply.roll_rad, reply.pitch_rad, reply.yaw_rad, *reply.accel_mps2, *reply.rate_rad_s)
+    if not all(map(math.isfinite, numbers)):
+        return None
+    return _IMU_FLOATS.pack(*numbers), reply.timer_ticks
 
 
 _IMU_FIELDS = frozenset(
@@ -270,7 +259,7 @@ def verify_imu(log: Log) -> tuple[list[str], Mismatch | None]:
     if not samples or not log.raw.get("/serial/imu/rx"):
         return [], None
     frames = _imu_frames(log)
-    keys = [_imu_key(f) if all(map(math.isfinite, _imu_numbers(f))) else None for f in frames]
+    keys = list(map(_frame_key, frames))
     next_frame = 0
     for t, logged in samples:
         key = _imu_key(logged)
@@ -278,20 +267,20 @@ def verify_imu(log: Log) -> tuple[list[str], Mismatch | None]:
             (
                 i
                 for i in range(next_frame, len(frames))
-                if (key == keys[i] if key and keys[i] else _same(logged, frames[i]))
+                if (key == keys[i] if key and keys[i] else _same(logged, _frame_sample(frames[i])))
             ),
             None,
         )
         if match is None:
             ticks = logged.get("timer_ticks")
             later = frames[next_frame:]
-            closest = next((f for f in later if f["timer_ticks"] == ticks), None)
+            closest = next((f for f in later if f.timer_ticks == ticks), None)
             if closest is None:
                 closest = later[0] if later else None
             if closest is None:
                 what, a, b = "sample", logged, "no further 0x31 frame"
             else:
-                what, a, b = _first_difference(logged, closest)
+                what, a, b = _first_difference(logged, _frame_sample(closest))
             return [], Mismatch("/imu", t, f"{what} vs /serial/imu/rx", a, b, "decoded")
         next_frame = match + 1
     return [f"/imu: {len(samples)} samples equal to 0x31 frames decoded from /serial/imu"], None
@@ -313,31 +302,31 @@ def _drive_sides(log: Log, role: str) -> Callable[[int], str | None]:
     """Which drive (left/right) a node id on the line ``role`` is."""
     if role in ("left", "right"):
         return lambda node_id: role
-    try:
-        drives = json.loads(log.run.get("config", "{}")).get("drives", {})
-        nodes = {int(drives.get("left_node", 1)): "left", int(drives.get("right_node", 2)): "right"}
-    except (ValueError, TypeError, AttributeError):
-        nodes = {1: "left", 2: "right"}
-    return nodes.get
+    run = log.run
+    left, right = (run.need_config("drives", f"{side}_node", int) for side in ("left", "right"))
+    return {left: "left", right: "right"}.get
 
 
 def _device_clock(
     chunks: list[tuple[int, str, float, bytes]],
 ) -> list[tuple[int, str, float, bytes]]:
-    """The chunks stamped with a clock that runs only while the host is silent.
+    """The chunks stamped with a clock that runs only while the host is silent: it moves
+    on at each host chunk by the time since the chunk before (numpy's running sum adds in
+    the same order as a loop would).
 
     The drive's frame timeout starts when it acts (its ready-ack, its response), which the
     host sees late when the drive is slow: on the host's clock the sniffer would drop a
     request that a slow drive still took. Neither clock is right when the host gives up
     and retries just as a late ack arrives; ``_drive_traffic`` decodes with both.
     """
-    stamped, device_t, last_t = [], 0.0, None
-    for n, direction, t, data in chunks:
-        if direction == "tx" and last_t is not None:
-            device_t += max(0.0, t - last_t)
-        last_t = t
-        stamped.append((n, direction, device_t, data))
-    return stamped
+    if not chunks:
+        return []
+    places, directions, times, datas = zip(*chunks, strict=True)
+    t_s = np.array(times, dtype=np.float64)
+    steps = np.maximum(0.0, np.diff(t_s, prepend=t_s[0]))
+    host = np.array(list(map("tx".__eq__, directions)), dtype=bool)
+    device_s = np.cumsum(np.where(host, steps, 0.0))
+    return list(zip(places, directions, device_s.tolist(), datas, strict=True))
 
 
 def line_traffic(log: Log, role: str) -> dict[str, _DriveTraffic]:
@@ -366,24 +355,27 @@ def _sniff(
 ) -> int:
     """One decode of the line's ``chunks`` into ``traffic``; returns the sniffer's stale drops."""
     side_of = _drive_sides(log, role)
-    reads = {
-        (e.index, e.subindex): (name, e)
+    written = {  # what an acknowledged write records: the value it carries
+        (e.index, e.subindex): (name, e.dtype.decode_written)
+        for name, e in (("command", epos.CURRENT_SETTING), ("controlword", epos.CONTROLWORD))
+    }
+    answered = {  # what an answered read records: the value in the answer
+        (e.index, e.subindex): (name, e.decode)
         for name, e in (
             ("velocity", epos.VELOCITY_ACTUAL),
             ("statusword", epos.STATUSWORD),
             ("current", epos.CURRENT_ACTUAL),
         )
     }
-    setting = (epos.CURRENT_SETTING.index, epos.CURRENT_SETTING.subindex)
-    control = (epos.CONTROLWORD.index, epos.CONTROLWORD.subindex)
     sniffer = epos.Sniffer()  # it follows the drive's frame timeout where the host sets it
     request = None
     for n, frame in sniffer.feed(chunks):
+        message = frame.message
         if frame.direction == "tx":
-            request = frame.message
+            request = message
             continue
-        response, asked, request = frame.message, request, None
-        if response is None or not getattr(response, "ok", False) or asked is None:
+        asked, request = request, None
+        if message is None or asked is None or not getattr(message, "ok", False):
             continue
         side = side_of(getattr(asked, "node_id", -1))
         if side is None:
@@ -391,15 +383,15 @@ def _sniff(
         drive = traffic.get(side)
         if drive is None:
             drive = traffic[side] = _DriveTraffic(line=f"/serial/{role}")
-        key = (getattr(asked, "index", None), getattr(asked, "subindex", None))
-        if isinstance(asked, epos.WriteObject) and key in (setting, control):
-            entry = epos.CURRENT_SETTING if key == setting else epos.CONTROLWORD
-            value = entry.dtype.decode_written(asked.data)
-            if value is not None:
-                (drive.command if key == setting else drive.controlword).add((n, value))
-        elif key in reads and isinstance(asked, epos.ReadObject):
-            name, entry = reads[key]
-            getattr(drive, name).add((n, entry.decode(response.data)))
+        kind = type(asked)
+        if kind is epos.WriteObject:
+            found, data = written.get((asked.index, asked.subindex)), asked.data
+        elif kind is epos.ReadObject:
+            found, data = answered.get((asked.index, asked.subindex)), message.data
+        else:
+            continue
+        if found is not None and (value := found[1](data)) is not None:
+            getattr(drive, found[0]).add((n, value))
     return sniffer.stale_drops
 
 
@@ -436,17 +428,18 @@ class _LineErrors:
             for n, t, m in log.ordered("/events")
             if event_category(m)[0] == f"serial_error/{role}"
         ]
-        try:
-            config = json.loads(log.run.get("config", "{}"))
-            frame_timeout_s = float(config.get("drives", {}).get("frame_timeout_ms", 50)) / 1e3
-            period_s = 1.0 / float(config.get("loop", {}).get("rate_hz", 100.0))
-        except (ValueError, TypeError, AttributeError, ZeroDivisionError):
-            frame_timeout_s, period_s = 0.05, 0.01
-        self.window_s = frame_timeout_s + 2 * period_s
+        self.window_s = error_window_s(log) if self.at else 0.0
 
     def recent(self, before: int, t_s: float) -> bool:
         """A failure reported before the ``before``-th message, within the window of ``t_s``."""
         return any(n < before and t_s - t <= self.window_s for n, t in self.at)
+
+
+def error_window_s(log: Log) -> float:
+    """How long after a reported line error the passive decode may pair nothing: the drive's
+    frame timeout and two periods (``_LineErrors``). LogError if the log lacks either."""
+    frame_timeout_ms = log.run.need_config("drives", "frame_timeout_ms", (int, float))
+    return frame_timeout_ms / 1e3 + 2 / log.run.need("rate_hz")
 
 
 def drive_roles(log: Log) -> list[str]:
@@ -558,6 +551,11 @@ def verify(log: Log) -> Verification:
         return sum(len(raw.get(topic, ())) for topic in topics)
 
     controller = logged_controller(log)  # here: a refusal comes before any work
+    for role in roles:  # and what the drive checks read from the run metadata
+        _drive_sides(log, role)
+    line_errors = {f"serial_error/{role}" for role in roles}
+    if any(event_category(m)[0] in line_errors for _, m in log.messages("/events")):
+        error_window_s(log)
     jobs: list[Callable[[], Any]] = [
         lambda: verify_imu(log),
         lambda: verify_controller(log, controller),
