@@ -1,6 +1,7 @@
 """The emulated 3DM-GX1's device logic, driven through ``handle``/``poll`` without threads."""
 
 import math
+import time
 from dataclasses import dataclass
 
 import pytest
@@ -50,6 +51,7 @@ class ManualClock:
 
 class NoLine:
     baud = 38400
+    wire_free_s = 0.0  # long idle
 
 
 def device(world=None, **kwargs) -> EmulatedGx1:
@@ -206,6 +208,27 @@ def test_timer_ticks_once_per_cycle_and_wrap():
     assert ticks == [0, 1]
     assert decode(Command.TEMPERATURE, imu.handle(hx("07"), at(1.999))).timer_ticks == 1
     assert decode(Command.TEMPERATURE, imu.handle(hx("07"), at(65537.5))).timer_ticks == 1
+
+
+@pytest.mark.parametrize(("baud", "merged"), [(38400, True), (115200, False)])
+def test_a_frame_that_would_end_just_before_the_next_cycle_ends_at_it(baud, merged):
+    """A 0x31 frame takes 5.99 ms at 38400, 0.56 ms short of the next cycle: it starts late
+    enough to end with it (one wake-up for its release and the next sample); at 115200 it
+    takes 2.0 ms and goes at once."""
+    line, clock = NoLine(), ManualClock()
+    line.baud = baud
+    imu = EmulatedGx1(line, StillWorld(), clock, noise=False)
+    clock.t_s = at(0.25)
+    imu.handle(hx("100031"), clock.now())  # stream 0x31 from the next cycle
+    clock.t_s = at(1)
+    frame = imu.poll(clock.now())  # cycle 1's frame, sent at its start
+    start_s = imu._service._merged_start_s(len(frame))
+    if merged:
+        assert start_s is not None
+        ends_in_s = start_s + len(frame) * 10 / baud - time.monotonic()
+        assert ends_in_s == pytest.approx(at(2) - clock.now(), abs=1e-4)
+    else:
+        assert start_s is None
 
 
 def test_continuous_ack_then_one_frame_per_cycle():

@@ -9,7 +9,7 @@ real-time clock a late device skips the cycles it missed; on a simulated clock i
 plant at each cycle as the clock advances and, when it wakes, sends the frames of every cycle
 that has passed (spaced by at least their wire time in simulated time). On a real-time clock
 a frame that would end on the wire less than ``MERGE_S`` before the next cycle's instant
-starts late enough to end at it (0.55 ms later for 0x31 at 38400 and the default cycle): its
+starts late enough to end at it (0.56 ms later for 0x31 at 38400 and the default cycle): its
 release to the host and the next cycle's sample then take one wake-up of the devices' thread,
 not two, which a busy machine would delay each. The plant is sampled
 exactly at each cycle when the IMU is started before the world (its clock subscription then
