@@ -65,7 +65,8 @@ def test_a_readable_fd_is_served_before_the_timed_calls_then_due(reactor):
 
 def test_a_cancelled_call_never_runs(reactor):
     calls, done = [], threading.Event()
-    at_s = time.monotonic() + 0.01
+    # far enough ahead that a machine stalled between start and cancel is not a race
+    at_s = time.monotonic() + 0.5
     timer = reactor.call_at(at_s, lambda: calls.append("cancelled"))
     reactor.call_at(at_s + 0.01, done.set)
     reactor.start()
