@@ -12,7 +12,10 @@ from __future__ import annotations
 import json
 import math
 import re
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from protocols import gx1
 
 try:
     import orjson
@@ -213,3 +216,16 @@ def stdlib_int_array(values: list[int] | tuple[int, ...]) -> bytes:
 
 encode_message = stdlib_encode if orjson is None else orjson_encode
 int_array = stdlib_int_array if orjson is None else orjson.dumps  # integers of 64 bits
+
+
+def imu_message(s: gx1.EulerAccelRate) -> dict[str, Any]:
+    """/imu: one sample, SI units, with the device timer ticks; as the host logs it and as
+    ``replay --verify`` rebuilds it from the logged bytes."""
+    return {
+        "roll_rad": s.roll_rad,
+        "pitch_rad": s.pitch_rad,
+        "yaw_rad": s.yaw_rad,
+        "accel_mps2": list(s.accel_mps2),
+        "rate_rad_s": list(s.rate_rad_s),
+        "timer_ticks": s.timer_ticks,
+    }

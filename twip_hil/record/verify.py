@@ -34,7 +34,7 @@ from twip_hil.control import loading
 from twip_hil.control.controller import Evaluating, make_controller
 from twip_hil.record import forked
 from twip_hil.record.logread import Log, LogError, collector_paused
-from twip_hil.record.messages import event_category
+from twip_hil.record.messages import event_category, imu_message
 
 
 @dataclass(frozen=True)
@@ -205,20 +205,8 @@ def _imu_frames(log: Log) -> list[gx1.EulerAccelRate]:
     return frames
 
 
-def _frame_sample(reply: gx1.EulerAccelRate) -> dict[str, Any]:
-    """The /imu message the host driver logs for a decoded 0x31 frame."""
-    return {
-        "roll_rad": reply.roll_rad,
-        "pitch_rad": reply.pitch_rad,
-        "yaw_rad": reply.yaw_rad,
-        "accel_mps2": list(reply.accel_mps2),
-        "rate_rad_s": list(reply.rate_rad_s),
-        "timer_ticks": reply.timer_ticks,
-    }
-
-
 def _frame_key(reply: gx1.EulerAccelRate) -> tuple[bytes, int] | None:
-    """``_imu_key`` of ``_frame_sample(reply)``, made from the reply: None unless every
+    """``_imu_key`` of ``imu_message(reply)``, made from the reply: None unless every
     float is finite (a NaN's bits say nothing of how the log spells it)."""
     numbers = (reply.roll_rad, reply.pitch_rad, reply.yaw_rad, *reply.accel_mps2, *reply.rate_rad_s)
     if not all(map(math.isfinite, numbers)):
@@ -267,7 +255,7 @@ def verify_imu(log: Log) -> tuple[list[str], Mismatch | None]:
             (
                 i
                 for i in range(next_frame, len(frames))
-                if (key == keys[i] if key and keys[i] else _same(logged, _frame_sample(frames[i])))
+                if (key == keys[i] if key and keys[i] else _same(logged, imu_message(frames[i])))
             ),
             None,
         )
@@ -280,7 +268,7 @@ def verify_imu(log: Log) -> tuple[list[str], Mismatch | None]:
             if closest is None:
                 what, a, b = "sample", logged, "no further 0x31 frame"
             else:
-                what, a, b = _first_difference(logged, _frame_sample(closest))
+                what, a, b = _first_difference(logged, imu_message(closest))
             return [], Mismatch("/imu", t, f"{what} vs /serial/imu/rx", a, b, "decoded")
         next_frame = match + 1
     return [f"/imu: {len(samples)} samples equal to 0x31 frames decoded from /serial/imu"], None

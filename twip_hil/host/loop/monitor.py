@@ -11,6 +11,7 @@ from twip_hil.host.config import ImuConfig, LoopConfig
 from twip_hil.host.conventions import Mounting
 from twip_hil.host.loop.faults import Fault
 from twip_hil.host.loop.robot import HostRobot
+from twip_hil.record.messages import imu_message
 
 TILT_HYSTERESIS_DEG = 2.0
 # A robot lying exactly at the tilt limit reads, rounded to the IMU's count, up to half a
@@ -77,15 +78,3 @@ class TiltWatch:
                 )
         elif abs(theta) < self._back_inside_rad:
             self._tilted_since = None
-
-
-def imu_message(s: gx1.EulerAccelRate) -> dict[str, Any]:
-    """/imu: one sample, SI units, with the device timer ticks."""
-    return {
-        "roll_rad": s.roll_rad,
-        "pitch_rad": s.pitch_rad,
-        "yaw_rad": s.yaw_rad,
-        "accel_mps2": list(s.accel_mps2),
-        "rate_rad_s": list(s.rate_rad_s),
-        "timer_ticks": s.timer_ticks,
-    }
