@@ -598,6 +598,14 @@ def test_csv_has_one_file_per_topic_with_flattened_fields(run_logs, tmp_path, ca
     assert len(imu) == 1 + log.counts["/imu"]
 
 
+def test_csv_into_a_directory_whose_parent_is_missing_is_refused(run_logs, tmp_path, capsys):
+    """A typo in --csv's path must not grow a tree of directories."""
+    target = tmp_path / "typo" / "csv"
+    assert twip_hil_cli("replay", run_logs[0], "--csv", target) == 2
+    assert "no directory" in capsys.readouterr().err
+    assert not (tmp_path / "typo").exists()
+
+
 def test_plot_draws_the_panels(sim_log, tmp_path, capsys):
     pytest.importorskip("matplotlib")
     out = tmp_path / "panels.png"

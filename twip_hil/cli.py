@@ -429,7 +429,10 @@ def replay(
         bool, typer.Option("--json", help="Print the run summary as JSON.")
     ] = False,
     csv_dir: Annotated[
-        Path | None, typer.Option("--csv", help="Write one CSV per topic into this directory.")
+        Path | None,
+        typer.Option(
+            "--csv", help="Write one CSV per topic into this directory (its parent must exist)."
+        ),
     ] = None,
     topics: Annotated[
         list[str] | None,

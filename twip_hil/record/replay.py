@@ -138,8 +138,9 @@ def export_csv(
     window: Window | None = None,
     topics: Sequence[str] | None = None,
 ) -> list[Path]:
-    """One CSV per topic (``topics``, or all): ``tables.topic_rows``'s columns."""
-    directory.mkdir(parents=True, exist_ok=True)
+    """One CSV per topic (``topics``, or all): ``tables.topic_rows``'s columns, into
+    ``directory``, made if absent (its parent must exist)."""
+    directory.mkdir(exist_ok=True)
     written = []
     for topic in sorted(log.raw) if topics is None else topics:
         columns, rows = topic_rows(log, topic, window)
@@ -286,6 +287,9 @@ class ReplayRequest:
             raise LogError("--start must be before --end")
         if self.csv_topics and self.csv_dir is None:
             raise LogError("--topic selects what --csv writes: give --csv DIR too")
+        if self.csv_dir is not None and not self.csv_dir.absolute().parent.is_dir():
+            # a typo in the path would otherwise grow a tree of directories
+            raise LogError(f"--csv {self.csv_dir}: no directory {self.csv_dir.absolute().parent}")
         self.weight_overrides()  # refused now, not after the log is read
 
     def weight_overrides(self) -> dict[str, float]:
