@@ -42,8 +42,8 @@ from typing import Any
 from benchmarks import handoff, machine
 from benchmarks.bench_emulator import emulator, stop
 from protocols import BITS_PER_BYTE
+from twip_hil import budget
 from twip_hil.clock import RealClock
-from twip_hil.host import budget
 from twip_hil.host import config as configuration
 from twip_hil.host.loop import Runner
 from twip_hil.host.realtime import cut_timer_slack

@@ -3,11 +3,10 @@
 import pytest
 
 from protocols import epos
-from twip_hil.host import budget
+from twip_hil import budget
+from twip_hil.budget import LineRates, Turn
 from twip_hil.host import config as configuration
-from twip_hil.host.budget import LineRates, Turn
 from twip_hil.host.run import adapter_warnings
-from twip_hil.record.summary import HOLD_SHARE
 
 BYTE_115200_S = 10 / 115200
 
@@ -106,10 +105,6 @@ def test_an_adapter_warning_names_the_rates_each_handshake_holds():
         )
         is None
     )
-
-
-def test_the_summary_judges_a_rate_held_by_the_same_share():
-    assert HOLD_SHARE == budget.IO_SHARE
 
 
 def test_run_warns_of_each_drive_adapter_whose_timer_the_rate_outruns():

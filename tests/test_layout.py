@@ -18,6 +18,7 @@ LAYERS = {
     "twip_hil.errors": 2,
     "twip_hil.files": 3,
     "twip_hil.clock": 3,
+    "twip_hil.budget": 3,
     "twip_hil.plot": 3,
     "twip_hil.control": 4,
     "twip_hil.record": 5,

@@ -10,9 +10,9 @@ import pytest
 from fakes.epos import EposDrive as EmulatedDrive
 from fakes.robot import EmulatedRobot
 from protocols.epos import DriveState
+from twip_hil import budget
 from twip_hil.clock import RealClock
 from twip_hil.control.model import TwipParams
-from twip_hil.host import budget
 from twip_hil.host import config as configuration
 from twip_hil.host import probe as probing
 from twip_hil.host.emulated import EmulatedOptions, build

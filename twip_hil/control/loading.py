@@ -23,7 +23,6 @@ import dataclasses
 import hashlib
 import importlib
 import importlib.metadata
-import math
 import sys
 import tomllib
 from collections.abc import Callable, Mapping
@@ -192,15 +191,6 @@ class _TorqueOnly:
 
     def __getattr__(self, name: str) -> Any:  # its other parts (a vectorized form, ...)
         return getattr(self.inner, name)
-
-
-def finite_torque(tau: Any) -> float | None:
-    """``tau`` as a float if it is a finite number, else None (NaN, infinite, not a number)."""
-    try:
-        value = float(tau)
-    except (TypeError, ValueError):
-        return None
-    return value if math.isfinite(value) else None
 
 
 def source_sha256(path: Path) -> str:

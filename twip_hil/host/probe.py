@@ -42,10 +42,9 @@ import serial
 from serial.tools import list_ports
 
 from protocols import epos
-from twip_hil import files
+from twip_hil import budget, files
 from twip_hil.clock import RealClock
 from twip_hil.errors import TwipHilError, UsageError
-from twip_hil.host import budget
 from twip_hil.host.config import LEFT_NODE_ID, RIGHT_NODE_ID, LoopConfig, toml_value
 from twip_hil.host.drivers import (
     DeviceFault,
@@ -243,12 +242,6 @@ def probe(paths: Iterable[str], nodes: Sequence[int] = DEFAULT_NODES) -> list[Po
     for t in threads:
         t.join()
     return reports
-
-
-def probe_port(path: str, nodes: Sequence[int] = DEFAULT_NODES) -> PortReport:
-    report = PortReport(path)
-    _probe_into(report, nodes)
-    return report
 
 
 def _probe_into(report: PortReport, nodes: Sequence[int]) -> None:

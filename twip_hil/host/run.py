@@ -18,10 +18,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from twip_hil import budget
 from twip_hil.clock import Clock, RealClock, SimClock
 from twip_hil.control import loading
 from twip_hil.control.controller import Evaluating
-from twip_hil.host import budget, emulated, signals
+from twip_hil.host import emulated, signals
 from twip_hil.host.config import RunConfig
 from twip_hil.host.drivers import (
     DeviceFault,

@@ -50,6 +50,7 @@ from typing import Any
 import numpy as np
 
 from protocols import BITS_PER_BYTE
+from twip_hil import budget
 from twip_hil.record.logread import Log, Progress, Window, read_log
 from twip_hil.record.messages import DRIVE_END, event_category, read_drive_end
 
@@ -63,7 +64,6 @@ RATE_SHORTFALL = 0.99  # below this fraction of the target rate, the run says wh
 OVERRUN_LIMIT = 0.01  # above this fraction of overrunning cycles, too
 LATE_WAKE_US = 1000.0  # a cycle that starts this late after an on-time one: a machine stall
 USUAL_SHARE = 0.8  # a median I/O or CPU time this share of the period: the rate is too high
-HOLD_SHARE = 0.6  # a rate holds whose period keeps the usual I/O in this share (host.budget's)
 LONG_IO = 1.5  # a cycle's serial I/O this many times the median: a stall set off its overrun
 SLOW_CONTROLLER_SHARE = 0.5  # a controller's usual step this share of the period: named
 CAUSE_MIN_CYCLES = 20  # fewer cycles have no usual one to judge a cause by
@@ -298,7 +298,7 @@ def rate_warning(
                     f"the wire at {wire[1]} baud (the devices answer slowly, or this machine "
                     "wakes them or the host late)"
                 )
-            cause += f"; the line holds about {HOLD_SHARE * 1e6 / io:.0f} Hz"
+            cause += f"; the line holds about {budget.held_rate_hz(io / 1e6):.0f} Hz"
             if pipelined is False:
                 cause += " (more with [drives] pipeline = true: two turns fewer a transaction)"
         else:

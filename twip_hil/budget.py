@@ -1,7 +1,8 @@
 """What rate a drive line can hold: a cycle's EPOS transactions as the host's turns, each its
 bytes on the wire plus what a turn costs beyond them, or, through a USB adapter, rounded up to
 the adapter's latency timer. Pure arithmetic, shared by ``probe`` (the rate it writes, its
-warnings), ``run`` (its warning at open) and the benchmarks, so all three say the same.
+warnings), ``run`` (its warning at open), the summary's rate warning and the benchmarks, so
+all say the same; a leaf of the package, below the log and the host.
 
 A cycle moves, per drive, one WriteObject (the setpoint) and one ReadObject (the velocity, or
 the statusword or actual current in its place, the same size): two transactions on a line of
