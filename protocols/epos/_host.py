@@ -128,6 +128,7 @@ class HostTransaction:
 
     __slots__ = (
         "_frame",
+        "_responds",
         "_rest",
         "_rx",
         "deadline",
@@ -148,6 +149,7 @@ class HostTransaction:
         frame: bytes | None = None,
     ) -> None:
         self.request = request
+        self._responds = request.expects_response
         self._frame = frame
         self.timeout_s = timeout_s
         self.pipelined = pipelined
@@ -170,12 +172,23 @@ class HostTransaction:
         self.deadline = now + self.timeout_s
         if self.pipelined:
             self._rest = b""
-            return frame + (b"O" if self.request.expects_response else b"")
+            return frame + (b"O" if self._responds else b"")
         self._rest = frame[1:]
         return frame[:1]
 
     def receive_data(self, data: bytes, now: float) -> bytes:
         step = self.step
+        # The usual turns, each in one chunk as the device sends it: the ready-ack, the
+        # end-ack with the response opcode, the whole response frame. The same as the bytes
+        # one by one below would do, in a few steps.
+        if step is _READY_ACK and data == b"O":
+            self.step, self.deadline = _END_ACK, now + self.timeout_s
+            return self._rest
+        if step is _END_ACK and data == b"O\x00" and self._responds:
+            self.step, self.deadline = _RESPONSE_FRAME, now + self.timeout_s
+            return b"" if self.pipelined else b"O"
+        if step is _RESPONSE_FRAME and data and not self._rx and len(data) == 2 * data[0] + 5:
+            return self._answer(data)
         if step is _DONE:
             self.unused += data
             return b""
@@ -216,7 +229,7 @@ class HostTransaction:
                     out += self._rest
                     step = self.step = _END_ACK
                     self.deadline = now + self.timeout_s
-                elif self.request.expects_response:
+                elif self._responds:
                     step = self.step = _RESPONSE_OPCODE
                     self.deadline = now + self.timeout_s
                 else:

@@ -112,10 +112,14 @@ class Exchange:
         for line in lines:
             line.start(now, step_timeout_s)
             line.flush(now)
+        end, imu_end = w.end, w.imu_end
+        # Only an awaited poll reply (a simulated clock's) makes the IMU's port one to watch.
+        poll_imu = imu is not None and imu_end > now
+        monotonic = time.monotonic
         while True:
             # One pass over the lines a turn: whether any is busy, and the earliest deadline.
-            waiting_imu = imu is not None and imu.polls_outstanding > 0 and now < w.imu_end
-            wake = w.imu_end if waiting_imu and w.imu_end < w.end else w.end
+            waiting_imu = poll_imu and imu.polls_outstanding > 0 and now < imu_end
+            wake = imu_end if waiting_imu and imu_end < end else end
             busy = False
             for line in lines:
                 if line.busy:
@@ -129,21 +133,32 @@ class Exchange:
                 idle()
                 idle = None
             fds = [*self._line_fds, self._imu_fd] if waiting_imu else self._line_fds
-            wait_s = wake - time.monotonic()
+            wait_s = wake - monotonic()
             if quiet is not None and wait_s > QUIET_POLL_S:
                 wait_s = QUIET_POLL_S
             readable = wait_readable(fds, wait_s)
-            now = time.monotonic()
+            now = monotonic()
             if not readable:
                 if quiet is not None and now < wake:
                     self._unless_quiet(w, now, waiting_imu, fds)
+                    imu_end = w.imu_end
                     continue
                 if now - wake > STALL_GRACE_S:
                     readable, now = self._after_stall(w, now, fds, wake)
+                    end = w.end
                     if not readable:
                         continue
-            self._take(readable, now)
-            if now >= w.end:
+            # Each readable line fed what came, the others their passed deadlines (a line's
+            # bytes are checked against its deadline as they are fed); a line's next bytes
+            # go out as soon as it has them, not held up by another line's read.
+            for fd, line in self._fd_lines:
+                if fd in readable:
+                    line.receive(now)
+                elif (tx := line.tx) is not None and (t := tx.deadline) is not None and now >= t:
+                    line.expire(now)
+            if waiting_imu and self._imu_fd in readable:
+                self.imu_samples += imu.pump(self._clock.now())
+            if now >= end:
                 for line in lines:
                     if line.busy:
                         line.abandon(f"no answer within {w.budget_s * 1000:.0f} ms")
@@ -182,18 +197,6 @@ class Exchange:
                 if line.busy:
                     line.postpone(now + STALL_GRACE_S)
         return readable, now
-
-    def _take(self, readable: list[int], now: float) -> None:
-        """Feed each readable line (or the IMU) what came, and the others' passed deadlines
-        (a line's bytes are checked against its deadline as they are fed); each line's next
-        bytes go out as soon as it has them, not held up by another line's read."""
-        for fd, line in self._fd_lines:
-            if fd in readable:
-                line.receive(now)
-            elif (tx := line.tx) is not None and tx.deadline is not None and now >= tx.deadline:
-                line.expire(now)
-        if self.imu is not None and self._imu_fd in readable:
-            self.imu_samples += self.imu.pump(self._clock.now())
 
     def call(
         self, line: EposLine, request: epos.Request, timeout_s: float, retries: int | None = None

@@ -186,12 +186,13 @@ class EposLine:
             return  # stray bytes between transactions; the next one resynchronises
         out = tx.receive_data(data, now)
         try:
-            if out:
+            if tx.outcome is not None:  # done: the next transaction's opcode goes with ``out``
                 self._out += out
-            if tx.outcome is not None:  # done
                 self._settle(tx.outcome, now)
-            if self._out:
-                self._flush(now)
+                out, self._out = self._out, b""
+            if out:
+                write(self.port, out, self.role)
+                self.quiet_until = now + (len(out) + 1) * self._byte_s
         except LineLost as exc:
             self._lose(exc)
 
