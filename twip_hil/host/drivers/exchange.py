@@ -60,16 +60,16 @@ class Exchange:
         self.lines = lines
         self.imu = imu
         self.imu_samples: list[gx1.EulerAccelRate] = []
-        self._fd_lines = [(line.fileno(), line) for line in lines]  # the lines still watched
-        self._line_fds = [fd for fd, _ in self._fd_lines]
+        self._line_of = {line.fileno(): line for line in lines}  # the lines still watched
+        self._line_fds = list(self._line_of)
         self._imu_fd = imu.fileno() if imu is not None else None
         for line in lines:
             line.on_lost = self._forget
 
     def _forget(self, line: EposLine) -> None:
         """Stop watching a lost line: a hung-up port stays readable, and would spin select."""
-        self._fd_lines = [(fd, ln) for fd, ln in self._fd_lines if ln is not line]
-        self._line_fds = [fd for fd, _ in self._fd_lines]
+        self._line_of = {fd: ln for fd, ln in self._line_of.items() if ln is not line}
+        self._line_fds = list(self._line_of)
 
     def take_imu_samples(self) -> list[gx1.EulerAccelRate]:
         """Samples that came with awaited poll replies since the last call."""
@@ -148,14 +148,24 @@ class Exchange:
                     end = w.end
                     if not readable:
                         continue
-            # Each readable line fed what came, the others their passed deadlines (a line's
-            # bytes are checked against its deadline as they are fed); a line's next bytes
-            # go out as soon as it has them, not held up by another line's read.
-            for fd, line in self._fd_lines:
-                if fd in readable:
-                    line.receive(now)
-                elif (tx := line.tx) is not None and (t := tx.deadline) is not None and now >= t:
-                    line.expire(now)
+            # Each readable line fed what came (its bytes are checked against its deadline as
+            # they are fed), and, once the earliest deadline is past, the others theirs; a
+            # line's next bytes go out as soon as it has them, not held up by another's read.
+            line_of = self._line_of
+            if now < wake:
+                for fd in readable:
+                    if (line := line_of.get(fd)) is not None:  # not the IMU's
+                        line.receive(now)
+            else:
+                for fd, line in line_of.items():
+                    if fd in readable:
+                        line.receive(now)
+                    elif (
+                        (tx := line.tx) is not None
+                        and tx.deadline is not None
+                        and now >= tx.deadline
+                    ):
+                        line.expire(now)
             if waiting_imu and self._imu_fd in readable:
                 self.imu_samples += imu.pump(self._clock.now())
             if now >= end:
