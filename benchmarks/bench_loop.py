@@ -46,7 +46,7 @@ from twip_hil import budget
 from twip_hil.clock import RealClock
 from twip_hil.host import config as configuration
 from twip_hil.host.loop import Runner
-from twip_hil.host.realtime import cut_timer_slack
+from twip_hil.host.realtime import cut_timer_slack, realtime_requested
 from twip_hil.host.run import execute
 from twip_hil.record import forked
 from twip_hil.record.logread import Log, read_log
@@ -378,6 +378,17 @@ def goal_busy(workdir: Path, seconds: float) -> None:
     realtime.write_text("[loop]\nrealtime = true\n")
     with machine.busy_loops(cores):
         print(floor_line(noise_floor(100.0, seconds), "a bare 100 Hz sleep loop beside them"))
+        # What realtime can raise and what it cannot: each handshake turn is such a handoff,
+        # and the pty's own work between the two processes (the kernel's flush of its
+        # buffer, in a worker thread at normal priority) stays behind the busy loops.
+        print(handoff.describe(handoff.round_trips_us(1000), " beside them"))
+        with realtime_requested(pin=False) as refused:  # the forked echo inherits it
+            where = " beside them, both ends SCHED_FIFO"
+            print(
+                f"handoff floor{where}: refused ({'; '.join(refused)})"
+                if refused
+                else handoff.describe(handoff.round_trips_us(1000), where)
+            )
         for label, extra, goal in (
             ("without realtime", [], ">= 99 % of cycles, < 5 % overruns"),
             ("[loop] realtime = true", ["--config", str(realtime)], ">= 99.5 %, < 1 %"),

@@ -54,10 +54,10 @@ def round_trips_us(trips: int = 2000, gap_s: float = 0.0003) -> list[float]:
     return sorted(times_us)
 
 
-def describe(times_us: list[float]) -> str:
-    """One line for a benchmark's header."""
+def describe(times_us: list[float], where: str = "") -> str:
+    """One line for a benchmark's header; ``where``: what the machine was doing meanwhile."""
     p50, p99 = times_us[len(times_us) // 2], times_us[int(0.99 * (len(times_us) - 1))]
     return (
-        f"handoff floor, a byte to another process over a pty and back (two wake-ups): "
-        f"p50 {p50:.0f} us, p99 {p99:.0f} us"
+        f"handoff floor{where}, a byte to another process over a pty and back (two wake-ups): "
+        f"p50 {p50:.0f} us, p99 {p99:.0f} us, max {times_us[-1]:.0f} us"
     )
