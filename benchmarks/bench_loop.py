@@ -457,8 +457,13 @@ def goal_confined(workdir: Path, seconds: float) -> None:
         print(f"skipped: no CPU cgroup can be made here: {exc}")
 
 
-def goal_host_cpu(r: dict[str, Any], seconds: float, floor_turn_us: float) -> None:
-    """Goal 3: the main run's host CPU per cycle against the kernel floor of its turns."""
+def goal_host_cpu(r: dict[str, Any], seconds: float) -> None:
+    """Goal 3: the main run's host CPU per cycle against the kernel floor of its turns,
+    measured right before the run and again right after it: on a virtual machine the floor
+    moves threefold with how idle the CPUs are (a wake from idle is charged to the woken
+    thread), and the run is compared with the mean of the two."""
+    floor_before_us, floor_after_us = r["floor_before_us"], turn_floor_us()
+    floor_turn_us = (floor_before_us + floor_after_us) / 2
     s = r["summary"]
     print(
         f"-- goal 3, host CPU per cycle against the kernel's floor: {seconds:g} s at 100 Hz, "
@@ -476,7 +481,9 @@ def goal_host_cpu(r: dict[str, Any], seconds: float, floor_turn_us: float) -> No
     )
     print(
         f"kernel floor: {r['all_turns']:.1f} handshake turns a cycle on the drive lines (a read "
-        f"after a write, from the log) x {floor_turn_us:.1f} us = {floor_us:.0f} us"
+        f"after a write, from the log) x {floor_turn_us:.1f} us (the system-call floor "
+        f"{floor_before_us:.1f} us before the run, {floor_after_us:.1f} us after) = "
+        f"{floor_us:.0f} us"
     )
     print(
         f"host CPU / floor = {r['process_cpu_us'] / floor_us:.1f} x  (goal: <= 2 x)"
@@ -636,13 +643,15 @@ def main(argv: list[str] | None = None) -> None:
     def host_run(tmp: Path) -> dict[str, Any]:
         """Goal 3's run, made once for goals 3 and 7."""
         if not main_run:
+            floor_before_us = turn_floor_us()
             main_run.update(trial(100.0, main_seconds, tmp, pipeline=False))
+            main_run["floor_before_us"] = floor_before_us
         return main_run
 
     steps: dict[int, Callable[[Path], None]] = {
         1: lambda tmp: goal_busy(tmp, args.seconds),
         2: lambda tmp: goal_confined(tmp, args.seconds),
-        3: lambda tmp: goal_host_cpu(host_run(tmp), main_seconds, floor_turn_us),
+        3: lambda tmp: goal_host_cpu(host_run(tmp), main_seconds),
         4: lambda tmp: goal_ceiling(rates, args.seconds, tmp),
         5: lambda tmp: goal_gateway(tmp, args.seconds),
         6: lambda tmp: goal_adapters(tmp, args.seconds),
