@@ -239,6 +239,16 @@ def test_the_status_line_says_what_the_run_waits_for():
     assert len(stream.getvalue()) - len(waiting) >= len(waiting)  # the run's line covers it
 
 
+def test_the_status_line_writes_to_stderr_as_it_is_when_made(monkeypatch: pytest.MonkeyPatch):
+    """Not to the stderr of when its module was imported, which a test runner's capture (or
+    an embedding program) may have closed since."""
+    stream = Tty()
+    monkeypatch.setattr(sys, "stderr", stream)
+    status = StatusLine(interval_s=0.0)
+    status.update(0.01, 0.1, 0.5, 100.0, 0)
+    assert stream.getvalue().startswith("\r t    0.01 s")
+
+
 def test_run_on_a_robot_beyond_the_arming_limit_exits_1_with_one_line(tmp_path: Path):
     cfg = tmp_path / "c.toml"
     cfg.write_text("[loop]\narm_timeout_s = 0.3\n")

@@ -12,7 +12,10 @@ class StatusLine:
     """A live line on a terminal, a few times a second: theta, tau, achieved rate, overruns;
     before the drives are armed, theta and what the run waits for."""
 
-    def __init__(self, stream: TextIO = sys.stderr, interval_s: float = 0.25) -> None:
+    def __init__(self, stream: TextIO | None = None, interval_s: float = 0.25) -> None:
+        # sys.stderr as it is now, not as it was when this module was imported (a default
+        # argument would keep that one, which may since have been closed or replaced).
+        stream = sys.stderr if stream is None else stream
         self._stream = stream
         self._interval_s = interval_s
         self._next = 0.0
