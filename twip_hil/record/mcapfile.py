@@ -8,11 +8,14 @@ Not thread-safe: the recorder calls it under its lock.
 from __future__ import annotations
 
 import contextlib
+import itertools
 import json
 import os
 import sys
-from collections.abc import Iterable
+from collections.abc import Collection, Iterator
+from operator import itemgetter
 from pathlib import Path
+from typing import Any
 
 from twip_hil import __version__
 from twip_hil.record.logerrors import LogPathError
@@ -29,6 +32,7 @@ ZSTD_LEVEL = 1
 CHANNELS_METADATA = "twip-hil.channels"  # channel id -> [topic, schema name, schema id]
 
 Batch = list[tuple[str, bytes, int]]  # (topic, JSON, log_time ns): what one write logs
+_topic = itemgetter(0)
 
 
 class McapFile:
@@ -65,33 +69,38 @@ class McapFile:
         self._chunk_bytes = 0  # message records in the open chunk, as the writer counts them
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
-        self._sequence: dict[int, int] = {}
+        self._sequences: dict[str, Iterator[int]] = {}  # topic -> its sequence numbers
+        self._log_topics: set[str] = set()  # topics found to be log topics
         self._unannounced = False  # channels registered since the last CHANNELS_METADATA
         self.unflushed = 0  # messages not yet handed to the OS
         self.lost = 0  # messages never handed to the OS, once writing failed
         self.failure: str | None = None  # why the file stopped being written, what it keeps
 
-    def check(self, topics: Iterable[str]) -> None:
-        """ValueError for a topic that is not a log topic, before anything is written."""
-        for topic in topics:
-            if topic not in self._channels:
+    def check(self, messages: Collection[tuple[str, Any]]) -> None:
+        """ValueError for a (topic, message) whose topic is not a log topic, before anything
+        is written. Safe from any thread: it only reads and grows a set."""
+        log_topics = self._log_topics
+        if log_topics.issuperset(map(_topic, messages)):
+            return
+        for topic, _ in messages:
+            if topic not in log_topics:
                 schema_for_topic(topic)
+                log_topics.add(topic)
 
     def add(self, batch: Batch) -> None:
-        """Each message into the open chunk, in order."""
-        channels, sequence = self._channels, self._sequence
-        records = []
-        size = 0
-        for topic, data, ns in batch:
-            channel = channels.get(topic)
-            if channel is None:
-                channel = self._register(topic)
-            sequence[channel] = n = sequence[channel] + 1
-            records.append((channel, n, ns, ns, data))
-            size += len(data)
-        self._writer.add_messages(records)
+        """Each message into the open chunk, in order; a topic's first registers its channel."""
+        if not batch:
+            return
+        topics, datas, times = zip(*batch, strict=True)
+        channels = self._channels
+        if not all(map(channels.__contains__, topics)):
+            self._register_new(topics)
+        sequences = list(map(next, map(self._sequences.__getitem__, topics)))
+        self._writer.add_messages(
+            list(map(channels.__getitem__, topics)), sequences, times, times, datas
+        )
         self.unflushed += len(batch)
-        self._chunk_bytes += size + MESSAGE_RECORD_BYTES * len(batch)
+        self._chunk_bytes += sum(map(len, datas)) + MESSAGE_RECORD_BYTES * len(batch)
 
     @property
     def full(self) -> bool:
@@ -144,17 +153,22 @@ class McapFile:
         )
         self.close()
 
-    def _register(self, topic: str) -> int:
+    def _register_new(self, topics: tuple[str, ...]) -> None:
+        """A channel for each of ``topics`` that has none, in the order of their first."""
+        for topic in dict.fromkeys(topics):
+            if topic not in self._channels:
+                self._register(topic)
+
+    def _register(self, topic: str) -> None:
         kind = schema_for_topic(topic)
         schema = self._schemas.get(kind)
         if schema is None:
             schema = self._schemas[kind] = self._writer.register_schema(
                 kind, "jsonschema", schema_data(kind)
             )
-        channel = self._channels[topic] = self._writer.register_channel(topic, "json", schema)
-        self._sequence[channel] = 0
+        self._channels[topic] = self._writer.register_channel(topic, "json", schema)
+        self._sequences[topic] = itertools.count(1)
         self._unannounced = True
-        return channel
 
     def _announce_channels(self) -> None:
         """A metadata record, outside any chunk, of every channel so far. The channel records

@@ -4,17 +4,20 @@ cost per message.
 
 The library's writer builds each message record through a dozen Python calls (a record
 object, a stream write per field, statistics updated per message): about 10 us a message,
-over a hundred microseconds of every control cycle. Here a message is one ``struct`` pack and
-two list appends into the open chunk; the chunk's times, the statistics and the indexes are
-worked out once, when the chunk closes. The rare records (header, schema, channel, metadata,
-chunk, indexes, summary) are written with the library's own record classes.
+over a hundred microseconds of every control cycle. Here a write's messages come as columns
+and go into the open chunk through ``map`` and ``zip``, no Python step a message; the chunk's
+times, the statistics and the indexes are worked out once, when the chunk closes. The rare
+records (header, schema, channel, metadata, chunk, indexes, summary) are written with the
+library's own record classes.
 """
 
 from __future__ import annotations
 
 import struct
 import zlib
-from collections.abc import Iterable
+from bisect import bisect_right
+from collections.abc import Sequence
+from itertools import accumulate, chain, compress, repeat
 from typing import BinaryIO
 
 import zstandard
@@ -38,15 +41,17 @@ from mcap.records import (
 MAGIC = b"\x89MCAP0\r\n"
 # A message record's head: opcode, record length, channel id, sequence, log and publish time.
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")
+_MESSAGE = int(Opcode.MESSAGE)
 _MESSAGE_FIELDS_BYTES = 22  # the head after opcode and length
+_MESSAGE_RECORD_BYTES = 9 + _MESSAGE_FIELDS_BYTES  # a message record beside its data
 
 
-def _message_index(channel_id: int, entries: list[tuple[int, int]]) -> bytes:
-    """A Message Index record (what ``mcap.records.MessageIndex`` writes, in one pack)."""
-    body = 16 * len(entries)
-    flat = [value for entry in entries for value in entry]
+def _message_index(channel_id: int, entries: list[int]) -> bytes:
+    """A Message Index record of ``entries``, (log_time, offset) pairs laid flat (what
+    ``mcap.records.MessageIndex`` writes, in one pack)."""
+    body = 8 * len(entries)
     return struct.pack(
-        f"<BQHI{2 * len(entries)}Q", Opcode.MESSAGE_INDEX, 6 + body, channel_id, body, *flat
+        f"<BQHI{len(entries)}Q", Opcode.MESSAGE_INDEX, 6 + body, channel_id, body, *entries
     )
 
 
@@ -70,7 +75,10 @@ class ChunkedWriter:
         self._compress = zstandard.ZstdCompressor(level=zstd_level).compress
         self._parts: list[bytes] = []  # the open chunk's records
         self._size = 0  # their bytes
-        self._index: dict[int, list[tuple[int, int]]] = {}  # channel -> (log_time, offset)
+        # The open chunk's messages, a column each: channel, log time, offset in the chunk.
+        self._channel_ids: list[int] = []
+        self._log_times: list[int] = []
+        self._offsets: list[int] = []
         self._schemas: list[Schema] = []
         self._channels: list[Channel] = []
         self._chunk_indexes: list[ChunkIndex] = []
@@ -118,27 +126,52 @@ class ChunkedWriter:
     def add_message(
         self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0
     ) -> None:
-        self.add_messages([(channel_id, sequence, log_time, publish_time, data)])
+        self.add_messages((channel_id,), (sequence,), (log_time,), (publish_time,), (data,))
 
-    def add_messages(self, messages: Iterable[tuple[int, int, int, int, bytes]]) -> None:
-        """The hot path: each (channel id, sequence, log time, publish time, data) goes into
-        the open chunk as it will be written; one call for a write's messages."""
-        indexes, parts, pack = self._index, self._parts, _MESSAGE_HEAD.pack
-        size = self._size
-        for channel_id, sequence, log_time, publish_time, data in messages:
-            index = indexes.get(channel_id)
-            if index is None:
-                index = indexes[channel_id] = []
-            index.append((log_time, size))
-            length = _MESSAGE_FIELDS_BYTES + len(data)
-            parts.append(pack(Opcode.MESSAGE, length, channel_id, sequence, log_time, publish_time))
-            parts.append(data)
-            size += 9 + length
-            if size > self._chunk_size:
-                self._size = size
-                self._close_chunk()
-                indexes, parts, size = self._index, self._parts, 0
-        self._size = size
+    def add_messages(
+        self,
+        channel_ids: Sequence[int],
+        sequences: Sequence[int],
+        log_times: Sequence[int],
+        publish_times: Sequence[int],
+        datas: Sequence[bytes],
+    ) -> None:
+        """The hot path: a write's messages as columns, into the open chunk in order, as
+        ``add_message`` one at a time would put them (the chunk closes after the message
+        that takes it past ``chunk_size``)."""
+        columns = (channel_ids, sequences, log_times, publish_times, datas)
+        while True:
+            sizes = map(_MESSAGE_RECORD_BYTES.__add__, map(len, columns[-1]))
+            ends = list(accumulate(sizes, initial=self._size))  # the chunk's size after each
+            # One past the first message that takes the chunk past its size (records that
+            # wait for a message may have: the check is after each message).
+            full = bisect_right(ends, self._chunk_size, 1)
+            if full == len(ends):
+                self._append(columns, ends)
+                return
+            self._append(tuple(column[:full] for column in columns), ends[: full + 1])
+            self._close_chunk()
+            columns = tuple(column[full:] for column in columns)
+
+    def _append(self, columns: tuple[Sequence, ...], ends: list[int]) -> None:
+        """Messages into the open chunk, whatever its size; ``ends`` is its size before the
+        first and after each."""
+        channel_ids, sequences, log_times, publish_times, datas = columns
+        lengths = map(_MESSAGE_FIELDS_BYTES.__add__, map(len, datas))
+        heads = map(
+            _MESSAGE_HEAD.pack,
+            repeat(_MESSAGE),
+            lengths,
+            channel_ids,
+            sequences,
+            log_times,
+            publish_times,
+        )
+        self._parts.extend(chain.from_iterable(zip(heads, datas, strict=True)))
+        self._channel_ids.extend(channel_ids)
+        self._log_times.extend(log_times)
+        self._offsets.extend(ends)
+        self._size = self._offsets.pop()  # the last end is no message's offset
 
     def flush(self) -> None:
         """Close the open chunk (if it holds a message) and hand the file's bytes to the OS."""
@@ -186,12 +219,11 @@ class ChunkedWriter:
             self._close_chunk()
 
     def _close_chunk(self) -> None:
-        index = self._index
-        if not index:
+        channel_ids, log_times = self._channel_ids, self._log_times
+        if not channel_ids:
             return  # no message: schemas and channels wait for the chunk of their first
         records = b"".join(self._parts)
-        times = [t for entries in index.values() for t, _ in entries]
-        start_ns, end_ns = min(times), max(times)
+        start_ns, end_ns = min(log_times), max(log_times)
         compressed = self._compress(records)
         chunk = _record(
             Chunk(
@@ -210,10 +242,11 @@ class ChunkedWriter:
         index_offsets: dict[int, int] = {}
         indexes = bytearray()
         counts = self._message_counts
-        for channel_id, entries in index.items():
+        for channel_id in dict.fromkeys(channel_ids):  # in the order of their first message
             index_offsets[channel_id] = index_offset + len(indexes)
+            entries = self._index_entries(channel_id)
             indexes.extend(_message_index(channel_id, entries))
-            counts[channel_id] = counts.get(channel_id, 0) + len(entries)
+            counts[channel_id] = counts.get(channel_id, 0) + len(entries) // 2
         stream.write(bytes(indexes))
         self._chunk_indexes.append(
             ChunkIndex(
@@ -232,7 +265,13 @@ class ChunkedWriter:
         self._end_ns = max(self._end_ns, end_ns)
         self._parts = []
         self._size = 0
-        self._index = {}
+        self._channel_ids, self._log_times, self._offsets = [], [], []
+
+    def _index_entries(self, channel_id: int) -> list[int]:
+        """The open chunk's (log_time, offset) of ``channel_id``'s messages, in order, laid flat."""
+        mine = list(map(channel_id.__eq__, self._channel_ids))
+        times, offsets = compress(self._log_times, mine), compress(self._offsets, mine)
+        return list(chain.from_iterable(zip(times, offsets, strict=True)))
 
     def _statistics(self) -> Statistics:
         return Statistics(

@@ -114,7 +114,7 @@ class Recorder:
         raised by that ``write_held`` or the next ``hold`` (never by the shutdown's writes,
         which must not fail for it)."""
         t = self._clock.now() if t_s is None else t_s
-        self._file.check(topic for topic, _ in messages)  # refused now, as by write_all
+        self._file.check(messages)  # refused now, as by write_all
         with self._interrupts:
             self._pending.raise_unencodable()
             if self._closed or self._damaged:
@@ -165,7 +165,7 @@ class Recorder:
             if self._closed or self._damaged:
                 self.dropped_after_close += len(encoded)
                 return
-            self._file.check(topic for topic, _ in encoded)  # refused before any write
+            self._file.check(encoded)  # refused before any write
             try:
                 batch = self._pending.drain(self.anchor_wall_ns, self.anchor_clock_s, taps=taps)
                 ns = self.log_time_ns(t)
