@@ -57,11 +57,11 @@ def tap_messages(draw):
         for direction in draw(st.permutations(["tx", "rx"])):
             batch = []
             for data, offset_ns in draw(st.lists(chunks, min_size=1, max_size=5)):
-                batch.append((data, (START_NS + offset_ns) / 1e9, seq))
+                batch.extend((data, (START_NS + offset_ns) / 1e9, seq))
                 seq += draw(st.integers(1, 2))
             n += 1
-            t_ns, body = encode_chunks(batch, 0, 0.0)
-            messages[f"/serial/left/{direction}"].append((t_ns, n, body))
+            topic, body, t_ns = encode_chunks(0, 0.0, f"/serial/left/{direction}", batch)
+            messages[topic].append((t_ns, n, body))
     return messages
 
 
@@ -106,7 +106,7 @@ def test_a_mangled_tap_message_reads_the_same_either_way(messages, data):
 
 
 def test_a_message_whose_sizes_miss_its_data_is_undecodable():
-    t_ns, body = encode_chunks([(b"abc", 1.0, 0), (b"de", 1.0, 1)], 0, 0.0)
+    _, body, t_ns = encode_chunks(0, 0.0, "/serial/left/tx", [b"abc", 1.0, 0, b"de", 1.0, 1])
     body = body.replace(b'"chunk_bytes":[3,2]', b'"chunk_bytes":[3,3]')
     log = line_log({"/serial/left/tx": [(t_ns, 1, body)]})
     assert log.serial("left") == [] and log.undecodable == 1

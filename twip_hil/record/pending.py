@@ -8,14 +8,18 @@ file must have it: each held batch's chunks, then its messages; then the chunks 
 
 from __future__ import annotations
 
+from functools import partial
+from itertools import chain, repeat, starmap
+from operator import itemgetter
 from typing import Any
 
 from twip_hil.clock import Clock
 from twip_hil.record.mcapfile import Batch
 from twip_hil.record.messages import encode_message
-from twip_hil.record.taps import Chunk, TappedPort, encode_chunks
+from twip_hil.record.taps import Chunks, TappedPort, encode_chunks
 
-Held = tuple[list[tuple[str, list[Chunk]]], list[tuple[str, dict[str, Any]]], float]
+Held = tuple[list[tuple[str, Chunks]], list[tuple[str, dict[str, Any]]], float]
+_topic, _message = itemgetter(0), itemgetter(1)
 
 
 class Pending:
@@ -34,7 +38,7 @@ class Pending:
 
     def hold(self, messages: list[tuple[str, dict[str, Any]]], t_s: float) -> None:
         """Keep ``messages`` (not to be changed from now) with the taps' chunks so far."""
-        taken = [b for tapped in self._taps if tapped.pending for b in tapped.take()]
+        taken = list(chain.from_iterable(map(TappedPort.take, self._taps)))
         self._held.append((taken, messages, t_s))
 
     @property
@@ -51,25 +55,21 @@ class Pending:
         ``taps``) the taps' chunks since, stamped on the log's time anchors
         (``Recorder.log_time_ns``). A held batch with a message that cannot be encoded is
         left out whole, and the error kept for ``raise_unencodable``."""
+        encode = partial(encode_chunks, anchor_ns, anchor_s)
         batch: Batch = []
         held, self._held = self._held, []
         for taken, messages, t_s in held:
             try:
-                encoded = [(topic, encode_message(m)) for topic, m in messages]
+                encoded = list(map(encode_message, map(_message, messages)))
             except (TypeError, ValueError) as error:  # a bug's message: not half a batch
                 self._unencodable = error
                 continue
-            for topic, chunks in taken:
-                ns, data = encode_chunks(chunks, anchor_ns, anchor_s)
-                batch.append((topic, data, ns))
+            batch.extend(starmap(encode, taken))
             ns = max(1, anchor_ns + round((t_s - anchor_s) * 1e9))
-            batch.extend((topic, data, ns) for topic, data in encoded)
+            batch.extend(zip(map(_topic, messages), encoded, repeat(ns), strict=False))
         if taps:
             for tapped in self._taps:
-                if tapped.pending:
-                    for topic, chunks in tapped.take():
-                        ns, data = encode_chunks(chunks, anchor_ns, anchor_s)
-                        batch.append((topic, data, ns))
+                batch.extend(starmap(encode, tapped.take()))
         return batch
 
     def raise_unencodable(self) -> None:
@@ -80,6 +80,6 @@ class Pending:
 
     def discard(self) -> int:
         """Drop everything kept (the log failed); how many messages that was."""
-        lost = sum(1 for tapped in self._taps for _ in tapped.take())
+        lost = sum(len(tapped.take()) for tapped in self._taps)
         held, self._held = self._held, []
         return lost + sum(len(taken) + len(messages) for taken, messages, _ in held)

@@ -165,11 +165,13 @@ class Recorder:
             if self._closed or self._damaged:
                 self.dropped_after_close += len(encoded)
                 return
-            self._file.check(encoded)  # refused before any write
+            if encoded:
+                self._file.check(encoded)  # refused before any write
             try:
                 batch = self._pending.drain(self.anchor_wall_ns, self.anchor_clock_s, taps=taps)
-                ns = self.log_time_ns(t)
-                batch += [(topic, data, ns) for topic, data in encoded]
+                if encoded:
+                    ns = self.log_time_ns(t)
+                    batch += [(topic, data, ns) for topic, data in encoded]
                 self._emit(batch)
                 if self._file.full or self._flusher.due(t):
                     self._flush_locked(t)

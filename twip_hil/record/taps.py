@@ -1,11 +1,11 @@
 """Serial taps: a pyserial-like port whose every chunk read or written goes into the log raw,
 so ``replay --verify`` can decode the wire again.
 
-A tap only appends each chunk, its time and its place on the line to a list: it runs between
-the bytes of a handshake, where every microsecond is the line's. The recorder takes the lists
-when it next writes (the loop writes its cycle's messages after the exchange) and logs each
-direction's chunks as one message (``encode_chunks``): a few messages per cycle instead of
-one per chunk, every byte and its time kept.
+A tap only appends each chunk, its time and its place on the line to a list, one flat list a
+direction: it runs between the bytes of a handshake, where every microsecond is the line's.
+The recorder takes the lists when it next writes (the loop writes its cycle's messages after
+the exchange) and logs each direction's chunks as one message (``encode_chunks``): a few
+messages per cycle instead of one per chunk, every byte and its time kept.
 """
 
 from __future__ import annotations
@@ -15,8 +15,9 @@ import binascii
 import itertools
 import json
 import re
-from collections.abc import Iterator
-from operator import itemgetter
+from binascii import b2a_base64
+from itertools import repeat
+from operator import itemgetter, mul, sub
 from typing import Any
 
 import numpy as np
@@ -25,7 +26,8 @@ from twip_hil.clock import Clock
 from twip_hil.record.messages import int_array
 from twip_hil.record.schemas import schema_for_topic
 
-Chunk = tuple[bytes, float, int]  # (bytes, time on the clock, index on the line)
+# Each chunk's bytes, time on the clock and index on the line, one after the other.
+Chunks = list[bytes | float | int]
 
 
 class TappedPort:
@@ -50,7 +52,10 @@ class TappedPort:
 
     def read(self, size: int = 1) -> bytes:
         t = self._now()
-        return self._logged_rx(self._port.read(size), t)
+        data = self._port.read(size)
+        if data:  # as _logged_rx logs it, without the call: the drivers' every read
+            self._rx.extend((bytes(data), t, self._next_seq()))
+        return data
 
     def read_until(self, expected: bytes = b"\n", size: int | None = None) -> bytes:
         t = self._now()
@@ -63,29 +68,29 @@ class TappedPort:
     def write(self, data: bytes) -> int | None:
         t = self._now()
         written = self._port.write(data)
-        if type(data) is bytes and (written is None or written == len(data)):
-            chunk = data  # the usual case: no copy
-        else:
-            chunk = bytes(data if written is None else memoryview(data)[:written])
+        chunk = data if written is None or written == len(data) else memoryview(data)[:written]
         if chunk:
-            self._tx.append((chunk, t, self._next_seq()))
+            self._tx.extend((bytes(chunk), t, self._next_seq()))  # bytes: no copy of bytes
         return written
 
     def _logged_rx(self, data: bytes, t: float) -> bytes:
         if data:
-            self._rx.append((bytes(data), t, self._next_seq()))
+            self._rx.extend((bytes(data), t, self._next_seq()))
         return data
 
-    def take(self) -> Iterator[tuple[str, list[Chunk]]]:
-        """(topic, chunks) for each direction with chunks kept since the last call.
+    def take(self) -> list[tuple[str, Chunks]]:
+        """(topic, chunks) for each direction with chunks kept since the last call, tx first.
 
         Safe against a concurrent read or write: each list is swapped out whole.
         """
-        for topic, name in ((self.tx_topic, "_tx"), (self.rx_topic, "_rx")):
-            chunks = getattr(self, name)
-            if chunks:
-                object.__setattr__(self, name, [])
-                yield topic, chunks
+        taken = []
+        if self._tx:
+            taken.append((self.tx_topic, self._tx))
+            object.__setattr__(self, "_tx", [])
+        if self._rx:
+            taken.append((self.rx_topic, self._rx))
+            object.__setattr__(self, "_rx", [])
+        return taken
 
     @property
     def pending(self) -> bool:
@@ -117,25 +122,30 @@ class TappedPort:
         setattr(self._port, name, value)
 
 
-def encode_chunks(chunks: list[Chunk], anchor_ns: int, anchor_s: float) -> tuple[int, bytes]:
-    """One /serial message of ``chunks``: (its log_time, the JSON), times on the clock that
-    the log anchors at ``anchor_s`` = ``anchor_ns`` since the epoch (``Recorder.log_time_ns``).
+def encode_chunks(
+    anchor_ns: int, anchor_s: float, topic: str, chunks: Chunks
+) -> tuple[str, bytes, int]:
+    """The /serial message of ``chunks`` on ``topic``, as a ``Batch`` row: (topic, the
+    JSON, its log_time), times on the clock that the log anchors at ``anchor_s`` =
+    ``anchor_ns`` since the epoch (``Recorder.log_time_ns``); the anchors first, for a
+    ``partial`` bound once a write.
 
     ``data`` is every chunk's bytes back to back (base64), so a reader that only wants the
     byte stream decodes one field; ``chunk_bytes``, ``chunk_offset_ns`` (from the message's
     log_time, the first chunk's) and ``chunk_seq`` (index on the line) cut it again. Built
-    by hand: base64 and integers need no JSON escaping.
+    by hand: base64 and integers need no JSON escaping; the numbers a column at a time.
     """
-    datas, times, seqs = zip(*chunks, strict=True)
-    first = round((times[0] - anchor_s) * 1e9)
-    offsets = [round((t - anchor_s) * 1e9) - first for t in times]
+    datas, times = chunks[0::3], chunks[1::3]
+    # round((t - anchor_s) * 1e9) of each time, as Recorder.log_time_ns rounds it
+    clock_ns = list(map(round, map(mul, map(sub, times, repeat(anchor_s)), repeat(1e9))))
+    first = clock_ns[0]
     data = b'{"data":"%b","chunk_bytes":%b,"chunk_offset_ns":%b,"chunk_seq":%b}' % (
-        binascii.b2a_base64(b"".join(datas), newline=False),
+        b2a_base64(b"".join(datas), newline=False),
         int_array(list(map(len, datas))),
-        int_array(offsets),
-        int_array(seqs),
+        int_array(list(map(sub, clock_ns, repeat(first)))),
+        int_array(chunks[2::3]),
     )
-    return max(1, anchor_ns + first), data
+    return topic, data, max(1, anchor_ns + first)
 
 
 Columns = tuple[np.ndarray, np.ndarray, np.ndarray, list[bytes]]  # seq, n-th, t ns, bytes
