@@ -11,7 +11,13 @@ import numpy as np
 import pytest
 
 from twip_hil.record import messages
-from twip_hil.record.messages import orjson_encode, stdlib_encode, stdlib_int_array
+from twip_hil.record.messages import (
+    orjson_encode,
+    orjson_encode_all,
+    stdlib_encode,
+    stdlib_encode_all,
+    stdlib_int_array,
+)
 
 orjson = pytest.importorskip("orjson")
 
@@ -41,6 +47,18 @@ def test_a_value_neither_can_log_is_a_type_error_naming_it():
     for encode in (orjson_encode, stdlib_encode):
         with pytest.raises(TypeError, match="cannot log a object"):
             encode({"x": object()})
+    for encode_all in (orjson_encode_all, stdlib_encode_all):
+        with pytest.raises(TypeError, match="cannot log a object"):
+            encode_all(iter([CASES[0], {"x": object()}]))
+
+
+@pytest.mark.parametrize("k", range(len(CASES) + 1))
+def test_a_batch_is_encoded_as_each_message_alone(k):
+    """orjson mapped over a batch, and the batch again a message at a time when it refuses
+    one (the integer beyond 64 bits), write what each message alone writes."""
+    batch = CASES[:k] + CASES[:k]
+    assert orjson_encode_all(iter(batch)) == [orjson_encode(m) for m in batch]
+    assert stdlib_encode_all(iter(batch)) == [stdlib_encode(m) for m in batch]
 
 
 @pytest.mark.parametrize("values", [[], [0], [3, 1, 2], [-5, 0, 2**40], (7, 8)])
@@ -50,12 +68,14 @@ def test_integer_arrays_are_the_same_either_way(values):
 
 def test_orjson_is_used_where_it_is_installed():
     assert messages.encode_message is orjson_encode and messages.int_array is orjson.dumps
+    assert messages.encode_messages is orjson_encode_all
 
 
 BLOCKED = (
     "import runpy, sys; sys.modules['orjson'] = None; sys.argv = ['twip-hil', *sys.argv[1:]]; "
     "from twip_hil.record import messages; "
     "assert messages.encode_message is messages.stdlib_encode; "
+    "assert messages.encode_messages is messages.stdlib_encode_all; "
     "runpy.run_module('twip_hil', run_name='__main__')"
 )
 

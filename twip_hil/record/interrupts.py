@@ -12,6 +12,7 @@ import signal
 import threading
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
+from threading import get_ident
 from typing import Any
 
 FINISH_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
@@ -24,25 +25,30 @@ class Interrupts:
     raise. A class, not a generator, as a context manager: it is entered on every write."""
 
     def __init__(self, close: Callable[[], Any], note: Callable[[str], None]) -> None:
-        self._lock = threading.RLock()
+        lock = threading.RLock()
+        self._acquire, self._release = lock.acquire, lock.release
         self._owner: int | None = None  # the thread inside the writer
         self._close = close
         self._note = note
         self._close_pending = False
         self._signal_pending: int | None = None
+        self._deferred = False  # either of them, to act on once out of the writer
 
     def __enter__(self) -> None:
         """The lock, this thread marked as inside the writer."""
-        self._lock.acquire()
-        self._owner = threading.get_ident()
+        self._acquire()
+        self._owner = get_ident()
 
-    def __exit__(self, *exc: object) -> None:
+    def __exit__(self, exc_type: object, exc: object, tb: object) -> None:
         """Out of the writer; a close or a signal that came meanwhile is acted on now (not
         after an exception, which may have left the writer half way)."""
         self._owner = None
-        self._lock.release()
-        if exc[0] is not None:
-            return
+        self._release()
+        if self._deferred and exc_type is None:
+            self._act_on_deferred()
+
+    def _act_on_deferred(self) -> None:
+        self._deferred = False
         if self._close_pending:
             self._close_pending = False
             self._close()
@@ -51,9 +57,9 @@ class Interrupts:
 
     def close_later(self) -> bool:
         """True, and the close deferred, when this thread is inside the writer."""
-        if self._owner != threading.get_ident():
+        if self._owner != get_ident():
             return False
-        self._close_pending = True
+        self._close_pending = self._deferred = True
         return True
 
     @contextmanager
@@ -68,8 +74,9 @@ class Interrupts:
                 signal.signal(s, handler)
 
     def _on_signal(self, signum: int, frame: Any) -> None:
-        if self._owner == threading.get_ident():
+        if self._owner == get_ident():
             self._signal_pending = signum
+            self._deferred = True
             return
         self._finish_for(signum)
 

@@ -12,6 +12,8 @@ from __future__ import annotations
 import json
 import math
 import re
+from collections.abc import Iterable
+from functools import partial
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
@@ -209,13 +211,30 @@ def orjson_encode(message: dict[str, Any]) -> bytes:
         return stdlib_encode(message)
 
 
+def stdlib_encode_all(messages: Iterable[dict[str, Any]]) -> list[bytes]:
+    """``stdlib_encode`` of each message."""
+    return list(map(stdlib_encode, messages))
+
+
+def orjson_encode_all(messages: Iterable[dict[str, Any]]) -> list[bytes]:
+    """``orjson_encode`` of each message: orjson mapped over them all (no Python step a
+    message), or, if it refuses one, each through ``orjson_encode``."""
+    messages = list(messages)
+    try:
+        return list(map(_orjson_dumps, messages))
+    except TypeError:
+        return list(map(orjson_encode, messages))
+
+
 def stdlib_int_array(values: list[int] | tuple[int, ...]) -> bytes:
     """A JSON array of integers, built by hand: they need no escaping."""
     return b"[%b]" % ",".join(map(str, values)).encode()
 
 
 encode_message = stdlib_encode if orjson is None else orjson_encode
+encode_messages = stdlib_encode_all if orjson is None else orjson_encode_all
 int_array = stdlib_int_array if orjson is None else orjson.dumps  # integers of 64 bits
+_orjson_dumps = None if orjson is None else partial(orjson.dumps, default=_numpy_scalar)
 
 
 def imu_message(s: gx1.EulerAccelRate) -> dict[str, Any]:

@@ -15,7 +15,7 @@ from typing import Any
 
 from twip_hil.clock import Clock
 from twip_hil.record.mcapfile import Batch
-from twip_hil.record.messages import encode_message
+from twip_hil.record.messages import encode_messages
 from twip_hil.record.taps import Chunks, TappedPort, encode_chunks
 
 Held = tuple[list[tuple[str, Chunks]], list[tuple[str, dict[str, Any]]], float]
@@ -60,7 +60,7 @@ class Pending:
         held, self._held = self._held, []
         for taken, messages, t_s in held:
             try:
-                encoded = list(map(encode_message, map(_message, messages)))
+                encoded = encode_messages(map(_message, messages))
             except (TypeError, ValueError) as error:  # a bug's message: not half a batch
                 self._unencodable = error
                 continue
@@ -74,8 +74,8 @@ class Pending:
 
     def raise_unencodable(self) -> None:
         """Raise, once, the error of a held message that could not be encoded."""
-        error, self._unencodable = self._unencodable, None
-        if error is not None:
+        if self._unencodable is not None:
+            error, self._unencodable = self._unencodable, None
             raise error
 
     def discard(self) -> int:
