@@ -16,6 +16,7 @@ from __future__ import annotations
 import struct
 import zlib
 from bisect import bisect_right
+from collections import Counter
 from collections.abc import Sequence
 from itertools import accumulate, chain, compress, repeat
 from typing import BinaryIO
@@ -46,15 +47,6 @@ _MESSAGE_FIELDS_BYTES = 22  # the head after opcode and length
 _MESSAGE_RECORD_BYTES = 9 + _MESSAGE_FIELDS_BYTES  # a message record beside its data
 
 
-def _message_index(channel_id: int, entries: list[int]) -> bytes:
-    """A Message Index record of ``entries``, (log_time, offset) pairs laid flat (what
-    ``mcap.records.MessageIndex`` writes, in one pack)."""
-    body = 8 * len(entries)
-    return struct.pack(
-        f"<BQHI{len(entries)}Q", Opcode.MESSAGE_INDEX, 6 + body, channel_id, body, *entries
-    )
-
-
 def _record(record: McapRecord) -> bytes:
     builder = RecordBuilder()
     record.write(builder)
@@ -83,7 +75,7 @@ class ChunkedWriter:
         self._channels: list[Channel] = []
         self._chunk_indexes: list[ChunkIndex] = []
         self._metadata_indexes: list[MetadataIndex] = []
-        self._message_counts: dict[int, int] = {}
+        self._message_counts: Counter[int] = Counter()  # channel -> messages in chunks
         self._start_ns: int | None = None
         self._end_ns = 0
 
@@ -238,16 +230,13 @@ class ChunkedWriter:
         stream = self._stream
         chunk_offset = stream.tell()
         stream.write(chunk)
-        index_offset = chunk_offset + len(chunk)
-        index_offsets: dict[int, int] = {}
-        indexes = bytearray()
-        counts = self._message_counts
-        for channel_id in dict.fromkeys(channel_ids):  # in the order of their first message
-            index_offsets[channel_id] = index_offset + len(indexes)
-            entries = self._index_entries(channel_id)
-            indexes.extend(_message_index(channel_id, entries))
-            counts[channel_id] = counts.get(channel_id, 0) + len(entries) // 2
-        stream.write(bytes(indexes))
+        channels = list(dict.fromkeys(channel_ids))  # in the order of their first message
+        index_records = list(map(self._message_index, channels))
+        starts = accumulate(map(len, index_records), initial=chunk_offset + len(chunk))
+        index_offsets = dict(zip(channels, starts, strict=False))  # starts: one more, the end
+        indexes = b"".join(index_records)
+        stream.write(indexes)
+        self._message_counts.update(channel_ids)
         self._chunk_indexes.append(
             ChunkIndex(
                 message_start_time=start_ns,
@@ -267,11 +256,16 @@ class ChunkedWriter:
         self._size = 0
         self._channel_ids, self._log_times, self._offsets = [], [], []
 
-    def _index_entries(self, channel_id: int) -> list[int]:
-        """The open chunk's (log_time, offset) of ``channel_id``'s messages, in order, laid flat."""
+    def _message_index(self, channel_id: int) -> bytes:
+        """The Message Index record of ``channel_id`` in the open chunk: its messages' log
+        times and offsets, in order (what ``mcap.records.MessageIndex`` writes, in one pack)."""
         mine = list(map(channel_id.__eq__, self._channel_ids))
         times, offsets = compress(self._log_times, mine), compress(self._offsets, mine)
-        return list(chain.from_iterable(zip(times, offsets, strict=True)))
+        entries = list(chain.from_iterable(zip(times, offsets, strict=True)))
+        body = 8 * len(entries)
+        return struct.pack(
+            f"<BQHI{len(entries)}Q", Opcode.MESSAGE_INDEX, 6 + body, channel_id, body, *entries
+        )
 
     def _statistics(self) -> Statistics:
         return Statistics(
