@@ -25,7 +25,6 @@ from twip_hil.record.metadata import RUN_METADATA
 from twip_hil.record.schemas import schema_data, schema_for_topic
 
 CHUNK_SIZE_BYTES = 16 * 1024
-MESSAGE_RECORD_BYTES = 31  # a Message record beside its data: opcode, length, ids and times
 # A chunk closes inside a control cycle's exchange: at 16 KiB and zstd level 1 it takes 0.4 ms
 # there (64 KiB at level 3: 1.3 ms), for a log a fifth larger (3.4 to 1, not 4.0, on a run's).
 ZSTD_LEVEL = 1
@@ -66,7 +65,7 @@ class McapFile:
             ) from None
         self._fsync = fsync
         self._chunk_size_bytes = chunk_size_bytes
-        self._chunk_bytes = 0  # message records in the open chunk, as the writer counts them
+        self._chunk_bytes = 0  # the bytes of the open chunk's message records
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
         self._sequences: dict[str, Iterator[int]] = {}  # topic -> its sequence numbers
@@ -79,13 +78,14 @@ class McapFile:
     def check(self, messages: Collection[tuple[str, Any]]) -> None:
         """ValueError for a (topic, message) whose topic is not a log topic, before anything
         is written. Safe from any thread: it only reads and grows a set."""
-        log_topics = self._log_topics
-        if log_topics.issuperset(map(_topic, messages)):
-            return
+        if not self._log_topics.issuperset(map(_topic, messages)):
+            self._check_each(messages)
+
+    def _check_each(self, messages: Collection[tuple[str, Any]]) -> None:
         for topic, _ in messages:
-            if topic not in log_topics:
+            if topic not in self._log_topics:
                 schema_for_topic(topic)
-                log_topics.add(topic)
+                self._log_topics.add(topic)
 
     def add(self, batch: Batch) -> None:
         """Each message into the open chunk, in order; a topic's first registers its channel."""
@@ -96,11 +96,10 @@ class McapFile:
         if not all(map(channels.__contains__, topics)):
             self._register_new(topics)
         sequences = list(map(next, map(self._sequences.__getitem__, topics)))
-        self._writer.add_messages(
+        self._chunk_bytes += self._writer.add_messages(
             list(map(channels.__getitem__, topics)), sequences, times, times, datas
         )
         self.unflushed += len(batch)
-        self._chunk_bytes += sum(map(len, datas)) + MESSAGE_RECORD_BYTES * len(batch)
 
     @property
     def full(self) -> bool:

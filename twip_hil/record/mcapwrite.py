@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import struct
 import zlib
-from bisect import bisect_right
 from collections import Counter
 from collections.abc import Sequence
 from itertools import accumulate, chain, compress, repeat
@@ -127,28 +126,17 @@ class ChunkedWriter:
         log_times: Sequence[int],
         publish_times: Sequence[int],
         datas: Sequence[bytes],
-    ) -> None:
+    ) -> int:
         """The hot path: a write's messages as columns, into the open chunk in order, as
-        ``add_message`` one at a time would put them (the chunk closes after the message
-        that takes it past ``chunk_size``)."""
-        columns = (channel_ids, sequences, log_times, publish_times, datas)
-        while True:
-            sizes = map(_MESSAGE_RECORD_BYTES.__add__, map(len, columns[-1]))
-            ends = list(accumulate(sizes, initial=self._size))  # the chunk's size after each
-            # One past the first message that takes the chunk past its size (records that
-            # wait for a message may have: the check is after each message).
-            full = bisect_right(ends, self._chunk_size, 1)
-            if full == len(ends):
-                self._append(columns, ends)
-                return
-            self._append(tuple(column[:full] for column in columns), ends[: full + 1])
-            self._close_chunk()
-            columns = tuple(column[full:] for column in columns)
-
-    def _append(self, columns: tuple[Sequence, ...], ends: list[int]) -> None:
-        """Messages into the open chunk, whatever its size; ``ends`` is its size before the
-        first and after each."""
-        channel_ids, sequences, log_times, publish_times, datas = columns
+        ``add_message`` one at a time would put them; the bytes their records take."""
+        sizes = map(_MESSAGE_RECORD_BYTES.__add__, map(len, datas))
+        ends = list(accumulate(sizes, initial=self._size))  # the chunk's size before, after each
+        if ends[-1] > self._chunk_size and len(datas) > 1:  # the chunk closes inside the batch
+            columns = channel_ids, sequences, log_times, publish_times, datas
+            return sum(
+                self.add_messages(*zip(message, strict=True))  # columns of one
+                for message in zip(*columns, strict=True)
+            )
         lengths = map(_MESSAGE_FIELDS_BYTES.__add__, map(len, datas))
         heads = map(
             _MESSAGE_HEAD.pack,
@@ -164,6 +152,9 @@ class ChunkedWriter:
         self._log_times.extend(log_times)
         self._offsets.extend(ends)
         self._size = self._offsets.pop()  # the last end is no message's offset
+        if self._size > self._chunk_size:
+            self._close_chunk()
+        return ends[-1] - ends[0]
 
     def flush(self) -> None:
         """Close the open chunk (if it holds a message) and hand the file's bytes to the OS."""

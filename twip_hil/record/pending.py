@@ -26,7 +26,10 @@ class Pending:
     """The taps and the held batches of one recorder. Not thread-safe: the recorder calls it
     under its lock (the taps themselves append from any thread)."""
 
-    def __init__(self) -> None:
+    def __init__(self, anchor_ns: int, anchor_s: float) -> None:
+        """Times on the log's anchors (``Recorder.log_time_ns``)."""
+        self._anchor_ns, self._anchor_s = anchor_ns, anchor_s
+        self._encode_chunks = partial(encode_chunks, anchor_ns, anchor_s)
         self._taps: list[TappedPort] = []  # each keeps its chunks until drained
         self._held: list[Held] = []  # (the taps' chunks taken, the messages, their time)
         self._unencodable: Exception | None = None  # from a held message: for the next write
@@ -50,12 +53,11 @@ class Pending:
         """Anything kept: a held batch or a tap's chunk."""
         return bool(self._held) or any(tapped.pending for tapped in self._taps)
 
-    def drain(self, anchor_ns: int, anchor_s: float, *, taps: bool = True) -> Batch:
+    def drain(self, *, taps: bool = True) -> Batch:
         """Every held batch, in the order held (its chunks, then its messages), then (with
-        ``taps``) the taps' chunks since, stamped on the log's time anchors
-        (``Recorder.log_time_ns``). A held batch with a message that cannot be encoded is
-        left out whole, and the error kept for ``raise_unencodable``."""
-        encode = partial(encode_chunks, anchor_ns, anchor_s)
+        ``taps``) the taps' chunks since. A held batch with a message that cannot be encoded
+        is left out whole, and the error kept for ``raise_unencodable``."""
+        encode, anchor_ns, anchor_s = self._encode_chunks, self._anchor_ns, self._anchor_s
         batch: Batch = []
         held, self._held = self._held, []
         for taken, messages, t_s in held:

@@ -80,7 +80,7 @@ class Recorder:
         )
         self.path, self.active_path = self._file.path, self._file.active_path
         self._sinks = [self._file.add] if mirror is None else [self._file.add, mirror]
-        self._pending = Pending()
+        self._pending = Pending(self.anchor_wall_ns, self.anchor_clock_s)
         self._interrupts = Interrupts(self.close, self._note_signal)
         self._closed = self._damaged = False
         self._failure_pending = False  # found by the flusher: raise it from the next write
@@ -168,7 +168,7 @@ class Recorder:
             if encoded:
                 self._file.check(encoded)  # refused before any write
             try:
-                batch = self._pending.drain(self.anchor_wall_ns, self.anchor_clock_s, taps=taps)
+                batch = self._pending.drain(taps=taps)
                 if encoded:
                     ns = self.log_time_ns(t)
                     batch += [(topic, data, ns) for topic, data in encoded]
@@ -196,7 +196,7 @@ class Recorder:
                 self._flush_locked(self._clock.now())
 
     def _flush_locked(self, t_s: float) -> None:
-        self._emit(self._pending.drain(self.anchor_wall_ns, self.anchor_clock_s))
+        self._emit(self._pending.drain())
         self._file.flush()
         self._flusher.flushed(t_s)
 
@@ -245,7 +245,7 @@ class Recorder:
             self._file.close()
             return
         try:
-            self._emit(self._pending.drain(self.anchor_wall_ns, self.anchor_clock_s))
+            self._emit(self._pending.drain())
             self._file.finish()
         except OSError as error:
             self._fail(error)

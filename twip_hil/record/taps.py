@@ -26,8 +26,10 @@ from twip_hil.clock import Clock
 from twip_hil.record.messages import int_array
 from twip_hil.record.schemas import schema_for_topic
 
-# Each chunk's bytes, time on the clock and index on the line, one after the other.
+# Each chunk's bytes, time on the clock and index on the line, one after the other; the
+# columns sliced out of it.
 Chunks = list[bytes | float | int]
+_DATAS, _TIMES, _SEQS = slice(0, None, 3), slice(1, None, 3), slice(2, None, 3)
 
 
 class TappedPort:
@@ -70,9 +72,10 @@ class TappedPort:
     def write(self, data: bytes) -> int | None:
         t = self._now()
         written = self._port_write(data)
-        chunk = data if written is None or written == len(data) else memoryview(data)[:written]
-        if chunk:
-            self._tx.extend((bytes(chunk), t, self._next_seq()))  # bytes: no copy of bytes
+        if written != len(data) and written is not None:
+            data = memoryview(data)[:written]  # what the port took
+        if data:
+            self._tx.extend((bytes(data), t, self._next_seq()))  # bytes: no copy of bytes
         return written
 
     def _logged_rx(self, data: bytes, t: float) -> bytes:
@@ -137,15 +140,16 @@ def encode_chunks(
     log_time, the first chunk's) and ``chunk_seq`` (index on the line) cut it again. Built
     by hand: base64 and integers need no JSON escaping; the numbers a column at a time.
     """
-    datas, times = chunks[0::3], chunks[1::3]
+    datas = chunks[_DATAS]
     # round((t - anchor_s) * 1e9) of each time, as Recorder.log_time_ns rounds it
-    clock_ns = list(map(round, map(mul, map(sub, times, repeat(anchor_s)), repeat(1e9))))
+    since = map(sub, chunks[_TIMES], repeat(anchor_s))
+    clock_ns = list(map(round, map(mul, since, repeat(1e9))))
     first = clock_ns[0]
     data = b'{"data":"%b","chunk_bytes":%b,"chunk_offset_ns":%b,"chunk_seq":%b}' % (
         b2a_base64(b"".join(datas), newline=False),
         int_array(list(map(len, datas))),
         int_array(list(map(sub, clock_ns, repeat(first)))),
-        int_array(chunks[2::3]),
+        int_array(chunks[_SEQS]),
     )
     return topic, data, max(1, anchor_ns + first)
 
