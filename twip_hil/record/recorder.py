@@ -80,7 +80,7 @@ class Recorder:
         )
         self.path, self.active_path = self._file.path, self._file.active_path
         self._sinks = [self._file.add] if mirror is None else [self._file.add, mirror]
-        self._pending = Pending()
+        self._pending = Pending(self.anchor_wall_ns, self.anchor_clock_s)
         self._interrupts = Interrupts(self.close, self._note_signal)
         self._closed = self._damaged = False
         self._failure_pending = False  # found by the flusher: raise it from the next write
@@ -114,7 +114,7 @@ class Recorder:
         raised by that ``write_held`` or the next ``hold`` (never by the shutdown's writes,
         which must not fail for it)."""
         t = self._clock.now() if t_s is None else t_s
-        self._file.check(topic for topic, _ in messages)  # refused now, as by write_all
+        self._file.check(messages)  # refused now, as by write_all
         with self._interrupts:
             self._pending.raise_unencodable()
             if self._closed or self._damaged:
@@ -165,11 +165,13 @@ class Recorder:
             if self._closed or self._damaged:
                 self.dropped_after_close += len(encoded)
                 return
-            self._file.check(topic for topic, _ in encoded)  # refused before any write
+            if encoded:
+                self._file.check(encoded)  # refused before any write
             try:
-                batch = self._pending.drain(self.anchor_wall_ns, self.anchor_clock_s, taps=taps)
-                ns = self.log_time_ns(t)
-                batch += [(topic, data, ns) for topic, data in encoded]
+                batch = self._pending.drain(taps=taps)
+                if encoded:
+                    ns = self.log_time_ns(t)
+                    batch += [(topic, data, ns) for topic, data in encoded]
                 self._emit(batch)
                 if self._file.full or self._flusher.due(t):
                     self._flush_locked(t)
@@ -194,7 +196,7 @@ class Recorder:
                 self._flush_locked(self._clock.now())
 
     def _flush_locked(self, t_s: float) -> None:
-        self._emit(self._pending.drain(self.anchor_wall_ns, self.anchor_clock_s))
+        self._emit(self._pending.drain())
         self._file.flush()
         self._flusher.flushed(t_s)
 
@@ -243,7 +245,7 @@ class Recorder:
             self._file.close()
             return
         try:
-            self._emit(self._pending.drain(self.anchor_wall_ns, self.anchor_clock_s))
+            self._emit(self._pending.drain())
             self._file.finish()
         except OSError as error:
             self._fail(error)
