@@ -44,8 +44,6 @@ class TappedPort:
 
     def __init__(self, port: Any, role: str, clock: Clock) -> None:
         object.__setattr__(self, "_port", port)
-        object.__setattr__(self, "_port_read", port.read)  # bound once: a lookup less a chunk
-        object.__setattr__(self, "_port_write", port.write)
         object.__setattr__(self, "_now", clock.now)
         object.__setattr__(self, "rx_topic", f"/serial/{role}/rx")
         object.__setattr__(self, "tx_topic", f"/serial/{role}/tx")
@@ -56,7 +54,7 @@ class TappedPort:
 
     def read(self, size: int = 1) -> bytes:
         t = self._now()
-        data = self._port_read(size)
+        data = self._port.read(size)
         if data:  # as _logged_rx logs it, without the call: the drivers' every read
             self._rx.extend((bytes(data), t, self._next_seq()))
         return data
@@ -71,7 +69,7 @@ class TappedPort:
 
     def write(self, data: bytes) -> int | None:
         t = self._now()
-        written = self._port_write(data)
+        written = self._port.write(data)
         if written != len(data) and written is not None:
             data = memoryview(data)[:written]  # what the port took
         if data:
