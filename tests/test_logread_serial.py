@@ -4,6 +4,8 @@ and any message it does not recognise sends the whole topic down that path."""
 
 from __future__ import annotations
 
+import base64
+import json
 from pathlib import Path
 
 import pytest
@@ -103,6 +105,24 @@ def test_a_mangled_tap_message_reads_the_same_either_way(messages, data):
     with pytest.MonkeyPatch.context() as monkeypatch:
         fast, slow = both_paths(messages, monkeypatch)
     assert fast == slow
+
+
+@given(
+    st.lists(st.tuples(st.binary(max_size=8), st.floats(-1e6, 1e6)), min_size=1, max_size=6),
+    st.floats(-1e6, 1e6),
+    st.integers(1, 2**62),
+)
+def test_a_tap_message_holds_each_chunk_s_time_as_the_log_rounds_it(chunks, anchor_s, anchor_ns):
+    """Each chunk's time as ``Recorder.log_time_ns`` rounds it, less the first's."""
+    flat = [value for i, (data, t) in enumerate(chunks) for value in (data, t, 7 + i)]
+    topic, body, log_time = encode_chunks(anchor_ns, anchor_s, "/serial/left/tx", flat)
+    ns = [round((t - anchor_s) * 1e9) for _, t in chunks]
+    message = json.loads(body)
+    assert topic == "/serial/left/tx" and log_time == max(1, anchor_ns + ns[0])
+    assert message["chunk_offset_ns"] == [n - ns[0] for n in ns]
+    assert message["chunk_bytes"] == [len(data) for data, _ in chunks]
+    assert message["chunk_seq"] == list(range(7, 7 + len(chunks)))
+    assert base64.b64decode(message["data"]) == b"".join(data for data, _ in chunks)
 
 
 def test_a_message_whose_sizes_miss_its_data_is_undecodable():

@@ -24,6 +24,7 @@ from twip_hil.record.messages import event_category
 from twip_hil.record.metadata import RUN_METADATA, RunMetadata
 from twip_hil.record.recorder import LogPathError, Recorder
 from twip_hil.record.schemas import SCHEMAS
+from twip_hil.record.taps import decode_chunks
 
 TESTS = Path(__file__).parent
 
@@ -230,6 +231,32 @@ def test_the_tap_passes_everything_else_through(tmp_path):
     assert raw.closed and raw.written == b"O"
     rec.close()
     assert read_log(tmp_path / "x.mcap").counts == {"/serial/left/tx": 1}
+
+
+class _TakesPart:
+    """A port whose writes return the counts given: fewer than written, or None."""
+
+    def __init__(self, counts: list[int | None]) -> None:
+        self.counts = counts
+
+    def write(self, data) -> int | None:
+        return self.counts.pop(0)
+
+
+def test_a_tap_logs_what_each_write_took_as_it_was_then(tmp_path):
+    rec = Recorder(tmp_path / "x.mcap", SimClock(), RunMetadata())
+    port = rec.tap(_TakesPart([2, None, 3, 0, 0]), "left")
+    buffer = bytearray(b"xyz")
+    assert port.write(b"abcd") == 2  # the port took two
+    assert port.write(buffer) is None  # all of it
+    buffer[:] = b"XYZ"
+    port.write(memoryview(b"efg"))
+    port.write(b"")
+    port.write(b"h")  # nothing taken
+    rec.close()
+    [(t_ns, _, data)] = read_log(tmp_path / "x.mcap").raw["/serial/left/tx"]
+    chunks = decode_chunks(json.loads(data), t_ns)
+    assert [(seq, chunk) for _, seq, chunk in chunks] == [(0, b"ab"), (1, b"xyz"), (2, b"efg")]
 
 
 def _held_or_not(path: Path, hold: bool) -> list:

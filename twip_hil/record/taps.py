@@ -130,8 +130,8 @@ def encode_chunks(
 ) -> tuple[str, bytes, int]:
     """The /serial message of ``chunks`` on ``topic``, as a ``Batch`` row: (topic, the
     JSON, its log_time), times on the clock that the log anchors at ``anchor_s`` =
-    ``anchor_ns`` since the epoch (``Recorder.log_time_ns``); the anchors first, for a
-    ``partial`` bound once a write.
+    ``anchor_ns`` since the epoch (``Recorder.log_time_ns``); the anchors first, for the
+    ``partial`` a recorder binds them in (``Pending``).
 
     ``data`` is every chunk's bytes back to back (base64), so a reader that only wants the
     byte stream decodes one field; ``chunk_bytes``, ``chunk_offset_ns`` (from the message's
