@@ -43,13 +43,15 @@ class TappedPort:
     """
 
     def __init__(self, port: Any, role: str, clock: Clock) -> None:
-        object.__setattr__(self, "_port", port)
-        object.__setattr__(self, "_now", clock.now)
-        object.__setattr__(self, "rx_topic", f"/serial/{role}/rx")
-        object.__setattr__(self, "tx_topic", f"/serial/{role}/tx")
-        object.__setattr__(self, "_rx", [])
-        object.__setattr__(self, "_tx", [])
-        object.__setattr__(self, "_next_seq", itertools.count().__next__)
+        self.__dict__.update(  # the tap's own attributes: its __setattr__ sets the port's
+            _port=port,
+            _now=clock.now,
+            rx_topic=f"/serial/{role}/rx",
+            tx_topic=f"/serial/{role}/tx",
+            _rx=[],
+            _tx=[],
+            _next_seq=itertools.count().__next__,
+        )
         schema_for_topic(self.rx_topic)  # reject a bad role now, not on the first byte
 
     def read(self, size: int = 1) -> bytes:
@@ -89,10 +91,10 @@ class TappedPort:
         taken = []
         if self._tx:
             taken.append((self.tx_topic, self._tx))
-            object.__setattr__(self, "_tx", [])
+            self.__dict__["_tx"] = []
         if self._rx:
             taken.append((self.rx_topic, self._rx))
-            object.__setattr__(self, "_rx", [])
+            self.__dict__["_rx"] = []
         return taken
 
     @property
