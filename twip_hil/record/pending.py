@@ -27,7 +27,8 @@ class Pending:
     under its lock (the taps themselves append from any thread)."""
 
     def __init__(self, anchor_ns: int, anchor_s: float) -> None:
-        """Times on the log's anchors (``Recorder.log_time_ns``)."""
+        """``anchor_s`` on the clock is ``anchor_ns`` since the epoch: what every message
+        is stamped on (``Recorder.log_time_ns``)."""
         self._anchor_ns, self._anchor_s = anchor_ns, anchor_s
         self._encode_chunks = partial(encode_chunks, anchor_ns, anchor_s)
         self._taps: list[TappedPort] = []  # each keeps its chunks until drained
