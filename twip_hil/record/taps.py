@@ -43,20 +43,20 @@ class TappedPort:
     """
 
     def __init__(self, port: Any, role: str, clock: Clock) -> None:
-        object.__setattr__(self, "_port", port)
-        object.__setattr__(self, "_port_read", port.read)  # bound once: a lookup less a chunk
-        object.__setattr__(self, "_port_write", port.write)
-        object.__setattr__(self, "_now", clock.now)
-        object.__setattr__(self, "rx_topic", f"/serial/{role}/rx")
-        object.__setattr__(self, "tx_topic", f"/serial/{role}/tx")
-        object.__setattr__(self, "_rx", [])
-        object.__setattr__(self, "_tx", [])
-        object.__setattr__(self, "_next_seq", itertools.count().__next__)
+        self.__dict__.update(  # the tap's own attributes: its __setattr__ sets the port's
+            _port=port,
+            _now=clock.now,
+            rx_topic=f"/serial/{role}/rx",
+            tx_topic=f"/serial/{role}/tx",
+            _rx=[],
+            _tx=[],
+            _next_seq=itertools.count().__next__,
+        )
         schema_for_topic(self.rx_topic)  # reject a bad role now, not on the first byte
 
     def read(self, size: int = 1) -> bytes:
         t = self._now()
-        data = self._port_read(size)
+        data = self._port.read(size)
         if data:  # as _logged_rx logs it, without the call: the drivers' every read
             self._rx.extend((bytes(data), t, self._next_seq()))
         return data
@@ -71,7 +71,7 @@ class TappedPort:
 
     def write(self, data: bytes) -> int | None:
         t = self._now()
-        written = self._port_write(data)
+        written = self._port.write(data)
         if written != len(data) and written is not None:
             data = memoryview(data)[:written]  # what the port took
         if data:
@@ -91,10 +91,10 @@ class TappedPort:
         taken = []
         if self._tx:
             taken.append((self.tx_topic, self._tx))
-            object.__setattr__(self, "_tx", [])
+            self.__dict__["_tx"] = []
         if self._rx:
             taken.append((self.rx_topic, self._rx))
-            object.__setattr__(self, "_rx", [])
+            self.__dict__["_rx"] = []
         return taken
 
     @property
@@ -132,8 +132,8 @@ def encode_chunks(
 ) -> tuple[str, bytes, int]:
     """The /serial message of ``chunks`` on ``topic``, as a ``Batch`` row: (topic, the
     JSON, its log_time), times on the clock that the log anchors at ``anchor_s`` =
-    ``anchor_ns`` since the epoch (``Recorder.log_time_ns``); the anchors first, for a
-    ``partial`` bound once a write.
+    ``anchor_ns`` since the epoch (``Recorder.log_time_ns``); the anchors first, for the
+    ``partial`` a recorder binds them in (``Pending``).
 
     ``data`` is every chunk's bytes back to back (base64), so a reader that only wants the
     byte stream decodes one field; ``chunk_bytes``, ``chunk_offset_ns`` (from the message's
