@@ -148,24 +148,7 @@ class Exchange:
                     end = w.end
                     if not readable:
                         continue
-            # Each readable line fed what came (its bytes are checked against its deadline as
-            # they are fed), and, once the earliest deadline is past, the others theirs; a
-            # line's next bytes go out as soon as it has them, not held up by another's read.
-            line_of = self._line_of
-            if now < wake:
-                for fd in readable:
-                    if (line := line_of.get(fd)) is not None:  # not the IMU's
-                        line.receive(now)
-            else:
-                for fd, line in line_of.items():
-                    if fd in readable:
-                        line.receive(now)
-                    elif (
-                        (tx := line.tx) is not None
-                        and tx.deadline is not None
-                        and now >= tx.deadline
-                    ):
-                        line.expire(now)
+            self._feed(readable, now, wake)
             if waiting_imu and self._imu_fd in readable:
                 self.imu_samples += imu.pump(self._clock.now())
             if now >= end:
@@ -173,6 +156,22 @@ class Exchange:
                     if line.busy:
                         line.abandon(f"no answer within {w.budget_s * 1000:.0f} ms")
                 return
+
+    def _feed(self, readable: list[int], now: float, wake: float) -> None:
+        """Feed each readable line what came (its bytes are checked against its deadline as
+        they are fed), and, once the earliest deadline (``wake``) is past, the others theirs;
+        a line's next bytes go out as soon as it has them, not held up by another's read."""
+        line_of = self._line_of
+        if now < wake:
+            for fd in readable:
+                if (line := line_of.get(fd)) is not None:  # not the IMU's
+                    line.receive(now)
+            return
+        for fd, line in line_of.items():
+            if fd in readable:
+                line.receive(now)
+            elif (tx := line.tx) is not None and tx.deadline is not None and now >= tx.deadline:
+                line.expire(now)
 
     def _unless_quiet(self, w: _Wait, now: float, waiting_imu: bool, fds: list[int]) -> None:
         """Nothing came in a poll's time on a simulated clock: only a wait old enough asks;
