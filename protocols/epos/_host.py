@@ -179,16 +179,14 @@ class HostTransaction:
     def receive_data(self, data: bytes, now: float) -> bytes:
         step = self.step
         # The usual turns, each in one chunk as the device sends it: the ready-ack, the
-        # end-ack with the response opcode, the whole response frame. The same as the bytes
-        # one by one below would do, in a few steps.
+        # end-ack with the response opcode. The same as the bytes one by one below would do,
+        # in a few steps (a whole response frame has its own path there).
         if step is _READY_ACK and data == b"O":
             self.step, self.deadline = _END_ACK, now + self.timeout_s
             return self._rest
         if step is _END_ACK and data == b"O\x00" and self._responds:
             self.step, self.deadline = _RESPONSE_FRAME, now + self.timeout_s
             return b"" if self.pipelined else b"O"
-        if step is _RESPONSE_FRAME and data and not self._rx and len(data) == 2 * data[0] + 5:
-            return self._answer(data)
         if step is _DONE:
             self.unused += data
             return b""

@@ -15,7 +15,6 @@ import binascii
 import itertools
 import json
 import re
-from binascii import b2a_base64
 from itertools import repeat
 from operator import itemgetter, mul, sub
 from typing import Any
@@ -56,10 +55,7 @@ class TappedPort:
 
     def read(self, size: int = 1) -> bytes:
         t = self._now()
-        data = self._port.read(size)
-        if data:  # as _logged_rx logs it, without the call: the drivers' every read
-            self._rx.extend((bytes(data), t, self._next_seq()))
-        return data
+        return self._logged_rx(self._port.read(size), t)
 
     def read_until(self, expected: bytes = b"\n", size: int | None = None) -> bytes:
         t = self._now()
@@ -146,7 +142,7 @@ def encode_chunks(
     clock_ns = list(map(round, map(mul, since, repeat(1e9))))
     first = clock_ns[0]
     data = b'{"data":"%b","chunk_bytes":%b,"chunk_offset_ns":%b,"chunk_seq":%b}' % (
-        b2a_base64(b"".join(datas), newline=False),
+        binascii.b2a_base64(b"".join(datas), newline=False),
         int_array(list(map(len, datas))),
         int_array(list(map(sub, clock_ns, repeat(first)))),
         int_array(chunks[_SEQS]),
